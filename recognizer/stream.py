@@ -1,0 +1,235 @@
+"""One answer per frame: the recognizer as an agent (or a benchmark) sees a stream.
+
+`StreamRecognizer` wraps a fitted model and, optionally, a fall detector, and
+returns at every frame the *current* answer: the latest class the model named
+(an index into ``classes``), or a code when there is no activity answer:
+
+* ``NONE`` (-1): no answer yet (no window has closed since the stream started);
+* ``UNKNOWN`` (-2): the model's winning share is under its unknown threshold;
+* ``TRANSITION`` (-3): the model names its ``transition`` class (a model
+  trained with one; the class is not listed in ``classes``).
+
+When the fall detector confirms a fall (state 2) the answer is ``falling``
+(``classes`` always ends with it when the model does not hold it already).
+
+Answers come from the model's windows: key-pose windows (`online.StreamingRecognizer`,
+an answer at every key pose after the first) and, for a model with a steady
+rate (``model.stream_config``, see `recognizer.selection.StreamConfig`), a
+window every ``hop`` frames over the last ``window`` frames as well. `run`
+over a whole recording is exactly `push` frame by frame (tested).
+
+``new[t]`` is True at the frames where the answer changes (including the first
+answer and a fall alarm); ``since[t]`` counts the seconds from that change
+(from the first frame before any answer).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .online import StreamingRecognizer
+from .skeleton import N_JOINTS, UNKNOWN
+
+__all__ = ["FALLING", "NONE", "UNKNOWN_CODE", "TRANSITION", "TRANSITION_CLASS", "FrameAnswer", "Track",
+           "StreamRecognizer", "code_name"]
+
+NONE = -1
+UNKNOWN_CODE = -2
+TRANSITION = -3
+TRANSITION_CLASS = "transition"
+FALLING = "falling"
+_CODE_NAMES = {NONE: "none", UNKNOWN_CODE: UNKNOWN, TRANSITION: TRANSITION_CLASS}
+
+
+def code_name(label: int, classes) -> str:
+    """The name of one label: a class, or "none" / "unknown" / "transition"."""
+    label = int(label)
+    if label >= 0:
+        return str(classes[label])
+    try:
+        return _CODE_NAMES[label]
+    except KeyError:
+        raise ValueError(f"label {label} is neither a class index nor one of -1, -2, -3") from None
+
+
+@dataclass(slots=True)
+class FrameAnswer:
+    """The answer at one frame (one row of a `Track`)."""
+
+    label: int           # index into classes, or NONE / UNKNOWN_CODE / TRANSITION
+    activity: str        # its name ("none", "unknown", "transition" or a class)
+    shares: np.ndarray   # (C,) float32: class shares of the current answer (zeros before the first)
+    new: bool            # the answer changed at this frame
+    since: float         # seconds since the current answer was given
+    fall: int            # 0 none, 1 suspected, 2 confirmed fall alarm
+    armed: bool          # the fall detector was able to fire at this frame
+    t: float             # the frame's timestamp
+
+
+@dataclass
+class Track:
+    """Per-frame answers over a recording (what `StreamRecognizer.run` returns)."""
+
+    classes: tuple
+    times: np.ndarray    # (T,) float64
+    label: np.ndarray    # (T,) int16
+    shares: np.ndarray   # (T, C) float32
+    new: np.ndarray      # (T,) bool
+    since: np.ndarray    # (T,) float32
+    fall: np.ndarray     # (T,) int8
+    armed: np.ndarray    # (T,) bool
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def _index(self, t) -> int:
+        if isinstance(t, (int, np.integer)):
+            i = int(t)
+            if not -len(self) <= i < len(self):
+                raise IndexError(f"frame {i} outside a track of {len(self)} frames")
+            return i
+        i = int(np.searchsorted(self.times, float(t), side="right")) - 1
+        if i < 0:
+            raise IndexError(f"time {t} is before the first frame ({self.times[0] if len(self) else 'empty'})")
+        return i
+
+    def activity(self, t) -> str:
+        """The answer at frame ``t`` (an int) or at time ``t`` in seconds (a float: the last
+        frame at or before it): "none", "unknown", "transition" or a class name."""
+        return code_name(self.label[self._index(t)], self.classes)
+
+    def activities(self) -> list[str]:
+        """The answer at every frame, as names."""
+        names = {c: code_name(c, self.classes) for c in np.unique(self.label)}
+        return [names[c] for c in self.label]
+
+
+class StreamRecognizer:
+    """Per-frame current answer of a model (+ optional fall detector) over a stream.
+
+    Parameters
+    ----------
+    model : ActivityModel
+        A fitted Approach II model (key-pose windows); with a ``stream_config``
+        it also answers every ``hop`` frames.
+    fall_detector : optional
+        An object with ``reset()`` and ``push(frame, confidence, t) -> int``
+        (0 none, 1 suspected, 2 confirmed) and an ``armed`` attribute
+        (e.g. `recognizer.falls.FallDetector`). None: ``fall`` is 0 and
+        ``armed`` False at every frame.
+    fps : float
+        Frame rate of the stream (velocities and energies, as offline).
+    """
+
+    def __init__(self, model, *, fall_detector=None, fps: float = 30.0):
+        self.model = model
+        self.fps = float(fps)
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"fps must be positive, got {fps!r}")
+        self._keypose = StreamingRecognizer(model, fps=self.fps)
+        model_classes = [str(c) for c in model.classes_]
+        self._model_classes = model_classes
+        classes = [c for c in model_classes if c != TRANSITION_CLASS]
+        if FALLING not in classes:
+            classes.append(FALLING)
+        self.classes: tuple = tuple(classes)
+        self._falling = self.classes.index(FALLING)
+        # model class column -> label code / column of `classes`
+        self._code = np.array([TRANSITION if c == TRANSITION_CLASS else self.classes.index(c)
+                               for c in model_classes], dtype=np.int64)
+        self._cols = np.array([i for i, c in enumerate(model_classes) if c != TRANSITION_CLASS])
+        self._dst = np.array([self.classes.index(model_classes[i]) for i in self._cols])
+        self.fall_detector = fall_detector
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the stream: the next frame pushed is frame 0 of a new one."""
+        self._keypose.reset()
+        if self.fall_detector is not None:
+            self.fall_detector.reset()
+        self._n = 0
+        self._model_label = NONE
+        self._model_shares = np.zeros(len(self.classes), dtype=np.float32)
+        self._label = NONE
+        self._t_change = math.nan
+
+    @property
+    def frames_seen(self) -> int:
+        return self._n
+
+    def _shares(self, shares: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(self.classes), dtype=np.float32)
+        out[self._dst] = shares[self._cols]
+        return out
+
+    def _from_event(self, activity: str, shares: np.ndarray) -> None:
+        if activity == UNKNOWN:
+            self._model_label = UNKNOWN_CODE
+        else:
+            self._model_label = int(self._code[self._model_classes.index(activity)])
+        self._model_shares = self._shares(shares)
+
+    # -- frames -----------------------------------------------------------------------
+    def push(self, frame: np.ndarray, confidence: np.ndarray, t: float | None = None) -> FrameAnswer:
+        """Add one frame ((15, 3) positions, (15,) confidences, timestamp in s); returns
+        the answer at that frame."""
+        n = self._n
+        t = n / self.fps if t is None else float(t)
+        event = self._keypose.push(frame, confidence, t)
+        if event is not None:
+            self._from_event(event.activity, event.shares)
+        fall, armed = 0, False
+        if self.fall_detector is not None:
+            fall = int(self.fall_detector.push(frame, confidence, t))
+            armed = bool(getattr(self.fall_detector, "armed", False))
+        if n == 0:
+            self._t_change = t
+        self._n = n + 1
+        label = self._falling if fall == 2 else self._model_label
+        shares = self._model_shares
+        if fall == 2:
+            shares = np.zeros(len(self.classes), dtype=np.float32)
+            shares[self._falling] = 1.0
+        new = label != self._label
+        if new:
+            self._label = label
+            self._t_change = t
+        return FrameAnswer(label, code_name(label, self.classes), shares, bool(new),
+                           float(np.float32(t - self._t_change)), fall, armed, t)
+
+    def run(self, positions: np.ndarray, confidence: np.ndarray, times: np.ndarray | None = None) -> Track:
+        """Answers for a whole recording ((T, 15, 3), (T, 15)), continuing the current
+        stream (call `reset` first for a new one); equal to `push` at every frame."""
+        positions = np.ascontiguousarray(positions, dtype=np.float64)
+        confidence = np.ascontiguousarray(confidence, dtype=np.float64)
+        if positions.ndim != 3 or positions.shape[1:] != (N_JOINTS, 3) \
+                or confidence.shape != positions.shape[:2]:
+            raise ValueError(f"positions must be (T, 15, 3) and confidence (T, 15), got {positions.shape} "
+                             f"and {confidence.shape}")
+        T = len(positions)
+        if times is None:
+            times = (self._n + np.arange(T)) / self.fps
+        times = np.asarray(times, dtype=np.float64)
+        if times.shape != (T,):
+            raise ValueError(f"times must be ({T},), got {times.shape}")
+        C = len(self.classes)
+        label = np.empty(T, np.int16)
+        shares = np.empty((T, C), np.float32)
+        new = np.empty(T, bool)
+        since = np.empty(T, np.float32)
+        fall = np.empty(T, np.int8)
+        armed = np.empty(T, bool)
+        push = self.push
+        for i in range(T):
+            a = push(positions[i], confidence[i], float(times[i]))
+            label[i] = a.label
+            shares[i] = a.shares
+            new[i] = a.new
+            since[i] = a.since
+            fall[i] = a.fall
+            armed[i] = a.armed
+        return Track(self.classes, times, label, shares, new, since, fall, armed)
