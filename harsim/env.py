@@ -4,8 +4,12 @@
 stream one sensor frame per step at 30 Hz; the agent answers each frame with a
 response of the robot. `AssistiveRobotEnv` (``harsim/AssistiveRobot-v0``) is
 the same stream behind `harsim.wrappers.RecognizerObservation`: the agent sees
-the online recognizer's answer instead of the joints. Register both with
-`harsim.envs_registry.register_envs`.
+the online recognizer's answer instead of the joints. `AssistiveRobotV1Env`
+(``harsim/AssistiveRobot-v1``) is the env to learn on: a flat observation with
+the recognizer's current shares, a new-answer flag, the time since it, the fall
+detector's output and the agent's last non-wait action and the time since it
+(`V1Layout`); `harsim.wrappers.DecisionPoints` makes one of its steps one
+recognizer answer. Register them with `harsim.envs_registry.register_envs`.
 
 Observation (ActivityStream)
     ``Dict(joints=Box(-10, 10, (15, 3), float32), confidence=Box(0, 1, (15,), float32))``:
@@ -80,6 +84,7 @@ resets in microseconds and a step costs a few microseconds.
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Mapping, Sequence as SequenceABC
 from dataclasses import dataclass
@@ -93,7 +98,8 @@ from recognizer.skeleton import N_JOINTS
 
 from .scenario import FALLING, Scenario, ScenarioCache, Transitions, draw_scenario, CACHE_DIR
 
-__all__ = ["ActivityStreamEnv", "AssistiveRobotEnv", "ACTIONS", "RESPONSES", "Rewards", "response_for"]
+__all__ = ["ActivityStreamEnv", "AssistiveRobotEnv", "AssistiveRobotV1Env", "V1Layout", "ACTIONS", "RESPONSES",
+           "RESPONSE_ACTIONS", "Rewards", "response_for", "default_fall_detector"]
 
 #: The robot's responses, in action order.
 ACTIONS: tuple[str, ...] = ("wait", "greet", "follow", "assist", "alert")
@@ -426,4 +432,322 @@ class AssistiveRobotEnv(gym.Env):
 
     def close(self) -> None:
         self._env.close()
+        super().close()
+
+
+# =====================================================================================================
+# harsim/AssistiveRobot-v1: what a per-step policy needs, in the observation
+# =====================================================================================================
+
+#: Non-wait actions, in the order of the last-action one-hot of the v1 observation.
+RESPONSE_ACTIONS: tuple[int, ...] = (GREET, FOLLOW, ASSIST, ALERT)
+
+
+@dataclass(frozen=True)
+class V1Layout:
+    """Column slices of the `AssistiveRobotV1Env` observation for ``n_classes`` recognizer classes.
+
+    ===================  ======================================================================
+    columns              meaning (every entry in [0, 1])
+    ===================  ======================================================================
+    ``shares``           the recognizer's current class shares (``classes`` order; zeros
+                         before the first answer; a confirmed fall shows as falling = 1)
+    ``new``              1.0 on the frame where the current answer changed (a new answer)
+    ``unknown``          1.0 when the current answer is none yet / unknown / transition
+    ``since``            seconds since the current answer was given / ``max_time_s`` (clipped)
+    ``suspected``        1.0 while the fall detector reports a suspected fall (state 1)
+    ``confirmed``        1.0 while it reports a confirmed fall (state 2)
+    ``armed``            1.0 when the fall detector was able to fire at this frame
+    ``last_action``      one-hot of the last non-wait action (greet, follow, assist, alert);
+                         all zeros before the first one
+    ``since_action``     seconds since that action / ``max_time_s`` (clipped; 1.0 before any)
+    ===================  ======================================================================
+    """
+
+    n_classes: int
+
+    @property
+    def shares(self) -> slice:
+        return slice(0, self.n_classes)
+
+    @property
+    def new(self) -> int:
+        return self.n_classes
+
+    @property
+    def unknown(self) -> int:
+        return self.n_classes + 1
+
+    @property
+    def since(self) -> int:
+        return self.n_classes + 2
+
+    @property
+    def suspected(self) -> int:
+        return self.n_classes + 3
+
+    @property
+    def confirmed(self) -> int:
+        return self.n_classes + 4
+
+    @property
+    def armed(self) -> int:
+        return self.n_classes + 5
+
+    @property
+    def last_action(self) -> slice:
+        return slice(self.n_classes + 6, self.n_classes + 6 + len(RESPONSE_ACTIONS))
+
+    @property
+    def since_action(self) -> int:
+        return self.n_classes + 6 + len(RESPONSE_ACTIONS)
+
+    @property
+    def size(self) -> int:
+        return self.since_action + 1
+
+    def names(self, classes: SequenceABC[str]) -> list[str]:
+        """One name per observation column."""
+        return ([f"share:{c}" for c in classes] + ["new", "unknown", "since", "fall_suspected", "fall_confirmed",
+                                                    "fall_armed"]
+                + [f"last:{ACTIONS[a]}" for a in RESPONSE_ACTIONS] + ["since_action"])
+
+
+class _Answers:
+    """One stream's per-frame recognizer answers (a `recognizer.stream.Track`'s arrays, read-only)."""
+
+    __slots__ = ("label", "shares", "new", "since", "fall", "armed", "names")
+
+    def __init__(self, track, classes) -> None:
+        from recognizer.stream import code_name
+
+        self.label = np.asarray(track.label, dtype=np.int16)
+        self.shares = np.asarray(track.shares, dtype=np.float32)
+        self.new = np.asarray(track.new, dtype=bool)
+        self.since = np.asarray(track.since, dtype=np.float32)
+        self.fall = np.asarray(track.fall, dtype=np.int8)
+        self.armed = np.asarray(track.armed, dtype=bool)
+        self.names = {int(c): code_name(int(c), classes) for c in np.unique(self.label)}
+        for a in (self.label, self.shares, self.new, self.since, self.fall, self.armed):
+            a.setflags(write=False)
+
+
+def default_fall_detector():
+    """The project's fall detector (`recognizer.falls`), or None where it is not available.
+
+    Looks for ``recognizer.falls.default_detector()`` first (a detector with
+    thresholds fitted on training people), then ``recognizer.falls.FallDetector()``.
+    """
+    try:
+        from recognizer import falls
+    except ImportError:
+        return None
+    for name in ("default_detector", "default_fall_detector"):
+        fn = getattr(falls, name, None)
+        if callable(fn):
+            return fn()
+    cls = getattr(falls, "FallDetector", None)
+    return cls() if cls is not None else None
+
+
+class AssistiveRobotV1Env(gym.Env):
+    """``harsim/AssistiveRobot-v1``: the stream seen through the recognizer and the fall detector.
+
+    A per-step policy can learn this env without state of its own: the flat
+    observation (`V1Layout`, ``Box(0, 1, (n_classes + 11,), float32)``) holds
+    the recognizer's current shares, a new-answer flag, the time since that
+    answer, the fall detector's output (suspected / confirmed / armed) and the
+    agent's own last non-wait action with the time since it, so "a new answer
+    just came" and "I already answered it" are both visible. Actions, rewards
+    (`Rewards`), episode ends and the stream's info are those of
+    `ActivityStreamEnv` (v0's table); info adds ``recognized`` (the current
+    answer's name: a class, "none", "unknown" or "transition"), ``new_event``,
+    ``fall_state`` (0 none, 1 suspected, 2 confirmed), ``fall_armed`` and
+    ``segment_fall_onset_s`` (the physics fall onset of the frame's segment,
+    -1.0 outside falls).
+
+    The per-frame answers are `recognizer.stream.StreamRecognizer.run` over
+    the whole stream at reset (the recognizer and the detector are causal and
+    the stream does not depend on the actions, so this equals running them
+    frame by frame); the result is kept per (stream, recognizer, detector)
+    in a small LRU, so a repeated scenario resets cheaply.
+
+    Parameters
+    ----------
+    model : ActivityModel, path or None
+        The recognizer (None: `harsim.wrappers.default_model`).
+    fall_detector : object, "default" or None
+        A fall detector as `StreamRecognizer` takes it (``reset()``,
+        ``push(frame, confidence, t) -> 0/1/2``, ``armed``); "default":
+        `default_fall_detector`; None: no detector (fall columns stay 0).
+    scenarios : sequence of SimulatedScenario, optional
+        A pool (e.g. `harsim.pool.scenario_pool`): a reset without a
+        ``scenario`` option plays one of them, chosen by ``self.np_random``.
+    split : "train", "validation" or "test", default "train"
+        Without a pool, where a reset's scenario seed comes from: ``reset(seed=s)``
+        plays ``draw_scenario(s)`` for any ``s`` of the three splits (``harsim.seeds``,
+        0 - 2,999,999: episode seed = scenario seed); a reset without a seed (or with a
+        larger one) draws a scenario seed of ``split`` from the seeded generator.
+    max_time_s : float, default=10
+        Clip (and scale) of the two time columns.
+    track_cache : int, default=512
+        Streams whose answers are kept in memory.
+    **stream_kwargs
+        Passed to `ActivityStreamEnv` (recipe, duration_s, noise, activities,
+        transitions, rewards, cache, render sizes, ...).
+
+    reset options: those of `ActivityStreamEnv` plus ``simulated`` (a
+    `harsim.scenario.SimulatedScenario` to play as it is).
+    """
+
+    metadata = ActivityStreamEnv.metadata
+
+    def __init__(self, render_mode: str | None = None, *, model=None, fall_detector="default",
+                 scenarios: SequenceABC | None = None, split: str = "train", max_time_s: float = 10.0,
+                 track_cache: int = 512, **stream_kwargs) -> None:
+        from recognizer.stream import StreamRecognizer
+
+        from .seeds import SPLITS
+        from .wrappers import _resolve_model
+
+        if not (math.isfinite(max_time_s) and max_time_s > 0):
+            raise ValueError(f"max_time_s must be > 0, got {max_time_s!r}")
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {sorted(SPLITS)}, got {split!r}")
+        if stream_kwargs.get("n_scenarios") is not None:
+            raise ValueError("AssistiveRobot-v1 draws scenarios from its seed split or a pool (scenarios=...); "
+                             "n_scenarios is not used")
+        self.stream = ActivityStreamEnv(render_mode=render_mode, **stream_kwargs)
+        self.render_mode = render_mode
+        self.model, model_key = _resolve_model(model)
+        if isinstance(fall_detector, str):
+            if fall_detector != "default":
+                raise ValueError(f"fall_detector must be a detector, 'default' or None, got {fall_detector!r}")
+            fall_detector = default_fall_detector()
+        self.fall_detector = fall_detector
+        self._recognizer = StreamRecognizer(self.model, fall_detector=fall_detector)
+        self.classes = np.asarray(self._recognizer.classes)
+        self.n_classes = len(self.classes)
+        self.layout = V1Layout(self.n_classes)
+        self.obs_names = self.layout.names([str(c) for c in self.classes])
+        self.max_time_s = float(max_time_s)
+        det_key = "none" if fall_detector is None else \
+            f"{type(fall_detector).__module__}.{type(fall_detector).__qualname__}:" \
+            f"{getattr(fall_detector, 'key', id(fall_detector))}"
+        self._key = (model_key, det_key)
+        self.split = split
+        self.scenarios = None if scenarios is None else list(scenarios)
+        if self.scenarios is not None and not self.scenarios:
+            raise ValueError("scenarios: an empty pool")
+        self._tracks: collections.OrderedDict = collections.OrderedDict()
+        self._track_cache = max(1, int(track_cache))
+        self.observation_space = spaces.Box(0.0, 1.0, (self.layout.size,), dtype=np.float32)
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        self._ans: _Answers | None = None
+        self._last_action = -1
+        self._action_frame = -1
+
+    # ----------------------------------------------------------------- answers
+    def _answers(self) -> _Answers:
+        base = self.stream
+        key = (base.stream_key, *self._key)
+        ans = self._tracks.get(key)
+        if ans is not None:
+            self._tracks.move_to_end(key)
+            return ans
+        if self._recognizer.fps != base.fps:
+            from recognizer.stream import StreamRecognizer
+
+            self._recognizer = StreamRecognizer(self.model, fall_detector=self.fall_detector, fps=base.fps)
+        self._recognizer.reset()
+        ans = _Answers(self._recognizer.run(base.joints, base.confidence), self._recognizer.classes)
+        self._tracks[key] = ans
+        while len(self._tracks) > self._track_cache:
+            self._tracks.popitem(last=False)
+        return ans
+
+    def _obs(self, t: int) -> np.ndarray:
+        L, a = self.layout, self._ans
+        out = np.zeros(L.size, dtype=np.float32)
+        out[L.shares] = a.shares[t]
+        out[L.new] = float(a.new[t])
+        out[L.unknown] = float(a.label[t] < 0)
+        out[L.since] = min(max(float(a.since[t]), 0.0) / self.max_time_s, 1.0)
+        f = int(a.fall[t])
+        out[L.suspected] = float(f == 1)
+        out[L.confirmed] = float(f == 2)
+        out[L.armed] = float(a.armed[t])
+        if self._last_action >= 0:
+            out[L.last_action.start + RESPONSE_ACTIONS.index(self._last_action)] = 1.0
+            out[L.since_action] = min((t - self._action_frame) / (self.stream.fps * self.max_time_s), 1.0)
+        else:
+            out[L.since_action] = 1.0
+        return out
+
+    def _annotate(self, info: dict[str, Any], t: int) -> dict[str, Any]:
+        a, base = self._ans, self.stream
+        info["recognized"] = a.names[int(a.label[t])]
+        info["new_event"] = bool(a.new[t])
+        info["fall_state"] = int(a.fall[t])
+        info["fall_armed"] = bool(a.armed[t])
+        onset = base._onset[t]
+        info["segment_fall_onset_s"] = float(onset) / base.fps if onset >= 0 and base._labels[t] == FALLING \
+            else -1.0
+        return info
+
+    # ----------------------------------------------------------------- gym API
+    def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
+        from .seeds import SPLITS
+
+        super().reset(seed=seed)
+        options = dict(options or {})
+        sim = options.pop("simulated", None)
+        base = self.stream
+        if sim is None and "scenario" not in options:
+            if self.scenarios is not None:
+                sim = self.scenarios[int(self.np_random.integers(len(self.scenarios)))]
+            else:
+                r = SPLITS[self.split]
+                seeded = seed is not None and 0 <= int(seed) < SPLITS["test"].stop
+                options["scenario"] = int(seed) if seeded else int(self.np_random.integers(r.start, r.stop))
+        if sim is not None:
+            unknown = sorted(set(options) - {"noise"})
+            if unknown:
+                raise ValueError(f"reset: options {unknown} do not apply to a simulated scenario")
+            scenario = Scenario.from_dict(sim.sequence.meta["scenario"])
+            noise = float(sim.sequence.meta.get("noise", options.get("noise", base.noise)))
+            base._load(scenario, sim, noise)
+            info = base._info(0)
+        else:
+            _, info = base.reset(seed=int(self.np_random.integers(0, 2 ** 63)), options=options)
+        self._ans = self._answers()
+        self._last_action, self._action_frame = -1, -1
+        return self._obs(0), self._annotate(info, 0)
+
+    def step(self, action):
+        _, reward, terminated, truncated, info = self.stream.step(action)
+        a = int(action)
+        if a != WAIT:
+            self._last_action, self._action_frame = a, self.stream.frame - 1
+        t = self.stream.frame
+        return self._obs(t), reward, terminated, truncated, self._annotate(info, t)
+
+    @property
+    def frame(self) -> int:
+        return self.stream.frame
+
+    @property
+    def fps(self) -> float:
+        return self.stream.fps
+
+    def render(self):
+        t = self.stream.frame
+        text = "recognised: none yet" if self._ans is None else f"recognised: {self._ans.names[int(self._ans.label[t])]}"
+        if self._ans is not None and self._ans.fall[t]:
+            text += "   FALL " + ("confirmed" if self._ans.fall[t] == 2 else "suspected")
+        self.stream.set_overlay([text])
+        return self.stream.render()
+
+    def close(self) -> None:
+        self.stream.close()
         super().close()

@@ -26,6 +26,7 @@ def register_envs() -> None:
     specs = {
         ACTIVITY_STREAM_ID: "harsim.env:ActivityStreamEnv",
         ASSISTIVE_ROBOT_ID: "harsim.env:AssistiveRobotEnv",
+        "harsim/AssistiveRobot-v1": "harsim.env:AssistiveRobotV1Env",
     }
     for env_id, entry_point in specs.items():
         if env_id not in gym.registry:

@@ -1,4 +1,5 @@
 """`RecognizerObservation`: the agent sees what the online recognizer says, not the joints.
+`DecisionPoints`: one step of `harsim/AssistiveRobot-v1` per recognizer answer (see its docstring).
 
 Each frame of a `harsim.env.ActivityStreamEnv` goes to a
 `recognizer.online.StreamingRecognizer`; the observation is
@@ -51,7 +52,7 @@ from gymnasium import spaces
 from recognizer.model import ActivityModel
 from recognizer.skeleton import UNKNOWN
 
-__all__ = ["RecognizerObservation", "default_model", "MODEL_DIR", "TRAINING_SETTINGS"]
+__all__ = ["RecognizerObservation", "DecisionPoints", "default_model", "MODEL_DIR", "TRAINING_SETTINGS"]
 
 ROOT = Path(__file__).resolve().parent.parent
 MODEL_DIR = ROOT / ".cache" / "models"
@@ -295,3 +296,60 @@ class RecognizerObservation(gym.Wrapper):
             f"recognised: {ev.activity} ({float(np.max(ev.shares)):.2f})"
         self.env.unwrapped.set_overlay([text])
         return self.env.render()
+
+
+class DecisionPoints(gym.Wrapper):
+    """One step = one recognizer answer: the agent acts only at decision points.
+
+    Wraps `harsim.env.AssistiveRobotV1Env` (or anything whose info carries
+    ``new_event`` and ``fall_state``). A decision point is a frame where the
+    recognizer's answer changes (``info["new_event"]``) or the fall detector's
+    state changes (``info["fall_state"]``), and the first frame of an episode.
+    ``step(action)`` applies ``action`` to the current decision frame, then
+    plays ``wait`` on every frame until the next decision point (or the end of
+    the episode), and returns that frame's observation with the **sum** of the
+    rewards of all the frames it played. Observation and action spaces are the
+    wrapped env's.
+
+    info gains ``frames``: the 30 Hz frames this step played (>= 1), and
+    ``frames_total`` since reset. Training budgets count frames, not steps
+    (`harsim.sb3` stops on ``frames``), so a budget means the same whatever
+    the wrapper. ``max_wait_s`` (optional) adds a decision point every that
+    many seconds without one, so a long silence of the recognizer still
+    lets the agent act.
+    """
+
+    def __init__(self, env: gym.Env, *, max_wait_s: float | None = None) -> None:
+        super().__init__(env)
+        if max_wait_s is not None and not (math.isfinite(max_wait_s) and max_wait_s > 0):
+            raise ValueError(f"max_wait_s must be > 0 or None, got {max_wait_s!r}")
+        self.max_wait_s = None if max_wait_s is None else float(max_wait_s)
+        self._fall = 0
+        self._frames_total = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._fall = int(info.get("fall_state", 0))
+        self._frames_total = 0
+        info["frames"], info["frames_total"] = 0, 0
+        return obs, info
+
+    def step(self, action):
+        from .env import WAIT
+
+        total, frames, a = 0.0, 0, action
+        fps = float(getattr(self.env.unwrapped, "fps", 30.0))
+        limit = math.inf if self.max_wait_s is None else self.max_wait_s * fps
+        while True:
+            obs, reward, terminated, truncated, info = self.env.step(a)
+            total += float(reward)
+            frames += 1
+            a = WAIT
+            fall = int(info.get("fall_state", 0))
+            point = bool(info.get("new_event", False)) or fall != self._fall or frames >= limit
+            self._fall = fall
+            if point or terminated or truncated:
+                break
+        self._frames_total += frames
+        info["frames"], info["frames_total"] = frames, self._frames_total
+        return obs, total, terminated, truncated, info
