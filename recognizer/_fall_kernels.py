@@ -1,0 +1,283 @@
+"""Numba kernels of the fall detector (see `recognizer.falls`).
+
+A stream's whole state is one float64 vector ``S`` (layout below), the
+thresholds one float64 vector ``P`` (`recognizer.falls.FallParams.to_array`
+order). `step` processes one frame; `run` loops `step` over a sequence, so
+``run`` and a loop of ``push`` calls execute the very same arithmetic
+(no fastmath: bit-identical results).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .skeleton import J
+
+_HEAD = J["HEAD"]
+_NECK = J["NECK"]
+_TORSO = J["TORSO"]
+_LHIP = J["L_HIP"]
+_RHIP = J["R_HIP"]
+_LFOOT = J["L_FOOT"]
+_RFOOT = J["R_FOOT"]
+_NJ = 15
+
+# --- layout of P (the order of FallParams' fields) ---------------------------------
+P_DOWN = 0           # trunk height (m above the floor) under which the person is down
+P_HYST = 1           # ... and over which (+ this) they are up again
+P_HEAD = 2           # head height (m) under which a low trunk counts as down whatever its axis
+P_AXIS = 3           # body axis angle (deg from up) over which a low trunk counts as down
+P_IMPACT = 4         # downward trunk speed (m/s) that marks an impact
+P_WINDOW = 5         # s: an impact this long before going down still counts
+P_CONFIRM = 6        # s down after an impact before the alarm is confirmed
+P_LONGLIE = 7        # s down without an impact before the alarm is confirmed
+P_STILL = 8          # trunk speed (m/s) under which the person counts as lying still
+P_SMOOTH = 9         # s: time constant of the position smoothing
+P_GATE = 10          # deg: standing-straight gate for the up / floor estimates
+P_UPTAU = 11         # s: time constant of the up estimate
+P_FLOORTAU = 12      # s: time constant of the floor estimate
+P_CALIB = 13         # floor samples needed before the detector is armed
+N_PARAMS = 14
+
+# --- layout of S -------------------------------------------------------------------
+N = 0                # frames processed
+UX = 1               # up direction (unit, sensor frame)
+UY = 2
+UZ = 3
+NUP = 4              # up samples accepted
+FLOOR = 5            # floor level along up (m)
+NFLOOR = 6           # floor samples accepted
+TPREV = 7            # time of the previous frame
+CX = 8               # smoothed trunk centre (3)
+HX = 11              # smoothed head (3)
+AX = 14              # smoothed body axis, mid-hips -> neck (3)
+HS = 17              # smoothed trunk height of the previous frame (nan: none)
+VS = 18              # smoothed vertical speed of the trunk (m/s)
+SPEED = 19           # smoothed trunk speed (m/s)
+LASTFAST = 20        # time of the last frame with vs < -impact speed
+DOWN = 21            # 1.0 while down
+DOWNSINCE = 22       # time the current down episode began
+CONFIRMED = 23       # 1.0 while the confirmed alarm holds
+ARMED = 24           # 1.0 when the last frame was processed armed
+SIZE = 25
+
+# signals written per frame into ``sig``
+SIG_HEAD = 0         # head height above the floor (m)
+SIG_TORSO = 1        # trunk-centre height above the floor (m)
+SIG_VSPEED = 2       # vertical speed of the trunk (m/s, + up)
+SIG_AXIS = 3         # body axis angle from up (deg)
+SIG_SPEED = 4        # trunk speed (m/s)
+SIG_FLOOR = 5        # floor level along up (m, sensor frame)
+N_SIGNALS = 6
+
+BAD_INPUT = -1
+
+
+def new_state() -> np.ndarray:
+    S = np.zeros(SIZE)
+    reset_state(S)
+    return S
+
+
+def reset_state(S: np.ndarray) -> None:
+    S[:] = 0.0
+    S[UY] = 1.0
+    S[HS] = np.nan
+    S[TPREV] = np.nan
+    S[LASTFAST] = -np.inf
+    S[DOWNSINCE] = np.inf
+
+
+@njit(cache=True, nogil=True)
+def _angle_deg(vx, vy, vz, ux, uy, uz):
+    n = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if n < 1e-9:
+        return 90.0
+    c = (vx * ux + vy * uy + vz * uz) / n
+    if c > 1.0:
+        c = 1.0
+    elif c < -1.0:
+        c = -1.0
+    return math.degrees(math.acos(c))
+
+
+@njit(cache=True, nogil=True)
+def step(S, P, frame, conf, t, sig):
+    """One frame: update ``S``, write the signals into ``sig``; returns 0 / 1 / 2 (or BAD_INPUT)."""
+    for j in range(_NJ):
+        c = conf[j]
+        if not (c >= 0.0 and c <= 1.0):
+            return BAD_INPUT
+        for d in range(3):
+            if not np.isfinite(frame[j, d]):
+                return BAD_INPUT
+    if not np.isfinite(t):
+        return BAD_INPUT
+    if S[N] > 0 and t < S[TPREV]:
+        return BAD_INPUT
+
+    # time step and smoothing factor
+    if S[N] == 0:
+        dt = 0.0
+        a = 1.0
+    else:
+        dt = t - S[TPREV]
+        if dt > 1.0:
+            dt = 1.0
+        a = 1.0 - math.exp(-dt / P[P_SMOOTH])
+    S[TPREV] = t
+    S[N] += 1.0
+
+    # raw points
+    mhx = 0.5 * (frame[_LHIP, 0] + frame[_RHIP, 0])
+    mhy = 0.5 * (frame[_LHIP, 1] + frame[_RHIP, 1])
+    mhz = 0.5 * (frame[_LHIP, 2] + frame[_RHIP, 2])
+    cx = (frame[_TORSO, 0] + 2.0 * mhx) / 3.0
+    cy = (frame[_TORSO, 1] + 2.0 * mhy) / 3.0
+    cz = (frame[_TORSO, 2] + 2.0 * mhz) / 3.0
+    axx = frame[_NECK, 0] - mhx
+    axy = frame[_NECK, 1] - mhy
+    axz = frame[_NECK, 2] - mhz
+
+    # smoothing (exponential, time constant P_SMOOTH)
+    pcx, pcy, pcz = S[CX], S[CX + 1], S[CX + 2]
+    S[CX] += a * (cx - S[CX])
+    S[CX + 1] += a * (cy - S[CX + 1])
+    S[CX + 2] += a * (cz - S[CX + 2])
+    for d in range(3):
+        S[HX + d] += a * (frame[_HEAD, d] - S[HX + d])
+    S[AX] += a * (axx - S[AX])
+    S[AX + 1] += a * (axy - S[AX + 1])
+    S[AX + 2] += a * (axz - S[AX + 2])
+    if dt > 0.0:
+        ddx = S[CX] - pcx
+        ddy = S[CX + 1] - pcy
+        ddz = S[CX + 2] - pcz
+        sp = math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz) / dt
+        S[SPEED] += a * (sp - S[SPEED])
+
+    ux, uy, uz = S[UX], S[UY], S[UZ]
+
+    # up estimate: the feet -> neck line of a person standing straight
+    mfx = 0.5 * (frame[_LFOOT, 0] + frame[_RFOOT, 0])
+    mfy = 0.5 * (frame[_LFOOT, 1] + frame[_RFOOT, 1])
+    mfz = 0.5 * (frame[_LFOOT, 2] + frame[_RFOOT, 2])
+    gate = P[P_GATE]
+    trunk_up = _angle_deg(axx, axy, axz, ux, uy, uz) < gate
+    legs_up = _angle_deg(mhx - mfx, mhy - mfy, mhz - mfz, ux, uy, uz) < gate
+    feet_ok = conf[_LFOOT] > 0.0 or conf[_RFOOT] > 0.0
+    if trunk_up and legs_up and dt > 0.0:
+        sx = frame[_NECK, 0] - mfx
+        sy = frame[_NECK, 1] - mfy
+        sz = frame[_NECK, 2] - mfz
+        n = math.sqrt(sx * sx + sy * sy + sz * sz)
+        if n > 0.5:
+            w = 1.0 / (S[NUP] + 2.0)
+            wt = 1.0 - math.exp(-dt / P[P_UPTAU])
+            if wt > w:
+                w = wt
+            ux += w * (sx / n - ux)
+            uy += w * (sy / n - uy)
+            uz += w * (sz / n - uz)
+            nu = math.sqrt(ux * ux + uy * uy + uz * uz)
+            ux /= nu
+            uy /= nu
+            uz /= nu
+            S[UX], S[UY], S[UZ] = ux, uy, uz
+            S[NUP] += 1.0
+
+    # floor estimate: the lower tracked foot when the hips are well above it (standing, walking,
+    # sitting on a seat; not lying, not sitting on the floor); with no foot tracked, the lower
+    # foot estimate, only while standing straight
+    lo = np.inf
+    for f in (_LFOOT, _RFOOT):
+        if conf[f] > 0.0:
+            h = frame[f, 0] * ux + frame[f, 1] * uy + frame[f, 2] * uz
+            if h < lo:
+                lo = h
+    if not feet_ok and trunk_up and legs_up:
+        for f in (_LFOOT, _RFOOT):
+            h = frame[f, 0] * ux + frame[f, 1] * uy + frame[f, 2] * uz
+            if h < lo:
+                lo = h
+    hip_h = mhx * ux + mhy * uy + mhz * uz
+    if np.isfinite(lo) and hip_h - lo > 0.3:
+        if S[NFLOOR] == 0:
+            S[FLOOR] = lo
+        else:
+            w = 1.0 / (S[NFLOOR] + 1.0)
+            wt = 1.0 - math.exp(-dt / P[P_FLOORTAU]) if dt > 0.0 else 0.0
+            if wt > w:
+                w = wt
+            e = lo - S[FLOOR]
+            if e > 0.1:
+                e = 0.1
+            elif e < -0.1:
+                e = -0.1
+            S[FLOOR] += w * e
+        S[NFLOOR] += 1.0
+
+    # signals
+    floor = S[FLOOR]
+    hc = S[CX] * ux + S[CX + 1] * uy + S[CX + 2] * uz - floor
+    hh = S[HX] * ux + S[HX + 1] * uy + S[HX + 2] * uz - floor
+    axis = _angle_deg(S[AX], S[AX + 1], S[AX + 2], ux, uy, uz)
+    if np.isfinite(S[HS]) and dt > 0.0:
+        v = (hc - S[HS]) / dt
+        S[VS] += a * (v - S[VS])
+    S[HS] = hc
+    armed = S[NFLOOR] >= P[P_CALIB]
+    S[ARMED] = 1.0 if armed else 0.0
+    sig[SIG_HEAD] = hh
+    sig[SIG_TORSO] = hc
+    sig[SIG_VSPEED] = S[VS]
+    sig[SIG_AXIS] = axis
+    sig[SIG_SPEED] = S[SPEED]
+    sig[SIG_FLOOR] = floor
+    if not armed:
+        S[VS] = 0.0
+        S[DOWN] = 0.0
+        S[CONFIRMED] = 0.0
+        S[DOWNSINCE] = np.inf
+        S[LASTFAST] = -np.inf
+        return 0
+
+    # impact: a fast descent of the trunk
+    if S[VS] < -P[P_IMPACT]:
+        S[LASTFAST] = t
+
+    # down: trunk low, and lying (axis) or head low too; hysteresis on the way up
+    if S[DOWN] == 0.0:
+        if hc < P[P_DOWN] and (axis > P[P_AXIS] or hh < P[P_HEAD]):
+            S[DOWN] = 1.0
+            S[DOWNSINCE] = t
+    else:
+        if hc > P[P_DOWN] + P[P_HYST] or (axis < P[P_AXIS] - 15.0 and hh > P[P_HEAD] + P[P_HYST]):
+            S[DOWN] = 0.0
+            S[DOWNSINCE] = np.inf
+            S[CONFIRMED] = 0.0
+    if S[DOWN] == 0.0:
+        return 0
+    since = t - S[DOWNSINCE]
+    impact = S[LASTFAST] >= S[DOWNSINCE] - P[P_WINDOW]
+    if S[CONFIRMED] == 0.0 and S[SPEED] < P[P_STILL]:
+        if (impact and since >= P[P_CONFIRM]) or since >= P[P_LONGLIE]:
+            S[CONFIRMED] = 1.0
+    if S[CONFIRMED] == 1.0:
+        return 2
+    return 1 if impact else 0
+
+
+@njit(cache=True, nogil=True)
+def run(S, P, positions, conf, fps, state, armed, sig):
+    """`step` over frames 0..T-1 at times i / fps; returns the first bad frame or -1."""
+    for i in range(positions.shape[0]):
+        r = step(S, P, positions[i], conf[i], i / fps, sig[i])
+        if r == BAD_INPUT:
+            return i
+        state[i] = r
+        armed[i] = S[ARMED] == 1.0
+    return -1

@@ -1,0 +1,347 @@
+"""A per-frame fall detector on the raw Kinect skeleton, to run beside the forest.
+
+`FallDetector` reads the 15 OpenNI joints (metres, sensor frame: x right,
+y up, z away from the camera; confidence 1 / 0.5 / 0) one frame at a time and
+answers 0 (nothing), 1 (fall suspected: the trunk came down fast and is now
+low) or 2 (fall confirmed: the person stays down). It needs no calibration
+step and no camera pose:
+
+* **Up direction.** Starts at the sensor's +y and follows the feet -> neck
+  line of the person whenever they stand straight (trunk and legs both within
+  ``gate_deg`` of the current estimate), averaged over time (running mean of
+  the first samples, then an exponential average with time constant
+  ``up_time_s``). A camera tilted by 15-20 degrees converges within the first
+  seconds of standing.
+* **Floor.** The lower tracked foot, projected on the up direction, while the
+  trunk is upright above the feet (standing, walking, sitting on a chair; not
+  lying, not sitting on the floor): a running mean, then an exponential
+  average (``floor_time_s``) with each step clipped to 0.1 m, so that a foot
+  outlier cannot move it. The detector is **armed** (able to fire) once
+  ``calibration_frames`` floor samples are in; it stays armed afterwards,
+  whatever the feet's confidence.
+* **Signals** (`FallTrack`): heights above the floor of the head and of the
+  trunk centre (torso joint and the two hips, hips weighted twice), the
+  trunk's vertical speed and 3-D speed, the body axis angle (mid-hips ->
+  neck against up), all from positions smoothed with time constant
+  ``smooth_s``. Every joint is used whatever its confidence (NiTE and the
+  simulated Kinect report an estimate for untracked joints); only the floor
+  needs a foot with confidence > 0.
+* **Decision.** *Down*: trunk centre under ``down_height_m`` and either the
+  body axis over ``lying_axis_deg`` or the head under ``head_down_m``
+  (leaves *down* above ``down_height_m + hysteresis_m``). *Impact*: the
+  trunk's vertical speed under ``-impact_speed_mps`` at most
+  ``impact_window_s`` before going down, or while down. State 1 while down
+  after an impact; state 2 (confirmed) once down for ``confirm_s`` after an
+  impact, or ``long_lie_s`` without one (a slow collapse), with the trunk
+  speed under ``still_speed_mps`` (lying still); it holds until the person is
+  up again.
+
+``run`` equals a loop of ``push`` at times ``i / fps`` exactly (the same
+numba kernel, `recognizer._fall_kernels.step`, runs both).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+
+from . import _fall_kernels as _k
+from ._io import atomic_write_json
+from .skeleton import N_JOINTS, Sequence
+
+__all__ = ["FallParams", "FallDetector", "FallTrack", "RealDataCheck", "alarm_onsets", "real_data_check",
+           "NOTHING", "SUSPECTED", "CONFIRMED"]
+
+NOTHING, SUSPECTED, CONFIRMED = 0, 1, 2
+
+
+# (name, lo, hi, lo_open): allowed range of each field
+_RANGES: dict[str, tuple[float, float, bool]] = {
+    "down_height_m": (0.0, 1.5, True),
+    "hysteresis_m": (0.0, 0.5, False),
+    "head_down_m": (0.0, 2.0, False),
+    "lying_axis_deg": (15.0, 180.0, False),
+    "impact_speed_mps": (0.0, 10.0, True),
+    "impact_window_s": (0.0, 10.0, False),
+    "confirm_s": (0.0, 30.0, False),
+    "long_lie_s": (0.0, 600.0, False),
+    "still_speed_mps": (0.0, 100.0, True),
+    "smooth_s": (0.0, 2.0, True),
+    "gate_deg": (1.0, 90.0, False),
+    "up_time_s": (0.0, 3600.0, True),
+    "floor_time_s": (0.0, 3600.0, True),
+    "calibration_frames": (1.0, 10000.0, False),
+}
+
+
+@dataclass(frozen=True)
+class FallParams:
+    """The detector's thresholds (see the module docstring for what each does).
+
+    The defaults are the ones fitted on simulated TRAINING people by
+    ``python -m harsim.fall_fit --json out/fall-fit.json`` (grid search; the
+    fixed estimation settings, smooth_s to calibration_frames, were set by hand).
+    """
+
+    down_height_m: float = 0.35
+    hysteresis_m: float = 0.10
+    head_down_m: float = 0.50
+    lying_axis_deg: float = 50.0
+    impact_speed_mps: float = 0.8
+    impact_window_s: float = 1.5
+    confirm_s: float = 1.0
+    long_lie_s: float = 4.0
+    still_speed_mps: float = 0.6
+    smooth_s: float = 0.1
+    gate_deg: float = 25.0
+    up_time_s: float = 5.0
+    floor_time_s: float = 3.0
+    calibration_frames: int = 15
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ValueError(f"FallParams.{f.name} must be a number, got {v!r}")
+            v = float(v)
+            lo, hi, lo_open = _RANGES[f.name]
+            if not math.isfinite(v) or v > hi or v < lo or (lo_open and v == lo):
+                raise ValueError(f"FallParams.{f.name} must be finite and in {'(' if lo_open else '['}{lo:g}, "
+                                 f"{hi:g}], got {v!r}")
+            if f.name == "calibration_frames":
+                if v != int(v):
+                    raise ValueError(f"FallParams.calibration_frames must be an integer, got {v!r}")
+                v = int(v)
+            object.__setattr__(self, f.name, v)
+
+    def to_array(self) -> np.ndarray:
+        """float64 vector in field order (the kernel's ``P``)."""
+        return np.array([float(getattr(self, f.name)) for f in dataclasses.fields(self)], dtype=np.float64)
+
+    def to_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> "FallParams":
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, source: str = "FallParams") -> "FallParams":
+        """Validated params from a mapping (unknown keys are an error; missing ones take the defaults)."""
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{source}: expected an object of fall-detector parameters, got {type(data).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(str(k) for k in data if k not in names)
+        if unknown:
+            raise ValueError(f"{source}: unknown fall-detector parameter(s) {unknown}; known: {sorted(names)}")
+        try:
+            return cls(**dict(data))
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write as JSON (atomically)."""
+        return atomic_write_json(path, self.to_dict())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "FallParams":
+        """Read a JSON file written by `save` (or by hand); every value is validated."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: cannot read fall-detector parameters ({e})") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from None
+        if isinstance(data, dict) and "params" in data and isinstance(data["params"], dict):
+            data = data["params"]          # a fall_fit report holds its fitted params under "params"
+        return cls.from_dict(data, source=str(path))
+
+
+@dataclass(frozen=True, eq=False)
+class FallTrack:
+    """Per-frame output of `FallDetector.run`.
+
+    state : (T,) int8, 0 / 1 / 2; armed : (T,) bool; head_height, torso_height :
+    (T,) m above the estimated floor (torso = trunk centre); vertical_speed :
+    (T,) m/s of the trunk (+ up); axis_deg : (T,) body axis angle from up;
+    speed : (T,) trunk speed (m/s); floor : (T,) floor level along the estimated up (sensor frame).
+    """
+
+    state: np.ndarray
+    armed: np.ndarray
+    head_height: np.ndarray
+    torso_height: np.ndarray
+    vertical_speed: np.ndarray
+    axis_deg: np.ndarray
+    speed: np.ndarray
+    floor: np.ndarray
+    fps: float
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+    def alarms(self, merge_s: float = 5.0) -> np.ndarray:
+        """Frames of confirmed-alarm onsets (state entering 2), merged within ``merge_s``."""
+        return alarm_onsets(self.state == CONFIRMED, self.fps, merge_s)
+
+    @property
+    def armed_share(self) -> float:
+        return float(self.armed.mean()) if len(self.armed) else 0.0
+
+
+def alarm_onsets(alarm: np.ndarray, fps: float, merge_s: float = 5.0) -> np.ndarray:
+    """Frames where ``alarm`` (T,) bool switches on; an onset within ``merge_s`` of the previous alarm frame is merged."""
+    a = np.asarray(alarm, dtype=bool)
+    on = np.flatnonzero(a & ~np.r_[False, a[:-1]])
+    out = []
+    last_on_frame = None                    # last frame the alarm was on, up to the current onset
+    ends = np.flatnonzero(a & ~np.r_[a[1:], False])
+    for f in on:
+        if last_on_frame is None or (f - last_on_frame) / fps > merge_s:
+            out.append(int(f))
+        e = ends[np.searchsorted(ends, f)]
+        last_on_frame = int(e)
+    return np.array(out, dtype=np.int64)
+
+
+class FallDetector:
+    """Per-frame fall detector (see the module docstring).
+
+    Parameters
+    ----------
+    params : FallParams, mapping, path to a JSON file, or None (the fitted defaults)
+    """
+
+    def __init__(self, params: FallParams | Mapping[str, Any] | str | os.PathLike | None = None) -> None:
+        if params is None:
+            params = FallParams()
+        elif isinstance(params, (str, os.PathLike)):
+            params = FallParams.load(params)
+        elif isinstance(params, Mapping):
+            params = FallParams.from_dict(params)
+        elif not isinstance(params, FallParams):
+            raise TypeError(f"FallDetector: params must be FallParams, a mapping, a path or None, "
+                            f"got {type(params).__name__}")
+        self.params = params
+        self._P = params.to_array()
+        self._S = _k.new_state()
+        self._sig = np.zeros(_k.N_SIGNALS)
+        self.state = NOTHING
+
+    def reset(self) -> None:
+        """Forget the stream (floor, up direction, alarms)."""
+        _k.reset_state(self._S)
+        self._sig[:] = 0.0
+        self.state = NOTHING
+
+    @property
+    def armed(self) -> bool:
+        """True when the last frame was processed with a floor estimate (the detector could fire)."""
+        return bool(self._S[_k.ARMED] == 1.0)
+
+    @property
+    def signals(self) -> dict[str, float]:
+        """The last frame's signals (heights, speeds, axis angle, floor)."""
+        s = self._sig
+        return {"head_height": float(s[_k.SIG_HEAD]), "torso_height": float(s[_k.SIG_TORSO]),
+                "vertical_speed": float(s[_k.SIG_VSPEED]), "axis_deg": float(s[_k.SIG_AXIS]),
+                "speed": float(s[_k.SIG_SPEED]), "floor": float(s[_k.SIG_FLOOR])}
+
+    def push(self, frame: np.ndarray, confidence: np.ndarray, t: float) -> int:
+        """One frame: (15, 3) positions (m), (15,) confidence, time ``t`` (s, non-decreasing) -> 0 / 1 / 2."""
+        frame = np.ascontiguousarray(frame, dtype=np.float64)
+        conf = np.ascontiguousarray(confidence, dtype=np.float64)
+        if frame.shape != (N_JOINTS, 3):
+            raise ValueError(f"FallDetector.push: frame must have shape ({N_JOINTS}, 3), got {frame.shape}")
+        if conf.shape != (N_JOINTS,):
+            raise ValueError(f"FallDetector.push: confidence must have shape ({N_JOINTS},), got {conf.shape}")
+        r = _k.step(self._S, self._P, frame, conf, float(t), self._sig)
+        if r == _k.BAD_INPUT:
+            raise ValueError(self._bad(frame, conf, t, "FallDetector.push"))
+        self.state = int(r)
+        return self.state
+
+    def _bad(self, frame, conf, t, where) -> str:
+        if not np.isfinite(frame).all():
+            return f"{where}: positions are not finite"
+        if not ((conf >= 0) & (conf <= 1)).all():
+            return f"{where}: confidence must lie in [0, 1]"
+        if not math.isfinite(float(t)):
+            return f"{where}: time must be finite, got {t!r}"
+        return f"{where}: time went backwards ({float(t):g} s after {self._S[_k.TPREV]:g} s)"
+
+    def run(self, positions: np.ndarray | Sequence, confidence: np.ndarray | None = None,
+            fps: float | None = None) -> FallTrack:
+        """The detector over a whole stream from a reset state (equal to ``push`` at ``t = i / fps``).
+
+        ``positions`` (T, 15, 3) with ``confidence`` (T, 15) and ``fps``, or a
+        `Sequence`. The detector is left in the state after the last frame.
+        """
+        if isinstance(positions, Sequence):
+            seq = positions
+            positions, confidence = seq.positions, seq.confidence
+            fps = seq.fps if fps is None else fps
+        if confidence is None or fps is None:
+            raise TypeError("FallDetector.run: needs positions, confidence and fps (or a Sequence)")
+        pos = np.ascontiguousarray(positions, dtype=np.float64)
+        conf = np.ascontiguousarray(confidence, dtype=np.float64)
+        if pos.ndim != 3 or pos.shape[1:] != (N_JOINTS, 3):
+            raise ValueError(f"FallDetector.run: positions must have shape (T, {N_JOINTS}, 3), got {pos.shape}")
+        if conf.shape != pos.shape[:2]:
+            raise ValueError(f"FallDetector.run: confidence must have shape {pos.shape[:2]}, got {conf.shape}")
+        fps = float(fps)
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"FallDetector.run: fps must be positive, got {fps!r}")
+        T = pos.shape[0]
+        self.reset()
+        state = np.zeros(T, np.int8)
+        armed = np.zeros(T, np.bool_)
+        sig = np.zeros((T, _k.N_SIGNALS))
+        bad = _k.run(self._S, self._P, pos, conf, fps, state, armed, sig)
+        if bad >= 0:
+            raise ValueError(self._bad(pos[bad], conf[bad], bad / fps, f"FallDetector.run: frame {bad}"))
+        if T:
+            self._sig[:] = sig[-1]
+            self.state = int(state[-1])
+        return FallTrack(state, armed, sig[:, _k.SIG_HEAD], sig[:, _k.SIG_TORSO], sig[:, _k.SIG_VSPEED],
+                         sig[:, _k.SIG_AXIS], sig[:, _k.SIG_SPEED], sig[:, _k.SIG_FLOOR], fps)
+
+
+class RealDataCheck(NamedTuple):
+    """`real_data_check`'s answer: confirmed alarms (onsets merged within 5 s), minutes streamed, armed share."""
+
+    alarms: int
+    minutes: float
+    armed_share: float
+    per_sequence: tuple
+
+
+def real_data_check(root: str | os.PathLike, params: FallParams | Mapping[str, Any] | None = None, *,
+                    merge_s: float = 5.0) -> RealDataCheck:
+    """Stream every recording of a fall-free CAD-60 folder through a fresh detector.
+
+    Every confirmed alarm on them is a false alarm. Returns (alarms, minutes,
+    armed_share, per_sequence), ``per_sequence`` holding (subject, id,
+    activity, alarms, armed share) per recording.
+    """
+    from . import cad60  # noqa: PLC0415
+
+    det = FallDetector(params)
+    alarms, frames, armed, rows = 0, 0, 0, []
+    minutes = 0.0
+    for seq in cad60.read_dataset(root):
+        tr = det.run(seq)
+        n = len(tr.alarms(merge_s))
+        alarms += n
+        frames += len(tr)
+        armed += int(tr.armed.sum())
+        minutes += seq.n_frames / seq.fps / 60.0
+        rows.append((seq.meta.get("subject"), seq.meta.get("id"), seq.activity, n, tr.armed_share))
+    return RealDataCheck(alarms, minutes, armed / frames if frames else 0.0, tuple(rows))
