@@ -1,28 +1,44 @@
-"""Agents for ``harsim/AssistiveRobot-v0``: a reactive rule and a learned tabular policy.
+"""Agents for ``harsim/AssistiveRobot-v1``, from the upper bound down.
 
-Both read the recognizer's observation (class shares, the unknown flag, the
-seconds since the last key pose) and answer with one of `harsim.env.ACTIONS`.
-Right responses pay once per segment and an alert without a fall costs -1 per
-step, so a good agent answers a new recognition once, then waits.
+Every agent has ``reset()`` and ``act(obs, info) -> action`` (one of
+`harsim.env.ACTIONS`) for a `harsim.env.AssistiveRobotV1Env` observation
+(`harsim.env.V1Layout`: the recognizer's current shares, a new-answer flag,
+the time since that answer, the fall detector's state, the last non-wait
+action). Right responses pay once per segment and an alert without a fall
+costs -1 per step, so a good agent answers a new recognition once, then waits.
 
-`ReactiveAgent`
-    Maps the recognised activity to its response (`harsim.env.RESPONSES`)
-    when the winning share reaches ``threshold``, with a short memory: an
-    alert needs ``alert_votes`` of the last ``memory`` windows to say
-    "falling" (so one noisy window does not raise an alert; other responses
-    need ``votes``), and it answers once per decision.
-`TabularAgent`
+`OracleAgent` (``--agent oracle``)
+    Reads the true activity (``info["activity"]``) and gives its response at
+    the first frame of each segment (a fall: an alert at the first frame of
+    the ``falling`` segment, before the physics onset, which pays 1). Its
+    mean return is the best achievable one: the yardstick of the others.
+`ReactiveAgent` (``--agent reactive``)
+    A rule: when a new answer names an activity with a winning share of at
+    least ``threshold`` it gives that activity's response (`harsim.env.RESPONSES`),
+    once; it alerts when the fall detector confirms a fall (once per fall) or
+    when the recognizer itself names ``falling`` with a share of at least
+    ``alert_threshold``.
+`TabularAgent` (``--agent learned``)
     Semi-Markov Q-learning over a small discrete state built from the same
-    observation (leading class, even of an ``unknown`` answer; share bin; how
-    many of the last windows agree), deciding when a window closes and
-    waiting in between, trained from the environment's reward alone by
-    ``harsim train-agent``. It starts from the reactive rule's choices
-    (optimistic initial values on them) and improves on them: e.g. it learns
-    that an unsure "falling" is worth an alert.
+    observation (the leading class, even of an ``unknown`` answer; its share
+    bin; the fall detector's state; whether the last non-wait action already
+    answered that class), deciding at the decision points of
+    `harsim.wrappers.DecisionPoints` (a new answer or a change of the fall
+    state) and waiting in between, trained from the environment's reward
+    alone by ``harsim train-agent --algo tabular``. It starts from the
+    reactive rule's choices (optimistic initial values on them) and leaves
+    them only for actions tried often enough (a conservative improvement).
+`harsim.sb3.SB3Agent` (``--agent sb3``)
+    A stable-baselines3 PPO or DQN policy (``harsim train-agent --algo ppo|dqn``;
+    the optional extra ``rl``).
 
-`evaluate_agent` runs seeded episodes and measures the return, fall detection
-rate and delay, false alarms per hour and the share of segments answered
-correctly per activity; ``harsim evaluate-agent`` prints and writes them.
+`evaluate_agent` runs seeded episodes and measures the return, the fall
+detection rate and delay (an alert counts from the first frame of the
+``falling`` segment; delay = alert time - physics onset, clipped at 0),
+false alarms per hour (alert actions outside a ``falling`` segment) and the
+share of segments answered right per activity; ``harsim evaluate-agent``
+prints and writes them. Default seeds: evaluation from the test split,
+training from the training split (`harsim.seeds`).
 """
 
 from __future__ import annotations
@@ -31,7 +47,6 @@ import argparse
 import json
 import math
 import sys
-from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -39,157 +54,212 @@ import numpy as np
 
 from recognizer._io import atomic_savez, atomic_write_json
 
-from .env import ACTIONS, ALERT, WAIT, response_for
+from .env import ACTIONS, ALERT, RESPONSE_ACTIONS, WAIT, V1Layout, response_for
 
-AGENT_FORMAT_VERSION = 1
+AGENT_FORMAT_VERSION = 2
 SHARE_BINS = (0.3, 0.45, 0.65)  # share bin edges of the tabular state (0.3: the reactive threshold)
+FALLING = "falling"
 
 
-class _Memory:
-    """The last few recognised windows, read from the observation stream."""
+class _View:
+    """Reads a v1 observation: the current answer, decision points, what was answered."""
 
-    def __init__(self, n_classes: int, memory: int):
-        self.n_classes = n_classes
-        self.labels: deque[int] = deque(maxlen=memory)
-        self.last_obs: np.ndarray | None = None
-        self.answered: int | None = None  # class index of the last decision answered
+    def __init__(self, n_classes: int):
+        self.n = int(n_classes)
+        self.L = V1Layout(self.n)
+        self.prev_fall = None
 
     def reset(self) -> None:
-        self.labels.clear()
-        self.last_obs = None
-        self.answered = None
+        self.prev_fall = None
 
-    def update(self, obs: np.ndarray) -> tuple[int, float, bool]:
-        """(class with the largest share or -1 before any window, its share, a new window closed).
+    def check(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs)
+        if obs.shape != (self.L.size,):
+            raise ValueError(f"expected an AssistiveRobot-v1 observation of {self.L.size} values for "
+                             f"{self.n} classes, got shape {obs.shape}")
+        return obs
 
-        An ``unknown`` answer still carries its shares: its leading class is
-        kept with its (low) share, so a learner can tell an unsure "falling"
-        from an unsure "still".
-        """
-        shares = obs[: self.n_classes]
-        new = self.last_obs is None or not np.array_equal(obs[: self.n_classes + 1],
-                                                          self.last_obs[: self.n_classes + 1])
-        new = new and shares.sum() > 0
-        self.last_obs = np.array(obs, copy=True)
+    @staticmethod
+    def fall_state(obs: np.ndarray, L: V1Layout) -> int:
+        return 2 if obs[L.confirmed] >= 0.5 else (1 if obs[L.suspected] >= 0.5 else 0)
+
+    def decision(self, obs: np.ndarray) -> bool:
+        """A decision point: the first frame, a new answer or a change of the fall detector's state."""
+        fall = self.fall_state(obs, self.L)
+        point = self.prev_fall is None or obs[self.L.new] >= 0.5 or fall != self.prev_fall
+        self.prev_fall = fall
+        return bool(point)
+
+    def leading(self, obs: np.ndarray) -> tuple[int, float]:
+        """(class with the largest share or -1 before any answer, its share)."""
+        shares = obs[self.L.shares]
         if shares.sum() <= 0:
-            label, share = -1, 0.0
-        else:
-            label, share = int(np.argmax(shares)), float(shares.max())
-        if new:
-            self.labels.append(label)
-            if label >= 0 and label != self.answered:
-                self.answered = None  # another activity: the next decision may be answered again
-        return label, share, new
+            return -1, 0.0
+        c = int(np.argmax(shares))
+        return c, float(shares[c])
 
-    def agreeing(self, label: int) -> int:
-        return sum(1 for x in self.labels if x == label)
+    def last_action(self, obs: np.ndarray) -> int:
+        """The last non-wait action while it is recent (since_action < 1), else -1."""
+        one = obs[self.L.last_action]
+        if one.max() < 0.5 or obs[self.L.since_action] >= 1.0:
+            return -1
+        return int(RESPONSE_ACTIONS[int(np.argmax(one))])
+
+
+class OracleAgent:
+    """The best achievable agent: the right response at the first frame of each segment.
+
+    It reads ``info["activity"]`` / ``info["response"]`` and ``info["segment"]``
+    (the truth), not the observation, so it needs ``info``.
+    """
+
+    name = "oracle"
+
+    def __init__(self, classes=None):
+        self.classes = None if classes is None else [str(c) for c in classes]
+        self._segment = None
+
+    def reset(self) -> None:
+        self._segment = None
+
+    def act(self, obs, info: dict | None = None) -> int:
+        if info is None or "segment" not in info or "response" not in info:
+            raise ValueError("OracleAgent.act needs the env's info (segment, response)")
+        if info["segment"] == self._segment:
+            return WAIT
+        self._segment = info["segment"]
+        return ACTIONS.index(info["response"])
 
 
 class ReactiveAgent:
-    """Respond to a recognised activity once it is confirmed, once per decision.
+    """Respond to a new recognised activity once; alert on the fall detector (see the module docstring).
 
     Parameters
     ----------
     classes : sequence of str
         The recognizer's classes (``env.classes``), in observation order.
     threshold : float, default=0.3
-        Minimum winning share of a window to count it.
-    memory : int, default=3
-        How many recent windows are remembered.
-    votes, alert_votes : int, default=1, 2
-        How many of them must agree before greeting / following / assisting,
-        and before an alert.
+        Minimum winning share of an answer to respond to it.
+    alert_threshold : float, default=0.5
+        Minimum share of a ``falling`` answer of the recognizer itself to alert on it
+        (a confirmed fall of the detector alerts whatever the shares).
     """
 
     name = "reactive"
 
-    def __init__(self, classes, *, threshold: float = 0.3, memory: int = 3, votes: int = 1,
-                 alert_votes: int = 2):
-        if not (0 <= threshold <= 1) or memory < 1 or not (1 <= votes <= memory) \
-                or not (1 <= alert_votes <= memory):
-            raise ValueError(f"ReactiveAgent: need 0 <= threshold <= 1 and 1 <= votes, alert_votes <= memory, "
-                             f"got threshold={threshold}, memory={memory}, votes={votes}, "
-                             f"alert_votes={alert_votes}")
+    def __init__(self, classes, *, threshold: float = 0.3, alert_threshold: float = 0.5):
+        if not (0 <= threshold <= 1 and 0 <= alert_threshold <= 1):
+            raise ValueError(f"ReactiveAgent: thresholds must be in [0, 1], got threshold={threshold}, "
+                             f"alert_threshold={alert_threshold}")
         self.classes = [str(c) for c in classes]
-        self.threshold, self.memory = float(threshold), int(memory)
-        self.votes, self.alert_votes = int(votes), int(alert_votes)
+        self.threshold, self.alert_threshold = float(threshold), float(alert_threshold)
         self.actions = np.array([ACTIONS.index(response_for(c)) for c in self.classes], dtype=np.int64)
-        self._mem = _Memory(len(self.classes), memory)
+        self._view = _View(len(self.classes))
+        self._alerted = False
 
     def reset(self) -> None:
-        self._mem.reset()
+        self._view.reset()
+        self._alerted = False
 
-    def act(self, obs: np.ndarray) -> int:
-        label, share, new = self._mem.update(obs)
-        if label < 0 or share < self.threshold or obs[len(self.classes)] >= 0.5:  # weak or unknown
-            if new:
-                self._mem.labels[-1] = -1  # a weak window does not vote
+    def rule(self, label: int, share: float, unknown: bool, fall: int, answered: int) -> int:
+        """The rule's action for one decision state (also the prior of `TabularAgent`)."""
+        if fall == 2:
+            return WAIT if answered == ALERT else ALERT
+        if label < 0 or unknown:
             return WAIT
-        need = self.alert_votes if self.actions[label] == ALERT else self.votes
-        if self._mem.agreeing(label) < need or self._mem.answered == label:
+        act = int(self.actions[label])
+        need = self.alert_threshold if act == ALERT else self.threshold
+        if share < need or act == answered:
             return WAIT
-        self._mem.answered = label
-        return int(self.actions[label])
+        return act
+
+    def act(self, obs, info: dict | None = None) -> int:
+        v = self._view
+        obs = v.check(obs)
+        fall = v.fall_state(obs, v.L)
+        if fall == 2 and not self._alerted:
+            self._alerted = True
+            v.decision(obs)
+            return ALERT
+        if fall == 0:
+            self._alerted = False
+        if not v.decision(obs):
+            return WAIT
+        if fall == 2:
+            return WAIT
+        label, share = v.leading(obs)
+        a = self.rule(label, share, obs[v.L.unknown] >= 0.5, fall, v.last_action(obs))
+        if a == ALERT:
+            self._alerted = True
+        return a
 
 
 class TabularAgent:
-    """Tabular Q-learning over the recognizer's output (see the module docstring).
+    """Tabular semi-Markov Q-learning over the v1 observation (see the module docstring).
 
-    The agent decides when a recognizer window closes and waits in between
-    (a decision is answered once, like the reactive rule), so learning is a
-    semi-Markov Q-learning over decisions: the state is (recognised class or
-    unknown, share bin, how many of the last ``memory`` windows agree: 1, 2,
-    3+), the reward of a decision is everything the environment pays until the
-    next one. ``Q`` has shape (n_states, 5) and starts with an optimistic
-    ``prior`` on the reactive rule's choice; updates are sample averages
-    (step 1/n, the prior counting as ``prior_count`` visits, at least
-    ``alpha``), and the greedy policy leaves the reactive choice only for an
-    action tried ``min_visits`` times in that state, so one lucky reward in a
-    rare state does not change the policy (a conservative policy improvement).
+    State: (leading class or none, share bin of `SHARE_BINS`, fall detector
+    state 0/1/2, answered: the recent last non-wait action equals the
+    leading class's response). The agent decides at decision points (the
+    first frame, a new answer, a change of the fall state) and waits in
+    between; the reward of a decision is everything the environment pays
+    until the next one. ``Q`` has shape (n_states, 5) and starts with an
+    optimistic ``prior`` on the reactive rule's choice; updates are sample
+    averages (step 1/n, the prior counting as ``prior_count`` visits, at
+    least ``alpha``), and the greedy policy leaves the reactive choice only
+    for an action tried ``min_visits`` times in that state.
     """
 
     name = "learned"
 
-    def __init__(self, classes, *, memory: int = 3, alpha: float = 0.1, gamma: float = 0.5,
-                 epsilon: float = 0.2, prior: float = 0.2, prior_count: float = 3.0, min_visits: int = 10,
-                 seed: int = 0):
+    def __init__(self, classes, *, alpha: float = 0.1, gamma: float = 0.5, epsilon: float = 0.2,
+                 prior: float = 0.2, prior_count: float = 3.0, min_visits: int = 10, seed: int = 0):
         self.classes = [str(c) for c in classes]
-        self.memory, self.alpha, self.gamma, self.epsilon = int(memory), float(alpha), float(gamma), float(epsilon)
+        self.alpha, self.gamma, self.epsilon = float(alpha), float(gamma), float(epsilon)
         n = len(self.classes)
-        self.shape = (n + 1, len(SHARE_BINS) + 1, 3)
+        # leading class (n = none) x share bin x unknown flag x fall state x answered
+        self.shape = (n + 1, len(SHARE_BINS) + 1, 2, 3, 2)
         self.Q = np.zeros((int(np.prod(self.shape)), len(ACTIONS)))
         self.N = np.full_like(self.Q, float(prior_count))
-        self.prior_count, self.min_visits = float(prior_count), int(min_visits)
+        self.prior, self.prior_count, self.min_visits = float(prior), float(prior_count), int(min_visits)
         self.rng = np.random.default_rng(seed)
-        self._mem = _Memory(n, memory)
-        self._prior(prior)
+        self._view = _View(n)
+        self._reactive = ReactiveAgent(self.classes)
+        self._set_prior(self.prior)
 
-    def _prior(self, prior: float) -> None:
+    def _set_prior(self, prior: float) -> None:
         """Optimistic values on the reactive rule's choice: learning starts from that policy."""
-        reactive = ReactiveAgent(self.classes)
+        r = self._reactive
+        self.default = np.zeros(len(self.Q), dtype=np.int64)
         for idx in np.ndindex(*self.shape):
-            c, b, agree = idx
+            c, b, unknown, fall, answered = idx
+            label = -1 if c == len(self.classes) else c
+            share = 0.0 if b == 0 else SHARE_BINS[b - 1]
+            resp = ALERT if fall == 2 else (int(r.actions[label]) if label >= 0 else WAIT)
+            act = r.rule(label, share, bool(unknown), fall, resp if answered else -1)
             s = np.ravel_multi_index(idx, self.shape)
-            act = WAIT
-            if c < len(self.classes) and _bin_low(b) >= reactive.threshold:
-                need = reactive.alert_votes if reactive.actions[c] == ALERT else reactive.votes
-                if agree + 1 >= need:
-                    act = int(reactive.actions[c])
             self.Q[s, act] += prior
-        self.default = self.Q.argmax(axis=1)  # the reactive rule's action per state
+            self.default[s] = act
 
     def reset(self) -> None:
-        self._mem.reset()
+        self._view.reset()
 
-    def observe(self, obs: np.ndarray) -> int | None:
-        """The decision state when a window has just closed, else None."""
-        label, share, new = self._mem.update(obs)
-        if not new:
-            return None
+    def state(self, obs: np.ndarray) -> int:
+        v = self._view
+        label, share = v.leading(obs)
+        fall = v.fall_state(obs, v.L)
         c = len(self.classes) if label < 0 else label
         b = int(np.searchsorted(SHARE_BINS, share, side="right"))
-        agree = min(self._mem.agreeing(label), 3) - 1 if label >= 0 else 0
-        return int(np.ravel_multi_index((c, b, max(agree, 0)), self.shape))
+        resp = ALERT if fall == 2 else (int(self._reactive.actions[label]) if label >= 0 else WAIT)
+        answered = int(resp != WAIT and v.last_action(obs) == resp)
+        unknown = int(obs[v.L.unknown] >= 0.5)
+        return int(np.ravel_multi_index((c, b, unknown, fall, answered), self.shape))
+
+    def observe(self, obs) -> int | None:
+        """The decision state at a decision point, else None."""
+        obs = self._view.check(obs)
+        if not self._view.decision(obs):
+            return None
+        return self.state(obs)
 
     def choose(self, s: int, *, explore: bool = False) -> int:
         """Greedy (or epsilon-greedy when exploring) action; the learned policy leaves the
@@ -202,21 +272,21 @@ class TabularAgent:
             return int(self.default[s])
         return best
 
-    def act(self, obs: np.ndarray) -> int:
+    def act(self, obs, info: dict | None = None) -> int:
         s = self.observe(obs)
         return WAIT if s is None else self.choose(s)
 
-    def learn(self, s: int, a: int, reward: float, s2: int | None, steps: int = 1) -> None:
+    def learn(self, s: int, a: int, reward: float, s2: int | None) -> None:
         """One semi-Markov update: ``reward`` collected over the decision, next decision ``s2``."""
         target = reward if s2 is None else reward + self.gamma * self.Q[s2].max()
         self.N[s, a] += 1.0
         self.Q[s, a] += max(self.alpha, 1.0 / self.N[s, a]) * (target - self.Q[s, a])
 
-    # -- persistence -------------------------------------------------------------
+    # -- persistence (a plain .npz, loaded with allow_pickle=False) ----------------------
     def save(self, path) -> Path:
-        meta = {"classes": self.classes, "memory": self.memory, "alpha": self.alpha, "gamma": self.gamma,
-                "epsilon": self.epsilon, "prior_count": self.prior_count, "min_visits": self.min_visits,
-                "shape": list(self.shape)}
+        meta = {"classes": self.classes, "alpha": self.alpha, "gamma": self.gamma, "epsilon": self.epsilon,
+                "prior": self.prior, "prior_count": self.prior_count, "min_visits": self.min_visits,
+                "shape": list(self.shape), "env": "harsim/AssistiveRobot-v1"}
         return atomic_savez(path, format_version=np.array(AGENT_FORMAT_VERSION), Q=self.Q, N=self.N,
                             meta=np.array(json.dumps(meta)))
 
@@ -229,43 +299,64 @@ class TabularAgent:
         if not isinstance(f, np.lib.npyio.NpzFile):
             raise ValueError(f"{path}: not a harsim agent file (.npz)")
         with f:
-            if "format_version" not in f.files or int(f["format_version"]) != AGENT_FORMAT_VERSION:
-                raise ValueError(f"{path}: not a harsim agent file (format {AGENT_FORMAT_VERSION})")
-            meta, Q, N = json.loads(str(f["meta"])), f["Q"], f["N"] if "N" in f.files else None
-        agent = cls(meta["classes"], memory=meta["memory"], alpha=meta["alpha"], gamma=meta["gamma"],
-                    epsilon=meta["epsilon"], prior_count=meta.get("prior_count", 3.0),
-                    min_visits=meta.get("min_visits", 10))
-        if tuple(meta["shape"]) != agent.shape or Q.shape != agent.Q.shape:
+            version = int(f["format_version"]) if "format_version" in f.files else None
+            if version != AGENT_FORMAT_VERSION:
+                hint = " (an AssistiveRobot-v0 agent: retrain it with harsim train-agent)" if version == 1 else ""
+                raise ValueError(f"{path}: not a harsim agent file of format {AGENT_FORMAT_VERSION}{hint}")
+            try:
+                meta, Q, N = json.loads(str(f["meta"])), np.array(f["Q"]), np.array(f["N"])
+            except (KeyError, ValueError) as exc:
+                raise ValueError(f"{path}: damaged agent file ({exc})") from None
+        agent = cls(meta["classes"], alpha=meta["alpha"], gamma=meta["gamma"], epsilon=meta["epsilon"],
+                    prior=meta.get("prior", 0.2), prior_count=meta["prior_count"], min_visits=meta["min_visits"])
+        if tuple(meta["shape"]) != agent.shape or Q.shape != agent.Q.shape or N.shape != agent.Q.shape:
             raise ValueError(f"{path}: agent state shape {meta['shape']} does not match {agent.shape}")
-        agent.Q = np.array(Q, dtype=float)
-        if N is not None:
-            agent.N = np.array(N, dtype=float)
+        agent.Q, agent.N = Q.astype(float), N.astype(float)
         return agent
-
-
-def _bin_low(b: int) -> float:
-    """Lower edge of share bin ``b``."""
-    return 0.0 if b == 0 else SHARE_BINS[b - 1]
 
 
 # --- environment loop ---------------------------------------------------------------
 
-def make_env(model=None, *, duration_s: float = 60.0, n_scenarios: int | None = None):
-    from .env import AssistiveRobotEnv
+def make_env(model=None, *, duration_s: float = 60.0, split: str = "train", fall_detector="default",
+             scenarios=None, **kwargs):
+    """A `harsim.env.AssistiveRobotV1Env` (``harsim/AssistiveRobot-v1``) for the agents."""
+    from .env import AssistiveRobotV1Env
 
-    return AssistiveRobotEnv(model=model, duration_s=duration_s, n_scenarios=n_scenarios)
+    return AssistiveRobotV1Env(model=model, duration_s=duration_s, split=split, fall_detector=fall_detector,
+                               scenarios=scenarios, **kwargs)
 
 
-def train(env, agent: TabularAgent, episodes: int, *, seed: int = 0, progress: bool = True) -> list[float]:
-    """Semi-Markov Q-learning over ``episodes`` seeded episodes; returns the episode returns."""
+def episode_pool(seeds, *, duration_s: float = 60.0, progress: bool = True, workers: int | None = None):
+    """The simulated scenarios of ``seeds`` through `harsim.pool.scenario_pool` (parallel, cached on disk)."""
+    from .pool import scenario_pool
+
+    return scenario_pool(list(seeds), duration_s=duration_s, progress=progress, workers=workers)
+
+
+def _reset(env, seed: int, sims, ep: int):
+    if sims is None:
+        return env.reset(seed=seed + ep)
+    return env.reset(seed=seed + ep, options={"simulated": sims[ep % len(sims)]})
+
+
+def train(env, agent: TabularAgent, episodes: int | None = None, *, frames: int | None = None, seed: int = 0,
+          sims=None, progress: bool = True) -> list[float]:
+    """Semi-Markov Q-learning over seeded episodes (``seed``, ``seed + 1``, ...; with ``sims``, episode
+    k plays ``sims[k % len(sims)]``) until ``episodes`` episodes or ``frames`` 30 Hz frames (the
+    episode that reaches the budget stops there). Returns the episode returns."""
     from tqdm import tqdm
 
-    returns = []
-    bar = tqdm(range(episodes), desc="train-agent", unit="ep", disable=not progress, file=sys.stderr)
-    for ep in bar:
-        obs, _ = env.reset(seed=seed + ep)
+    if (episodes is None) == (frames is None):
+        raise ValueError("train: give episodes or frames")
+    returns: list[float] = []
+    used = 0
+    bar = tqdm(total=episodes if frames is None else frames, desc="train-agent", unit="ep" if frames is None
+               else "frame", disable=not progress, file=sys.stderr)
+    ep = 0
+    while (episodes is None or ep < episodes) and (frames is None or used < frames):
+        obs, _ = _reset(env, seed, sims, ep)
         agent.reset()
-        total, done = 0.0, False
+        total, done, n = 0.0, False, 0
         pending: tuple[int, int] | None = None  # (state, action) of the open decision
         collected = 0.0
         while not done:
@@ -279,57 +370,73 @@ def train(env, agent: TabularAgent, episodes: int, *, seed: int = 0, progress: b
             obs, r, terminated, truncated, _ = env.step(a)
             total += r
             collected += r
-            done = terminated or truncated
+            n += 1
+            done = terminated or truncated or (frames is not None and used + n >= frames)
         if pending is not None:
             agent.learn(*pending, collected, None)
+        used += n
         returns.append(total)
+        ep += 1
+        bar.update(1 if frames is None else n)
         bar.set_postfix(mean_return=f"{np.mean(returns[-20:]):.2f}")
+    bar.close()
     return returns
 
 
-def evaluate_agent(env, agent, episodes: int, *, seed: int = 10_000, progress: bool = True) -> dict[str, Any]:
-    """Seeded episodes (``seed``, ``seed + 1``, ...): returns, falls, false alarms, right responses."""
+def evaluate_agent(env, agent, episodes: int, *, seed: int | None = None, sims=None,
+                   progress: bool = True) -> dict[str, Any]:
+    """Seeded episodes (``seed``, ``seed + 1``, ...; default: the first test seeds; with ``sims``
+    episode k plays ``sims[k]``): returns, falls, false alarms, right responses.
+
+    Each ``falling`` segment the episode reaches is one fall. It is detected when
+    the agent alerts at any frame of that segment (from its first frame, before
+    the physics onset too); the delay is the alert's time minus the physics
+    onset, clipped at 0. Every alert outside a ``falling`` segment is a false
+    alarm. A segment is answered right when its response was given (for a
+    ``wait`` activity: when no other action was).
+    """
     from tqdm import tqdm
 
+    from .seeds import TEST
+
+    seed = TEST.start if seed is None else int(seed)
     returns, delays, falls, detected = [], [], 0, 0
-    false_alarms, seconds = 0, 0.0
+    false_alarms, frames = 0, 0
     per_activity: dict[str, list[int]] = {}
     for ep in tqdm(range(episodes), desc=f"evaluate {agent.name}", unit="ep", disable=not progress,
                    file=sys.stderr):
-        obs, info = env.reset(seed=seed + ep)
+        obs, info = _reset(env, seed, sims, ep)
+        fps = float(env.unwrapped.fps)
         agent.reset()
         total, done = 0.0, False
         segment, seg_activity, seg_actions = info["segment"], info["activity"], set()
-        fall_onset, fall_alert = None, None
-        steps = 0
+        fall_alert = None
         while not done:
-            a = agent.act(obs)
-            t = info["time_s"]
-            activity = info["activity"]
-            if info["fall_onset_s"] >= 0 and fall_onset is None:
-                fall_onset = info["fall_onset_s"]
+            a = int(agent.act(obs, info))
             if a == ALERT:
-                in_fall = fall_onset is not None and activity == "falling" and t >= fall_onset - 0.5
-                if in_fall and fall_alert is None:
-                    fall_alert = t
-                elif not in_fall:
+                if info["activity"] == FALLING:
+                    if fall_alert is None:
+                        fall_alert = info["time_s"]
+                else:
                     false_alarms += 1
             seg_actions.add(a)
+            onset = info["segment_fall_onset_s"] if info["activity"] == FALLING else -1.0
             obs, r, terminated, truncated, info2 = env.step(a)
             total += r
-            steps += 1
+            frames += 1
             done = terminated or truncated
             if done or info2["segment"] != segment:
                 _score_segment(per_activity, seg_activity, seg_actions)
+                if seg_activity == FALLING:
+                    falls += 1
+                    if fall_alert is not None:
+                        detected += 1
+                        delays.append(max(0.0, fall_alert - (onset if onset >= 0 else fall_alert)))
                 segment, seg_activity, seg_actions = info2["segment"], info2["activity"], set()
+                fall_alert = None
             info = info2
-        seconds += steps / 30.0
         returns.append(total)
-        if fall_onset is not None:
-            falls += 1
-            if fall_alert is not None:
-                detected += 1
-                delays.append(max(0.0, fall_alert - fall_onset))
+    seconds = frames / 30.0
     share = {a: float(np.mean(v)) for a, v in sorted(per_activity.items())}
     return {
         "agent": agent.name,
@@ -337,9 +444,11 @@ def evaluate_agent(env, agent, episodes: int, *, seed: int = 10_000, progress: b
         "seed": seed,
         "mean_return": float(np.mean(returns)),
         "std_return": float(np.std(returns)),
-        "fall_episodes": falls,
+        "returns": [float(x) for x in returns],
+        "falls": falls,
         "fall_detection_rate": (detected / falls) if falls else float("nan"),
         "fall_delay_median_s": float(np.median(delays)) if delays else float("nan"),
+        "false_alarms": false_alarms,
         "false_alarms_per_hour": false_alarms / (seconds / 3600.0) if seconds else float("nan"),
         "correct_response_share": share,
         "correct_response_share_mean": float(np.mean(list(share.values()))) if share else float("nan"),
@@ -361,66 +470,162 @@ def _json_safe(obj):
         return None
     if isinstance(obj, dict):
         return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_json_safe(v) for v in obj]
     return obj
 
 
 def format_metrics(m: dict) -> str:
     lines = [f"{m['agent']} agent, {m['episodes']} episodes from seed {m['seed']} ({m['hours']:.2f} h of stream)",
              f"  mean return            {m['mean_return']:8.3f} (sd {m['std_return']:.3f})",
-             f"  fall detection rate    {m['fall_detection_rate']:8.3f} over {m['fall_episodes']} falls",
+             f"  fall detection rate    {m['fall_detection_rate']:8.3f} over {m['falls']} falls",
              f"  fall delay, median     {m['fall_delay_median_s']:8.2f} s",
-             f"  false alarms per hour  {m['false_alarms_per_hour']:8.2f}",
-             "  correct response share per activity:"]
+             f"  false alarms per hour  {m['false_alarms_per_hour']:8.2f} ({m['false_alarms']} alerts)",
+             "  right responses per activity (share of segments):"]
     lines += [f"    {a:<28} {v:6.3f}" for a, v in m["correct_response_share"].items()]
     return "\n".join(lines)
 
 
+def _seeds_or_error(ap, seed: int, n: int, allowed: tuple[str, ...], what: str) -> None:
+    from .seeds import check_split
+
+    try:
+        split = check_split(range(seed, seed + n))
+    except ValueError as exc:
+        ap.error(f"--seed: {exc}")
+    if split not in allowed:
+        ap.error(f"--seed: {what} uses seeds of the {' or '.join(allowed)} split, got {split} seeds "
+                 f"({seed}..{seed + n - 1})")
+
+
+TRAIN_HELP = """\
+Train an agent on harsim/AssistiveRobot-v1 from the environment's reward alone.
+--algo tabular: semi-Markov Q-learning of the table (a plain .npz agent file).
+--algo ppo|dqn: a stable-baselines3 policy (needs the optional extra: pip install -e '.[rl]');
+its agent file is SB3's .zip, which holds pickled objects: load only files you trust.
+Budgets count 30 Hz frames (--steps) or episodes; seeds come from the training split."""
+
+
 def main_train_agent(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="harsim train-agent", description="Q-learning of the tabular agent "
-                                 "on harsim/AssistiveRobot-v0, from the environment's reward alone.")
-    ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--model", default=None, help="recognizer model (.npz); default: the built-in one")
+    from .seeds import TRAIN
+
+    ap = argparse.ArgumentParser(prog="harsim train-agent", description=TRAIN_HELP,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--algo", choices=("tabular", "ppo", "dqn"), default="tabular")
+    budget = ap.add_mutually_exclusive_group()
+    budget.add_argument("--steps", type=int, default=None, help="budget in env steps = 30 Hz frames")
+    budget.add_argument("--episodes", type=int, default=None, help="budget in episodes (default 200 for "
+                        "tabular; ppo/dqn default --steps 500000)")
+    ap.add_argument("--recognizer", "--model", dest="recognizer", default=None,
+                    help="recognizer model (.npz); default: the built-in one (--model is the old spelling)")
+    ap.add_argument("--no-fall-detector", action="store_true", help="observe without the fall detector")
+    ap.add_argument("--seed", type=int, default=TRAIN.start, help="first training scenario seed (train split)")
+    ap.add_argument("--scenarios", type=int, default=None,
+                    help="distinct training scenarios (a cached pool; default: one per episode, at most 400)")
     ap.add_argument("--duration", type=float, default=60.0, help="scenario length, s")
-    ap.add_argument("--out", default="out/agent.npz")
+    ap.add_argument("--decision-points", choices=("on", "off"), default="on",
+                    help="ppo/dqn: one step per recognizer answer (harsim.wrappers.DecisionPoints) or per frame")
+    ap.add_argument("--out", default=None, help="agent file (default out/agent.npz, out/agent-<algo>.zip)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
-    if args.episodes < 1:
-        ap.error("--episodes must be >= 1")
-    env = make_env(args.model, duration_s=args.duration)
-    agent = TabularAgent(env.classes, seed=args.seed)
-    returns = train(env, agent, args.episodes, seed=args.seed, progress=not args.quiet)
-    path = agent.save(args.out)
-    k = max(1, len(returns) // 5)
-    print(f"trained {args.episodes} episodes: mean return first {k} {np.mean(returns[:k]):.3f}, "
-          f"last {k} {np.mean(returns[-k:]):.3f}; wrote {path}")
+    if args.steps is not None and args.steps < 1 or args.episodes is not None and args.episodes < 1:
+        ap.error("--steps / --episodes must be >= 1")
+    fpe = int(round(args.duration * 30))
+    if args.episodes is None and args.steps is None:
+        if args.algo == "tabular":
+            args.episodes = 200
+        else:
+            args.steps = 500_000
+    n_eps = args.episodes if args.episodes is not None else -(-args.steps // fpe)
+    n_pool = args.scenarios if args.scenarios is not None else min(n_eps, 400)
+    if n_pool < 1:
+        ap.error("--scenarios must be >= 1")
+    _seeds_or_error(ap, args.seed, n_pool, ("train",), "training")
+    out = args.out or ("out/agent.npz" if args.algo == "tabular" else f"out/agent-{args.algo}.zip")
+    detector = None if args.no_fall_detector else "default"
+    try:
+        sims = episode_pool(range(args.seed, args.seed + n_pool), duration_s=args.duration,
+                            progress=not args.quiet)
+        if args.algo == "tabular":
+            env = make_env(args.recognizer, duration_s=args.duration, fall_detector=detector, scenarios=sims)
+            agent = TabularAgent(env.classes, seed=args.seed)
+            returns = train(env, agent, args.episodes, frames=args.steps, seed=args.seed, sims=sims,
+                            progress=not args.quiet)
+            path = agent.save(out)
+            k = max(1, len(returns) // 5)
+            print(f"trained {len(returns)} episodes: mean return first {k} {np.mean(returns[:k]):.3f}, "
+                  f"last {k} {np.mean(returns[-k:]):.3f}; wrote {path}")
+        else:
+            from .sb3 import train_sb3
+
+            frames = args.steps if args.steps is not None else args.episodes * fpe
+            path, used = train_sb3(args.algo, frames, sims=sims, recognizer=args.recognizer, out=out,
+                                   seed=args.seed, fall_detector=detector,
+                                   decision_points=args.decision_points == "on", duration_s=args.duration,
+                                   progress=not args.quiet)
+            print(f"trained {args.algo} for {used} frames over {n_pool} scenarios; wrote {path}")
+    except (ValueError, OSError, ImportError) as exc:
+        print(f"harsim train-agent: error: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 
+EVAL_HELP = """\
+Seeded episodes of harsim/AssistiveRobot-v1 with one agent: mean return, fall detection rate and
+median delay (an alert counts from the start of the falling segment), false alarms per hour, the
+share of segments answered right per activity. Seeds default to the test split.
+--agent sb3 loads a stable-baselines3 .zip: SB3 files hold pickled objects (unpickled on load),
+so load only agent files you trust; the project's own files (.npz) never unpickle."""
+
+
+def load_agent(kind: str, path, classes):
+    """The agent ``kind`` (oracle / reactive / learned / sb3), from ``path`` where it needs a file."""
+    if kind == "oracle":
+        return OracleAgent(classes)
+    if kind == "reactive":
+        return ReactiveAgent(classes)
+    if kind == "learned":
+        agent = TabularAgent.load(path or "out/agent.npz")
+    elif kind == "sb3":
+        if not path:
+            raise ValueError("--agent sb3 needs --model FILE (from harsim train-agent --algo ppo|dqn)")
+        from .sb3 import load_sb3
+
+        agent = load_sb3(path)
+    else:
+        raise ValueError(f"unknown agent {kind!r}")
+    if agent.classes != [str(c) for c in classes]:
+        raise ValueError(f"{path}: trained for classes {agent.classes}, the recognizer has {list(classes)}")
+    return agent
+
+
 def main_evaluate_agent(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="harsim evaluate-agent", description="Seeded episodes of "
-                                 "harsim/AssistiveRobot-v0 with a reactive or a learned agent.")
-    ap.add_argument("--agent", choices=("reactive", "learned"), required=True)
-    ap.add_argument("--model", default=None, help="learned: the agent file from train-agent (default "
-                                                  "out/agent.npz)")
+    from .seeds import TEST
+
+    ap = argparse.ArgumentParser(prog="harsim evaluate-agent", description=EVAL_HELP,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--agent", choices=("oracle", "reactive", "learned", "sb3"), required=True)
+    ap.add_argument("--model", default=None, help="the agent file: learned .npz (default out/agent.npz) or "
+                                                  "sb3 .zip (a pickle, see above)")
     ap.add_argument("--recognizer", default=None, help="recognizer model (.npz); default: the built-in one")
+    ap.add_argument("--no-fall-detector", action="store_true", help="observe without the fall detector")
     ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=10_000, help="first episode seed (training uses 0, 1, ...)")
+    ap.add_argument("--seed", type=int, default=TEST.start, help="first episode seed (default: the test split)")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--json", default=None)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be >= 1")
+    _seeds_or_error(ap, args.seed, args.episodes, ("train", "validation", "test"), "evaluation")
     try:
-        env = make_env(args.recognizer, duration_s=args.duration)
-        if args.agent == "reactive":
-            agent = ReactiveAgent(env.classes)
-        else:
-            agent = TabularAgent.load(args.model or "out/agent.npz")
-            if agent.classes != [str(c) for c in env.classes]:
-                raise ValueError(f"{args.model}: trained for classes {agent.classes}, the recognizer has "
-                                 f"{list(env.classes)}")
-        metrics = evaluate_agent(env, agent, args.episodes, seed=args.seed, progress=not args.quiet)
-    except (ValueError, OSError) as exc:
+        sims = episode_pool(range(args.seed, args.seed + args.episodes), duration_s=args.duration,
+                            progress=not args.quiet)
+        env = make_env(args.recognizer, duration_s=args.duration,
+                       fall_detector=None if args.no_fall_detector else "default")
+        agent = load_agent(args.agent, args.model, env.classes)
+        metrics = evaluate_agent(env, agent, args.episodes, seed=args.seed, sims=sims, progress=not args.quiet)
+    except (ValueError, OSError, ImportError) as exc:
         print(f"harsim evaluate-agent: error: {exc}", file=sys.stderr)
         return 1
     print(format_metrics(metrics))

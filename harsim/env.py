@@ -85,6 +85,7 @@ resets in microseconds and a step costs a few microseconds.
 from __future__ import annotations
 
 import collections
+import json
 import math
 from collections.abc import Mapping, Sequence as SequenceABC
 from dataclasses import dataclass
@@ -550,6 +551,15 @@ def default_fall_detector():
     return cls() if cls is not None else None
 
 
+def _detector_key(detector) -> str:
+    """Identifies a detector's behaviour: its class and parameters (or the object, without ``params``)."""
+    if detector is None:
+        return "none"
+    params = getattr(detector, "params", None)
+    what = json.dumps(params.to_dict(), sort_keys=True) if hasattr(params, "to_dict") else f"object:{id(detector)}"
+    return f"{type(detector).__module__}.{type(detector).__qualname__}:{what}"
+
+
 class AssistiveRobotV1Env(gym.Env):
     """``harsim/AssistiveRobot-v1``: the stream seen through the recognizer and the fall detector.
 
@@ -631,10 +641,7 @@ class AssistiveRobotV1Env(gym.Env):
         self.layout = V1Layout(self.n_classes)
         self.obs_names = self.layout.names([str(c) for c in self.classes])
         self.max_time_s = float(max_time_s)
-        det_key = "none" if fall_detector is None else \
-            f"{type(fall_detector).__module__}.{type(fall_detector).__qualname__}:" \
-            f"{getattr(fall_detector, 'key', id(fall_detector))}"
-        self._key = (model_key, det_key)
+        self._key = (model_key, _detector_key(fall_detector))
         self.split = split
         self.scenarios = None if scenarios is None else list(scenarios)
         if self.scenarios is not None and not self.scenarios:

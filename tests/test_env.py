@@ -203,3 +203,131 @@ def test_rgb_array_frame(env_id):
     env.close()
     assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8
     assert frame.std() > 5                                          # something was drawn
+
+
+# --------------------------------------------------------------------------- AssistiveRobot-v1
+V1_ID = "harsim/AssistiveRobot-v1"
+
+
+@pytest.fixture(scope="module")
+def v1():
+    from harsim.env import AssistiveRobotV1Env
+
+    e = AssistiveRobotV1Env(duration_s=15.0)
+    yield e
+    e.close()
+
+
+@pytest.mark.filterwarnings("error")
+def test_v1_check_env_passes_without_warnings():
+    env = gym.make(V1_ID, duration_s=8.0)
+    assert gym.spec(V1_ID).max_episode_steps == MAX_EPISODE_STEPS
+    check_env(env.unwrapped)
+    obs, info = env.reset(seed=0)
+    assert obs in env.observation_space and obs.dtype == np.float32
+    env.step(env.action_space.sample())
+    env.close()
+
+
+def test_v1_observation_follows_the_track_and_the_last_action(v1):
+    from harsim.env import RESPONSE_ACTIONS, V1Layout
+    from recognizer.stream import StreamRecognizer
+
+    L = v1.layout
+    assert L == V1Layout(len(v1.classes)) and v1.observation_space.shape == (L.size,)
+    assert len(v1.obs_names) == L.size and v1.obs_names[L.new] == "new"
+    obs, info = v1.reset(options={"scenario": PLAN})
+    # the precomputed answers are the recognizer's frame-by-frame answers
+    rec = StreamRecognizer(v1.model, fall_detector=v1.fall_detector)
+    base = v1.stream
+    answers = [rec.push(base.joints[t], base.confidence[t], t / base.fps) for t in range(base.joints.shape[0])]
+    assert obs[L.since_action] == 1.0 and not obs[L.last_action].any()
+    seen_new = 0
+    for t in range(1, 200):                          # the step that returns frame t acts on frame t - 1
+        a = GREET if t - 1 == 50 else WAIT
+        obs, reward, terminated, truncated, info = v1.step(a)
+        ans = answers[t]
+        np.testing.assert_array_equal(obs[L.shares], ans.shares)
+        assert obs[L.new] == float(ans.new) and info["new_event"] == ans.new
+        assert obs[L.unknown] == float(ans.label < 0) and info["recognized"] == ans.activity
+        assert obs[L.since] == pytest.approx(min(ans.since / v1.max_time_s, 1.0), abs=1e-6)
+        assert obs[L.confirmed] == float(ans.fall == 2) and obs[L.suspected] == float(ans.fall == 1)
+        assert info["fall_state"] == ans.fall
+        seen_new += ans.new
+        if t > 50:                                   # greeted at frame 50: one-hot and time since it
+            assert obs[L.last_action][RESPONSE_ACTIONS.index(GREET)] == 1.0 and obs[L.last_action].sum() == 1
+            assert obs[L.since_action] == pytest.approx(min((t - 50) / (30 * v1.max_time_s), 1.0), abs=1e-6)
+        else:
+            assert obs[L.since_action] == 1.0
+    assert seen_new > 0
+    assert obs in v1.observation_space
+
+
+def test_v1_rewards_and_fall_onset_info_are_the_streams(v1):
+    _, info = v1.reset(options={"scenario": PLAN})
+    onset = v1.stream.simulated.sequence.meta["fall_onset_frame"]
+    rewards, infos = [], []
+    for t in range(onset + 10):
+        a = GREET if t == 50 else (ALERT if t == onset + 3 else WAIT)
+        _, r, terminated, truncated, info = v1.step(a)
+        rewards.append(r)
+        infos.append(info)
+    assert rewards[50] == 1.0 and rewards[onset + 3] == pytest.approx(math.exp(-3 / 60))
+    assert sum(1 for r in rewards if r != 0) == 2
+    falling = [i for i in infos if i["activity"] == "falling"]
+    assert falling and all(i["segment_fall_onset_s"] == pytest.approx(onset / 30) for i in falling)
+    assert all(i["segment_fall_onset_s"] == -1.0 for i in infos if i["activity"] != "falling")
+
+
+def test_v1_seeds_pools_and_errors():
+    from harsim.env import AssistiveRobotV1Env
+    from harsim.pool import simulated_scenarios
+
+    env = AssistiveRobotV1Env(duration_s=5.0, split="validation")
+    env.reset(seed=2_000_003)
+    assert env.stream.scenario.seed == 2_000_003                     # episode seed = scenario seed
+    env.reset(seed=5_000_000)                                        # outside the splits: drawn from the split
+    assert 1_000_000 <= env.stream.scenario.seed < 2_000_000
+    sims = simulated_scenarios([CALM], workers=1, progress=False)
+    pooled = AssistiveRobotV1Env(scenarios=sims)
+    obs, info = pooled.reset(seed=1)
+    assert pooled.stream.scenario == CALM and obs in pooled.observation_space
+    obs2, _ = pooled.reset(options={"simulated": sims[0]})
+    np.testing.assert_array_equal(obs, obs2)
+    with pytest.raises(ValueError, match="split"):
+        AssistiveRobotV1Env(split="holdout")
+    with pytest.raises(ValueError, match="n_scenarios"):
+        AssistiveRobotV1Env(n_scenarios=3)
+    with pytest.raises(ValueError, match="do not apply"):
+        pooled.reset(options={"simulated": sims[0], "duration_s": 3.0})
+
+
+def test_decision_points_sum_rewards_and_count_frames(v1):
+    from harsim.wrappers import DecisionPoints
+
+    env = DecisionPoints(v1)
+    obs, info = env.reset(options={"scenario": PLAN})
+    assert info["frames"] == 0
+    # the same episode frame by frame, to know where the answers change
+    v1.reset(options={"scenario": PLAN})
+    per_frame, points, prev_fall = [], [], 0
+    while True:
+        _, r, te, tr, i = v1.step(WAIT)
+        per_frame.append(r)
+        if i["new_event"] or i["fall_state"] != prev_fall:
+            points.append(len(per_frame))
+        prev_fall = i["fall_state"]
+        if te or tr:
+            break
+    env.reset(options={"scenario": PLAN})
+    total_frames, total_reward, ends = 0, 0.0, []
+    while True:
+        _, r, te, tr, i = env.step(WAIT)
+        total_frames += i["frames"]
+        total_reward += r
+        ends.append(total_frames)
+        assert i["frames_total"] == total_frames and i["frames"] >= 1
+        if te or tr:
+            break
+    assert total_frames == len(per_frame) and total_reward == pytest.approx(sum(per_frame))
+    assert ends[:-1] == [p for p in points if p < len(per_frame)][:len(ends) - 1]

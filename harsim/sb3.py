@@ -1,0 +1,198 @@
+"""stable-baselines3 agents on ``harsim/AssistiveRobot-v1`` (the optional extra ``rl``).
+
+``pip install -e '.[rl]'`` brings stable-baselines3 and a CPU torch; nothing
+else in harsim imports this module, so the rest works (and tests) without it.
+
+`train_sb3` trains PPO or DQN (``MlpPolicy``) on
+`harsim.env.AssistiveRobotV1Env` over a pool of training scenarios, by
+default behind `harsim.wrappers.DecisionPoints` (one step per recognizer
+answer). The budget counts 30 Hz frames whatever the wrapper (`FrameBudget`
+reads the wrapper's ``info["frames"]``). `load_sb3` gives an `SB3Agent` for
+`harsim.agents.evaluate_agent`; at evaluation the agent acts at the same
+decision points it was trained on and waits in between.
+
+Files: the policy is SB3's ``.zip`` (``model.save``) and a small JSON beside it
+(``<file>.json``: algorithm, classes, decision points, frames trained). **An
+SB3 .zip holds pickled Python objects (cloudpickle) that are unpickled on
+load: load only agent files you trust.** The project's own formats (.npz
+models and agents) are read with ``allow_pickle=False``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from recognizer._io import atomic_write_json
+
+__all__ = ["SB3Agent", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS"]
+
+ALGOS = ("ppo", "dqn")
+META_FORMAT = 1
+
+
+def require_sb3():
+    """The stable_baselines3 module, or ImportError saying how to install the extra."""
+    try:
+        import stable_baselines3
+    except ImportError as exc:
+        raise ImportError("stable-baselines3 is not installed: pip install -e '.[rl]' (the optional extra "
+                          f"'rl': stable-baselines3 with a CPU torch) ({exc})") from None
+    return stable_baselines3
+
+
+def _meta_path(path: Path) -> Path:
+    return path.with_name(path.name + ".json")
+
+
+def _zip_path(path) -> Path:
+    p = Path(path)
+    return p if p.suffix == ".zip" else p.with_name(p.name + ".zip")
+
+
+class SB3Agent:
+    """A trained SB3 policy as a harsim agent (``reset`` / ``act(obs, info)``)."""
+
+    name = "sb3"
+
+    def __init__(self, model, classes, *, decision_points: bool = True, algo: str = "ppo"):
+        from .agents import _View
+
+        self.model, self.classes = model, [str(c) for c in classes]
+        self.decision_points, self.algo = bool(decision_points), str(algo)
+        self._view = _View(len(self.classes))
+
+    def reset(self) -> None:
+        self._view.reset()
+
+    def act(self, obs, info=None) -> int:
+        obs = self._view.check(obs)
+        if self.decision_points and not self._view.decision(obs):
+            return 0
+        action, _ = self.model.predict(obs, deterministic=True)
+        return int(action)
+
+
+
+def FrameBudget(frames: int, progress: bool = False):
+    """An SB3 callback that stops training once ``frames`` 30 Hz frames were played (summed over
+    the vectorised envs; a `DecisionPoints` step counts its ``info["frames"]``, a plain step 1)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _Budget(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.frames = 0
+            self.budget = int(frames)
+            self._bar = None
+
+        def _on_training_start(self) -> None:
+            if progress:
+                from tqdm import tqdm
+
+                self._bar = tqdm(total=self.budget, desc="train-agent", unit="frame", file=sys.stderr)
+
+        def _on_step(self) -> bool:
+            n = sum(int(i.get("frames", 1)) for i in self.locals["infos"])
+            self.frames += n
+            if self._bar is not None:
+                self._bar.update(n)
+            return self.frames < self.budget
+
+        def _on_training_end(self) -> None:
+            if self._bar is not None:
+                self._bar.close()
+
+    return _Budget()
+
+
+def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s: float, seed: int):
+    from .agents import make_env
+    from .wrappers import DecisionPoints
+
+    env = make_env(recognizer, duration_s=duration_s, fall_detector=fall_detector, scenarios=sims)
+    if decision_points:
+        env = DecisionPoints(env)
+    env.reset(seed=seed)
+    return env
+
+
+def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-ppo.zip", seed: int = 0,
+              fall_detector="default", decision_points: bool = True, duration_s: float = 60.0, n_envs: int = 4,
+              progress: bool = True, hyper: dict | None = None) -> tuple[Path, int]:
+    """Train PPO or DQN for ``frames`` 30 Hz frames over the pool ``sims``; returns (file, frames used).
+
+    ``n_envs`` copies of the env (each drawing scenarios of ``sims`` from its
+    own seeded generator) step in one process (SB3's DummyVecEnv). ``hyper``
+    overrides the algorithm's keyword arguments.
+    """
+    sb3 = require_sb3()
+    from stable_baselines3.common.env_util import make_vec_env
+
+    algo = algo.lower()
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    if frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    import torch
+
+    torch.set_num_threads(1)
+    venv = make_vec_env(lambda: _make_env(sims, recognizer, fall_detector, decision_points, duration_s, seed),
+                        n_envs=n_envs if algo == "ppo" else 1, seed=seed)
+    if algo == "ppo":
+        kw = dict(n_steps=256, batch_size=256, n_epochs=8, gamma=0.9 if decision_points else 0.99,
+                  learning_rate=3e-4, ent_coef=0.01, gae_lambda=0.9)
+        cls = sb3.PPO
+    else:
+        kw = dict(learning_rate=5e-4, buffer_size=50_000, learning_starts=1000, batch_size=64,
+                  gamma=0.9 if decision_points else 0.99, train_freq=4, target_update_interval=1000,
+                  exploration_fraction=0.3, exploration_final_eps=0.02)
+        cls = sb3.DQN
+    kw.update(hyper or {})
+    model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **kw)
+    budget = FrameBudget(frames, progress=progress)
+    # total_timesteps bounds the steps; the frame budget stops first (a step is >= 1 frame)
+    model.learn(total_timesteps=int(frames) + 10_000, callback=budget)
+    path = _zip_path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    env0 = venv.envs[0].unwrapped
+    meta = {"format": META_FORMAT, "algo": algo, "classes": [str(c) for c in env0.classes],
+            "decision_points": bool(decision_points), "frames": int(budget.frames), "seed": int(seed),
+            "scenarios": len(sims), "env": "harsim/AssistiveRobot-v1", "hyper": {k: v for k, v in kw.items()}}
+    atomic_write_json(_meta_path(path), meta)
+    venv.close()
+    return path, int(budget.frames)
+
+
+def load_sb3(path) -> SB3Agent:
+    """An `SB3Agent` from ``train_sb3``'s files.
+
+    **The .zip is unpickled by stable-baselines3 (cloudpickle): load only files you trust.**
+    """
+    sb3 = require_sb3()
+    path = _zip_path(path)
+    meta_path = _meta_path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such SB3 agent file")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{meta_path}: cannot read the agent's description ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != META_FORMAT or meta.get("algo") not in ALGOS:
+        raise ValueError(f"{meta_path}: not a harsim SB3 agent description (format {META_FORMAT})")
+    cls = sb3.PPO if meta["algo"] == "ppo" else sb3.DQN
+    try:
+        model = cls.load(path, device="cpu")
+    except Exception as exc:  # SB3 raises many kinds on a bad zip
+        raise ValueError(f"{path}: cannot load the {meta['algo']} policy ({type(exc).__name__}: {exc})") from None
+    n = len(meta["classes"])
+    from .env import V1Layout
+
+    if model.observation_space.shape != (V1Layout(n).size,):
+        raise ValueError(f"{path}: policy observation shape {model.observation_space.shape} does not fit "
+                         f"{n} classes")
+    return SB3Agent(model, meta["classes"], decision_points=meta["decision_points"], algo=meta["algo"])
