@@ -16,6 +16,7 @@ COMMANDS = {
     "evaluate-agent": "mean return, fall detection and delay, false alarms of an agent over seeded episodes",
     "demo": "generate the default dataset, train the recognizer on it and report (what `make run` does)",
     "robustness": "precision / recall of recognizers against a level of noise, occlusion, drops or viewpoint",
+    "stream-eval": "the stream benchmark: per-frame answers, falls and false fall alarms over seeded scenarios",
 }
 
 
@@ -67,6 +68,10 @@ def main(argv=None) -> int:
         from .robustness import main_robustness
 
         return main_robustness(rest)
+    if command == "stream-eval":
+        from .stream_eval import main_stream_eval
+
+        return main_stream_eval(rest)
     print(f"harsim: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
     return 2
 
