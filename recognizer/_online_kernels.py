@@ -454,3 +454,61 @@ def fallback_window(S):
         _window_features(S, STATIC0, True, -1)
     else:
         _window_features(S, STATIC0, False, DYN)
+
+
+# --- steady-rate (sliding) windows ------------------------------------------------
+# A ring of the last W frames' [static (60) | dynamic (72)] features; the window
+# closing at frame t is [a, t], a = max(0, t - W + 1) (`selection.sliding_windows`).
+RING_WIDTH = _NS + _ND
+
+
+@njit(cache=True, nogil=True)
+def ring_push(S, ring):
+    """Store the features of the frame `stage2` just processed (frame S[T] - 1)."""
+    W = ring.shape[0]
+    r = (int(S[T]) - 1) % W
+    for m in range(_NS):
+        ring[r, m] = S[STATIC + m]
+    for m in range(_ND):
+        ring[r, _NS + m] = S[DYN + m]
+
+
+@njit(cache=True, nogil=True)
+def slide_features(S, ring, out, outn):
+    """Features of the window [max(0, t - W + 1), t] closing at the current frame t
+    into ``out`` (and normalised into ``outn``): static at both ends, dynamic
+    max/min over `selection._dynamic_range`."""
+    W = ring.shape[0]
+    t = int(S[T]) - 1
+    a = max(0, t - W + 1)
+    if t - a >= 2:
+        s, e = a + 1, t
+    else:
+        s = max(a, 1)
+        if s <= t:
+            e = t + 1
+        else:
+            s, e = a, t + 1
+    ra = a % W
+    rt = t % W
+    for m in range(_NS):
+        out[m] = ring[ra, m]
+        out[_NS + 2 * _ND + m] = ring[rt, m]
+    for m in range(_ND):
+        hi = -np.inf
+        lo = np.inf
+        for f in range(s, e):
+            v = ring[f % W, _NS + m]
+            if v > hi:
+                hi = v
+            if v < lo:
+                lo = v
+        out[_NS + m] = hi
+        out[_NS + _ND + m] = lo
+    if S[NORM] != 0.0:
+        for m in range(N_FEATURES):
+            span = S[SPAN + m]
+            outn[m] = (out[m] - S[LO + m]) / span if span > 0 else 0.0
+    else:
+        for m in range(N_FEATURES):
+            outn[m] = out[m]

@@ -19,10 +19,12 @@ import numpy as np
 from ._io import atomic_savez
 from .features import MinMaxNormalizer
 from .forest import DEForestClassifier
-from .selection import SelectionConfig, Windows, sequence_windows
+from .selection import SelectionConfig, StreamConfig, Windows, sequence_sliding_windows, sequence_windows
 from .skeleton import Sequence
 
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2
+#: Versions `ActivityModel.load` reads (1: no stream_config).
+READABLE_VERSIONS = (1, 2)
 
 
 @dataclass
@@ -68,6 +70,9 @@ class ActivityModel:
         The classifier; defaults to the seed's settings with ``unknown_threshold=0.45``.
     normalize : bool, default=False
         Apply Eq. 3.14 with the training set's column minima and maxima.
+    stream : StreamConfig, optional
+        Steady-rate windows for streams (`recognizer.stream`, `recognizer.online`);
+        saved with the model. Needs Approach II (the windows share its features).
 
     Examples
     --------
@@ -77,8 +82,14 @@ class ActivityModel:
     """
 
     def __init__(self, config: SelectionConfig | None = None, forest: DEForestClassifier | None = None,
-                 normalize: bool = False):
+                 normalize: bool = False, stream: StreamConfig | None = None):
         self.config = config or SelectionConfig()
+        if stream is not None:
+            if not isinstance(stream, StreamConfig):
+                raise TypeError(f"stream must be a StreamConfig, got {type(stream).__name__}")
+            if self.config.approach != 2:
+                raise ValueError("a stream config needs an Approach II model (its windows use those features)")
+        self.stream_config = stream
         self.forest = forest or DEForestClassifier(unknown_threshold=0.45)
         self.normalize = normalize
         self.normalizer: MinMaxNormalizer | None = None
@@ -113,6 +124,15 @@ class ActivityModel:
         labels, proba = self.predict_windows(w.X)
         return WindowPrediction(w, labels, proba, self.forest.classes_)
 
+    def predict_steady(self, seq: Sequence) -> WindowPrediction:
+        """The steady-rate windows of ``stream_config`` over a whole sequence (the offline
+        counterpart of the online ``kind="steady"`` events) and their answers."""
+        if self.stream_config is None:
+            raise ValueError("this model has no stream_config")
+        w = sequence_sliding_windows(seq, self.config, self.stream_config)
+        labels, proba = self.predict_windows(w.X)
+        return WindowPrediction(w, labels, proba, self.forest.classes_)
+
     # -- persistence ----------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
         """Write the model to one .npz (atomically); returns the path."""
@@ -120,6 +140,8 @@ class ActivityModel:
         arrays["model_format_version"] = np.array(MODEL_FORMAT_VERSION)
         arrays["selection_config"] = np.array(json.dumps(asdict(self.config)))
         arrays["normalize"] = np.array(self.normalize)
+        if self.stream_config is not None:
+            arrays["stream_config"] = np.array(json.dumps(asdict(self.stream_config)))
         if self.normalizer is not None:
             arrays["normalizer.min"] = self.normalizer.min_
             arrays["normalizer.max"] = self.normalizer.max_
@@ -136,15 +158,36 @@ class ActivityModel:
             if "model_format_version" not in f.files:
                 raise ValueError(f"{path}: not a recognizer model file (no model_format_version)")
             version = int(f["model_format_version"])
-            if version != MODEL_FORMAT_VERSION:
+            if version not in READABLE_VERSIONS:
                 raise ValueError(f"{path}: model format version {version}, this recognizer reads "
-                                 f"{MODEL_FORMAT_VERSION}")
+                                 f"{', '.join(map(str, READABLE_VERSIONS))}")
             config = SelectionConfig(**json.loads(str(f["selection_config"])))
+            stream = None
+            if "stream_config" in f.files:
+                if version < 2:
+                    raise ValueError(f"{path}: stream_config in a version {version} model file")
+                stream = _load_stream_config(str(f["stream_config"]), path)
             forest_arrays = {k[len("forest."):]: f[k] for k in f.files if k.startswith("forest.")}
-            model = cls(config, normalize=bool(f["normalize"]))
+            model = cls(config, normalize=bool(f["normalize"]), stream=stream)
             if "normalizer.min" in f.files:
                 model.normalizer = MinMaxNormalizer()
                 model.normalizer.min_ = f["normalizer.min"]
                 model.normalizer.max_ = f["normalizer.max"]
         model.forest = DEForestClassifier.from_arrays(forest_arrays, where=f"{path} (forest)")
         return model
+
+
+def _load_stream_config(text: str, path: Path) -> StreamConfig:
+    """A `StreamConfig` from its saved JSON; ValueError naming the file and field."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: stream_config is not JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: stream_config must be a JSON object")
+    try:
+        return StreamConfig(**data)
+    except TypeError as exc:
+        raise ValueError(f"{path}: stream_config: {exc}") from None
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None

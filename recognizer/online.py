@@ -35,6 +35,14 @@ the previous frames) and, with ``fill_untracked``, ``fill_mode="causal"``.
   window covering it); every one of the 92 test sequences gets the same
   sequence label.
 
+Steady-rate windows. With a `selection.StreamConfig` (``stream=`` or the
+model's ``stream_config``) a window over the last ``stream.window`` frames
+also closes every ``stream.hop`` frames (an `Event` of ``kind="steady"``), so
+an answer never waits for a key pose; a ring of the last ``window`` frames'
+features is all it keeps. Its offline counterpart is
+`selection.sliding_windows` (`ActivityModel.predict_steady`): same bounds,
+features to rounding, same labels and shares.
+
 Mirroring is a training-time augmentation only: the stream is not mirrored.
 Only Approach II streams: Approach I's windows split a sequence into
 round(T / window) equal parts, which depends on the length T of the whole
@@ -51,7 +59,7 @@ import numpy as np
 from . import _online_kernels as _k
 from .features import ENERGY_UNITS
 from .preprocess import _height_or_raw
-from .selection import SelectionConfig, causal_config
+from .selection import SelectionConfig, StreamConfig, causal_config
 from .skeleton import N_JOINTS, UNKNOWN
 
 __all__ = ["Event", "StreamingRecognizer"]
@@ -79,6 +87,8 @@ class Event:
     features : (264,) the window's features before normalisation (the row of
         `selection.Windows.X` the offline pipeline computes for it).
     fallback : True for the whole-stream window of `StreamingRecognizer.finish`.
+    kind : "keypose" (a key-pose window, or the fallback) or "steady" (a window
+        over the last ``stream.window`` frames; ``key_pose`` is then its last frame).
     """
 
     activity: str
@@ -91,6 +101,7 @@ class Event:
     key_pose: int
     features: np.ndarray
     fallback: bool = False
+    kind: str = "keypose"
 
     @property
     def bounds(self) -> tuple[int, int]:
@@ -128,7 +139,8 @@ class StreamingRecognizer:
     ...         print(event.activity, event.t_first, event.t_last)
     """
 
-    def __init__(self, model, *, fps: float | None = None, height: float | None = None):
+    def __init__(self, model, *, fps: float | None = None, height: float | None = None,
+                 stream: StreamConfig | None = None):
         config: SelectionConfig = model.config
         if config.approach != 2:
             raise ValueError("StreamingRecognizer supports Approach II models only: Approach I's fixed "
@@ -166,6 +178,14 @@ class StreamingRecognizer:
         self._cal_P = np.empty((self._n_cal, N_JOINTS, 3))
         self._cal_R = np.empty((self._n_cal, N_JOINTS, 3))
         self._cal_C = np.empty((self._n_cal, N_JOINTS))
+        if stream is None:
+            stream = getattr(model, "stream_config", None)
+        if stream is not None and not isinstance(stream, StreamConfig):
+            raise TypeError(f"stream must be a selection.StreamConfig, got {type(stream).__name__}")
+        self.stream = stream
+        self._ring = None if stream is None else np.zeros((stream.window, _k.RING_WIDTH))
+        self._steady_x = np.zeros(_k.N_FEATURES)
+        self._steady_xn = np.zeros(_k.N_FEATURES)
         self._cos = self._S[_k.COS:_k.COS + _k.N_ANGLES]
         self._acos = self._S[_k.ACOS:_k.ACOS + _k.N_ANGLES]
         self.reset()
@@ -182,6 +202,8 @@ class StreamingRecognizer:
         self._kp = -1
         self._t_kp = math.nan
         self._latest: Event | None = None
+        if getattr(self, "_ring", None) is not None:
+            self._times = np.zeros(self.stream.window)
 
     @property
     def frames_seen(self) -> int:
@@ -214,7 +236,9 @@ class StreamingRecognizer:
 
     # -- frames -----------------------------------------------------------------------
     def push(self, frame: np.ndarray, confidence: np.ndarray, t: float | None = None) -> Event | None:
-        """Add one frame; returns the `Event` of the window it closes, if any.
+        """Add one frame; returns the `Event` of the window it closes, if any (with
+        steady windows on and both kinds closing at this frame: the steady one;
+        `push_events` returns both).
 
         Parameters
         ----------
@@ -229,6 +253,18 @@ class StreamingRecognizer:
             Wrong shapes, a non-finite position or a confidence outside [0, 1]
             (the frame is then ignored: the state is unchanged).
         """
+        kp, steady = self._push(frame, confidence, t)
+        return kp if steady is None else steady
+
+    def push_events(self, frame: np.ndarray, confidence: np.ndarray, t: float | None = None) -> list[Event]:
+        """Add one frame (as `push`); returns every window it closes: the key-pose
+        window first, then the steady one (0, 1 or 2 events)."""
+        kp, steady = self._push(frame, confidence, t)
+        if kp is None:
+            return [] if steady is None else [steady]
+        return [kp] if steady is None else [kp, steady]
+
+    def _push(self, frame, confidence, t):
         if frame.__class__ is not np.ndarray or frame.dtype is not _F64 or not frame.flags.c_contiguous:
             frame = np.ascontiguousarray(frame, dtype=np.float64)
         if confidence.__class__ is not np.ndarray or confidence.dtype is not _F64 \
@@ -252,8 +288,14 @@ class StreamingRecognizer:
         self._t_last = t
         if n == 0:
             self._t0 = t
+        steady = None
+        if self._ring is not None:
+            _k.ring_push(S, self._ring)
+            self._times[n % self.stream.window] = t
+            if (n + 1) % self.stream.hop == 0:
+                steady = self._steady_event(n)
         if code == 0:
-            return None
+            return None, steady
         event = None
         if code & _k.KP_FRAME0:
             self._kp, self._t_kp = 0, self._t0
@@ -261,6 +303,20 @@ class StreamingRecognizer:
             event = self._event(self._kp, n, self._t_kp, t, False)
         if code & _k.KP_NOW:
             self._kp, self._t_kp = n, t
+        return event, steady
+
+    def _steady_event(self, n) -> Event:
+        _k.slide_features(self._S, self._ring, self._steady_x, self._steady_xn)
+        shares = self._proba_one(self._steady_xn)
+        best = int(shares.argmax())
+        label = self.classes[best]
+        if self._threshold > 0 and shares[best] < self._threshold:
+            label = UNKNOWN
+        W = self.stream.window
+        first = max(0, n - W + 1)
+        event = Event(label, shares, self.classes, first, n, float(self._times[first % W]),
+                      float(self._times[n % W]), n, self._steady_x.copy(), False, "steady")
+        self._latest = event
         return event
 
     def _calibrate(self, frame, confidence, n) -> bool:
@@ -304,7 +360,7 @@ class StreamingRecognizer:
 
     def push_many(self, frames: np.ndarray, confidences: np.ndarray, times: np.ndarray | None = None,
                   *, finish: bool = False) -> list[Event]:
-        """`push` every frame of (T, 15, 3) positions and (T, 15) confidences;
+        """`push_events` every frame of (T, 15, 3) positions and (T, 15) confidences;
         returns the events in order (plus `finish`'s when ``finish=True``)."""
         frames = np.ascontiguousarray(frames, dtype=np.float64)
         confidences = np.ascontiguousarray(confidences, dtype=np.float64)
@@ -317,10 +373,11 @@ class StreamingRecognizer:
         times = np.asarray(times, dtype=np.float64)
         out = []
         push = self.push
+        push = self.push_events
         for i in range(len(frames)):
-            ev = push(frames[i], confidences[i], float(times[i]))
-            if ev is not None:
-                out.append(ev)
+            evs = push(frames[i], confidences[i], float(times[i]))
+            if evs:
+                out.extend(evs)
         if finish:
             ev = self.finish()
             if ev is not None:

@@ -382,6 +382,24 @@ def approach2(P: np.ndarray, fps: float, config: SelectionConfig | None = None) 
     return windows_from_key_poses(P, fps, kp)
 
 
+def _per_frame_features(P: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Static [theta | normals] (T, 60) and dynamic [v | omega] (T, 72) features per frame."""
+    T = P.shape[0]
+    theta = projected_angles(P)
+    static = np.concatenate([theta.reshape(T, -1), triangle_normals(P).reshape(T, -1)], axis=1)
+    v = velocities(P, fps).reshape(T, -1)
+    w = angular_velocities(theta, fps).reshape(T, -1)
+    return static, np.concatenate([v, w], axis=1)
+
+
+def _bounded_features(static: np.ndarray, dyn: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Eqs. 3.22-3.24 for windows [a_i, b_i]: static at both ends, dynamic max/min over
+    `_dynamic_range` (the layout of `feature_names` for Approach II)."""
+    rng = np.array([_dynamic_range(int(s), int(e)) for s, e in zip(a, b)], dtype=np.int64).reshape(-1, 2)
+    dmax, dmin = _segment_maxmin(dyn, rng[:, 0], rng[:, 1])
+    return np.ascontiguousarray(np.concatenate([static[a], dmax, dmin, static[b]], axis=1))
+
+
 def windows_from_key_poses(P: np.ndarray, fps: float, kp: np.ndarray) -> Windows:
     """The Approach II examples of a preprocessed sequence for given key poses.
 
@@ -401,17 +419,87 @@ def windows_from_key_poses(P: np.ndarray, fps: float, kp: np.ndarray) -> Windows
         a, b = np.array([0]), np.array([T - 1])
     else:
         a, b = kp[:-1], kp[1:]
-    theta = projected_angles(P)
-    static = np.concatenate([theta.reshape(T, -1), triangle_normals(P).reshape(T, -1)], axis=1)
-    v = velocities(P, fps).reshape(T, -1)
-    w = angular_velocities(theta, fps).reshape(T, -1)
-    dyn = np.concatenate([v, w], axis=1)
-    rng = np.array([_dynamic_range(int(s), int(e)) for s, e in zip(a, b)], dtype=np.int64)
-    dmax, dmin = _segment_maxmin(dyn, rng[:, 0], rng[:, 1])
-    nv = v.shape[1]
-    X = np.concatenate([static[a], dmax[:, :nv], dmax[:, nv:], dmin[:, :nv], dmin[:, nv:], static[b]], axis=1)
+    static, dyn = _per_frame_features(P, fps)
+    X = _bounded_features(static, dyn, a, b)
     bounds = np.stack([a, b], axis=1).astype(np.int64)
-    return Windows(X=np.ascontiguousarray(X), bounds=bounds, key_poses=kp, fallback=bool(fallback))
+    return Windows(X=X, bounds=bounds, key_poses=kp, fallback=bool(fallback))
+
+
+# --- the steady-rate (sliding) windows of a stream -----------------------------------
+
+SMOOTH_MODES = ("mean", "ema")
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """The steady-rate answers of a stream model (beside or instead of the key-pose windows).
+
+    At every frame t with (t + 1) % hop == 0 a window closes over the last
+    ``window`` frames [max(0, t - window + 1), t] (shorter at the start of a
+    stream). Its 264 features are those of a key-pose window (Eqs. 3.22-3.24,
+    `feature_names` of Approach II) with the window's first and last frames in
+    place of the two key poses: static features [theta | normals] at both
+    ends, max and min of the dynamic features [v | omega] over the frames
+    strictly between them. So an answer never waits for a key pose.
+
+    window : frames per window (>= 2).
+    hop : frames between two answers (>= 1).
+    keypose : the key-pose windows answer too (each closes with its own answer).
+    smooth : causal smoothing of the class shares over the answers: the mean of
+        the last ``smooth`` answers' shares (``smooth_mode="mean"``; 1 = none)
+        or an exponential average with weight 1 / smooth on the newest
+        (``"ema"``). The current answer is the argmax of the smoothed shares.
+    train_hop : hop between the windows cut from training streams.
+    """
+
+    window: int = 45
+    hop: int = 5
+    keypose: bool = False
+    smooth: int = 1
+    smooth_mode: str = "mean"
+    train_hop: int = 5
+
+    def __post_init__(self) -> None:
+        for name, lo in (("window", 2), ("hop", 1), ("smooth", 1), ("train_hop", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ValueError(f"StreamConfig.{name} must be an integer >= {lo}, got {v!r}")
+        if not isinstance(self.keypose, (bool, np.bool_)):
+            raise ValueError(f"StreamConfig.keypose must be a bool, got {self.keypose!r}")
+        if self.smooth_mode not in SMOOTH_MODES:
+            raise ValueError(f"StreamConfig.smooth_mode must be one of {SMOOTH_MODES}, got {self.smooth_mode!r}")
+
+
+def sliding_bounds(T: int, window: int, hop: int) -> np.ndarray:
+    """(n, 2) int64 bounds [max(0, t - window + 1), t] of the windows closing at the
+    frames t < T with (t + 1) % hop == 0."""
+    b = np.arange(hop - 1, T, hop, dtype=np.int64)
+    return np.stack([np.maximum(b - window + 1, 0), b], axis=1).reshape(-1, 2)
+
+
+def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int) -> Windows:
+    """The steady-rate windows of a preprocessed sequence (see `StreamConfig`): what
+    `recognizer.online.StreamingRecognizer` reports frame by frame, from the whole
+    sequence at once (same bounds, same features)."""
+    P = _check_P(P)
+    if window < 2 or hop < 1:
+        raise ValueError(f"window must be >= 2 and hop >= 1, got {window} and {hop}")
+    bounds = sliding_bounds(P.shape[0], int(window), int(hop))
+    static, dyn = _per_frame_features(P, fps)
+    X = _bounded_features(static, dyn, bounds[:, 0], bounds[:, 1]) if len(bounds) else \
+        np.zeros((0, n_features()))
+    return Windows(X=X, bounds=bounds, key_poses=np.zeros(0, dtype=np.int64), fallback=False)
+
+
+def sequence_sliding_windows(seq: Sequence, config: SelectionConfig, stream: StreamConfig, *,
+                             mirror: bool = False, hop: int | None = None) -> Windows:
+    """`preprocess` with ``config`` (optionally mirrored) then `sliding_windows` with
+    ``stream.window`` and ``hop`` (default ``stream.hop``)."""
+    if config.approach != 2:
+        raise ValueError("steady-rate windows use the Approach II features (config.approach must be 2)")
+    P = preprocess(seq, mirror=mirror, fill=config.fill_untracked, fill_mode=config.fill_mode,
+                   height_mode=config.height_mode, calibration_frames=config.calibration_frames)
+    return sliding_windows(P, seq.fps, stream.window, stream.hop if hop is None else hop)
 
 
 def sequence_windows(seq: Sequence, config: SelectionConfig | None = None, *, mirror: bool = False) -> Windows:

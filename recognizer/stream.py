@@ -12,11 +12,15 @@ returns at every frame the *current* answer: the latest class the model named
 When the fall detector confirms a fall (state 2) the answer is ``falling``
 (``classes`` always ends with it when the model does not hold it already).
 
-Answers come from the model's windows: key-pose windows (`online.StreamingRecognizer`,
-an answer at every key pose after the first) and, for a model with a steady
-rate (``model.stream_config``, see `recognizer.selection.StreamConfig`), a
-window every ``hop`` frames over the last ``window`` frames as well. `run`
-over a whole recording is exactly `push` frame by frame (tested).
+Answers come from the model's windows (`online.StreamingRecognizer`): without a
+``model.stream_config``, the key-pose windows (an answer at every key pose
+after the first); with one (`recognizer.selection.StreamConfig`), a window
+over the last ``window`` frames every ``hop`` frames, plus the key-pose
+windows when ``stream_config.keypose``. The class shares of the answers are
+smoothed causally (``stream_config.smooth``: mean of the last n answers or an
+exponential average) and the current answer is their argmax (``unknown``
+under the forest's ``unknown_threshold``, when it has one). `run` over a whole
+recording is exactly `push` frame by frame (tested).
 
 ``new[t]`` is True at the frames where the answer changes (including the first
 answer and a fall alarm); ``since[t]`` counts the seconds from that change
@@ -26,6 +30,7 @@ answer and a fall alarm); ``since[t]`` counts the seconds from that change
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,6 +135,11 @@ class StreamRecognizer:
         if not (math.isfinite(self.fps) and self.fps > 0):
             raise ValueError(f"fps must be positive, got {fps!r}")
         self._keypose = StreamingRecognizer(model, fps=self.fps)
+        self.stream = self._keypose.stream
+        self._use_kp = self.stream is None or bool(self.stream.keypose)
+        self._smooth = 1 if self.stream is None else int(self.stream.smooth)
+        self._ema = self.stream is not None and self.stream.smooth_mode == "ema"
+        self._threshold = float(model.forest.unknown_threshold)
         model_classes = [str(c) for c in model.classes_]
         self._model_classes = model_classes
         classes = [c for c in model_classes if c != TRANSITION_CLASS]
@@ -156,6 +166,8 @@ class StreamRecognizer:
         self._model_shares = np.zeros(len(self.classes), dtype=np.float32)
         self._label = NONE
         self._t_change = math.nan
+        self._recent: deque = deque(maxlen=self._smooth)
+        self._avg = None
 
     @property
     def frames_seen(self) -> int:
@@ -166,11 +178,20 @@ class StreamRecognizer:
         out[self._dst] = shares[self._cols]
         return out
 
-    def _from_event(self, activity: str, shares: np.ndarray) -> None:
-        if activity == UNKNOWN:
+    def _from_event(self, shares: np.ndarray) -> None:
+        if self._smooth > 1:
+            if self._ema:
+                a = 1.0 / self._smooth
+                self._avg = shares.copy() if self._avg is None else a * shares + (1.0 - a) * self._avg
+                shares = self._avg
+            else:
+                self._recent.append(shares)
+                shares = sum(self._recent) / len(self._recent)
+        best = int(shares.argmax())
+        if self._threshold > 0 and shares[best] < self._threshold:
             self._model_label = UNKNOWN_CODE
         else:
-            self._model_label = int(self._code[self._model_classes.index(activity)])
+            self._model_label = int(self._code[best])
         self._model_shares = self._shares(shares)
 
     # -- frames -----------------------------------------------------------------------
@@ -179,9 +200,9 @@ class StreamRecognizer:
         the answer at that frame."""
         n = self._n
         t = n / self.fps if t is None else float(t)
-        event = self._keypose.push(frame, confidence, t)
-        if event is not None:
-            self._from_event(event.activity, event.shares)
+        for event in self._keypose.push_events(frame, confidence, t):
+            if event.kind == "steady" or self._use_kp:
+                self._from_event(event.shares)
         fall, armed = 0, False
         if self.fall_detector is not None:
             fall = int(self.fall_detector.push(frame, confidence, t))

@@ -1,0 +1,263 @@
+"""The default stream recognizer: trained on what a stream shows, cached on disk.
+
+`train_stream_model` cuts steady-rate windows (`recognizer.selection.StreamConfig`:
+the last ``window`` frames, one every ``train_hop`` frames) out of simulated
+scenarios of the TRAINING seed range (`harsim.seeds`), transitions included,
+each labelled by the activity that holds most of its frames (``labels =
+"majority"``) or ``transition`` when none holds ``transition_share`` of them
+(``labels = "transition"``), adds their mirrored copies, and fits the DE
+forest on them (argmax answers: an ``unknown`` answer only counts as wrong in
+a stream). The classes are whatever the scenarios hold, i.e. whatever the clip
+library offers. Optionally the key-pose windows of the same streams are added
+(``keypose_windows``), which a model answering at key poses too needs.
+
+`default_stream_model` trains it once with `TRAINING_SETTINGS` and keeps it
+under ``harsim.paths.cache_dir("models")``, keyed by the settings and
+`harsim.scenario.SIM_VERSION`; other processes load that file.
+
+`frame_scores` is the small per-frame scoring used to choose the settings on
+VALIDATION seeds (share of frames whose current answer is the true label,
+macro-F1 over the activities present, coverage); `harsim.stream_eval` is the
+full benchmark.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from recognizer.forest import DEForestClassifier
+from recognizer.model import ActivityModel
+from recognizer.selection import (
+    SelectionConfig,
+    StreamConfig,
+    causal_config,
+    sequence_sliding_windows,
+    sequence_windows,
+)
+from recognizer.skeleton import Sequence
+from recognizer.stream import TRANSITION_CLASS, StreamRecognizer
+
+from .paths import cache_dir
+from .scenario import SIM_VERSION
+
+__all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_dataset", "train_stream_model",
+           "default_stream_model", "stream_model_path", "frame_scores", "stream_config_of"]
+
+#: How `default_stream_model` trains (chosen on validation seeds; see the README).
+TRAINING_SETTINGS: dict[str, Any] = {
+    "split": "train",
+    "n_scenarios": 40,
+    "seed_offset": 0,
+    "duration_s": 60.0,
+    "noise": 1.0,
+    "window": 45,
+    "hop": 5,
+    "train_hop": 5,
+    "keypose": False,
+    "keypose_windows": False,
+    "smooth": 1,
+    "smooth_mode": "mean",
+    "labels": "majority",
+    "transition_share": 0.6,
+    "mirror": True,
+    "n_estimators": 100,
+    "unknown_threshold": 0.0,
+    "random_state": 20261216,
+    "version": 1,
+}
+
+LABEL_MODES = ("majority", "transition")
+
+_MEMO: dict[str, ActivityModel] = {}
+_MEMO_LOCK = threading.Lock()
+
+
+def stream_config_of(settings: dict[str, Any]) -> StreamConfig:
+    """The `StreamConfig` a settings dict describes."""
+    return StreamConfig(window=int(settings["window"]), hop=int(settings["hop"]),
+                        keypose=bool(settings["keypose"]), smooth=int(settings["smooth"]),
+                        smooth_mode=str(settings["smooth_mode"]), train_hop=int(settings["train_hop"]))
+
+
+def window_labels(labels: np.ndarray, bounds: np.ndarray, mode: str = "majority",
+                  transition_share: float = 0.6) -> np.ndarray:
+    """Label of each window [a, b] (inclusive) of per-frame ``labels``: the activity
+    holding most of its frames (ties: the one holding the window's last frame, then the
+    first in sorted order); with ``mode="transition"``, ``transition`` when that
+    activity holds less than ``transition_share`` of the frames."""
+    if mode not in LABEL_MODES:
+        raise ValueError(f"labels must be one of {LABEL_MODES}, got {mode!r}")
+    labels = np.asarray(labels).astype(str)
+    names, codes = np.unique(labels, return_inverse=True)
+    onehot = np.zeros((len(labels) + 1, len(names)), dtype=np.int64)
+    onehot[1:][np.arange(len(labels)), codes] = 1
+    csum = np.cumsum(onehot, axis=0)
+    bounds = np.asarray(bounds, dtype=np.int64).reshape(-1, 2)
+    counts = csum[bounds[:, 1] + 1] - csum[bounds[:, 0]]
+    top = counts.max(axis=1)
+    last = codes[bounds[:, 1]]
+    best = np.where(counts[np.arange(len(bounds)), last] == top, last, counts.argmax(axis=1))
+    out = names[best].astype(object)
+    if mode == "transition":
+        share = top / (bounds[:, 1] - bounds[:, 0] + 1)
+        out[share < transition_share] = TRANSITION_CLASS
+    return out
+
+
+def stream_windows_dataset(sequences: Iterable[Sequence], config: SelectionConfig, stream: StreamConfig, *,
+                           mirror: bool = True, labels: str = "majority", transition_share: float = 0.6,
+                           keypose_windows: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(X, y) of the steady-rate windows (every ``stream.train_hop`` frames) of labelled
+    streams (``seq.labels`` per frame), plus their mirrored copies and, with
+    ``keypose_windows``, the key-pose windows of the same streams."""
+    xs, ys = [], []
+    for seq in sequences:
+        if seq.labels is None:
+            raise ValueError(f"{seq.meta.get('id', 'sequence')}: a training stream needs per-frame labels")
+        for m in (False, True) if mirror else (False,):
+            w = sequence_sliding_windows(seq, config, stream, mirror=m, hop=stream.train_hop)
+            xs.append(w.X)
+            ys.append(window_labels(seq.labels, w.bounds, labels, transition_share))
+            if keypose_windows:
+                k = sequence_windows(seq, config, mirror=m)
+                xs.append(k.X)
+                ys.append(window_labels(seq.labels, k.bounds, labels, transition_share))
+    if not xs:
+        raise ValueError("no streams to train on")
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def _check_settings(s: dict[str, Any]) -> None:
+    unknown = set(s) - set(TRAINING_SETTINGS)
+    if unknown:
+        raise ValueError(f"stream model settings: unknown key(s) {sorted(unknown)}; known: {sorted(TRAINING_SETTINGS)}")
+    if s["labels"] not in LABEL_MODES:
+        raise ValueError(f"stream model settings: labels must be one of {LABEL_MODES}, got {s['labels']!r}")
+    if s["split"] not in ("train", "validation"):
+        raise ValueError(f"stream model settings: split must be 'train' or 'validation' (never test), "
+                         f"got {s['split']!r}")
+    if int(s["n_scenarios"]) < 1:
+        raise ValueError(f"stream model settings: n_scenarios must be >= 1, got {s['n_scenarios']!r}")
+
+
+def training_sims(settings: dict[str, Any] | None = None, *, workers: int | None = None, progress: bool = False):
+    """The simulated scenarios `train_stream_model` trains on (from the scenario pool)."""
+    from .pool import scenario_pool
+    from .seeds import check_split, split_seeds
+
+    s = {**TRAINING_SETTINGS, **(settings or {})}
+    _check_settings(s)
+    seeds = split_seeds(s["split"], int(s["n_scenarios"]), int(s["seed_offset"]))
+    check_split(seeds, s["split"])
+    return scenario_pool(seeds, duration_s=float(s["duration_s"]), noise=float(s["noise"]), workers=workers,
+                         progress=progress)
+
+
+def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, workers: int | None = None,
+                       progress: bool = False) -> ActivityModel:
+    """Train a stream recognizer (deterministic given the settings).
+
+    ``settings`` override `TRAINING_SETTINGS` key by key. ``sims`` (simulated
+    scenarios or Sequences with per-frame labels) replaces the pool draw of
+    ``n_scenarios`` training seeds.
+    """
+    s = {**TRAINING_SETTINGS, **(settings or {})}
+    _check_settings(s)
+    if sims is None:
+        sims = training_sims(s, workers=workers, progress=progress)
+    sequences = [getattr(x, "sequence", x) for x in sims]
+    config = causal_config(SelectionConfig(approach=2))
+    stream = stream_config_of(s)
+    X, y = stream_windows_dataset(sequences, config, stream, mirror=bool(s["mirror"]), labels=s["labels"],
+                                  transition_share=float(s["transition_share"]),
+                                  keypose_windows=bool(s["keypose_windows"]))
+    forest = DEForestClassifier(n_estimators=int(s["n_estimators"]), unknown_threshold=float(s["unknown_threshold"]),
+                                random_state=int(s["random_state"]), n_jobs=workers)
+    return ActivityModel(config, forest, stream=stream).fit_windows(X, y)
+
+
+def stream_model_path(settings: dict[str, Any] | None = None, directory: str | os.PathLike | None = None) -> Path:
+    """Where the model of ``settings`` is cached (key: settings + SIM_VERSION)."""
+    s = {**TRAINING_SETTINGS, **(settings or {})}
+    key = hashlib.sha256(json.dumps([s, SIM_VERSION], sort_keys=True).encode()).hexdigest()[:16]
+    folder = cache_dir("models") if directory is None else Path(directory)
+    return folder / f"stream-{key}.npz"
+
+
+@contextlib.contextmanager
+def _file_lock(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        try:
+            import fcntl
+
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        except ImportError:  # pragma: no cover - not POSIX
+            pass
+        yield
+
+
+def default_stream_model(*, directory: str | os.PathLike | None = None, verbose: bool = False,
+                         workers: int | None = None) -> ActivityModel:
+    """The stream recognizer of `TRAINING_SETTINGS`, trained once and cached on disk
+    (``cache_dir("models")/stream-<key>.npz``; a damaged file is retrained)."""
+    path = stream_model_path(None, directory)
+    key = str(path)
+    with _MEMO_LOCK:
+        if key in _MEMO:
+            return _MEMO[key]
+        with _file_lock(path.parent / ".stream-model.lock"):
+            model = None
+            if path.is_file():
+                try:
+                    model = ActivityModel.load(path)
+                except ValueError as exc:
+                    if verbose:
+                        print(f"harsim: {exc}; retraining")
+            if model is None:
+                t0 = time.perf_counter()
+                model = train_stream_model(workers=workers, progress=verbose)
+                model.save(path)
+                if verbose:
+                    print(f"harsim: trained the stream recognizer in {time.perf_counter() - t0:.1f} s -> {path}")
+        _MEMO[key] = model
+        return model
+
+
+def frame_scores(model, sims, *, fall_detector=None) -> dict[str, Any]:
+    """Per-frame scores of the current answer of `StreamRecognizer` over labelled streams:
+    ``frame_accuracy`` (none / unknown / transition count as wrong), ``frame_macro_f1``
+    (over the activities present), ``coverage`` (share of frames with an activity
+    answer), ``frames`` and per-activity ``recall``."""
+    rec = StreamRecognizer(model, fall_detector=fall_detector)
+    truth, pred = [], []
+    for x in sims:
+        seq = getattr(x, "sequence", x)
+        rec.reset()
+        track = rec.run(seq.positions, seq.confidence)
+        truth.append(np.asarray(seq.labels).astype(str))
+        pred.append(np.asarray(track.activities(), dtype=str))
+    truth = np.concatenate(truth)
+    pred = np.concatenate(pred)
+    present = sorted(set(truth.tolist()))
+    f1s, recall = [], {}
+    for c in present:
+        tp = int(np.sum((truth == c) & (pred == c)))
+        n_true = int(np.sum(truth == c))
+        n_pred = int(np.sum(pred == c))
+        r = tp / n_true
+        p = tp / n_pred if n_pred else 0.0
+        recall[c] = r
+        f1s.append(0.0 if p + r == 0 else 2 * p * r / (p + r))
+    coverage = float(np.mean(~np.isin(pred, ["none", "unknown", TRANSITION_CLASS])))
+    return {"frame_accuracy": float(np.mean(truth == pred)), "frame_macro_f1": float(np.mean(f1s)),
+            "coverage": coverage, "frames": int(len(truth)), "recall": recall}
