@@ -707,7 +707,7 @@ scoring: every frame of the episodes counts; an answer of none yet, unknown or t
 wrong (coverage: share of frames with an activity answer). A fall alarm is the detector's confirmed
 state or the answer "falling"; an alarm raised from the start of the falling segment counts (delay
 from the physics onset, clipped at 0; one already on before the segment does not). Alarm runs at most
-than 5 s apart are one alarm."""
+5 s apart are one alarm."""
 
 
 def main_stream_eval(argv: list[str] | None = None) -> int:
