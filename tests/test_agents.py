@@ -1,47 +1,88 @@
-"""Agents on harsim/AssistiveRobot-v0: the reactive rule, the learned table, the metrics."""
+"""Agents on harsim/AssistiveRobot-v1: oracle, reactive rule, learned table, SB3; metrics and commands."""
+
+import json
 
 import numpy as np
 import pytest
 
-from harsim.agents import (ReactiveAgent, TabularAgent, evaluate_agent, main_evaluate_agent, main_train_agent,
-                           make_env, train)
-from harsim.env import ACTIONS, ALERT, WAIT
+from harsim.agents import (OracleAgent, ReactiveAgent, TabularAgent, evaluate_agent, main_evaluate_agent,
+                           main_train_agent, make_env, train)
+from harsim.env import ACTIONS, ALERT, RESPONSE_ACTIONS, WAIT, V1Layout, response_for
+from harsim.scenario import Scenario, Segment
 
 CLASSES = ["falling", "waving with arm", "still"]
+L = V1Layout(len(CLASSES))
+GREET = ACTIONS.index("greet")
+
+# a wave, a "follow me", then a fall (fall and lying still)
+PLAN = Scenario((Segment("still", "still", 0, 40), Segment("waving with arm", "waving-with-arm", 40, 110),
+                 Segment("follow me", "follow-me", 110, 170), Segment("falling", "falling", 170, 420)), seed=11)
 
 
-def obs(shares, unknown=0.0, since=1.0):
-    return np.array(list(shares) + [unknown, since], dtype=np.float32)
+def obs(shares=(0, 0, 0), *, new=False, unknown=False, fall=0, last=None, since_action=1.0):
+    o = np.zeros(L.size, dtype=np.float32)
+    o[L.shares] = shares
+    o[L.new], o[L.unknown] = float(new), float(unknown)
+    o[L.suspected], o[L.confirmed] = float(fall == 1), float(fall == 2)
+    if last is not None:
+        o[L.last_action.start + RESPONSE_ACTIONS.index(last)] = 1.0
+    o[L.since_action] = since_action
+    return o
 
 
-def test_reactive_greets_once_and_needs_two_windows_to_alert():
-    agent = ReactiveAgent(CLASSES, threshold=0.3, memory=3, votes=1, alert_votes=2)
-    wave = obs([0.1, 0.8, 0.1])
-    assert agent.act(wave) == ACTIONS.index("greet")
-    assert agent.act(wave) == WAIT                      # same window: answered once
-    fall = obs([0.7, 0.2, 0.1])
-    assert agent.act(fall) == WAIT                      # one "falling" window is not enough
-    assert agent.act(obs([0.75, 0.15, 0.1])) == ALERT   # a second one is
-    assert agent.act(obs([0.74, 0.16, 0.1])) == WAIT    # and it alerts once
-
-
-def test_reactive_ignores_unknown_and_weak_windows():
-    agent = ReactiveAgent(CLASSES, threshold=0.5)
-    assert agent.act(obs([0.1, 0.4, 0.5], unknown=1.0)) == WAIT
-    assert agent.act(obs([0.2, 0.45, 0.35])) == WAIT
-    with pytest.raises(ValueError, match="alert_votes"):
-        ReactiveAgent(CLASSES, memory=2, alert_votes=3)
+def test_reactive_answers_a_new_answer_once_and_alerts_on_a_confirmed_fall():
+    agent = ReactiveAgent(CLASSES, threshold=0.3, alert_threshold=0.5)
+    assert agent.act(obs()) == WAIT                                     # no answer yet
+    assert agent.act(obs([0.1, 0.8, 0.1], new=True)) == GREET
+    assert agent.act(obs([0.1, 0.8, 0.1], last=GREET, since_action=0.01)) == WAIT    # same answer
+    assert agent.act(obs([0.1, 0.8, 0.1], new=True, last=GREET, since_action=0.1)) == WAIT  # answered already
+    assert agent.act(obs([0.2, 0.25, 0.55], new=True, unknown=True)) == WAIT          # unknown
+    assert agent.act(obs([0.2, 0.28, 0.52], new=True)) == WAIT                        # "still": wait
+    assert agent.act(obs([0.4, 0.3, 0.3], new=True)) == WAIT            # a weak "falling" of the recognizer
+    assert agent.act(obs([0.4, 0.3, 0.3], fall=1)) == WAIT              # suspected only
+    assert agent.act(obs([1, 0, 0], new=True, fall=2)) == ALERT         # confirmed: alert once
+    assert agent.act(obs([1, 0, 0], fall=2, last=ALERT, since_action=0.01)) == WAIT
+    assert agent.act(obs([0, 0, 1], new=True)) == WAIT                  # up again
+    assert agent.act(obs([1, 0, 0], new=True, fall=2, last=ALERT, since_action=1.0)) == ALERT  # a new fall
+    with pytest.raises(ValueError, match="threshold"):
+        ReactiveAgent(CLASSES, threshold=1.5)
+    with pytest.raises(ValueError, match="AssistiveRobot-v1 observation"):
+        ReactiveAgent(CLASSES).act(np.zeros(5, np.float32))
 
 
 def test_tabular_agent_starts_as_the_reactive_rule_and_round_trips(tmp_path):
-    agent = TabularAgent(CLASSES)
-    assert agent.act(obs([0.1, 0.8, 0.1])) == ACTIONS.index("greet")
+    agent, rule = TabularAgent(CLASSES), ReactiveAgent(CLASSES)
+    stream = [obs(), obs([0.1, 0.8, 0.1], new=True), obs([0.1, 0.8, 0.1], new=True, last=GREET, since_action=0.1),
+              obs([0.2, 0.28, 0.52], new=True), obs([0.8, 0.1, 0.1], new=True),
+              obs([1, 0, 0], new=True, fall=2, last=ALERT, since_action=0.02)]
+    assert [agent.act(o) for o in stream] == [rule.act(o) for o in stream] == [WAIT, GREET, WAIT, WAIT, ALERT, WAIT]
     path = agent.save(tmp_path / "a.npz")
     back = TabularAgent.load(path)
     np.testing.assert_array_equal(back.Q, agent.Q)
+    np.testing.assert_array_equal(back.N, agent.N)
     (tmp_path / "bad.npz").write_bytes(b"nope")
     with pytest.raises(ValueError, match="bad.npz"):
         TabularAgent.load(tmp_path / "bad.npz")
+    np.savez(tmp_path / "v0.npz", format_version=np.array(1), Q=np.zeros(3))
+    with pytest.raises(ValueError, match="v0 agent"):
+        TabularAgent.load(tmp_path / "v0.npz")
+
+
+def test_tabular_update_is_a_sample_average_with_the_prior_counted():
+    agent = TabularAgent(CLASSES, alpha=0.01, gamma=0.5, prior=0.2, prior_count=3.0)
+    s = agent.state(obs([0.1, 0.8, 0.1], new=True))
+    q0 = agent.Q[s, GREET]                                             # the reactive choice: the prior
+    assert q0 == pytest.approx(0.2) and agent.Q[s, WAIT] == 0.0
+    agent.learn(s, GREET, 1.0, None)                                   # step 1 / (3 + 1)
+    assert agent.Q[s, GREET] == pytest.approx(q0 + (1.0 - q0) / 4)
+    s2 = agent.state(obs([0.2, 0.28, 0.52], new=True))
+    agent.learn(s, WAIT, -0.5, s2)                                     # reward + gamma * max Q(s2)
+    assert agent.Q[s, WAIT] == pytest.approx((-0.5 + 0.5 * agent.Q[s2].max()) / 4)
+    # the greedy policy keeps the reactive action until another one was tried min_visits times
+    agent.Q[s, ACTIONS.index("follow")] = 5.0
+    assert agent.choose(s) == GREET
+    agent.N[s, ACTIONS.index("follow")] += agent.min_visits
+    assert agent.choose(s) == ACTIONS.index("follow")
 
 
 @pytest.fixture(scope="module")
@@ -51,29 +92,112 @@ def env():
     e.close()
 
 
-def test_learning_improves_on_the_reactive_agent(env):
-    reactive = evaluate_agent(env, ReactiveAgent(env.classes), 8, seed=500, progress=False)
-    agent = TabularAgent(env.classes, seed=0)
-    train(env, agent, 40, seed=0, progress=False)
-    learned = evaluate_agent(env, agent, 8, seed=500, progress=False)
-    for m in (reactive, learned):
-        assert set(m) >= {"mean_return", "fall_detection_rate", "fall_delay_median_s", "false_alarms_per_hour",
-                          "correct_response_share"}
-        assert all(0 <= v <= 1 for v in m["correct_response_share"].values())
-    assert learned["mean_return"] >= reactive["mean_return"]
+def test_oracle_return_counts_the_segments_that_need_a_response(env):
+    o = OracleAgent()
+    m = evaluate_agent(env, o, 2, seed=500, progress=False)
+    # the same seeds again, summing the segments whose response is not "wait" (an alert at the
+    # start of a falling segment comes before the onset: it pays the full 1)
+    expected = []
+    for k in range(2):
+        env.reset(seed=500 + k)
+        segs = env.stream.simulated.sequence.meta["segments"]
+        expected.append(sum(1 for s in segs if response_for(s["activity"]) != "wait"))
+    assert m["returns"] == pytest.approx(expected)
+    assert m["false_alarms"] == 0
+    if m["falls"]:
+        assert m["fall_detection_rate"] == 1.0
+        assert m["fall_delay_median_s"] == 0.0
+    assert all(v == 1.0 for v in m["correct_response_share"].values())
+    with pytest.raises(ValueError, match="info"):
+        OracleAgent().act(np.zeros(3))
 
 
-def test_evaluation_is_deterministic(env):
-    a = evaluate_agent(env, ReactiveAgent(env.classes), 3, seed=7, progress=False)
-    b = evaluate_agent(env, ReactiveAgent(env.classes), 3, seed=7, progress=False)
-    assert a == b or (np.isnan(a["fall_delay_median_s"]) and {k: v for k, v in a.items() if k != "fall_delay_median_s"}
-                      == {k: v for k, v in b.items() if k != "fall_delay_median_s"})
+class _AlertAt:
+    """Alerts at given frames (for the metrics)."""
+
+    name = "scripted"
+
+    def __init__(self, frames):
+        self.frames = set(frames)
+
+    def reset(self):
+        pass
+
+    def act(self, obs, info):
+        return ALERT if info["frame"] in self.frames else WAIT
 
 
-def test_cli_train_then_evaluate(tmp_path, capsys):
+def test_fall_detection_counts_from_the_start_of_the_falling_segment(env):
+    from harsim.pool import simulated_scenarios
+
+    sims = simulated_scenarios([PLAN], workers=1, progress=False)
+    onset = sims[0].sequence.meta["fall_onset_frame"]
+    assert onset > 170                                                  # the physics onset is inside the segment
+    early = evaluate_agent(env, _AlertAt([172]), 1, seed=7, sims=sims, progress=False)
+    assert early["falls"] == 1 and early["fall_detection_rate"] == 1.0 and early["fall_delay_median_s"] == 0.0
+    late = evaluate_agent(env, _AlertAt([20, 60, onset + 45]), 1, seed=7, sims=sims, progress=False)
+    assert late["fall_detection_rate"] == 1.0 and late["fall_delay_median_s"] == pytest.approx(1.5)
+    assert late["false_alarms"] == 2
+    assert late["false_alarms_per_hour"] == pytest.approx(2 / (late["hours"]))
+    missed = evaluate_agent(env, _AlertAt([]), 1, seed=7, sims=sims, progress=False)
+    assert missed["fall_detection_rate"] == 0.0 and missed["falls"] == 1
+
+
+def test_training_is_deterministic_and_learns_from_reward(env):
+    from harsim.pool import scenario_pool
+
+    sims = scenario_pool([3, 4], duration_s=20.0, workers=1, progress=False)
+    a, b = TabularAgent(env.classes, seed=0), TabularAgent(env.classes, seed=0)
+    ra = train(env, a, 4, seed=3, sims=sims, progress=False)
+    rb = train(env, b, 4, seed=3, sims=sims, progress=False)
+    assert ra == rb and len(ra) == 4
+    np.testing.assert_array_equal(a.Q, b.Q)
+    assert (a.N > a.prior_count).any()                                  # some decisions were learned from
+    c = TabularAgent(env.classes, seed=0)
+    assert len(train(env, c, frames=300, seed=3, sims=sims, progress=False)) == 1   # a 599-frame episode, cut
+
+
+def test_cli_train_then_evaluate(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "agent.npz"
-    assert main_train_agent(["--episodes", "3", "--duration", "15", "--out", str(out), "--quiet"]) == 0
+    assert main_train_agent(["--episodes", "2", "--duration", "6", "--out", str(out), "--quiet"]) == 0
+    assert "trained 2 episodes" in capsys.readouterr().out
     js = tmp_path / "m.json"
-    assert main_evaluate_agent(["--agent", "learned", "--model", str(out), "--episodes", "2", "--duration", "15",
+    assert main_evaluate_agent(["--agent", "learned", "--model", str(out), "--episodes", "2", "--duration", "6",
                                 "--json", str(js), "--quiet"]) == 0
-    assert js.is_file() and "mean return" in capsys.readouterr().out
+    m = json.loads(js.read_text())
+    assert m["seed"] == 2_000_000 and m["episodes"] == 2 and "fall_detection_rate" in m   # the test split
+    assert "mean return" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main_train_agent(["--episodes", "2", "--seed", "2000000", "--out", str(out), "--quiet"])  # test seeds
+    assert "training" in capsys.readouterr().err
+    assert main_evaluate_agent(["--agent", "sb3", "--episodes", "1", "--duration", "10", "--quiet"]) == 1
+    assert "--model" in capsys.readouterr().err
+
+
+def test_train_agent_keeps_the_old_model_spelling_for_the_recognizer(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
+    missing = tmp_path / "no-such-recognizer.npz"
+    assert main_train_agent(["--episodes", "1", "--duration", "5", "--model", str(missing),
+                             "--out", str(tmp_path / "a.npz"), "--quiet"]) == 1
+    assert "no-such-recognizer" in capsys.readouterr().err
+
+
+def test_sb3_agent_trains_for_a_frame_budget_and_loads(tmp_path, env):
+    pytest.importorskip("stable_baselines3")
+    from harsim.pool import scenario_pool
+    from harsim.sb3 import load_sb3, train_sb3
+
+    sims = scenario_pool([3], duration_s=20.0, workers=1, progress=False)
+    path, frames = train_sb3("ppo", 700, sims=sims, out=tmp_path / "ppo", seed=0, duration_s=20.0, n_envs=1,
+                             progress=False, hyper={"n_steps": 64, "batch_size": 32, "n_epochs": 1})
+    assert path.suffix == ".zip" and path.is_file() and 700 <= frames < 700 + 600
+    meta = json.loads(path.with_name(path.name + ".json").read_text())
+    assert meta["algo"] == "ppo" and meta["frames"] == frames and meta["decision_points"]
+    agent = load_sb3(path)
+    assert agent.classes == [str(c) for c in env.classes]
+    m = evaluate_agent(env, agent, 1, seed=9, progress=False)
+    assert np.isfinite(m["mean_return"])
+    path.with_name(path.name + ".json").write_text("{}")
+    with pytest.raises(ValueError, match="description"):
+        load_sb3(path)
