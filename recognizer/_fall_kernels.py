@@ -48,7 +48,7 @@ UX = 1               # up direction (unit, sensor frame)
 UY = 2
 UZ = 3
 NUP = 4              # up samples accepted
-FLOOR = 5            # floor level along up (m)
+FLOOR = 5            # floor level along up (m): up . FP
 NFLOOR = 6           # floor samples accepted
 TPREV = 7            # time of the previous frame
 CX = 8               # smoothed trunk centre (3)
@@ -62,7 +62,8 @@ DOWN = 21            # 1.0 while down
 DOWNSINCE = 22       # time the current down episode began
 CONFIRMED = 23       # 1.0 while the confirmed alarm holds
 ARMED = 24           # 1.0 when the last frame was processed armed
-SIZE = 25
+FP = 25              # a point of the floor (3): the feet's running mean, steps clipped along up
+SIZE = 28
 
 # signals written per frame into ``sig``
 SIG_HEAD = 0         # head height above the floor (m)
@@ -193,32 +194,43 @@ def step(S, P, frame, conf, t, sig):
     # sitting on a seat; not lying, not sitting on the floor); with no foot tracked, the lower
     # foot estimate, only while standing straight
     lo = np.inf
+    lf = -1
     for f in (_LFOOT, _RFOOT):
         if conf[f] > 0.0:
             h = frame[f, 0] * ux + frame[f, 1] * uy + frame[f, 2] * uz
             if h < lo:
                 lo = h
+                lf = f
     if not feet_ok and trunk_up and legs_up:
         for f in (_LFOOT, _RFOOT):
             h = frame[f, 0] * ux + frame[f, 1] * uy + frame[f, 2] * uz
             if h < lo:
                 lo = h
+                lf = f
     hip_h = mhx * ux + mhy * uy + mhz * uz
-    if np.isfinite(lo) and hip_h - lo > 0.3:
+    if lf >= 0 and hip_h - lo > 0.3:
         if S[NFLOOR] == 0:
-            S[FLOOR] = lo
+            for d in range(3):
+                S[FP + d] = frame[lf, d]
         else:
             w = 1.0 / (S[NFLOOR] + 1.0)
             wt = 1.0 - math.exp(-dt / P[P_FLOORTAU]) if dt > 0.0 else 0.0
             if wt > w:
                 w = wt
-            e = lo - S[FLOOR]
-            if e > 0.1:
-                e = 0.1
-            elif e < -0.1:
-                e = -0.1
-            S[FLOOR] += w * e
+            ex = frame[lf, 0] - S[FP]
+            ey = frame[lf, 1] - S[FP + 1]
+            ez = frame[lf, 2] - S[FP + 2]
+            e = ex * ux + ey * uy + ez * uz           # the step along up is clipped to 0.1 m
+            c = e
+            if c > 0.1:
+                c = 0.1
+            elif c < -0.1:
+                c = -0.1
+            S[FP] += w * (ex + (c - e) * ux)
+            S[FP + 1] += w * (ey + (c - e) * uy)
+            S[FP + 2] += w * (ez + (c - e) * uz)
         S[NFLOOR] += 1.0
+    S[FLOOR] = S[FP] * ux + S[FP + 1] * uy + S[FP + 2] * uz
 
     # signals
     floor = S[FLOOR]
@@ -230,23 +242,33 @@ def step(S, P, frame, conf, t, sig):
         S[VS] += a * (v - S[VS])
     S[HS] = hc
     armed = S[NFLOOR] >= P[P_CALIB]
-    S[ARMED] = 1.0 if armed else 0.0
+    if not armed:
+        S[VS] = 0.0
     sig[SIG_HEAD] = hh
     sig[SIG_TORSO] = hc
     sig[SIG_VSPEED] = S[VS]
     sig[SIG_AXIS] = axis
     sig[SIG_SPEED] = S[SPEED]
     sig[SIG_FLOOR] = floor
+    return decide(S, P, sig, armed, t)
+
+
+@njit(cache=True, nogil=True)
+def decide(S, P, sig, armed, t):
+    """The decision part of `step`: from the frame's signals (and ``S``'s decision block) to 0 / 1 / 2."""
+    S[ARMED] = 1.0 if armed else 0.0
     if not armed:
-        S[VS] = 0.0
         S[DOWN] = 0.0
         S[CONFIRMED] = 0.0
         S[DOWNSINCE] = np.inf
         S[LASTFAST] = -np.inf
         return 0
+    hh = sig[SIG_HEAD]
+    hc = sig[SIG_TORSO]
+    axis = sig[SIG_AXIS]
 
     # impact: a fast descent of the trunk
-    if S[VS] < -P[P_IMPACT]:
+    if sig[SIG_VSPEED] < -P[P_IMPACT]:
         S[LASTFAST] = t
 
     # down: trunk low, and lying (axis) or head low too; hysteresis on the way up
@@ -263,12 +285,19 @@ def step(S, P, frame, conf, t, sig):
         return 0
     since = t - S[DOWNSINCE]
     impact = S[LASTFAST] >= S[DOWNSINCE] - P[P_WINDOW]
-    if S[CONFIRMED] == 0.0 and S[SPEED] < P[P_STILL]:
+    if S[CONFIRMED] == 0.0 and sig[SIG_SPEED] < P[P_STILL]:
         if (impact and since >= P[P_CONFIRM]) or since >= P[P_LONGLIE]:
             S[CONFIRMED] = 1.0
     if S[CONFIRMED] == 1.0:
         return 2
     return 1 if impact else 0
+
+
+@njit(cache=True, nogil=True)
+def decide_run(S, P, sig, armed, fps, state):
+    """`decide` over precomputed signals (T, N_SIGNALS) and armed flags at times i / fps (what fitting uses)."""
+    for i in range(sig.shape[0]):
+        state[i] = decide(S, P, sig[i], armed[i], i / fps)
 
 
 @njit(cache=True, nogil=True)
