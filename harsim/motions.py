@@ -55,8 +55,8 @@ from .body import Body, BodyShape, build_model
 from .motion import Motion
 
 __all__ = [
-    "CLIPS_DIR", "ClipError", "Clip", "Keyframe", "Variation", "VariationGroup", "FURNITURE",
-    "ROOT_CHANNELS", "Track", "furniture_anchor", "get_clip", "list_clips", "load_all", "load_clip",
+    "CLIPS_DIR", "ClipError", "Clip", "Keyframe", "Variation", "VariationGroup", "FURNITURE", "FALL_MODES",
+    "ROOT_CHANNELS", "Track", "furniture_anchor", "furniture_anchor_at", "furniture_body", "get_clip", "list_clips", "load_all", "load_clip",
     "play", "table_height",
 ]
 
@@ -73,6 +73,8 @@ INTERPOLATIONS = ("monotone", "catmull-rom", "min-jerk")
 FEET = ("free", "planted")
 FILLS = ("hold", "interpolate")
 PHYSICS = ("none", "fall")
+#: How physics takes over a fall clip (`harsim.physics.simulate_fall`'s ``mode``).
+FALL_MODES = ("push", "faint")
 
 #: Furniture of models/scene.xml a clip can use: the scene site that anchors
 #: the clip's frame, where the person stands or sits relative to it (clip frame
@@ -89,7 +91,7 @@ FURNITURE: dict[str, dict[str, Any]] = {
 _GRAVITY = 9.81
 _TOP_KEYS = {
     "activity", "description", "posture", "furniture", "feet", "interpolation", "fill", "loop", "pose",
-    "keyframes", "flight", "physics", "push_time", "push_direction_deg", "variation",
+    "keyframes", "flight", "physics", "push_time", "push_direction_deg", "fall_mode", "variation",
 }
 _VARIATION_KEYS = {"speed", "phase", "amplitude", "offset", "noise", "groups"}
 _GROUP_KEYS = {"joints", "amplitude", "offset", "lag", "noise"}
@@ -175,6 +177,7 @@ class Clip:
     variation: Variation
     channels: tuple[str, ...] = field(repr=False)
     tracks: Mapping[str, Track] = field(repr=False)
+    fall_mode: str = "push"               # with physics = "fall": "push" or "faint" (a collapse)
 
     @property
     def looping(self) -> bool:
@@ -229,6 +232,30 @@ def furniture_anchor(furniture: str) -> tuple[np.ndarray, float, float | None]:
     ox, oy = spec["offset"]
     origin = pos[:2] + np.array([c * ox - s * oy, s * ox + c * oy])
     return origin, site_yaw + math.radians(spec["yaw_deg"]), (float(pos[2]) if spec["seat"] else None)
+
+
+@functools.lru_cache(maxsize=None)
+def furniture_body(furniture: str) -> tuple[tuple[float, float], float]:
+    """World (x, y) and yaw (rad) of ``furniture``'s body in models/scene.xml (the frame a layout moves)."""
+    if FURNITURE[furniture]["site"] is None:
+        raise ValueError(f"furniture_body: {furniture!r} is not a piece of furniture")
+    m = build_model(BodyShape(), scene=True)
+    bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, furniture)
+    if bid < 0:
+        raise ValueError(f"models/scene.xml has no body {furniture!r}")
+    w, _, _, z = (float(v) for v in m.body_quat[bid])
+    return (float(m.body_pos[bid][0]), float(m.body_pos[bid][1])), 2.0 * math.atan2(z, w)
+
+
+def furniture_anchor_at(furniture: str, pose) -> tuple[np.ndarray, float, float | None]:
+    """`furniture_anchor` for the piece moved to ``pose`` = (x, y, yaw_deg) of its body (a layout entry)."""
+    origin, yaw, seat = furniture_anchor(furniture)
+    (bx, by), byaw = furniture_body(furniture)
+    x, y, yaw_deg = (float(v) for v in pose)
+    turn = math.radians(yaw_deg) - byaw
+    c, s = math.cos(turn), math.sin(turn)
+    rx, ry = origin[0] - bx, origin[1] - by
+    return np.array([x + c * rx - s * ry, y + s * rx + c * ry]), yaw + turn, seat
 
 
 def table_height() -> float:
@@ -478,9 +505,9 @@ def _parse(raw: Mapping[str, Any], *, name: str, path: Path | None) -> Clip:
 
     # physics hand-over
     physics = _choice(P, "physics", raw.get("physics", "none"), PHYSICS)
-    push_time, push_dir = None, 0.0
+    push_time, push_dir, fall_mode = None, 0.0, "push"
     if physics == "none":
-        for k in ("push_time", "push_direction_deg"):
+        for k in ("push_time", "push_direction_deg", "fall_mode"):
             if k in raw:
                 raise _err(P, k, "only meaningful with physics = 'fall'")
     else:
@@ -490,6 +517,7 @@ def _parse(raw: Mapping[str, Any], *, name: str, path: Path | None) -> Clip:
             raise _err(P, "push_time", "missing (required with physics = 'fall')")
         push_time = _number(P, "push_time", raw["push_time"], lo=0.0, hi=duration)
         push_dir = _number(P, "push_direction_deg", raw.get("push_direction_deg", 0.0), lo=-360.0, hi=360.0)
+        fall_mode = _choice(P, "fall_mode", raw.get("fall_mode", "push"), FALL_MODES)
 
     variation = _parse_variation(P, raw.get("variation", {}), hinges, loop is not None)
 
@@ -497,7 +525,8 @@ def _parse(raw: Mapping[str, Any], *, name: str, path: Path | None) -> Clip:
                 posture=posture, furniture=furniture, feet=feet, interpolation=interpolation, fill=fill,
                 pose=types.MappingProxyType(pose), keyframes=tuple(keyframes), loop=loop,
                 flight=tuple(flight), physics=physics, push_time=push_time, push_direction_deg=push_dir,
-                variation=variation, channels=channels, tracks=types.MappingProxyType(tracks))
+                variation=variation, channels=channels, tracks=types.MappingProxyType(tracks),
+                fall_mode=fall_mode)
 
 
 def _parse_variation(P, raw, hinges, looping: bool) -> Variation:
@@ -1013,7 +1042,8 @@ def play(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: f
         frame = int(round(t_push * fps))
         meta["physics"] = {"mode": clip.physics, "push_time_s": t_push,
                            "push_frame": frame if frame < T else None,
-                           "push_direction_deg": clip.push_direction_deg}
+                           "push_direction_deg": clip.push_direction_deg, "fall_mode": clip.fall_mode,
+                           "furniture": clip.furniture}
     labels = np.full(T, clip.activity, dtype=object)
     return Motion(qpos=q, fps=fps, shape=body.shape, labels=labels, activity=clip.activity, meta=meta)
 

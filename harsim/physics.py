@@ -92,7 +92,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-from collections.abc import Sequence as SequenceABC
+from collections.abc import Mapping, Sequence as SequenceABC
 from dataclasses import dataclass
 
 import mujoco
@@ -103,8 +103,12 @@ from .motion import Motion
 
 __all__ = [
     "Assist", "Push", "PhysicsError", "track", "simulate_fall", "FALL_LABEL", "FLOOR_TORSO_M",
-    "standing_motion",
+    "standing_motion", "FURNITURE_BODIES", "place_furniture", "furniture_geoms",
 ]
+
+#: The movable furniture bodies of models/scene.xml (`place_furniture`).
+FURNITURE_BODIES = ("chair", "table", "couch")
+_AWAY_Z = -50.0            # where furniture missing from a layout is put (below the floor, out of sight)
 
 #: Label of the frames from the fall onset on.
 FALL_LABEL = "falling"
@@ -276,6 +280,78 @@ def _frame_coms(model: mujoco.MjModel, qpos: np.ndarray, body: int) -> np.ndarra
     return out
 
 
+def _check_layout(layout) -> dict[str, tuple[float, float, float]]:
+    if not isinstance(layout, Mapping):
+        raise TypeError(f"furniture layout must be a mapping name -> (x, y, yaw_deg), got {type(layout).__name__}")
+    out = {}
+    for name, pose in layout.items():
+        if name not in FURNITURE_BODIES:
+            raise ValueError(f"furniture layout: unknown piece {name!r}; known: {', '.join(FURNITURE_BODIES)}")
+        v = np.asarray(pose, dtype=float)
+        if v.shape != (3,) or not np.isfinite(v).all():
+            raise ValueError(f"furniture layout[{name!r}] must be 3 finite numbers (x, y, yaw_deg), got {pose!r}")
+        out[name] = (float(v[0]), float(v[1]), float(v[2]))
+    return out
+
+
+def place_furniture(model: mujoco.MjModel, layout) -> None:
+    """Move the furniture of a scene model (in place) to ``layout``; pieces not in it are removed.
+
+    ``layout`` maps a piece of `FURNITURE_BODIES` to the world pose of its
+    body frame: (x, y, yaw_deg), yaw about z from the orientation models/scene.xml
+    gives it (0 = as in the scene: chair and couch face -x). A piece not in
+    the layout stops colliding, turns invisible and moves 50 m below the floor
+    (out of every ray and camera). Modify only a private copy of a model
+    (``copy.copy(build_model(shape, scene=True))``): compiled models are shared.
+    The floor and the walls stay.
+    """
+    lay = _check_layout(layout)
+    for name in FURNITURE_BODIES:
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if bid < 0:
+            continue
+        geoms = np.flatnonzero(np.asarray(model.geom_bodyid) == bid)
+        if name in lay:
+            x, y, yaw = lay[name]
+            model.body_pos[bid] = (x, y, 0.0)
+            h = math.radians(yaw) / 2.0
+            model.body_quat[bid] = (math.cos(h), 0.0, 0.0, math.sin(h))
+        else:
+            model.body_pos[bid] = (0.0, 0.0, _AWAY_Z)
+            model.geom_contype[geoms] = 0
+            model.geom_conaffinity[geoms] = 0
+            model.geom_rgba[geoms, 3] = 0.0
+            model.geom_matid[geoms] = -1
+
+
+def furniture_geoms(layout, shape: BodyShape | None = None) -> dict[str, np.ndarray]:
+    """World geometry of the furniture of ``layout`` (see `place_furniture`): what ray casts and renders meet.
+
+    Returns a dict of arrays over the G geoms of the placed pieces: ``type``
+    (G,) mjtGeom, ``size`` (G, 3), ``pos`` (G, 3), ``mat`` (G, 3, 3) world
+    rotation, ``piece`` (G,) the piece's name. Empty arrays for an empty layout.
+    """
+    lay = _check_layout(layout)
+    m = copy.copy(build_model(shape, scene=True))
+    place_furniture(m, lay)
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    ids, piece = [], []
+    for name in FURNITURE_BODIES:
+        if name not in lay:
+            continue
+        bid = m.body(name).id
+        for g in np.flatnonzero(np.asarray(m.geom_bodyid) == bid):
+            ids.append(int(g))
+            piece.append(name)
+    ids = np.array(ids, dtype=np.int64)
+    return {"type": np.asarray(m.geom_type[ids], dtype=np.int64).copy(),
+            "size": np.asarray(m.geom_size[ids], dtype=float).copy(),
+            "pos": np.asarray(d.geom_xpos[ids], dtype=float).copy(),
+            "mat": np.asarray(d.geom_xmat[ids], dtype=float).reshape(-1, 3, 3).copy(),
+            "piece": np.array(piece, dtype=object)}
+
+
 def standing_motion(shape: BodyShape | None = None, *, duration_s: float = 3.0, fps: float = 30.0,
                     xy=(1.5, 1.2), yaw: float | None = None, activity: str = "standing") -> Motion:
     """A person standing still (qpos0) at ``xy`` turned by ``yaw`` (radians, 0 = facing +x).
@@ -298,7 +374,7 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
           kd_scale: float = 1.0, root: str = "assisted", assist: Assist | None = None,
           gravity_comp: bool = True, fall_gain: float = 0.5, fall_label: str = FALL_LABEL,
           lose_support_at: float | None = None, detect_falls: bool = True,
-          contact_timeconst: float | None = 0.008, furniture: bool = True,
+          contact_timeconst: float | None = 0.008, furniture: bool | Mapping = True,
           motor_noise_nm: float = 0.0, rng: np.random.Generator | None = None) -> Motion:
     """Simulate the humanoid following ``motion`` under PD tracking control.
 
@@ -334,9 +410,12 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
         private model copy (the MJCF's 0.015 - 0.02 s lets a body falling at
         3-4 m/s sink 3 cm into the floor; 0.008 s, four steps, keeps it
         below ~1.5 cm). None keeps the model's values.
-    furniture : bool
-        False: only the floor collides (chair, table, couch and walls are
-        made non-colliding in the copy), for falls in an empty room.
+    furniture : bool or mapping
+        True: the room as models/scene.xml has it. False: only the floor
+        collides (chair, table, couch and walls are made non-colliding in the
+        copy), for falls in an empty room. A mapping piece -> (x, y, yaw_deg)
+        is a furniture layout (`place_furniture`): those pieces where it puts
+        them, the others removed, floor and walls kept.
     motor_noise_nm, rng : float, Generator
         Optional physiological torque noise: each frame every hinge gets a
         N(0, motor_noise_nm) torque (N m) drawn from ``rng`` (required when
@@ -389,7 +468,11 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
             raise ValueError(f"track: contact_timeconst must be >= 2 timesteps ({2 * dt:.4g} s), "
                              f"got {contact_timeconst!r}")
         m.geom_solref[:, 0] = contact_timeconst
-    if not furniture:
+    layout = None
+    if isinstance(furniture, Mapping):
+        layout = _check_layout(furniture)
+        place_furniture(m, layout)
+    elif not furniture:
         human = _subtree_bodies(m, m.body(ROOT_BODY).id)
         env = np.array([int(m.geom_bodyid[gi]) not in human and m.geom(gi).name != "floor"
                         for gi in range(m.ngeom)], dtype=bool)
@@ -629,7 +712,7 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
         "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(err ** 2)))) if err.size else 0.0,
         "motor_noise_nm": float(motor_noise_nm),
         "contact_timeconst_s": contact_timeconst,
-        "furniture": bool(furniture),
+        "furniture": ({k: list(v) for k, v in layout.items()} if layout is not None else bool(furniture)),
     }
     meta = dict(motion.meta)
     meta["simulation"] = info

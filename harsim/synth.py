@@ -73,19 +73,48 @@ def source_motion(job: ClipJob, recipe: Recipe, rng: np.random.Generator, shape:
     raise ValueError(f"job {job.sequence_id}: unknown source kind {job.kind!r}")
 
 
+def seat_under(motion: Motion, furniture: str) -> dict[str, tuple[float, float, float]]:
+    """The furniture layout that puts ``furniture``'s seat under a seated motion's first frame.
+
+    The piece's sitting site goes to the pelvis position of frame 0, turned
+    with the person (`harsim.motions.furniture_anchor` gives the site in the
+    scene; the layout is the pose of the piece's body, as
+    `harsim.physics.place_furniture` takes it).
+    """
+    origin, site_yaw, _ = motions.furniture_anchor(furniture)
+    body_xy, body_yaw = motions.furniture_body(furniture)
+    q0 = motion.qpos[0]
+    f = perturb._forward_xy(q0[3:7])
+    turn = float(np.arctan2(f[1], f[0])) - site_yaw
+    c, s = np.cos(turn), np.sin(turn)
+    rel = np.asarray(body_xy) - np.asarray(origin)                  # body relative to the site, scene frame
+    x = float(q0[0] + c * rel[0] - s * rel[1])
+    y = float(q0[1] + s * rel[0] + c * rel[1])
+    return {furniture: (x, y, float(np.degrees(body_yaw + turn)))}
+
+
 def _fall(motion: Motion, p: perturb.Perturbation, rng: np.random.Generator) -> Motion:
     """Hand a fall clip over to physics at its push time (scaled by the drawn speed).
 
-    The fall is simulated on the bare floor: the person is placed anywhere in
-    the room while the furniture stays where scene.xml has it, so a collision
-    with it would stop the body on an object nobody sees.
+    A fall from standing is simulated on the bare floor: the person is placed
+    anywhere in the room while the furniture stays where scene.xml has it, so
+    a collision with it would stop the body on an object nobody sees. A fall
+    from a seat (a clip with ``posture = "sitting"``: sliding off a chair) gets
+    that one piece, put under the person (`seat_under`). ``fall_mode =
+    "faint"`` clips collapse (`harsim.physics.simulate_fall`'s ``mode``) and
+    topple to any side.
     """
     req = motion.meta.get("physics") or {}
     t_push = float(req.get("push_time_s", 0.5 * motion.duration)) / max(p.speed, 1e-6)
     t_push = min(max(t_push, 0.2), max(0.2, motion.duration - 1.0))
-    direction = float(req.get("push_direction_deg", 0.0)) + float(rng.uniform(-30.0, 30.0))
-    return physics.simulate_fall(motion, rng, direction_deg=direction, t_push=t_push,
-                                 duration_s=motion.duration, fps=motion.fps, furniture=False)
+    mode = str(req.get("fall_mode", "push"))
+    spread = 180.0 if mode == "faint" else 30.0
+    direction = float(req.get("push_direction_deg", 0.0)) + float(rng.uniform(-spread, spread))
+    seat = req.get("furniture", "none")
+    furniture = seat_under(motion, seat) if motions.FURNITURE.get(seat, {}).get("seat") and \
+        motion.meta.get("posture") == "sitting" else False
+    return physics.simulate_fall(motion, rng, direction_deg=direction, t_push=t_push, mode=mode,
+                                 duration_s=motion.duration, fps=motion.fps, furniture=furniture)
 
 
 def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPose, Sequence]:
@@ -110,6 +139,8 @@ def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPos
     base_shape = perturb.draw_shape(recipe.subjects, seed=job.subject_seed)
     motion = source_motion(job, recipe, g_motion, base_shape)
     p = perturb.draw(recipe.perturb, recipe.subjects, recipe.camera, g_perturb, shape=base_shape)
+    if (motion.meta.get("physics") or {}).get("mode") == "fall":
+        p = p.replace(start_phase=0.0)    # a fall clip starts standing (or seated): its push time must hold
     body = body_for(perturb.body_shape(p))
     motion = perturb.apply(motion, p, body=body)
 

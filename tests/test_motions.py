@@ -22,6 +22,8 @@ from recognizer.skeleton import JOINTS
 
 SEED_ACTIVITIES = ("falling", "waving with arm", "follow me", "walking", "jumping",
                    "standing up", "sitting down", "still")
+#: Activities of the fall work (issue 7): getting up after a fall and the fall look-alikes.
+FALL_WORK_ACTIVITIES = ("getting up", "lying down", "picking up object", "tying shoe")
 FPS = 30.0
 ALL_CLIPS = sorted(M.load_all())
 
@@ -73,7 +75,9 @@ def body_frame(motion: Motion, points: np.ndarray) -> np.ndarray:
 
 
 def is_standing(clip: M.Clip) -> bool:
+    """On the feet throughout (getting up starts lying on the floor)."""
     return (clip.posture == "standing" and not clip.flight and clip.physics == "none"
+            and clip.activity != "getting up"
             and float(clip.tracks["sit"].values.max()) == 0.0)
 
 
@@ -82,7 +86,8 @@ def test_library_covers_every_activity_with_exact_names():
     clips = M.list_clips()
     assert set(ACTIVITIES) <= set(clips), set(ACTIVITIES) - set(clips)
     assert set(SEED_ACTIVITIES) <= set(clips), set(SEED_ACTIVITIES) - set(clips)
-    assert set(clips) == set(ACTIVITIES) | set(SEED_ACTIVITIES)       # no misspelt extra label
+    assert set(FALL_WORK_ACTIVITIES) <= set(clips), set(FALL_WORK_ACTIVITIES) - set(clips)
+    assert set(clips) == set(ACTIVITIES) | set(SEED_ACTIVITIES) | set(FALL_WORK_ACTIVITIES)  # no misspelt label
     assert sum(map(len, clips.values())) >= 20
     assert all(names == sorted(names) for names in clips.values())
     assert sorted(n for names in clips.values() for n in names) == ALL_CLIPS
@@ -341,10 +346,12 @@ def test_falling_hands_over_to_physics_and_ends_on_the_floor(body):
         speed = m.meta["variation"]["speed"]
         assert phys["push_time_s"] == pytest.approx(clip.push_time / speed)
         assert phys["push_frame"] == round(clip.push_time / speed * FPS)
+        assert phys["fall_mode"] == clip.fall_mode in M.FALL_MODES
         p = body.joints_batch(m.qpos)
         push = phys["push_frame"]
-        assert p[:push, J.HEAD, 2].min() > 1.4                        # upright before the push
-        assert p[-1, J.HEAD, 2] < 0.45                                 # lying after it
+        upright = 1.0 if clip.posture == "sitting" else 1.4            # seated (sliding off a chair) or standing
+        assert p[:push, J.HEAD, 2].min() > upright, name               # upright before the push
+        assert p[-1, J.HEAD, 2] < 0.45, name                           # lying after it
     assert "physics" not in play("still", body, 1.0).meta
 
 
