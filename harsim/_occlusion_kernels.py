@@ -1,11 +1,13 @@
-"""Numba kernels of `harsim.occlusion`: self-occlusion of the 15 joints by the body's own geoms.
+"""Numba kernels of `harsim.occlusion`: occlusion of the 15 joints by the body's own geoms and furniture.
 
 Per frame: the body poses come from `harsim._fk_kernels.fk_bodies` (the same
 tree walk as `Body.joints_batch`), the geom poses from the bodies' poses and
 each geom's fixed offset, then every camera -> joint segment is tested
 against every geom with MuJoCo's own ray-primitive formulas (`mju_rayGeom`
 of engine_ray.c: sphere, capsule, ellipsoid, cylinder, box, in the geom's
-local frame), after a bounding-sphere cull against the segment.
+local frame), after a bounding-sphere cull against the segment. Static geoms
+(furniture, world poses fixed for all frames) are tested the same way after
+the body's own geoms.
 
 The rule is that of `harsim.sensor.ray_occlusion`: a joint at distance d is
 occluded when the ray from the camera crosses the surface of a geom at a
@@ -167,13 +169,69 @@ def _geoms_world(xpos, xmat, geom_body, geom_pos, geom_mat, gpos, gmat):
 
 
 @njit(cache=True)
+def _prepare(gpos, gmat, cx, cy, cz, w, w2, lp):
+    """Per geom: centre - camera (w), its squared length (w2) and the camera in the geom's frame (lp)."""
+    for g in range(gpos.shape[0]):
+        wx = gpos[g, 0] - cx
+        wy = gpos[g, 1] - cy
+        wz = gpos[g, 2] - cz
+        w[g, 0] = wx
+        w[g, 1] = wy
+        w[g, 2] = wz
+        w2[g] = wx * wx + wy * wy + wz * wz
+        for i in range(3):
+            lp[g, i] = -(gmat[g, 0, i] * wx + gmat[g, 1, i] * wy + gmat[g, 2, i] * wz)
+
+
+@njit(cache=True)
+def _segment_hits(ux, uy, uz, d, limit, gmat, w, w2, lp, geom_type, geom_size, geom_rbound, contain_tol):
+    """Whether the unit ray (ux, uy, uz) from the camera crosses a geom's surface before ``limit``.
+
+    ``d`` is the joint's distance; a geom that contains the joint is ignored (auto_self).
+    """
+    for g in range(geom_type.shape[0]):
+        # cull: the segment [0, limit) must reach the geom's bounding sphere
+        rb = geom_rbound[g]
+        tp = w[g, 0] * ux + w[g, 1] * uy + w[g, 2] * uz
+        if tp < -rb or tp > limit + rb:
+            continue
+        if tp < 0.0:
+            dist2 = w2[g]
+        elif tp > limit:
+            ex = w[g, 0] - limit * ux
+            ey = w[g, 1] - limit * uy
+            ez = w[g, 2] - limit * uz
+            dist2 = ex * ex + ey * ey + ez * ez
+        else:
+            dist2 = w2[g] - tp * tp
+        if dist2 > rb * rb:
+            continue
+        lvx = gmat[g, 0, 0] * ux + gmat[g, 1, 0] * uy + gmat[g, 2, 0] * uz
+        lvy = gmat[g, 0, 1] * ux + gmat[g, 1, 1] * uy + gmat[g, 2, 1] * uz
+        lvz = gmat[g, 0, 2] * ux + gmat[g, 1, 2] * uy + gmat[g, 2, 2] * uz
+        gt = geom_type[g]
+        s0, s1, s2 = geom_size[g, 0], geom_size[g, 1], geom_size[g, 2]
+        x = ray_geom(gt, s0, s1, s2, lp[g, 0], lp[g, 1], lp[g, 2], lvx, lvy, lvz)
+        if x < 0.0 or x >= limit:
+            continue
+        # auto_self: a geom that contains the joint does not hide it
+        if contains(gt, s0, s1, s2, lp[g, 0] + d * lvx, lp[g, 1] + d * lvy, lp[g, 2] + d * lvz,
+                    lvx, lvy, lvz, contain_tol):
+            continue
+        return True
+    return False
+
+
+@njit(cache=True)
 def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
                  jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
-                 geom_rbound, cams, joints, have_joints, margin, contain_tol, out, out_joints):
+                 geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
+                 contain_tol, out, out_joints):
     """Frames t0 .. t1 - 1 (at most CHUNK) of `occlusion_mask`."""
     nb = parent.shape[0]
     ns = site_body.shape[0]
     ng = geom_body.shape[0]
+    nst = st_type.shape[0]
     xpos = np.empty((CHUNK, nb, 3))
     xmat = np.empty((CHUNK, nb, 3, 3))
     gpos = np.empty((ng, 3))
@@ -181,6 +239,9 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
     w = np.empty((ng, 3))       # geom centre - camera (world)
     w2 = np.empty(ng)
     lp = np.empty((ng, 3))      # camera in the geom's frame
+    sw = np.empty((nst, 3))     # the same for the static geoms (furniture)
+    sw2 = np.empty(nst)
+    slp = np.empty((nst, 3))
     J = np.empty((ns, 3))
     fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
               jnt_qadr, qpos0, xpos, xmat)
@@ -202,16 +263,9 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
                 for i in range(3):
                     out_joints[t, s, i] = J[s, i]
         _geoms_world(xpos[k], xmat[k], geom_body, geom_pos, geom_mat, gpos, gmat)
-        for g in range(ng):
-            wx = gpos[g, 0] - cx
-            wy = gpos[g, 1] - cy
-            wz = gpos[g, 2] - cz
-            w[g, 0] = wx
-            w[g, 1] = wy
-            w[g, 2] = wz
-            w2[g] = wx * wx + wy * wy + wz * wz
-            for i in range(3):
-                lp[g, i] = -(gmat[g, 0, i] * wx + gmat[g, 1, i] * wy + gmat[g, 2, i] * wz)
+        _prepare(gpos, gmat, cx, cy, cz, w, w2, lp)
+        if nst > 0 and (t == t0 or cams.shape[0] > 1):
+            _prepare(st_pos, st_mat, cx, cy, cz, sw, sw2, slp)
         for j in range(ns):
             vx = J[j, 0] - cx
             vy = J[j, 1] - cy
@@ -223,50 +277,27 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
                 ux = vx / d
                 uy = vy / d
                 uz = vz / d
-                for g in range(ng):
-                    # cull: the segment [0, limit) must reach the geom's bounding sphere
-                    rb = geom_rbound[g]
-                    tp = w[g, 0] * ux + w[g, 1] * uy + w[g, 2] * uz
-                    if tp < -rb or tp > limit + rb:
-                        continue
-                    if tp < 0.0:
-                        dist2 = w2[g]
-                    elif tp > limit:
-                        ex = w[g, 0] - limit * ux
-                        ey = w[g, 1] - limit * uy
-                        ez = w[g, 2] - limit * uz
-                        dist2 = ex * ex + ey * ey + ez * ez
-                    else:
-                        dist2 = w2[g] - tp * tp
-                    if dist2 > rb * rb:
-                        continue
-                    lvx = gmat[g, 0, 0] * ux + gmat[g, 1, 0] * uy + gmat[g, 2, 0] * uz
-                    lvy = gmat[g, 0, 1] * ux + gmat[g, 1, 1] * uy + gmat[g, 2, 1] * uz
-                    lvz = gmat[g, 0, 2] * ux + gmat[g, 1, 2] * uy + gmat[g, 2, 2] * uz
-                    gt = geom_type[g]
-                    s0, s1, s2 = geom_size[g, 0], geom_size[g, 1], geom_size[g, 2]
-                    x = ray_geom(gt, s0, s1, s2, lp[g, 0], lp[g, 1], lp[g, 2], lvx, lvy, lvz)
-                    if x < 0.0 or x >= limit:
-                        continue
-                    # auto_self: a geom that contains the joint does not hide it
-                    if contains(gt, s0, s1, s2, lp[g, 0] + d * lvx, lp[g, 1] + d * lvy, lp[g, 2] + d * lvz,
-                                lvx, lvy, lvz, contain_tol):
-                        continue
-                    hit = True
-                    break
+                hit = _segment_hits(ux, uy, uz, d, limit, gmat, w, w2, lp, geom_type, geom_size, geom_rbound,
+                                    contain_tol)
+                if not hit and nst > 0:
+                    hit = _segment_hits(ux, uy, uz, d, limit, st_mat, sw, sw2, slp, st_type, st_size,
+                                        st_rbound, contain_tol)
             out[t, j] = hit
 
 
 @njit(cache=True, parallel=True)
 def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
                    jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
-                   geom_rbound, cams, joints, have_joints, margin, contain_tol, out, out_joints):
+                   geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
+                   contain_tol, out, out_joints):
     """Self-occlusion mask of every frame of `qpos`, in place.
 
     qpos (T, nq) and the tree arrays as in `harsim._fk_kernels.fk_sites`;
     geom_body (G,) tree index, geom_type (G,) mjtGeom, geom_pos (G, 3) /
     geom_mat (G, 3, 3) the pose in the body frame, geom_size (G, 3),
-    geom_rbound (G,) a bounding-sphere radius; cams (T, 3) or (1, 3) camera
+    geom_rbound (G,) a bounding-sphere radius; st_* the same for S static
+    geoms (furniture) with their world poses st_pos (S, 3) / st_mat (S, 3, 3)
+    (S may be 0); cams (T, 3) or (1, 3) camera
     positions; joints (T, ns, 3) the ray targets when ``have_joints`` (else the
     sites from this kernel's forward kinematics, also written to out_joints
     when it has T rows); margin >= 0; contain_tol >= 0 (see `contains`);
@@ -280,7 +311,8 @@ def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_t
         t1 = min(T, t0 + CHUNK)
         _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
                      jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
-                     geom_rbound, cams, joints, have_joints, margin, contain_tol, out, out_joints)
+                     geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
+                     contain_tol, out, out_joints)
 
 
 @njit(cache=True)

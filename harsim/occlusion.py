@@ -29,9 +29,13 @@ inside it; with the same tolerance on both sides the masks were identical on
 all 150,000 random joint-frames tried (4 body shapes, any orientation, camera
 anywhere 0.8-4 m away; tests/test_occlusion.py checks >= 99.5 %).
 
-Only geoms on the bodies of the humanoid's kinematic tree are cast against;
-`BodyOcclusion.other_geoms` lists ray-visible geoms elsewhere in the model
-(scene objects) that `ray_occlusion` would also test and this class does not.
+The geoms on the bodies of the humanoid's kinematic tree are always cast
+against; `BodyOcclusion.other_geoms` lists ray-visible geoms elsewhere in the
+model (scene objects). Furniture is passed per call as `StaticGeoms`
+(``mask(..., static=StaticGeoms.from_layout(layout))``: world-fixed boxes,
+tested after the body's geoms with the same formulas and the same
+auto_self rule), which equals ``ray_occlusion(..., flg_static=True)`` on a
+scene model holding that furniture.
 Frames run in parallel over the numba threads (``numba.set_num_threads``).
 """
 
@@ -45,7 +49,7 @@ import numpy as np
 from . import _occlusion_kernels as _k
 from .body import SITE_NAMES, Body, _KinematicTree
 
-__all__ = ["BodyOcclusion", "body_geomgroups", "BODY_CONTYPE", "CONTAIN_TOL", "SUPPORTED_GEOMS"]
+__all__ = ["BodyOcclusion", "StaticGeoms", "body_geomgroups", "BODY_CONTYPE", "CONTAIN_TOL", "SUPPORTED_GEOMS"]
 
 #: Collision bit of the humanoid's geoms (models/humanoid.xml): the geoms of the body itself.
 BODY_CONTYPE = 2
@@ -128,6 +132,59 @@ def _rbound(gtype: int, size: np.ndarray) -> float:
     else:
         r = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
     return r * (1.0 + 1e-9) + 1e-9
+
+
+class StaticGeoms:
+    """Geoms fixed in the world (furniture) that `BodyOcclusion.mask` also casts against.
+
+    Parameters
+    ----------
+    types : (S,) mjtGeom values (`SUPPORTED_GEOMS`)
+    sizes : (S, 3) MuJoCo geom sizes
+    pos : (S, 3) world positions
+    mat : (S, 3, 3) world rotation matrices (MuJoCo's ``geom_xmat`` reshaped)
+
+    `from_layout` builds them for a furniture layout (`harsim.physics.place_furniture`);
+    `from_model` reads them off a model and data after ``mj_kinematics``.
+    """
+
+    def __init__(self, types, sizes, pos, mat) -> None:
+        t = np.ascontiguousarray(np.asarray(types, dtype=np.int64).reshape(-1))
+        S = t.size
+        sz = np.ascontiguousarray(np.asarray(sizes, dtype=np.float64).reshape(S, 3))
+        ps = np.ascontiguousarray(np.asarray(pos, dtype=np.float64).reshape(S, 3))
+        mt = np.ascontiguousarray(np.asarray(mat, dtype=np.float64).reshape(S, 3, 3))
+        for g in t:
+            if int(g) not in SUPPORTED_GEOMS:
+                raise ValueError(f"StaticGeoms: geom type {int(g)} is not supported; "
+                                 f"supported: {', '.join(SUPPORTED_GEOMS.values())}")
+        if not (np.isfinite(sz).all() and np.isfinite(ps).all() and np.isfinite(mt).all()):
+            raise ValueError("StaticGeoms: sizes, positions and rotations must be finite")
+        self.types, self.sizes, self.pos, self.mat = t, sz, ps, mt
+        self.rbound = np.array([_rbound(int(a), b) for a, b in zip(t, sz)], dtype=np.float64)
+
+    def __len__(self) -> int:
+        return int(self.types.size)
+
+    @classmethod
+    def empty(cls) -> "StaticGeoms":
+        return cls(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, data: mujoco.MjData, geom_ids) -> "StaticGeoms":
+        ids = np.asarray(list(geom_ids), dtype=np.int64)
+        return cls(model.geom_type[ids], model.geom_size[ids], data.geom_xpos[ids],
+                   data.geom_xmat[ids].reshape(-1, 3, 3))
+
+    @classmethod
+    def from_layout(cls, layout) -> "StaticGeoms":
+        """The geoms of the furniture pieces of ``layout`` (piece -> (x, y, yaw_deg) of its body)."""
+        from .physics import furniture_geoms
+
+        if not layout:
+            return cls.empty()
+        g = furniture_geoms(layout)
+        return cls(g["type"], g["size"], g["pos"], g["mat"])
 
 
 class BodyOcclusion:
@@ -244,7 +301,11 @@ class BodyOcclusion:
             raise ValueError("BodyOcclusion: camera_pos_world must be finite")
         return np.ascontiguousarray(c)
 
-    def _run(self, qpos, camera_pos_world, joints_world, margin, contain_tol, want_joints: bool):
+    def _run(self, qpos, camera_pos_world, joints_world, margin, contain_tol, want_joints: bool, static=None):
+        if static is None:
+            static = _NO_STATIC
+        elif not isinstance(static, StaticGeoms):
+            raise TypeError(f"BodyOcclusion: static must be StaticGeoms or None, got {type(static).__name__}")
         q, single = self._check_qpos(qpos)
         T = q.shape[0]
         cams = self._cameras(camera_pos_world, T)
@@ -269,7 +330,8 @@ class BodyOcclusion:
         out_joints = np.empty((T, ns, 3)) if want_joints else np.empty((0, ns, 3))
         t = self._tree
         _k.occlusion_mask(q, *self._tree_args(), t.site_body, t.site_pos, self._geom_body, self.geom_types,
-                          self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound, cams, joints, have,
+                          self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound, static.types,
+                          static.pos, static.mat, static.sizes, static.rbound, cams, joints, have,
                           margin, contain_tol, out, out_joints)
         if want_joints and have:
             out_joints[:] = joints
@@ -279,8 +341,8 @@ class BodyOcclusion:
 
     # ----- API
     def mask(self, qpos, camera_pos_world, joints_world=None, *, margin: float = 0.03,
-             contain_tol: float = CONTAIN_TOL) -> np.ndarray:
-        """Which joints the body hides from the camera: (T, 15) bool ((15,) for a single (nq,) qpos).
+             contain_tol: float = CONTAIN_TOL, static: StaticGeoms | None = None) -> np.ndarray:
+        """Which joints the body (and ``static`` geoms) hide from the camera: (T, 15) bool ((15,) for one qpos).
 
         Parameters
         ----------
@@ -299,13 +361,18 @@ class BodyOcclusion:
             inside that geom (``ray_occlusion(contain_tol=...)``):
             NECK and the ankles sit exactly on surfaces of the humanoid. 0
             gives ``ray_occlusion``'s default, rounding-dependent, rule.
+        static : StaticGeoms, optional
+            World-fixed geoms (furniture, `StaticGeoms.from_layout`) cast
+            against as well, by the same rule (``ray_occlusion`` with
+            ``flg_static=True`` on a model holding that furniture).
         """
-        return self._run(qpos, camera_pos_world, joints_world, margin, contain_tol, False)[0]
+        return self._run(qpos, camera_pos_world, joints_world, margin, contain_tol, False, static)[0]
 
     def joints_and_mask(self, qpos, camera_pos_world, *, margin: float = 0.03,
-                        contain_tol: float = CONTAIN_TOL) -> tuple[np.ndarray, np.ndarray]:
+                        contain_tol: float = CONTAIN_TOL, static: StaticGeoms | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
         """World joints (T, 15, 3) (= `Body.joints_batch`) and the occlusion mask (T, 15) in one pass."""
-        occ, joints = self._run(qpos, camera_pos_world, None, margin, contain_tol, True)
+        occ, joints = self._run(qpos, camera_pos_world, None, margin, contain_tol, True, static)
         return joints, occ
 
     def geom_poses(self, qpos) -> tuple[np.ndarray, np.ndarray]:
@@ -320,3 +387,6 @@ class BodyOcclusion:
         _k.geom_poses(q, *self._tree_args(), self._geom_body, self._geom_pos, self._geom_mat, gpos, gmat)
         return (gpos[0], gmat[0]) if single else (gpos, gmat)
 
+
+
+_NO_STATIC = StaticGeoms.empty()

@@ -18,7 +18,9 @@ also returns the motion, the body and the camera (what `harsim render` draws):
 Every draw comes from generators spawned from ``job.seed``; the body comes from
 ``job.subject_seed``, so a simulated person keeps one body for all its clips.
 Furniture is not placed where the person is put, so only the body itself
-occludes joints (documented limitation).
+occludes joints (documented limitation), except for falls from a seat (sliding
+off a chair): that chair is put under the person, in physics and in the ray
+casts (`seat_under`).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from .body import Body, BodyShape
 from .generate import ClipJob
 from .motion import Motion
 from .recipe import Recipe
-from .occlusion import BodyOcclusion
+from .occlusion import BodyOcclusion, StaticGeoms
 from .sensor import CameraPose, KinectConfig, KinectSensor
 
 @functools.lru_cache(maxsize=16)
@@ -51,10 +53,14 @@ def _occlusion(body: Body) -> BodyOcclusion:
 
 
 def observe(body: Body, qpos: np.ndarray, camera: CameraPose, config: KinectConfig, rng: np.random.Generator,
-            *, labels, fps: float, meta: dict | None = None) -> Sequence:
-    """What the Kinect sees of a joint-space trajectory: forward kinematics, self-occlusion, sensor model."""
+            *, labels, fps: float, meta: dict | None = None, static: StaticGeoms | None = None) -> Sequence:
+    """What the Kinect sees of a joint-space trajectory: forward kinematics, occlusion, sensor model.
+
+    Occlusion is by the body itself and, when given, by ``static`` geoms
+    (furniture: `harsim.occlusion.StaticGeoms.from_layout`).
+    """
     world = body.joints_batch(qpos)
-    occluded = _occlusion(body).mask(qpos, camera.position, world) if config.occlusion else None
+    occluded = _occlusion(body).mask(qpos, camera.position, world, static=static) if config.occlusion else None
     return KinectSensor(config, camera).observe(world, rng, labels=labels, occluded=occluded, fps=fps, meta=meta)
 
 
@@ -154,8 +160,10 @@ def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPos
     config = KinectConfig(**recipe.sensor.config_kwargs())
     meta = {"perturbation": p.to_dict(), "clip": motion.meta.get("clip"),
             "simulation": motion.meta.get("simulation")}
+    layout = (motion.meta.get("simulation") or {}).get("furniture")
+    static = StaticGeoms.from_layout(layout) if isinstance(layout, dict) and layout else None
     seq = observe(body, motion.qpos, camera, config, g_sensor, labels=motion.labels, fps=motion.fps,
-                  meta={k: v for k, v in meta.items() if v is not None})
+                  meta={k: v for k, v in meta.items() if v is not None}, static=static)
     return motion, body, camera, seq
 
 

@@ -232,3 +232,54 @@ def test_rejects_bad_input(body, caster):
     m = Body(scene=True).model
     with pytest.raises(ValueError, match="not on a body"):           # the floor plane is the world's
         BodyOcclusion(m, geoms=[m.geom("floor").id])
+
+
+# --------------------------------------------------------------------------- furniture (static geoms)
+def test_furniture_agrees_with_mujoco_rays_on_a_moved_layout(body, caster):
+    """StaticGeoms.from_layout = ray_occlusion(flg_static=True) on the scene with the furniture moved there."""
+    import copy
+
+    from harsim import physics
+    from harsim.body import build_model
+    from harsim.occlusion import StaticGeoms
+
+    layout = {"chair": (2.2, 0.3, 150.0), "table": (1.6, 0.2, 30.0), "couch": (2.8, -0.6, 200.0)}
+    static = StaticGeoms.from_layout(layout)
+    rng = np.random.default_rng(3)
+    n = 300
+    q = np.tile(body.qpos0, (n, 1))
+    lo, hi = body.joint_ranges.T
+    q[:, body.joint_qpos_adr] = 0.5 * rng.uniform(lo, hi, (n, lo.size))
+    q = body.set_root(q, np.c_[rng.uniform(1.5, 3.0, n), rng.uniform(-1.0, 1.0, n)], rng.uniform(-np.pi, np.pi, n))
+    q[:, 2] = rng.uniform(0.3, 1.0, n)
+    cam = np.array([0.0, 0.0, 0.9])
+    world = body.joints_batch(q)
+    ours = caster.mask(q, cam, world, static=static)
+    m = copy.copy(build_model(body.shape, scene=True))
+    physics.place_furniture(m, layout)
+    for g in range(m.ngeom):                     # only the body and the furniture, as the caster
+        if m.geom(g).name in ("floor", "wall_back", "wall_left", "wall_right", "kinect_device"):
+            m.geom_rgba[g, 3] = 0.0
+            m.geom_matid[g] = -1
+    d = mujoco.MjData(m)
+    ref = np.array([ray_occlusion(m, d, cam, world[t:t + 1], qpos=q[t:t + 1], flg_static=True,
+                                  contain_tol=CONTAIN_TOL)[0] for t in range(n)])
+    assert (ref == ours).mean() >= 0.995
+    extra = ours & ~caster.mask(q, cam, world)
+    assert extra.sum() > 0.05 * ours.size, "the furniture hides joints the body alone does not"
+    assert (caster.mask(q, cam, world, static=StaticGeoms.empty()) == caster.mask(q, cam, world)).all()
+
+
+def test_a_couch_in_front_hides_the_legs_not_the_head_and_a_table_hides_little(body, caster):
+    from harsim.occlusion import StaticGeoms
+
+    q = body.set_root(body.qpos0, (2.9, 0.0), np.pi)              # standing at 2.9 m facing the camera
+    cam = np.array([0.0, 0.0, 0.8])
+    couch = StaticGeoms.from_layout({"couch": (2.2, 0.0, 0.0)})     # its back (0.85 m high) between them
+    occ = caster.mask(q, cam, static=couch)
+    assert occ[[J["L_KNEE"], J["R_KNEE"], J["L_FOOT"], J["R_FOOT"]]].all()
+    assert not occ[[J["HEAD"], J["NECK"], J["L_SHOULDER"], J["R_SHOULDER"]]].any()
+    table = StaticGeoms.from_layout({"table": (2.4, 0.0, 90.0)})    # a 4 cm top on thin legs: rays pass under it
+    assert not caster.mask(q, cam, static=table)[[J["HEAD"], J["L_KNEE"], J["R_KNEE"]]].any()
+    with pytest.raises(TypeError, match="StaticGeoms"):
+        caster.mask(q, FRONT_CAMERA, static={"table": (2.0, 0.0, 0.0)})
