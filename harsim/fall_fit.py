@@ -10,7 +10,8 @@ Streams (all from `harsim.pool.scenario_pool`, cached on disk):
   from the library's fall clips);
 * fall-free streams: ``fall_probability=0.0`` with the look-alikes
   (`harsim.scenario.LOOK_ALIKES`, or jumping and sitting down where it does
-  not exist) weighted up x``LOOK_ALIKE_WEIGHT``; ``stream_s`` long, seeds from
+  not exist) weighted up x``LOOK_ALIKE_WEIGHT`` and ``getting up`` (from the floor) never
+  chosen (`fall_free_transitions`); ``stream_s`` long, seeds from
   ``FALL_FREE_OFFSET`` into the split (other people than the fall streams);
   a plan without any look-alike is skipped.
 
@@ -61,8 +62,9 @@ from .seeds import check_split, split_seeds
 
 _FIELDS = [f.name for f in dataclasses.fields(FallParams)]
 
-__all__ = ["Stream", "fall_streams", "fall_free_streams", "score", "fit", "loosen", "GRID", "main",
-           "LOOK_ALIKE_WEIGHT", "FALL_FREE_OFFSET", "FALLBACK_LOOK_ALIKES"]
+__all__ = ["Stream", "fall_streams", "fall_free_streams", "fall_free_transitions", "score", "fit", "loosen",
+           "look_alikes", "GRID", "DECISION_FIELDS", "main", "LOOK_ALIKE_WEIGHT", "FALL_FREE_OFFSET",
+           "FALLBACK_LOOK_ALIKES"]
 
 FALLING = "falling"
 GETTING_UP = "getting up"
@@ -139,6 +141,15 @@ def look_alikes() -> tuple[str, ...]:
     return out
 
 
+def fall_free_transitions() -> "_scenario.Transitions":
+    """No fall, the look-alikes weighted up x``LOOK_ALIKE_WEIGHT``, and never ``getting up`` (from the
+    floor: it belongs after a fall, and a stream holding one holds a person on the floor)."""
+    weights = {a: LOOK_ALIKE_WEIGHT for a in look_alikes()}
+    if GETTING_UP in _scenario.catalogue().activities:
+        weights[GETTING_UP] = 0.0
+    return _scenario.Transitions(fall_probability=0.0, weights=weights)
+
+
 def fall_streams(split: str, n: int, *, duration_s: float = 30.0, offset: int = 0, noise: float = 1.0,
                  workers: int | None = None, progress: bool = True) -> list[Stream]:
     """``n`` fall streams of ``split`` (seeds ``offset`` .. into it)."""
@@ -157,8 +168,8 @@ def fall_free_streams(split: str, hours: float, *, stream_s: float = 300.0, offs
     if hours <= 0:
         return [], 0
     n = max(1, math.ceil(hours * 3600.0 / stream_s - 1e-9))
+    tr = fall_free_transitions()
     la = look_alikes()
-    tr = _scenario.Transitions(fall_probability=0.0, weights={a: LOOK_ALIKE_WEIGHT for a in la})
     seeds, skipped, k = [], 0, 0
     while len(seeds) < n:
         (s,) = split_seeds(split, 1, offset + k)

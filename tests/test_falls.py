@@ -185,8 +185,7 @@ def test_the_same_lying_pose_on_the_floor_is_confirmed_after_a_long_lie():
 def test_tilted_camera(pitch, height):
     pos, conf, onset = fall_stream(cam_height=height, pitch_deg=pitch)
     tr = FallDetector().run(pos, conf, FPS)
-    # the raw y axis is off by the tilt; the estimated up direction is not
-    raw = pos[60:onset, 1] - pos[60:onset, 13:15, 1].min(axis=1, keepdims=True)
+    # the estimated up direction: standing trunk height and axis as with a level camera
     assert abs(np.median(tr.torso_height[60:onset]) - 0.98) < 0.12
     assert np.median(tr.axis_deg[90:onset]) < 8.0
     assert (tr.state[:onset] == 0).all()
@@ -196,7 +195,6 @@ def test_tilted_camera(pitch, height):
     trunk = pos[60:onset, 1] - 0.5 * (pos[60:onset, 7] + pos[60:onset, 9])
     lean = np.degrees(np.arccos(trunk[:, 1] / np.linalg.norm(trunk, axis=1)))
     assert abs(np.median(lean) - abs(pitch)) < 3.0
-    assert raw.shape[0] > 0
 
 
 def test_lying_from_the_first_frame_never_arms():
@@ -351,3 +349,54 @@ def test_recognizer_falls_imports_no_simulator():
     code = ("import sys, recognizer.falls; bad = [m for m in sys.modules if m.split('.')[0] in "
             "('harsim', 'mujoco', 'gymnasium', 'pandas')]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# --------------------------------------------------------------------------- harsim.fall_fit scoring and fitting
+def _fit_streams():
+    from harsim.fall_fit import Stream
+
+    falls = []
+    for seed in range(3):
+        pos, conf, onset = fall_stream(seed=seed, cam_height=1.0 + 0.2 * seed)
+        falls.append(Stream(pos, conf, FPS, ((onset - 5, len(pos), onset, "topple"),), seed, ("still", "falling")))
+    world = np.concatenate([hold(STAND, 5), move(STAND, SIT, 0.4), hold(SIT, 10), move(SIT, lying(0.45), 1.0),
+                            hold(lying(0.45), 20)])
+    pos, conf = observe(world, seed=9)
+    free = [Stream(pos, conf, FPS, (), 100, ("sitting down", "lying down"))]
+    return falls, free
+
+
+def test_fall_fit_score_matches_the_detector():
+    from harsim import fall_fit
+
+    falls, free = _fit_streams()
+    p = FallParams()
+    r = fall_fit.score(p, falls, free, detail=True)
+    delays = []
+    for st in falls:
+        tr = FallDetector(p).run(st.positions, st.confidence, FPS)
+        state, armed = fall_fit._run(p.to_array(), st)       # cached signals + the decision kernel
+        assert np.array_equal(state, tr.state) and np.array_equal(armed, tr.armed)
+        start, _, onset, _ = st.falls[0]
+        delays.append(max(0.0, (np.flatnonzero(tr.state[start:] == 2)[0] + start - onset) / FPS))
+    assert r["falls"] == 3 and r["fall_recall"] == 1.0 and r["missed"] == 0
+    assert r["fall_delay_median_s"] == pytest.approx(np.median(delays))
+    assert r["false_alarms"] == 0 and r["episode_false_alarms"] == 0
+    assert r["fall_free_hours"] == pytest.approx(len(free[0].positions) / FPS / 3600)
+    # a detector that cannot confirm within the stream misses every fall
+    slow = p.replace(confirm_s=30.0, long_lie_s=600.0)
+    assert fall_fit.score(slow, falls, free)["fall_recall"] == 0.0
+
+
+def test_fall_fit_grid_search_keeps_a_margin():
+    from harsim import fall_fit
+
+    falls, free = _fit_streams()
+    grid = {"down_height_m": (0.3, 0.6), "confirm_s": (0.5, 1.0)}
+    p, summary = fall_fit.fit(falls, free, grid=grid, progress=False)
+    # 0.6 m would call the couch (trunk at ~0.5 m) a floor: never chosen; the quicker confirmation wins
+    assert p.down_height_m == 0.3 and p.confirm_s == 0.5
+    assert summary["candidates"] == 4 and not summary["fallback"]
+    assert summary["train"]["fall_recall"] == 1.0 and summary["train_loosened"]["false_alarms"] == 0
+    with pytest.raises(ValueError, match="smooth_s"):
+        fall_fit.fit(falls, free, grid={"smooth_s": (0.1,)}, progress=False)
