@@ -31,8 +31,9 @@ candidate is *feasible* when, on the training streams, its recall is at least
 threshold moved 0.05 m / 20 % / 0.2 s / 10 deg toward firing) raises a
 single false alarm: the margin stands in for the hours of fall-free living
 the training set cannot hold. Among the feasible ones the smallest p90
-delay wins (then the median, then the fewest suspected-state false alarms);
-when none is feasible, the fewest misses + 10 x false alarms. Only
+delay wins (then the median, then the fewest suspected-state events of the
+loosened copy on the fall-free streams: the widest margin); when none is
+feasible, the fewest misses + 10 x false alarms (``fallback`` in the report). Only
 training seeds are fitted on; validation seeds are only scored, and the test
 split is never touched (`harsim.seeds.check_split`).
 """
@@ -319,28 +320,29 @@ def fit(falls: SequenceABC[Stream], free: SequenceABC[Stream], *, base: FallPara
     feasible = [(p, r) for p, r in scored
                 if r["fall_recall"] is not None and r["fall_recall"] >= min_recall
                 and r["false_alarms"] == 0 and r["episode_false_alarms"] == 0]
-    margin_checked = 0
-    best = None
-    # cheapest first: order by delay, check the loosened copy only until one passes
-    feasible.sort(key=lambda pr: (pr[1]["fall_delay_p90_s"], pr[1]["fall_delay_median_s"],
-                                  pr[1]["suspected_false_alarms"]))
-    for p, r in feasible:
-        margin_checked += 1
+    safe = []
+    for p, r in feasible:                       # the margin: the loosened copy must stay silent too
         rl = score(loosen(p), falls, free)
         if rl["false_alarms"] == 0 and rl["episode_false_alarms"] == 0:
-            best = (p, r, rl)
-            break
-    if best is None:
+            safe.append((p, r, rl))
+    # fastest first (delays are whole frames, so ties are common); then the widest margin
+    safe.sort(key=lambda x: (x[1]["fall_delay_p90_s"], x[1]["fall_delay_median_s"],
+                             x[2]["suspected_false_alarms"], x[1]["suspected_false_alarms"]))
+    if safe:
+        best = safe[0]
+    else:
         p, r = min(scored, key=lambda pr: (pr[1]["missed"] + 10 * (pr[1]["false_alarms"]
                                                                      + pr[1]["episode_false_alarms"]),
                                            pr[1]["fall_delay_p90_s"] or 1e9))
         best = (p, r, score(loosen(p), falls, free))
+    top = [{"params": {k: getattr(x[0], k) for k in names}, "delay_median_s": x[1]["fall_delay_median_s"],
+            "delay_p90_s": x[1]["fall_delay_p90_s"], "loosened_suspected_false_alarms": x[2]["suspected_false_alarms"]}
+           for x in safe[:5]]
     p, r, rl = best
-    summary = {"candidates": len(combos), "feasible": len(feasible), "margin_checked": margin_checked,
+    summary = {"candidates": len(combos), "feasible": len(feasible), "with_margin": len(safe), "top": top,
                "grid": {k: list(v) for k, v in grid.items()}, "min_recall": min_recall,
                "train": r, "train_loosened": rl, "seconds": time.perf_counter() - t0}
-    summary["fallback"] = not (r["fall_recall"] is not None and r["fall_recall"] >= min_recall
-                               and r["false_alarms"] == 0 and rl["false_alarms"] == 0)
+    summary["fallback"] = not safe
     return p, summary
 
 
@@ -349,10 +351,10 @@ def main(argv: SequenceABC[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m harsim.fall_fit", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, required=True, help="report (fitted params under 'params')")
     ap.add_argument("--params-out", type=Path, help="also write the fitted FallParams as JSON here")
-    ap.add_argument("--train-falls", type=int, default=150)
-    ap.add_argument("--train-fall-free-hours", type=float, default=2.0)
+    ap.add_argument("--train-falls", type=int, default=120)
+    ap.add_argument("--train-fall-free-hours", type=float, default=1.5)
     ap.add_argument("--val-falls", type=int, default=200)
-    ap.add_argument("--val-fall-free-hours", type=float, default=3.0)
+    ap.add_argument("--val-fall-free-hours", type=float, default=2.0)
     ap.add_argument("--fall-stream-s", type=float, default=30.0)
     ap.add_argument("--stream-s", type=float, default=300.0, help="length of one fall-free stream")
     ap.add_argument("--noise", type=float, default=1.0)
