@@ -66,7 +66,9 @@ Scoring (`score_stream`, a pure function of the true labels, the falls and the `
   counts). ``fall_delay_median_s`` and ``fall_delay_p90_s`` are over the
   detected falls.
 * ``false_fall_alarms_per_hour``: alarm events of the fall-free streams per
-  hour of them. Alarm events of the fall episodes whose onset is outside the
+  hour of them (``false_fall_alarms_by_source`` and ``fall_recall_by_source``
+  split them into the detector's confirmed state and the answer ``falling``
+  while the detector does not confirm). Alarm events of the fall episodes whose onset is outside the
   fall windows are reported beside it (``episode_false_fall_alarms``).
 * ``real_false_fall_alarms``: alarm events on the real recordings (every one
   is false); ``real_minutes``; ``real_armed_share``: share of their frames on
@@ -208,6 +210,7 @@ class StreamScore:
     false_suspected: int                             # suspected-state events outside every fall window
     armed: int                                       # frames on which the detector could fire
     meta: dict[str, Any] = field(default_factory=dict)
+    false_by_source: dict[str, int] = field(default_factory=dict)   # "detector" (fall == 2), "answer" (falling)
 
     @property
     def hours(self) -> float:
@@ -245,6 +248,7 @@ def score_stream(labels: SequenceABC[str], track, *, fps: float, falls: Iterable
     falls = list(falls)
     alarm = alarm_mask(track)
     suspected = np.asarray(track.fall) == 1
+    sources = {"detector": np.asarray(track.fall) == 2, "answer": alarm & (np.asarray(track.fall) != 2)}
     in_window = np.zeros(T, dtype=bool)
     fall_rows = []
     for f in falls:
@@ -256,11 +260,14 @@ def score_stream(labels: SequenceABC[str], track, *, fps: float, falls: Iterable
         row = {"type": f.type, "start_s": f.start / fps, "onset_s": f.onset / fps, "detected": hit is not None,
                "delay_s": None if hit is None else max(0.0, (hit - f.onset) / fps),
                "suspected_delay_s": None if sus is None else max(0.0, (sus - f.onset) / fps)}
+        row["detected_by"] = {k: _first_onset(m, f.start, f.window_end) is not None for k, m in sources.items()}
         fall_rows.append(row)
     false_alarms = sum(1 for a, _ in alarm_events(alarm, fps, merge_s) if not in_window[a])
     false_sus = sum(1 for a, _ in alarm_events(suspected, fps, merge_s) if not in_window[a])
+    by_source = {k: sum(1 for a, _ in alarm_events(m, fps, merge_s) if not in_window[a]) for k, m in sources.items()}
     return StreamScore(T, float(fps), int(right.sum()), int(covered.sum()), pairs, latencies, fall_rows,
-                       int(false_alarms), int(false_sus), int(np.asarray(track.armed, dtype=bool).sum()))
+                       int(false_alarms), int(false_sus), int(np.asarray(track.armed, dtype=bool).sum()),
+                       false_by_source=by_source)
 
 
 def _median(v) -> float | None:
@@ -347,6 +354,10 @@ def summarize(episodes: SequenceABC[StreamScore], fall_free: SequenceABC[StreamS
     out["fall_free_streams"] = len(fall_free)
     out["false_fall_alarms"] = sum(s.false_alarms for s in fall_free)
     out["false_fall_alarms_per_hour"] = out["false_fall_alarms"] / hours if hours > 0 else None
+    out["false_fall_alarms_by_source"] = {k: sum(s.false_by_source.get(k, 0) for s in fall_free)
+                                          for k in ("detector", "answer")}
+    out["fall_recall_by_source"] = {k: sum(f["detected_by"][k] for f in falls) / len(falls) if falls else None
+                                    for k in ("detector", "answer")}
     out["false_suspected_per_hour"] = sum(s.false_suspected for s in fall_free) / hours if hours > 0 else None
     out["fall_free_frame_accuracy"] = _frame_metrics(fall_free)["frame_accuracy"] if fall_free else None
     frames_all = sum(s.n_frames for s in list(episodes) + list(fall_free))
@@ -360,6 +371,8 @@ def summarize(episodes: SequenceABC[StreamScore], fall_free: SequenceABC[StreamS
         out["real_armed_share"] = sum(s.armed for s in real) / frames if frames else None
         out["real_frame_accuracy"] = sum(s.correct for s in real) / frames if frames else None
         out["real_alarm_sequences"] = [s.meta.get("id") for s in real if s.false_alarms]
+        out["real_false_fall_alarms_by_source"] = {k: sum(s.false_by_source.get(k, 0) for s in real)
+                                                   for k in ("detector", "answer")}
     return out
 
 
@@ -601,9 +614,13 @@ def format_table(r: dict[str, Any]) -> str:
             ("fall_delay_p90_s", r["fall_delay_p90_s"]), ("fall_suspected_recall", r["fall_suspected_recall"]),
             ("false_fall_alarms (fall-free)", r["false_fall_alarms"]),
             ("false_fall_alarms_per_hour", r["false_fall_alarms_per_hour"]),
+            ("  of which detector / answer", "{detector} / {answer}".format(**r["false_fall_alarms_by_source"])),
+            ("fall_recall detector / answer", " / ".join(_fmt(v) for v in r["fall_recall_by_source"].values())),
             ("episode_false_fall_alarms", r["episode_false_fall_alarms"]), ("armed_share", r["armed_share"])]
     if "real_false_fall_alarms" in r:
         rows += [("real_false_fall_alarms", r["real_false_fall_alarms"]),
+                 ("  of which detector / answer",
+                  "{detector} / {answer}".format(**r["real_false_fall_alarms_by_source"])),
                  ("real_minutes", r["real_minutes"]), ("real_armed_share", r["real_armed_share"]),
                  ("real_frame_accuracy", r["real_frame_accuracy"])]
     lines += [f"  {k:<32} {_fmt(v)}" for k, v in rows]
@@ -614,6 +631,9 @@ def format_table(r: dict[str, Any]) -> str:
     for typ, v in r["falls_per_type"].items():
         lines.append(f"  {typ:<28} {v['falls']:>6} {_fmt(v['recall']):>7} {_fmt(v['delay_median_s'], '.2f'):>10} "
                      f"{_fmt(v['delay_p90_s'], '.2f'):>7}")
+    if r.get("fall_types_missing"):
+        lines.append(f"  warning: no fall of type {', '.join(r['fall_types_missing'])} was drawn "
+                     f"(more episodes cover every type)")
     lines += ["", f"  {'activity':<28} {'frames':>7} {'recall':>7} {'precision':>9} {'f1':>6} {'latency':>8}"]
     for act, v in r["per_activity"].items():
         lines.append(f"  {act:<28} {v['frames']:>7} {_fmt(v['recall']):>7} {_fmt(v['precision']):>9} "

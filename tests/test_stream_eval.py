@@ -120,7 +120,9 @@ def test_false_alarms_per_hour_on_fall_free_streams():
     ans[2000:2050] = ["falling"] * 50           # the answer "falling" is an alarm as well
     s = se.score_stream(truth, track(ans, fall), fps=FPS, falls=[])
     assert s.false_alarms == 2 and s.false_suspected == 1
+    assert s.false_by_source == {"detector": 1, "answer": 1}
     r = se.summarize([], [s])
+    assert r["false_fall_alarms_by_source"] == {"detector": 1, "answer": 1}
     assert r["fall_free_hours"] == pytest.approx(T / FPS / 3600)
     assert r["false_fall_alarms"] == 2
     assert r["false_fall_alarms_per_hour"] == pytest.approx(2 / (T / FPS / 3600))
@@ -186,6 +188,8 @@ def test_default_falls_are_the_falling_runs_and_answer_falling_counts():
     ans = runs(("walking", 130), ("falling", 70))
     s = se.score_stream(truth, track(ans), fps=FPS)
     assert s.falls[0]["detected"] and s.falls[0]["delay_s"] == pytest.approx(1.0)
+    assert s.falls[0]["detected_by"] == {"detector": False, "answer": True}
+    assert se.summarize([s])["fall_recall_by_source"] == {"detector": 0.0, "answer": 1.0}
 
 
 def test_summary_of_falls_per_type_recall_and_delays():
