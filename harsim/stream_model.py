@@ -30,20 +30,13 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
 from recognizer.forest import DEForestClassifier
-from recognizer.model import ActivityModel
-from recognizer.selection import (
-    SelectionConfig,
-    StreamConfig,
-    causal_config,
-    sequence_sliding_windows,
-    sequence_windows,
-)
-from recognizer.skeleton import Sequence
+from recognizer.model import LABEL_MODES, ActivityModel, stream_windows_dataset, window_labels
+from recognizer.selection import SelectionConfig, StreamConfig, causal_config
 from recognizer.stream import TRANSITION_CLASS, StreamRecognizer
 
 from .paths import cache_dir
@@ -69,13 +62,13 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "labels": "majority",
     "transition_share": 0.6,
     "mirror": True,
+    "normalize": False,
     "n_estimators": 100,
     "unknown_threshold": 0.0,
     "random_state": 20261216,
     "version": 1,
 }
 
-LABEL_MODES = ("majority", "transition")
 
 _MEMO: dict[str, ActivityModel] = {}
 _MEMO_LOCK = threading.Lock()
@@ -86,54 +79,6 @@ def stream_config_of(settings: dict[str, Any]) -> StreamConfig:
     return StreamConfig(window=int(settings["window"]), hop=int(settings["hop"]),
                         keypose=bool(settings["keypose"]), smooth=int(settings["smooth"]),
                         smooth_mode=str(settings["smooth_mode"]), train_hop=int(settings["train_hop"]))
-
-
-def window_labels(labels: np.ndarray, bounds: np.ndarray, mode: str = "majority",
-                  transition_share: float = 0.6) -> np.ndarray:
-    """Label of each window [a, b] (inclusive) of per-frame ``labels``: the activity
-    holding most of its frames (ties: the one holding the window's last frame, then the
-    first in sorted order); with ``mode="transition"``, ``transition`` when that
-    activity holds less than ``transition_share`` of the frames."""
-    if mode not in LABEL_MODES:
-        raise ValueError(f"labels must be one of {LABEL_MODES}, got {mode!r}")
-    labels = np.asarray(labels).astype(str)
-    names, codes = np.unique(labels, return_inverse=True)
-    onehot = np.zeros((len(labels) + 1, len(names)), dtype=np.int64)
-    onehot[1:][np.arange(len(labels)), codes] = 1
-    csum = np.cumsum(onehot, axis=0)
-    bounds = np.asarray(bounds, dtype=np.int64).reshape(-1, 2)
-    counts = csum[bounds[:, 1] + 1] - csum[bounds[:, 0]]
-    top = counts.max(axis=1)
-    last = codes[bounds[:, 1]]
-    best = np.where(counts[np.arange(len(bounds)), last] == top, last, counts.argmax(axis=1))
-    out = names[best].astype(object)
-    if mode == "transition":
-        share = top / (bounds[:, 1] - bounds[:, 0] + 1)
-        out[share < transition_share] = TRANSITION_CLASS
-    return out
-
-
-def stream_windows_dataset(sequences: Iterable[Sequence], config: SelectionConfig, stream: StreamConfig, *,
-                           mirror: bool = True, labels: str = "majority", transition_share: float = 0.6,
-                           keypose_windows: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """(X, y) of the steady-rate windows (every ``stream.train_hop`` frames) of labelled
-    streams (``seq.labels`` per frame), plus their mirrored copies and, with
-    ``keypose_windows``, the key-pose windows of the same streams."""
-    xs, ys = [], []
-    for seq in sequences:
-        if seq.labels is None:
-            raise ValueError(f"{seq.meta.get('id', 'sequence')}: a training stream needs per-frame labels")
-        for m in (False, True) if mirror else (False,):
-            w = sequence_sliding_windows(seq, config, stream, mirror=m, hop=stream.train_hop)
-            xs.append(w.X)
-            ys.append(window_labels(seq.labels, w.bounds, labels, transition_share))
-            if keypose_windows:
-                k = sequence_windows(seq, config, mirror=m)
-                xs.append(k.X)
-                ys.append(window_labels(seq.labels, k.bounds, labels, transition_share))
-    if not xs:
-        raise ValueError("no streams to train on")
-    return np.concatenate(xs), np.concatenate(ys)
 
 
 def _check_settings(s: dict[str, Any]) -> None:
@@ -182,7 +127,7 @@ def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, wor
                                   keypose_windows=bool(s["keypose_windows"]))
     forest = DEForestClassifier(n_estimators=int(s["n_estimators"]), unknown_threshold=float(s["unknown_threshold"]),
                                 random_state=int(s["random_state"]), n_jobs=workers)
-    return ActivityModel(config, forest, stream=stream).fit_windows(X, y)
+    return ActivityModel(config, forest, normalize=bool(s["normalize"]), stream=stream).fit_windows(X, y)
 
 
 def stream_model_path(settings: dict[str, Any] | None = None, directory: str | os.PathLike | None = None) -> Path:

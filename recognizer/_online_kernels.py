@@ -457,27 +457,62 @@ def fallback_window(S):
 
 
 # --- steady-rate (sliding) windows ------------------------------------------------
-# A ring of the last W frames' [static (60) | dynamic (72)] features; the window
-# closing at frame t is [a, t], a = max(0, t - W + 1) (`selection.sliding_windows`).
+# A ring of the last W frames' [static (60) | dynamic (72)] features, optionally
+# followed by the 8 per-frame global values of `selection.global_frame_features`;
+# the window closing at frame t is [a, t], a = max(0, t - W + 1)
+# (`selection.sliding_windows`).
 RING_WIDTH = _NS + _ND
+N_GLOBAL_FRAME = 8
+N_GLOBAL = 12
+_HEAD = J["HEAD"]
+_NECK = J["NECK"]
+_LFOOT = J["L_FOOT"]
+_RFOOT = J["R_FOOT"]
 
 
 @njit(cache=True, nogil=True)
 def ring_push(S, ring):
-    """Store the features of the frame `stage2` just processed (frame S[T] - 1)."""
+    """Store the features of the frame `stage2` just processed (frame S[T] - 1); with a
+    ring wider than RING_WIDTH also its global values (raw filled frame S[FILLED],
+    height S[H]), term by term as `selection.global_frame_features`."""
     W = ring.shape[0]
-    r = (int(S[T]) - 1) % W
+    t = int(S[T]) - 1
+    r = t % W
     for m in range(_NS):
         ring[r, m] = S[STATIC + m]
     for m in range(_ND):
         ring[r, _NS + m] = S[DYN + m]
+    if ring.shape[1] > RING_WIDTH:
+        g = RING_WIDTH
+        h = S[H]
+        F = FILLED
+        fy = min(S[F + 3 * _LFOOT + 1], S[F + 3 * _RFOOT + 1])
+        ring[r, g] = (S[F + 3 * _HEAD + 1] - fy) / h
+        ax = S[F + 3 * _NECK] - (S[F + 3 * _LHIP] + S[F + 3 * _RHIP]) * 0.5
+        ay = S[F + 3 * _NECK + 1] - (S[F + 3 * _LHIP + 1] + S[F + 3 * _RHIP + 1]) * 0.5
+        az = S[F + 3 * _NECK + 2] - (S[F + 3 * _LHIP + 2] + S[F + 3 * _RHIP + 2]) * 0.5
+        norm = np.sqrt(ax * ax + ay * ay + az * az)
+        ring[r, g + 1] = ay / norm if norm > 1e-12 else 0.0
+        ring[r, g + 2] = (S[F + 3 * _HEAD + 1] - S[F + 3 * _TORSO + 1]) / h
+        for d in range(3):
+            ring[r, g + 3 + d] = S[F + 3 * _TORSO + d] / h
+        if t == 0:
+            ring[r, g + 6] = 0.0
+            ring[r, g + 7] = 0.0
+        else:
+            q = (t - 1) % W
+            dx = ring[r, g + 3] - ring[q, g + 3]
+            dy = ring[r, g + 4] - ring[q, g + 4]
+            dz = ring[r, g + 5] - ring[q, g + 5]
+            ring[r, g + 6] = dy * S[FPS]
+            ring[r, g + 7] = np.sqrt(dx * dx + dz * dz) * S[FPS]
 
 
 @njit(cache=True, nogil=True)
-def slide_features(S, ring, out, outn):
+def slide_features(S, ring, out):
     """Features of the window [max(0, t - W + 1), t] closing at the current frame t
-    into ``out`` (and normalised into ``outn``): static at both ends, dynamic
-    max/min over `selection._dynamic_range`."""
+    into ``out`` (264, or 276 with the global values): static at both ends, dynamic
+    max/min over `selection._dynamic_range`, then the 12 global features."""
     W = ring.shape[0]
     t = int(S[T]) - 1
     a = max(0, t - W + 1)
@@ -505,10 +540,24 @@ def slide_features(S, ring, out, outn):
                 lo = v
         out[_NS + m] = hi
         out[_NS + _ND + m] = lo
-    if S[NORM] != 0.0:
-        for m in range(N_FEATURES):
-            span = S[SPAN + m]
-            outn[m] = (out[m] - S[LO + m]) / span if span > 0 else 0.0
-    else:
-        for m in range(N_FEATURES):
-            outn[m] = out[m]
+    if out.shape[0] > N_FEATURES:
+        g = RING_WIDTH
+        o = N_FEATURES
+        for k in range(3):
+            out[o + k] = ring[ra, g + k]
+            out[o + 9 + k] = ring[rt, g + k]
+        out[o + 3] = ring[rt, g + 4] - ring[ra, g + 4]
+        dx = ring[rt, g + 3] - ring[ra, g + 3]
+        dz = ring[rt, g + 5] - ring[ra, g + 5]
+        out[o + 4] = np.sqrt(dx * dx + dz * dz)
+        for k in range(2):
+            hi = -np.inf
+            lo = np.inf
+            for f in range(s, e):
+                v = ring[f % W, g + 6 + k]
+                if v > hi:
+                    hi = v
+                if v < lo:
+                    lo = v
+            out[o + 5 + k] = hi
+            out[o + 7 + k] = lo

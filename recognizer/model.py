@@ -59,6 +59,63 @@ def windows_dataset(sequences: Iterable[Sequence], config: SelectionConfig, *, m
     return np.concatenate(xs), np.asarray(ys, dtype=object)
 
 
+#: How `window_labels` labels a window cut from a labelled stream.
+LABEL_MODES = ("majority", "last", "transition")
+
+
+def window_labels(labels: np.ndarray, bounds: np.ndarray, mode: str = "majority",
+                  transition_share: float = 0.6) -> np.ndarray:
+    """Label of each window [a, b] (inclusive) of per-frame ``labels``: the activity
+    holding most of its frames (ties: the one holding the window's last frame, then the
+    first in sorted order); with ``mode="last"``, the label of its last frame (the
+    frame its answer is given at); with ``mode="transition"``, the majority, or
+    ``transition`` when that activity holds less than ``transition_share`` of the frames."""
+    if mode not in LABEL_MODES:
+        raise ValueError(f"labels must be one of {LABEL_MODES}, got {mode!r}")
+    labels = np.asarray(labels).astype(str)
+    names, codes = np.unique(labels, return_inverse=True)
+    onehot = np.zeros((len(labels) + 1, len(names)), dtype=np.int64)
+    onehot[1:][np.arange(len(labels)), codes] = 1
+    csum = np.cumsum(onehot, axis=0)
+    bounds = np.asarray(bounds, dtype=np.int64).reshape(-1, 2)
+    counts = csum[bounds[:, 1] + 1] - csum[bounds[:, 0]]
+    top = counts.max(axis=1)
+    last = codes[bounds[:, 1]]
+    best = np.where(counts[np.arange(len(bounds)), last] == top, last, counts.argmax(axis=1))
+    if mode == "last":
+        best = last
+    out = names[best].astype(object)
+    if mode == "transition":
+        share = top / (bounds[:, 1] - bounds[:, 0] + 1)
+        out[share < transition_share] = "transition"
+    return out
+
+
+def stream_windows_dataset(sequences: Iterable[Sequence], config: SelectionConfig, stream: StreamConfig, *,
+                           mirror: bool = True, labels: str = "majority", transition_share: float = 0.6,
+                           keypose_windows: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(X, y) of the steady-rate windows (every ``stream.train_hop`` frames) of labelled
+    streams (``seq.labels`` per frame), plus their mirrored copies and, with
+    ``keypose_windows``, the key-pose windows of the same streams."""
+    if keypose_windows and stream.global_features:
+        raise ValueError("keypose_windows needs stream.global_features=False (key-pose windows have 264 features)")
+    xs, ys = [], []
+    for seq in sequences:
+        if seq.labels is None:
+            raise ValueError(f"{seq.meta.get('id', 'sequence')}: a training stream needs per-frame labels")
+        for m in (False, True) if mirror else (False,):
+            w = sequence_sliding_windows(seq, config, stream, mirror=m, hop=stream.train_hop)
+            xs.append(w.X)
+            ys.append(window_labels(seq.labels, w.bounds, labels, transition_share))
+            if keypose_windows:
+                k = sequence_windows(seq, config, mirror=m)
+                xs.append(k.X)
+                ys.append(window_labels(seq.labels, k.bounds, labels, transition_share))
+    if not xs:
+        raise ValueError("no streams to train on")
+    return np.concatenate(xs), np.concatenate(ys)
+
+
 class ActivityModel:
     """Selection (Approach I or II) + optional min-max normalisation + DE forest.
 

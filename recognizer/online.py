@@ -163,8 +163,15 @@ class StreamingRecognizer:
         if self._threshold > 0 and np.any(self.classes == UNKNOWN):
             raise ValueError(f"a class is named {UNKNOWN!r}: unknown_threshold > 0 would be ambiguous")
         self._proba_one = forest.predict_proba_one
+        if stream is None:
+            stream = getattr(model, "stream_config", None)
+        if stream is not None and not isinstance(stream, StreamConfig):
+            raise TypeError(f"stream must be a selection.StreamConfig, got {type(stream).__name__}")
+        self.stream = stream
+        # a model whose steady windows carry the global features classifies those only
+        self._kp_events = stream is None or not stream.global_features
         lo = span = None
-        if model.normalizer is not None:
+        if model.normalizer is not None and self._kp_events:
             lo = np.asarray(model.normalizer.min_, dtype=np.float64)
             span = np.asarray(model.normalizer.max_, dtype=np.float64) - lo
             if lo.shape != (_k.N_FEATURES,):
@@ -178,14 +185,11 @@ class StreamingRecognizer:
         self._cal_P = np.empty((self._n_cal, N_JOINTS, 3))
         self._cal_R = np.empty((self._n_cal, N_JOINTS, 3))
         self._cal_C = np.empty((self._n_cal, N_JOINTS))
-        if stream is None:
-            stream = getattr(model, "stream_config", None)
-        if stream is not None and not isinstance(stream, StreamConfig):
-            raise TypeError(f"stream must be a selection.StreamConfig, got {type(stream).__name__}")
-        self.stream = stream
-        self._ring = None if stream is None else np.zeros((stream.window, _k.RING_WIDTH))
-        self._steady_x = np.zeros(_k.N_FEATURES)
-        self._steady_xn = np.zeros(_k.N_FEATURES)
+        self._ring = None if stream is None else np.zeros(
+            (stream.window, _k.RING_WIDTH + (_k.N_GLOBAL_FRAME if stream.global_features else 0)))
+        n_steady = _k.N_FEATURES if stream is None else stream.n_features
+        self._steady_x = np.zeros(n_steady)
+        self._normalize = model.normalizer.transform if model.normalizer is not None else None
         self._cos = self._S[_k.COS:_k.COS + _k.N_ANGLES]
         self._acos = self._S[_k.ACOS:_k.ACOS + _k.N_ANGLES]
         self.reset()
@@ -299,15 +303,16 @@ class StreamingRecognizer:
         event = None
         if code & _k.KP_FRAME0:
             self._kp, self._t_kp = 0, self._t0
-        if code & _k.WINDOW:
+        if code & _k.WINDOW and self._kp_events:
             event = self._event(self._kp, n, self._t_kp, t, False)
         if code & _k.KP_NOW:
             self._kp, self._t_kp = n, t
         return event, steady
 
     def _steady_event(self, n) -> Event:
-        _k.slide_features(self._S, self._ring, self._steady_x, self._steady_xn)
-        shares = self._proba_one(self._steady_xn)
+        x = self._steady_x
+        _k.slide_features(self._S, self._ring, x)
+        shares = self._proba_one(x if self._normalize is None else self._normalize(x[None])[0])
         best = int(shares.argmax())
         label = self.classes[best]
         if self._threshold > 0 and shares[best] < self._threshold:
@@ -353,7 +358,7 @@ class StreamingRecognizer:
         than two key poses were found (the offline pipeline's ``fallback``
         window), else None (every window has already been reported). The state is
         kept; call `reset` to start a new stream."""
-        if self._n == 0 or self._S[_k.NKP] >= 2:
+        if self._n == 0 or self._S[_k.NKP] >= 2 or not self._kp_events:
             return None
         _k.fallback_window(self._S)
         return self._event(0, self._n - 1, self._t0, self._t_last, True)

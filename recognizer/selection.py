@@ -28,12 +28,22 @@ from .features import (
     triangle_normals,
     velocities,
 )
-from .preprocess import CALIBRATION_FRAMES, FILL_MODES, HEIGHT_MODES, preprocess
+from .preprocess import (
+    CALIBRATION_FRAMES,
+    FILL_MODES,
+    HEIGHT_MODES,
+    _check_positions,
+    _height_or_raw,
+    calibration_heights,
+    fill_untracked,
+    preprocess,
+)
 from .skeleton import (
     ANGLE_TRIPLETS,
     DISTANCE_PAIRS,
     JOINTS,
     NORMAL_TRIPLETS,
+    J,
     PROJECTION_NAMES,
     VELOCITY_JOINTS,
     Sequence,
@@ -445,6 +455,14 @@ class StreamConfig:
     window : frames per window (>= 2).
     hop : frames between two answers (>= 1).
     keypose : the key-pose windows answer too (each closes with its own answer).
+    global_features : add `N_GLOBAL` body-in-the-room features that the
+        preprocessing (torso at the origin, torso plane facing the camera)
+        removes: at both ends the vertical extent head - lower foot, the body
+        axis' vertical component (hips centre -> neck, camera y) and head over
+        torso; the torso's vertical and horizontal displacement over the window;
+        max and min of its vertical and horizontal speed (`global_frame_features`).
+        All in heights and seconds, and unchanged by mirroring. The key-pose
+        windows do not have them, so ``keypose`` needs ``global_features=False``.
     smooth : causal smoothing of the class shares over the answers: the mean of
         the last ``smooth`` answers' shares (``smooth_mode="mean"``; 1 = none)
         or an exponential average with weight 1 / smooth on the newest
@@ -455,6 +473,7 @@ class StreamConfig:
     window: int = 45
     hop: int = 5
     keypose: bool = False
+    global_features: bool = True
     smooth: int = 1
     smooth_mode: str = "mean"
     train_hop: int = 5
@@ -466,8 +485,67 @@ class StreamConfig:
                 raise ValueError(f"StreamConfig.{name} must be an integer >= {lo}, got {v!r}")
         if not isinstance(self.keypose, (bool, np.bool_)):
             raise ValueError(f"StreamConfig.keypose must be a bool, got {self.keypose!r}")
+        if not isinstance(self.global_features, (bool, np.bool_)):
+            raise ValueError(f"StreamConfig.global_features must be a bool, got {self.global_features!r}")
+        if self.keypose and self.global_features:
+            raise ValueError("StreamConfig: keypose answers need global_features=False (key-pose windows "
+                             "have the 264 Approach II features only)")
         if self.smooth_mode not in SMOOTH_MODES:
             raise ValueError(f"StreamConfig.smooth_mode must be one of {SMOOTH_MODES}, got {self.smooth_mode!r}")
+
+
+    @property
+    def n_features(self) -> int:
+        """Features of a steady window: 264, + `N_GLOBAL` with ``global_features``."""
+        return n_features() + (N_GLOBAL if self.global_features else 0)
+
+
+#: Per-frame global values (`global_frame_features`) and window features (`StreamConfig.global_features`).
+N_GLOBAL_FRAME = 8
+N_GLOBAL = 12
+GLOBAL_NAMES = ("extent_first", "axis_y_first", "head_over_torso_first", "torso_dy", "torso_dh",
+                "torso_vy_max", "torso_vh_max", "torso_vy_min", "torso_vh_min",
+                "extent_last", "axis_y_last", "head_over_torso_last")
+_HEAD, _NECK, _TORSO, _LHIP, _RHIP, _LFOOT, _RFOOT = (J[n] for n in ("HEAD", "NECK", "TORSO", "L_HIP", "R_HIP",
+                                                                   "L_FOOT", "R_FOOT"))
+
+
+def global_frame_features(R: np.ndarray, h, fps: float) -> np.ndarray:
+    """(T, 8) per-frame values of the raw (filled) frames R (T, 15, 3) divided by the
+    height h (a number or one per frame): [extent, axis_y, head_over_torso, torso x, y,
+    z, torso vertical speed, torso horizontal speed] (speeds per second, 0 at frame 0).
+    The arithmetic is that of `recognizer._online_kernels.ring_push`, term by term."""
+    R = np.asarray(R, dtype=np.float64)
+    T = R.shape[0]
+    h = np.broadcast_to(np.asarray(h, dtype=np.float64), (T,))
+    G = np.zeros((T, N_GLOBAL_FRAME))
+    G[:, 0] = (R[:, _HEAD, 1] - np.minimum(R[:, _LFOOT, 1], R[:, _RFOOT, 1])) / h
+    ax = R[:, _NECK, 0] - (R[:, _LHIP, 0] + R[:, _RHIP, 0]) * 0.5
+    ay = R[:, _NECK, 1] - (R[:, _LHIP, 1] + R[:, _RHIP, 1]) * 0.5
+    az = R[:, _NECK, 2] - (R[:, _LHIP, 2] + R[:, _RHIP, 2]) * 0.5
+    norm = np.sqrt(ax * ax + ay * ay + az * az)
+    G[:, 1] = np.where(norm > 1e-12, ay / np.where(norm > 1e-12, norm, 1.0), 0.0)
+    G[:, 2] = (R[:, _HEAD, 1] - R[:, _TORSO, 1]) / h
+    G[:, 3] = R[:, _TORSO, 0] / h
+    G[:, 4] = R[:, _TORSO, 1] / h
+    G[:, 5] = R[:, _TORSO, 2] / h
+    if T > 1:
+        dx = G[1:, 3] - G[:-1, 3]
+        dy = G[1:, 4] - G[:-1, 4]
+        dz = G[1:, 5] - G[:-1, 5]
+        G[1:, 6] = dy * fps
+        G[1:, 7] = np.sqrt(dx * dx + dz * dz) * fps
+    return G
+
+
+def _global_window_features(G: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, 12) `GLOBAL_NAMES` of windows [a_i, b_i] from per-frame values G."""
+    rng = np.array([_dynamic_range(int(s), int(e)) for s, e in zip(a, b)], dtype=np.int64).reshape(-1, 2)
+    gmax, gmin = _segment_maxmin(G[:, 6:8], rng[:, 0], rng[:, 1])
+    dx = G[b, 3] - G[a, 3]
+    dz = G[b, 5] - G[a, 5]
+    disp = np.stack([G[b, 4] - G[a, 4], np.sqrt(dx * dx + dz * dz)], axis=1)
+    return np.concatenate([G[a, 0:3], disp, gmax, gmin, G[b, 0:3]], axis=1)
 
 
 def sliding_bounds(T: int, window: int, hop: int) -> np.ndarray:
@@ -477,10 +555,11 @@ def sliding_bounds(T: int, window: int, hop: int) -> np.ndarray:
     return np.stack([np.maximum(b - window + 1, 0), b], axis=1).reshape(-1, 2)
 
 
-def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int) -> Windows:
+def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int, G: np.ndarray | None = None) -> Windows:
     """The steady-rate windows of a preprocessed sequence (see `StreamConfig`): what
     `recognizer.online.StreamingRecognizer` reports frame by frame, from the whole
-    sequence at once (same bounds, same features)."""
+    sequence at once (same bounds, same features). With ``G`` (the sequence's
+    `global_frame_features`) the `N_GLOBAL` global features follow the 264."""
     P = _check_P(P)
     if window < 2 or hop < 1:
         raise ValueError(f"window must be >= 2 and hop >= 1, got {window} and {hop}")
@@ -488,6 +567,12 @@ def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int) -> Windows
     static, dyn = _per_frame_features(P, fps)
     X = _bounded_features(static, dyn, bounds[:, 0], bounds[:, 1]) if len(bounds) else \
         np.zeros((0, n_features()))
+    if G is not None:
+        if G.shape != (P.shape[0], N_GLOBAL_FRAME):
+            raise ValueError(f"G must be ({P.shape[0]}, {N_GLOBAL_FRAME}), got {G.shape}")
+        X = np.ascontiguousarray(np.concatenate(
+            [X, _global_window_features(G, bounds[:, 0], bounds[:, 1]) if len(bounds)
+             else np.zeros((0, N_GLOBAL))], axis=1))
     return Windows(X=X, bounds=bounds, key_poses=np.zeros(0, dtype=np.int64), fallback=False)
 
 
@@ -499,7 +584,19 @@ def sequence_sliding_windows(seq: Sequence, config: SelectionConfig, stream: Str
         raise ValueError("steady-rate windows use the Approach II features (config.approach must be 2)")
     P = preprocess(seq, mirror=mirror, fill=config.fill_untracked, fill_mode=config.fill_mode,
                    height_mode=config.height_mode, calibration_frames=config.calibration_frames)
-    return sliding_windows(P, seq.fps, stream.window, stream.hop if hop is None else hop)
+    G = None
+    if stream.global_features:
+        conf = seq.confidence
+        if config.fill_untracked:
+            R = fill_untracked(seq.positions, conf, causal=config.fill_mode == "causal")
+        else:
+            R = _check_positions(seq.positions)
+        if config.height_mode == "calibration":
+            h = calibration_heights(R, conf, config.calibration_frames, raw=seq.positions)
+        else:
+            h = _height_or_raw(R, conf, seq.positions)
+        G = global_frame_features(R, h, seq.fps)     # mirroring leaves these values unchanged
+    return sliding_windows(P, seq.fps, stream.window, stream.hop if hop is None else hop, G)
 
 
 def sequence_windows(seq: Sequence, config: SelectionConfig | None = None, *, mirror: bool = False) -> Windows:

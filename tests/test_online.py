@@ -328,3 +328,79 @@ def test_causal_fill_only_looks_back():
     np.testing.assert_array_equal(full[:5, J["R_KNEE"]], full[:5, J["TORSO"]])
     back = fill_untracked(seq.positions, seq.confidence)
     assert not np.allclose(back[:5, J["R_KNEE"]], full[:5, J["R_KNEE"]])
+
+
+# --- steady-rate windows (selection.StreamConfig) --------------------------------------
+
+from recognizer.model import stream_windows_dataset, window_labels  # noqa: E402
+from recognizer.selection import StreamConfig, sliding_bounds  # noqa: E402
+
+
+def _steady_model(stream, cfg=None, normalize=False):
+    cfg = cfg or causal_config()
+    X, y = stream_windows_dataset(make_dataset(n_frames=200), cfg, stream, mirror=True)
+    return ActivityModel(cfg, _forest(), normalize=normalize, stream=stream).fit_windows(X, y)
+
+
+STEADY_CASES = {
+    "global": (StreamConfig(window=30, hop=4), None, False),
+    "global-normalised-filled": (StreamConfig(window=17, hop=3), causal_config(fill_untracked=True,
+                                                                               calibration_frames=7), True),
+    "plain+keypose": (StreamConfig(window=25, hop=5, global_features=False, keypose=True), None, True),
+}
+
+
+@pytest.mark.parametrize("case", sorted(STEADY_CASES))
+def test_steady_events_equal_offline(case):
+    stream, cfg, norm = STEADY_CASES[case]
+    model = _steady_model(stream, cfg, norm)
+    n_steady = 0
+    for seq in _test_sequences():
+        rec = StreamingRecognizer(model, fps=seq.fps)
+        times = 7.0 + np.arange(len(seq)) / seq.fps
+        events = rec.push_many(seq.positions, seq.confidence, times)
+        steady = [e for e in events if e.kind == "steady"]
+        keyp = [e for e in events if e.kind == "keypose"]
+        pred = model.predict_steady(seq)
+        w = pred.windows
+        assert len(steady) == len(w) == len(seq) // stream.hop
+        np.testing.assert_array_equal(np.array([e.bounds for e in steady]), w.bounds)
+        np.testing.assert_array_equal(w.bounds, sliding_bounds(len(seq), stream.window, stream.hop))
+        assert w.X.shape[1] == stream.n_features
+        np.testing.assert_allclose(np.array([e.features for e in steady]), w.X, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.array([e.shares for e in steady]), pred.proba, rtol=0, atol=1e-12)
+        assert [e.activity for e in steady] == list(pred.labels)
+        for e in steady:
+            assert e.key_pose == e.last and e.t_last == pytest.approx(7.0 + e.last / seq.fps)
+            assert e.t_first == pytest.approx(7.0 + e.first / seq.fps)
+        if stream.keypose:        # the key-pose events are still those of the offline pipeline
+            kp_pred = model.predict(seq)
+            assert [e.bounds for e in keyp] == [tuple(b) for b in kp_pred.windows.bounds][:len(keyp)]
+            assert [e.activity for e in keyp] == list(kp_pred.labels)[:len(keyp)]
+        else:
+            assert keyp == []
+        n_steady += len(steady)
+    assert n_steady > 100
+
+
+def test_sliding_bounds_and_window_labels():
+    b = sliding_bounds(12, 5, 3)
+    np.testing.assert_array_equal(b, [[0, 2], [1, 5], [4, 8], [7, 11]])
+    assert sliding_bounds(2, 5, 3).shape == (0, 2)
+    labels = np.array(["a"] * 6 + ["b"] * 4)
+    bounds = np.array([[0, 9], [3, 9], [5, 8], [6, 9]])
+    assert list(window_labels(labels, bounds)) == ["a", "b", "b", "b"]   # [3, 9]: a 3, b 4
+    assert list(window_labels(labels, bounds, "last")) == ["b", "b", "b", "b"]
+    assert list(window_labels(labels, [[0, 9], [1, 9]], "transition", 0.6)) == ["a", "transition"]
+    with pytest.raises(ValueError, match="labels must be one of"):
+        window_labels(labels, bounds, "vote")
+
+
+def test_stream_config_validation():
+    with pytest.raises(ValueError, match="StreamConfig.window"):
+        StreamConfig(window=1)
+    with pytest.raises(ValueError, match="keypose answers need global_features=False"):
+        StreamConfig(keypose=True)
+    with pytest.raises(ValueError, match="smooth_mode"):
+        StreamConfig(smooth_mode="median")
+    assert StreamConfig().n_features == 276 and StreamConfig(global_features=False).n_features == 264
