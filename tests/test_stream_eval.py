@@ -287,3 +287,16 @@ def test_end_to_end_small_run_writes_json_and_timeline(tmp_path, small_model_pat
     r2 = json.loads(out2.read_text())
     r.pop("settings"), r2.pop("settings")
     assert r == r2
+
+
+def test_bad_arguments_give_clear_errors(tmp_path, capsys):
+    bad = tmp_path / "nope.npz"
+    assert se.main_stream_eval(["--recognizer", str(bad), "--episodes", "1", "--fall-free-hours", "0",
+                                "--quiet"]) == 2
+    assert "nope.npz" in capsys.readouterr().err
+    assert se.main_stream_eval(["--episodes", "0", "--quiet"]) == 2
+    assert "episodes must be >= 1" in capsys.readouterr().err
+    assert se.main_stream_eval(["--real-data", str(tmp_path / "missing"), "--quiet"]) == 2
+    assert "--real-data" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--fall-params needs a fall detector"):
+        se.make_stream_recognizer(None, "none", "params.json")
