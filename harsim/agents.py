@@ -57,7 +57,7 @@ from recognizer._io import atomic_savez, atomic_write_json
 from .env import ACTIONS, ALERT, RESPONSE_ACTIONS, WAIT, V1Layout, response_for
 
 AGENT_FORMAT_VERSION = 2
-SHARE_BINS = (0.3, 0.45, 0.65)  # share bin edges of the tabular state (0.3: the reactive threshold)
+SHARE_BINS = (0.15, 0.3, 0.5)  # share bin edges of the tabular state (0.15: the reactive threshold)
 FALLING = "falling"
 
 
@@ -138,7 +138,7 @@ class ReactiveAgent:
     ----------
     classes : sequence of str
         The recognizer's classes (``env.classes``), in observation order.
-    threshold : float, default=0.3
+    threshold : float, default=0.15 (chosen on validation seeds: 0.0-0.15 beat 0.25 and 0.3 clearly)
         Minimum winning share of an answer to respond to it.
     alert_threshold : float, default=0.5
         Minimum share of a ``falling`` answer of the recognizer itself to alert on it
@@ -147,10 +147,13 @@ class ReactiveAgent:
 
     name = "reactive"
 
-    def __init__(self, classes, *, threshold: float = 0.3, alert_threshold: float = 0.5):
+    def __init__(self, classes, *, threshold: float = 0.15, alert_threshold: float = 0.5, alert_state: int = 2):
         if not (0 <= threshold <= 1 and 0 <= alert_threshold <= 1):
             raise ValueError(f"ReactiveAgent: thresholds must be in [0, 1], got threshold={threshold}, "
                              f"alert_threshold={alert_threshold}")
+        if alert_state not in (1, 2):
+            raise ValueError(f"ReactiveAgent: alert_state must be 1 (suspected) or 2 (confirmed), got {alert_state!r}")
+        self.alert_state = int(alert_state)
         self.classes = [str(c) for c in classes]
         self.threshold, self.alert_threshold = float(threshold), float(alert_threshold)
         self.actions = np.array([ACTIONS.index(response_for(c)) for c in self.classes], dtype=np.int64)
@@ -163,7 +166,7 @@ class ReactiveAgent:
 
     def rule(self, label: int, share: float, unknown: bool, fall: int, answered: int) -> int:
         """The rule's action for one decision state (also the prior of `TabularAgent`)."""
-        if fall == 2:
+        if fall >= self.alert_state:
             return WAIT if answered == ALERT else ALERT
         if label < 0 or unknown:
             return WAIT
@@ -177,7 +180,7 @@ class ReactiveAgent:
         v = self._view
         obs = v.check(obs)
         fall = v.fall_state(obs, v.L)
-        if fall == 2 and not self._alerted:
+        if fall >= self.alert_state and not self._alerted:
             self._alerted = True
             v.decision(obs)
             return ALERT
@@ -185,7 +188,7 @@ class ReactiveAgent:
             self._alerted = False
         if not v.decision(obs):
             return WAIT
-        if fall == 2:
+        if fall >= self.alert_state:
             return WAIT
         label, share = v.leading(obs)
         a = self.rule(label, share, obs[v.L.unknown] >= 0.5, fall, v.last_action(obs))
@@ -618,6 +621,10 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
     _seeds_or_error(ap, args.seed, args.episodes, ("train", "validation", "test"), "evaluation")
+    if args.agent == "sb3" and not args.model:
+        print("harsim evaluate-agent: error: --agent sb3 needs --model FILE (from harsim train-agent --algo "
+              "ppo|dqn)", file=sys.stderr)
+        return 1
     try:
         sims = episode_pool(range(args.seed, args.seed + args.episodes), duration_s=args.duration,
                             progress=not args.quiet)

@@ -585,7 +585,8 @@ class AssistiveRobotV1Env(gym.Env):
     Parameters
     ----------
     model : ActivityModel, path or None
-        The recognizer (None: `harsim.wrappers.default_model`).
+        The recognizer (None: the stream recognizer `harsim.stream_model.default_stream_model`,
+        trained once on training-split scenarios and cached).
     fall_detector : object, "default" or None
         A fall detector as `StreamRecognizer` takes it (``reset()``,
         ``push(frame, confidence, t) -> 0/1/2``, ``armed``); "default":
@@ -629,7 +630,12 @@ class AssistiveRobotV1Env(gym.Env):
                              "n_scenarios is not used")
         self.stream = ActivityStreamEnv(render_mode=render_mode, **stream_kwargs)
         self.render_mode = render_mode
-        self.model, model_key = _resolve_model(model)
+        if model is None:
+            from .stream_model import default_stream_model, stream_model_path
+
+            self.model, model_key = default_stream_model(), f"stream-default:{stream_model_path().name}"
+        else:
+            self.model, model_key = _resolve_model(model)
         if isinstance(fall_detector, str):
             if fall_detector != "default":
                 raise ValueError(f"fall_detector must be a detector, 'default' or None, got {fall_detector!r}")

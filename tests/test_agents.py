@@ -85,9 +85,18 @@ def test_tabular_update_is_a_sample_average_with_the_prior_counted():
     assert agent.choose(s) == ACTIONS.index("follow")
 
 
+def small_model_path():
+    """The built-in key-pose recognizer's file (trained in seconds; the agents work with any
+    recognizer, the default stream recognizer takes a minute to train on a fresh machine)."""
+    from harsim.wrappers import MODEL_DIR, TRAINING_SETTINGS, _settings_key, default_model
+
+    default_model()
+    return str(MODEL_DIR / f"default-{_settings_key(TRAINING_SETTINGS)}.npz")
+
+
 @pytest.fixture(scope="module")
 def env():
-    e = make_env(duration_s=20.0)
+    e = make_env(small_model_path(), duration_s=20.0)
     yield e
     e.close()
 
@@ -160,18 +169,19 @@ def test_training_is_deterministic_and_learns_from_reward(env):
 def test_cli_train_then_evaluate(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "agent.npz"
-    assert main_train_agent(["--episodes", "2", "--duration", "6", "--out", str(out), "--quiet"]) == 0
+    rec = ["--recognizer", small_model_path()]
+    assert main_train_agent(["--episodes", "2", "--duration", "6", "--out", str(out), "--quiet", *rec]) == 0
     assert "trained 2 episodes" in capsys.readouterr().out
     js = tmp_path / "m.json"
     assert main_evaluate_agent(["--agent", "learned", "--model", str(out), "--episodes", "2", "--duration", "6",
-                                "--json", str(js), "--quiet"]) == 0
+                                "--json", str(js), "--quiet", *rec]) == 0
     m = json.loads(js.read_text())
     assert m["seed"] == 2_000_000 and m["episodes"] == 2 and "fall_detection_rate" in m   # the test split
     assert "mean return" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main_train_agent(["--episodes", "2", "--seed", "2000000", "--out", str(out), "--quiet"])  # test seeds
     assert "training" in capsys.readouterr().err
-    assert main_evaluate_agent(["--agent", "sb3", "--episodes", "1", "--duration", "10", "--quiet"]) == 1
+    assert main_evaluate_agent(["--agent", "sb3", "--episodes", "1", "--duration", "6", "--quiet", *rec]) == 1
     assert "--model" in capsys.readouterr().err
 
 
@@ -189,7 +199,8 @@ def test_sb3_agent_trains_for_a_frame_budget_and_loads(tmp_path, env):
     from harsim.sb3 import load_sb3, train_sb3
 
     sims = scenario_pool([3], duration_s=20.0, workers=1, progress=False)
-    path, frames = train_sb3("ppo", 700, sims=sims, out=tmp_path / "ppo", seed=0, duration_s=20.0, n_envs=1,
+    path, frames = train_sb3("ppo", 700, sims=sims, recognizer=small_model_path(), out=tmp_path / "ppo", seed=0,
+                             duration_s=20.0, n_envs=1,
                              progress=False, hyper={"n_steps": 64, "batch_size": 32, "n_epochs": 1})
     assert path.suffix == ".zip" and path.is_file() and 700 <= frames < 700 + 600
     meta = json.loads(path.with_name(path.name + ".json").read_text())

@@ -50,6 +50,7 @@ def onset_frame(env) -> int:
 
 
 # --------------------------------------------------------------------------- API
+@pytest.mark.filterwarnings("ignore:.*out of date.*:DeprecationWarning")   # gymnasium: v1 is registered
 @pytest.mark.filterwarnings("error")
 @pytest.mark.parametrize("env_id", IDS)
 def test_check_env_passes_without_warnings(env_id):
@@ -209,18 +210,26 @@ def test_rgb_array_frame(env_id):
 V1_ID = "harsim/AssistiveRobot-v1"
 
 
+def small_model():
+    """The built-in key-pose recognizer (trained in seconds; v1 works with any model, the stream
+    recognizer that v1 uses by default takes a minute to train on a fresh machine)."""
+    from harsim.wrappers import default_model
+
+    return default_model()
+
+
 @pytest.fixture(scope="module")
 def v1():
     from harsim.env import AssistiveRobotV1Env
 
-    e = AssistiveRobotV1Env(duration_s=15.0)
+    e = AssistiveRobotV1Env(model=small_model(), duration_s=15.0)
     yield e
     e.close()
 
 
 @pytest.mark.filterwarnings("error")
 def test_v1_check_env_passes_without_warnings():
-    env = gym.make(V1_ID, duration_s=8.0)
+    env = gym.make(V1_ID, model=small_model(), duration_s=8.0)
     assert gym.spec(V1_ID).max_episode_steps == MAX_EPISODE_STEPS
     check_env(env.unwrapped)
     obs, info = env.reset(seed=0)
@@ -283,21 +292,21 @@ def test_v1_seeds_pools_and_errors():
     from harsim.env import AssistiveRobotV1Env
     from harsim.pool import simulated_scenarios
 
-    env = AssistiveRobotV1Env(duration_s=5.0, split="validation")
+    env = AssistiveRobotV1Env(model=small_model(), duration_s=5.0, split="validation")
     env.reset(seed=2_000_003)
     assert env.stream.scenario.seed == 2_000_003                     # episode seed = scenario seed
     env.reset(seed=5_000_000)                                        # outside the splits: drawn from the split
     assert 1_000_000 <= env.stream.scenario.seed < 2_000_000
     sims = simulated_scenarios([CALM], workers=1, progress=False)
-    pooled = AssistiveRobotV1Env(scenarios=sims)
+    pooled = AssistiveRobotV1Env(model=small_model(), scenarios=sims)
     obs, info = pooled.reset(seed=1)
     assert pooled.stream.scenario == CALM and obs in pooled.observation_space
     obs2, _ = pooled.reset(options={"simulated": sims[0]})
     np.testing.assert_array_equal(obs, obs2)
     with pytest.raises(ValueError, match="split"):
-        AssistiveRobotV1Env(split="holdout")
+        AssistiveRobotV1Env(model=small_model(), split="holdout")
     with pytest.raises(ValueError, match="n_scenarios"):
-        AssistiveRobotV1Env(n_scenarios=3)
+        AssistiveRobotV1Env(model=small_model(), n_scenarios=3)
     with pytest.raises(ValueError, match="do not apply"):
         pooled.reset(options={"simulated": sims[0], "duration_s": 3.0})
 
