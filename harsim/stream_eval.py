@@ -17,7 +17,8 @@ validation 1,000,000 - 1,999,999      choosing settings (windows, thresholds, bu
 test       2,000,000 - 2,999,999      reported figures: `stream-eval`'s default
 ========== ========================== ===================================================
 
-``--seed S`` (default 2,000,000, the first test seed) is the first episode
+``--seed S`` (default 2,000,000, the first test seed; ``--split validation``
+starts at 1,000,000 and checks every seed is a validation one) is the first episode
 seed: the episodes are S .. S+N-1 and the fall-free streams S+100,000 ..
 (``FALL_FREE_OFFSET``; fixed whatever N, so runs of different sizes share the
 cached streams). Every seed used must lie in one split, else the command
@@ -36,6 +37,9 @@ What is streamed
   without any look-alike is skipped (the next seed is taken) and counted.
 * ``--real-data DIR``: the real CAD-60 recordings (`recognizer.cad60`), each
   streamed on its own from a reset; they hold no fall.
+
+The metrics follow online action detection on skeleton streams (OAD,
+PKU-MMD: per-frame scores of the current answer, start latency).
 
 Scoring (`score_stream`, a pure function of the true labels, the falls and the `Track`)
 --------------------------------------------------------------------------------------
@@ -498,29 +502,31 @@ def real_data_scores(folder, recognizer, *, progress: bool = True) -> list[Strea
     return out
 
 
-def _check_seeds(seeds: list[int]) -> str:
+def _check_seeds(seeds: list[int], split: str | None = None) -> str:
     from .seeds import check_split
 
-    return check_split(seeds)
+    return check_split(seeds, split)
 
 
 def stream_eval(model=None, *, episodes: int = 200, seed: int | None = None, fall_free_hours: float = 20.0,
                 noise: float = 1.0, episode_s: float = 60.0, stream_s: float = 600.0,
                 fall_free_seed: int | None = None, real_data=None, workers: int | None = None,
                 fall_detector="default", fall_params: str | None = None, progress: bool = True,
-                keep_episode: int | None = 0, recipe=None) -> tuple[dict[str, Any], dict | None]:
+                keep_episode: int | None = 0, recipe=None, split: str | None = None
+                ) -> tuple[dict[str, Any], dict | None]:
     """Run the benchmark. Returns (the figures, the kept episode for `plot_timeline` or None).
 
     ``model``: an `ActivityModel`, a path to one, or None (the default
     recognizer). Seeds: see the module docstring (ValueError when they
-    straddle splits).
+    straddle splits); ``split`` names the split the seeds must be in, and
+    without ``seed`` the episodes start at its first seed (default: test).
     """
     from tqdm import tqdm
 
     from recognizer.model import ActivityModel
 
     from .pool import iter_simulated
-    from .seeds import TEST
+    from .seeds import SPLITS
 
     if isinstance(episodes, bool) or int(episodes) < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes!r}")
@@ -530,7 +536,9 @@ def stream_eval(model=None, *, episodes: int = 200, seed: int | None = None, fal
         raise ValueError(f"noise must be >= 0, got {noise!r}")
     if not (episode_s > 0 and stream_s > 0):
         raise ValueError("episode_s and stream_s must be > 0")
-    seed = TEST.start if seed is None else int(seed)
+    if split is not None and split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; known: {', '.join(SPLITS)}")
+    seed = SPLITS[split or "test"].start if seed is None else int(seed)
     ff_seed = seed + FALL_FREE_OFFSET if fall_free_seed is None else int(fall_free_seed)
     if seed < 0 or ff_seed < 0:
         raise ValueError("seeds must be >= 0")
@@ -538,7 +546,7 @@ def stream_eval(model=None, *, episodes: int = 200, seed: int | None = None, fal
     ep_plans = episode_plans(seed, int(episodes), episode_s)
     ff_plans, skipped = fall_free_plans(ff_seed, fall_free_hours, stream_s)
     used = [p.seed for p in ep_plans] + [p.seed for p in ff_plans]
-    split = _check_seeds(used)
+    split = _check_seeds(used, split)
     if model is None:
         model, model_name = _default_model()
     elif isinstance(model, (str, Path)):
@@ -721,7 +729,7 @@ def _json_safe(v):
 _EPILOG = """seeds (harsim.seeds): train 0-999,999 (fitting recognizers, fall detectors, agents),
 validation 1,000,000-1,999,999 (choosing settings), test 2,000,000-2,999,999 (reported figures;
 the default). Episodes use seeds S..S+N-1, fall-free streams S+100,000.. (or --fall-free-seed);
-all of them must lie in one split.
+all of them must lie in one split (--split validation: tune there, starting at 1,000,000).
 
 scoring: every frame of the episodes counts; an answer of none yet, unknown or transition is
 wrong (coverage: share of frames with an activity answer). A fall alarm is the detector's confirmed
@@ -733,12 +741,16 @@ from the physics onset, clipped at 0; one already on before the segment does not
 def main_stream_eval(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="harsim stream-eval", epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="The stream benchmark: seeded scenarios scored per frame on the recognizer's current "
+        description="The stream benchmark: seeded scenarios scored per frame on the recognizer's current\n"
                     "answer (what an agent sees), falls and false fall alarms.")
     ap.add_argument("--recognizer", default=None, metavar="MODEL.npz",
                     help="recognizer model (default: the built-in stream recognizer)")
     ap.add_argument("--episodes", type=int, default=200, help="fall episodes, one fall each (default 200)")
-    ap.add_argument("--seed", type=int, default=None, help="first episode seed (default 2,000,000: test split)")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="first episode seed (default: the first seed of --split)")
+    ap.add_argument("--split", choices=("train", "validation", "test"), default=None,
+                    help="the split every seed must be in (default: test when --seed is not given, else "
+                         "the split of the seeds)")
     ap.add_argument("--fall-free-hours", type=float, default=20.0, metavar="H",
                     help="hours of fall-free streams with look-alikes (default 20)")
     ap.add_argument("--fall-free-seed", type=int, default=None, help="first fall-free seed (default seed+100,000)")
@@ -769,7 +781,7 @@ def main_stream_eval(argv: list[str] | None = None) -> int:
                                    fall_free_seed=args.fall_free_seed, real_data=args.real_data,
                                    workers=args.workers, fall_detector=args.fall_detector,
                                    fall_params=args.fall_params, progress=not args.quiet,
-                                   keep_episode=args.plot_episode if args.plot else None)
+                                   keep_episode=args.plot_episode if args.plot else None, split=args.split)
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"harsim stream-eval: error: {exc}", file=sys.stderr)
         return 2

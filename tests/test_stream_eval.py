@@ -238,6 +238,8 @@ def test_seeds_straddling_splits_are_refused():
         se.stream_eval(episodes=1, seed=2_950_000, fall_free_hours=0.01)
     assert se.main_stream_eval(["--episodes", "3", "--seed", "1999999", "--fall-free-hours", "0",
                                 "--quiet"]) == 2
+    with pytest.raises(ValueError, match="expected seeds of the validation split"):
+        se.stream_eval(episodes=2, seed=2_000_000, fall_free_hours=0, split="validation")
 
 
 def test_help_documents_the_three_seed_ranges(capsys):
