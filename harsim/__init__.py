@@ -1,6 +1,36 @@
-"""harsim: MuJoCo humanoid, Kinect sensor model and Gymnasium environments (built on `recognizer`)."""
+"""harsim: MuJoCo humanoid, Kinect sensor model and Gymnasium environments (built on `recognizer`).
+
+Importing harsim selects numba's fork-safe threading layer (`_use_forksafe_numba_threads`):
+numba picks, by default, TBB, else OpenMP, else its own workqueue; the wheels'
+OpenMP layer is GNU OpenMP (libgomp), which cannot survive ``fork()`` once it has
+run: a child forked after any parallel kernel (occlusion ray casts, forest fit or
+predict) aborts with "fork() called from a process already using GNU OpenMP" at its
+first parallel region. That is what broke ``gymnasium.make_vec(id, n,
+vectorization_mode="async")`` (fork context on Linux) after a simulation or
+``check_env``. ``NUMBA_THREADING_LAYER=forksafe`` makes numba take TBB when it is
+installed, else the workqueue layer (on Linux it never takes GNU OpenMP), both safe
+to fork; the workqueue layer must not be entered from two Python threads at once,
+which no harsim or recognizer code does. A value the user set in the environment
+is kept.
+"""
 __version__ = "0.1.0"
 
-from .envs_registry import register_envs as _register_envs
+import os as _os
+import sys as _sys
 
-_register_envs()  # harsim/ActivityStream-v0 and harsim/AssistiveRobot-v0
+
+def _use_forksafe_numba_threads() -> None:
+    """Ask numba for a fork-safe threading layer unless the user chose one (see the module docstring)."""
+    if "NUMBA_THREADING_LAYER" in _os.environ:
+        return
+    _os.environ["NUMBA_THREADING_LAYER"] = "forksafe"          # read when numba is imported (and by children)
+    numba = _sys.modules.get("numba")
+    if numba is not None:                                       # imported already: set its config too
+        numba.config.THREADING_LAYER = "forksafe"               # effective until its first parallel kernel
+
+
+_use_forksafe_numba_threads()
+
+from .envs_registry import register_envs as _register_envs  # noqa: E402
+
+_register_envs()  # harsim/ActivityStream-v0, harsim/AssistiveRobot-v0 (v0: native vector entry points)
