@@ -762,25 +762,25 @@ class _Geometry:
         self.seat = [name.index(n) for n in _SEAT_GEOMS]
         self.thigh = [name.index(n) for n in _THIGH_GEOMS]
         self.foot_site = [body.site_ids[13], body.site_ids[14]]   # L_FOOT, R_FOOT (ankles)
+        from .occlusion import BodyOcclusion   # noqa: PLC0415 (harsim.occlusion imports nothing of this module)
 
-    def run(self, qpos: np.ndarray):
-        T = qpos.shape[0]
-        xpos = np.empty((T, self.ids.size, 3))
-        xmat = np.empty((T, self.ids.size, 3, 3))
-        ankles = np.empty((T, 2, 3))
-        for k in range(T):
-            self.d.qpos[:] = qpos[k]
-            mujoco.mj_kinematics(self.m, self.d)
-            xpos[k] = self.d.geom_xpos[self.ids]
-            xmat[k] = self.d.geom_xmat[self.ids].reshape(-1, 3, 3)
-            ankles[k] = self.d.site_xpos[self.foot_site]
-        return xpos, xmat, ankles
+        self.body = body
+        self.caster = BodyOcclusion(body, geoms=self.ids)
 
-    def lowest(self, xpos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
-        """(T, G) lowest world z of every geom."""
+    def run(self, qpos: np.ndarray, ankles: bool = True):
+        """Geom positions (T, G, 3), rotations (T, G, 3, 3) and ankles (T, 2, 3): numba forward kinematics
+        (`harsim.occlusion.BodyOcclusion.geom_poses`, equal to MuJoCo's ``geom_xpos`` / ``geom_xmat``)."""
+        q = np.ascontiguousarray(qpos, dtype=np.float64)
+        xpos, xmat = self.caster.geom_poses(q)
+        ank = self.body.joints_batch(q)[:, 13:15] if ankles else None   # L_FOOT, R_FOOT (ankles)
+        return xpos, xmat, ank
+
+    def lowest(self, xpos: np.ndarray, xmat: np.ndarray, only=None) -> np.ndarray:
+        """(T, G) lowest world z of every geom (of the geoms ``only`` lists, as (T, len(only)))."""
         Rz = xmat[:, :, 2, :]                                      # third row: z of each local axis
-        low = np.empty(xpos.shape[:2])
-        for g in range(self.ids.size):
+        which = range(self.ids.size) if only is None else list(only)
+        low = np.empty((xpos.shape[0], self.ids.size))
+        for g in which:
             t, sz = self.type[g], self.size[g]
             if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
                 e = np.abs(Rz[:, g, 2]) * sz[1] + sz[0]
@@ -795,11 +795,11 @@ class _Geometry:
             else:
                 raise ValueError(f"harsim.motions cannot bound geom type {t}")
             low[:, g] = xpos[:, g, 2] - e
-        return low
+        return low if only is None else low[:, list(only)]
 
     def seat_contact(self, xpos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
         """(T,) lowest z of the pelvis and of the hip-end spheres of the thighs."""
-        low = self.lowest(xpos, xmat)[:, self.seat].min(axis=1)
+        low = self.lowest(xpos, xmat, self.seat).min(axis=1)
         for g in self.thigh:
             axis = xmat[:, g, :, 2]
             top = xpos[:, g] + axis * self.size[g, 1] * np.sign(axis[:, 2:3] + 1e-12)   # upper end
@@ -1061,12 +1061,12 @@ def _seat_legs(body: Body, geo: _Geometry, q: np.ndarray, sit: np.ndarray, dz: n
     names = body.joint_names
 
     def place(qq):
-        xpos, xmat, _ = geo.run(qq)
+        xpos, xmat, _ = geo.run(qq, ankles=False)
         z0 = qq[:, 2] - geo.seat_contact(xpos, xmat) + seat_h + dz[rows]
         qq = qq.copy()
         qq[:, 2] = z0
-        xpos, xmat, _ = geo.run(qq)
-        return qq, geo.lowest(xpos, xmat)[:, geo.foot]
+        xpos, xmat, _ = geo.run(qq, ankles=False)
+        return qq, geo.lowest(xpos, xmat, geo.foot)
 
     qs, foot = place(qs)
     lo, hi = body.qpos_lower, body.qpos_upper
@@ -1084,8 +1084,8 @@ def _seat_legs(body: Body, geo: _Geometry, q: np.ndarray, sit: np.ndarray, dz: n
                 qq[:, knee] = np.clip(qq[:, knee] + dlt, lo[knee], hi[knee])
             else:           # plantar flexion: the toes go down
                 qq[:, ankle] = np.clip(qq[:, ankle] - dlt, lo[ankle], hi[ankle])
-            xpos, xmat, _ = geo.run(qq)
-            return geo.lowest(xpos, xmat)[:, geo.foot[f]]
+            xpos, xmat, _ = geo.run(qq, ankles=False)
+            return geo.lowest(xpos, xmat, (geo.foot[f],))[:, 0]
 
         for raise_knee, mask, top in ((True, foot[:, f] < 0.0, math.radians(45)),
                                       (False, foot[:, f] > 0.005, math.radians(40))):

@@ -375,7 +375,8 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
           gravity_comp: bool = True, fall_gain: float = 0.5, fall_label: str = FALL_LABEL,
           lose_support_at: float | None = None, detect_falls: bool = True,
           contact_timeconst: float | None = 0.008, furniture: bool | Mapping = True,
-          motor_noise_nm: float = 0.0, rng: np.random.Generator | None = None) -> Motion:
+          motor_noise_nm: float = 0.0, rng: np.random.Generator | None = None,
+          rest_stop_s: float | None = None) -> Motion:
     """Simulate the humanoid following ``motion`` under PD tracking control.
 
     Parameters
@@ -420,6 +421,12 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
         Optional physiological torque noise: each frame every hinge gets a
         N(0, motor_noise_nm) torque (N m) drawn from ``rng`` (required when
         ``motor_noise_nm > 0``). Off by default; without it no draw is made.
+    rest_stop_s : float, optional
+        Stop simulating once the person has fallen, is on the floor (torso
+        below `FLOOR_TORSO_M`) and every velocity has stayed below 0.05 (m or
+        rad)/s for this long: the remaining frames hold that pose (lying
+        still; ``meta["simulation"]["rest_from_frame"]``). None (default)
+        simulates every frame. It saves most of the cost of the lying part.
 
     Returns
     -------
@@ -592,7 +599,16 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
         hold = ref_h[step].copy()
         set_gains(fall_gain)
 
+    still_steps = 0
+    rest_steps = None if rest_stop_s is None else max(1, int(math.ceil(float(rest_stop_s) / dt)))
+    rest_from = None
     for i in range(n_steps):
+        if rest_steps is not None and fallen and still_steps >= rest_steps and i % n_sub == 0:
+            k = i // n_sub
+            out[k:] = d.qpos
+            torso_z[k:] = d.site_xpos[torso_site, 2]
+            rest_from = k
+            break
         if not fallen and release_step is not None and i >= release_step:
             is_push = any(rel and s0 == release_step for s0, _, _, _, rel in push_steps)
             fall_now(release_step, "push" if is_push else "collapse", "release" if is_push else "lose_support_at")
@@ -669,6 +685,11 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
                 raise PhysicsError(f"track: MuJoCo reported bad accelerations at t = {k / fps:.3f} s")
             out[k] = d.qpos
             torso_z[k] = d.site_xpos[torso_site, 2]
+        if rest_steps is not None and fallen:
+            if d.site_xpos[torso_site, 2] < FLOOR_TORSO_M and float(np.abs(d.qvel).max()) < 0.05:
+                still_steps += 1
+            else:
+                still_steps = 0
 
     labels = np.array(motion.labels, dtype=object).copy()
     onset_t = None if onset_step is None else onset_step * dt
@@ -713,6 +734,7 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
         "motor_noise_nm": float(motor_noise_nm),
         "contact_timeconst_s": contact_timeconst,
         "furniture": ({k: list(v) for k, v in layout.items()} if layout is not None else bool(furniture)),
+        "rest_from_frame": rest_from,
     }
     meta = dict(motion.meta)
     meta["simulation"] = info

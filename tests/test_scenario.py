@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from harsim.body import Body, BodyShape
+from harsim import motions
 from harsim.scenario import (
-    FALLING, SITTING_DOWN, STANDING_UP, WALKING, Scenario, ScenarioCache, Segment, Transitions, catalogue,
-    draw_scenario, simulate,
+    FALLING, GETTING_UP, LOOK_ALIKES, LYING_DOWN, SEATS, SITTING_DOWN, STANDING_UP, WALKING, Furniture, Scenario,
+    ScenarioCache, Segment, Transitions, catalogue, draw_scenario, simulate,
 )
 from recognizer.skeleton import J
 
@@ -35,7 +36,7 @@ def everyday():
 
 @pytest.fixture(scope="module")
 def fall():
-    sc = draw_scenario(3, duration_s=16, transitions=Transitions(fall_probability=1.0))
+    sc = draw_scenario(3, duration_s=16, transitions=Transitions(fall_probability=1.0, get_up_probability=0.0))
     assert sc.segments[-1].activity == FALLING
     return sc, simulate(sc, noise=0.0)
 
@@ -49,35 +50,134 @@ def test_same_seed_same_plan_other_seed_other_plan():
     assert draw_scenario(gen_a) == draw_scenario(gen_b)
 
 
-@pytest.mark.parametrize("seed", range(40))
-def test_plans_follow_the_ordering_rules(seed):
-    sc = draw_scenario(seed, duration_s=60)
+def check_rules(sc: Scenario) -> None:
+    """The ordering rules of the module docstring, segment by segment."""
     cat = catalogue()
-    assert sc.segments[0].start == 0 and sc.n_frames == 1800
     assert all(a.end == b.start for a, b in zip(sc.segments, sc.segments[1:]))
-    seated = False
+    posture = "standing"
     place = sc.start_place
+    falls = 0
     for i, s in enumerate(sc.segments):
         if i:
             assert s.activity != sc.segments[i - 1].activity, "no activity follows itself"
+        if posture == "down":
+            assert s.activity == GETTING_UP, "after a fall: getting up, or the end of the stream"
         if s.activity == SITTING_DOWN:
-            assert not seated and place == sc.seat
-            seated = True
+            assert posture == "standing" and place == sc.seat
+            posture = "seated"
+        elif s.activity == LYING_DOWN:
+            assert posture == "standing" and place == sc.seat
+            posture = "lying"
         elif s.activity == STANDING_UP:
-            assert seated
-            seated = False
+            assert posture in ("seated", "lying")
+            posture = "standing"
+        elif s.activity == FALLING:
+            falls += 1
+            if s.clip in cat.seat_fall:
+                assert posture == "seated" and place == sc.seat, "sliding off a chair starts seated on it"
+            else:
+                assert posture == "standing"
+            posture = "down"
+            if i == len(sc.segments) - 1:
+                assert s.n_frames >= 6 * 30, "the person lies still after the fall"
+            else:
+                assert s.n_frames >= 3 * 30, "on the floor for a while before getting up"
+        elif s.activity == GETTING_UP:
+            assert posture == "down"
+            posture = "standing"
         elif s.activity in cat.seated and s.clip in cat.seated[s.activity]:
-            assert seated, f"{s.activity} outside sitting down .. standing up"
+            assert posture == "seated", f"{s.activity} outside sitting down .. standing up"
         else:
-            assert not seated, f"{s.activity} while seated"
+            assert posture == "standing", f"{s.activity} while {posture}"
         if s.activity == WALKING:
             assert s.place != place, "a walk goes somewhere"
             place = s.place
         else:
             assert s.place == place
-        if s.activity == FALLING:
-            assert i == len(sc.segments) - 1, "a fall ends the scenario"
-            assert s.n_frames >= 6 * 30, "the person lies still after the fall"
+    assert falls <= 1
+
+
+def check_furniture(sc: Scenario) -> None:
+    """A seat where the plan sits or lies down, of the kind its clips use; a table where a table clip is done."""
+    kinds = [f.kind for f in sc.furniture]
+    seats = [f for f in sc.furniture if f.kind in SEATS]
+    acts = set(sc.activities)
+    if acts & {SITTING_DOWN, LYING_DOWN}:
+        assert len(seats) == 1 and seats[0].place == sc.seat
+        for s in sc.segments:
+            use = motions.get_clip(s.clip).furniture
+            if use in SEATS and s.activity not in (SITTING_DOWN, STANDING_UP):
+                assert use == seats[0].kind, (s.clip, seats[0].kind)
+    else:
+        assert not seats
+    for s in sc.segments:
+        if motions.get_clip(s.clip).furniture == "table" and s.activity != "working on computer":
+            assert "table" in kinds and sc.piece("table").place == s.place
+    for f in sc.furniture:                                  # places it does not serve keep clear of it
+        for i, p in enumerate(sc.places):
+            if i != f.place:
+                local = np.array(p) - (f.x, f.y)
+                assert np.linalg.norm(local) > 0.5, (f, p)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_plans_follow_the_ordering_rules(seed):
+    sc = draw_scenario(seed, duration_s=60)
+    assert sc.segments[0].start == 0 and sc.n_frames == 1800
+    check_rules(sc)
+    check_furniture(sc)
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_falls_of_every_type_follow_the_rules(seed):
+    cat = catalogue()
+    ft = cat.fall[seed % len(cat.fall)]
+    tr = Transitions(fall_probability=1.0, clip_weights={c: float(c == ft) for c in cat.fall})
+    sc = draw_scenario(seed, duration_s=45, transitions=tr)
+    check_rules(sc)
+    check_furniture(sc)
+    falls = [s for s in sc.segments if s.activity == FALLING]
+    assert [s.clip for s in falls] == [ft]
+    if ft in cat.seat_fall:
+        assert sc.piece("chair") is not None, "sliding off a chair needs the chair"
+
+
+def test_a_fall_may_end_the_stream_or_be_followed_by_getting_up_and_more():
+    ends = ups = more = 0
+    for seed in range(40):
+        sc = draw_scenario(seed, duration_s=60, transitions=Transitions(fall_probability=1.0))
+        i = next(i for i, s in enumerate(sc.segments) if s.activity == FALLING)
+        if i == len(sc.segments) - 1:
+            ends += 1
+        else:
+            ups += 1
+            more += i + 2 < len(sc.segments)
+    assert ends >= 8 and ups >= 8 and more >= 6, (ends, ups, more)
+    never = Transitions(fall_probability=1.0, get_up_probability=0.0)
+    assert all(draw_scenario(s, duration_s=40, transitions=never).activities[-1] == FALLING for s in range(10))
+
+
+def test_look_alikes_are_activities_and_weights_raise_them():
+    assert set(LOOK_ALIKES) == {"lying down", "sitting down", "picking up object", "tying shoe", "jumping"}
+    assert set(LOOK_ALIKES) <= set(catalogue().activities)
+    tr = Transitions(fall_probability=0.0, weights={a: 6.0 for a in LOOK_ALIKES})
+    plain = Transitions(fall_probability=0.0)
+    count = lambda t: sum(a in LOOK_ALIKES for s in range(20) for a in draw_scenario(s, transitions=t).activities)
+    raised = [sum(a in LOOK_ALIKES for a in draw_scenario(s, transitions=tr).activities) for s in range(20)]
+    assert min(raised) >= 1, "every fall-free minute holds a look-alike"
+    assert sum(raised) > 1.5 * count(plain)
+    hard = Transitions(fall_probability=0.0, weights={SITTING_DOWN: 6.0},
+                       clip_weights={"sitting-down": 0.0})
+    clips = {s.clip for seed in range(10) for s in draw_scenario(seed, transitions=hard).segments
+             if s.activity == SITTING_DOWN}
+    assert clips == {"sitting-down-hard"}
+
+
+def test_furniture_can_be_switched_off():
+    tr = Transitions(furniture=False)
+    plans = [draw_scenario(s, transitions=tr) for s in range(15)]
+    assert all(sc.furniture == () for sc in plans)
+    assert any(SITTING_DOWN in sc.activities for sc in plans)
 
 
 def test_activities_restrict_what_is_chosen():
@@ -92,8 +192,20 @@ def test_activities_restrict_what_is_chosen():
 def test_scenario_validates_and_round_trips():
     with pytest.raises(ValueError, match="starts at frame"):
         Scenario((Segment("still", "still", 0, 30), Segment("walking", "walking", 31, 60)))
+    with pytest.raises(ValueError, match="at most one piece"):
+        Scenario((Segment("still", "still", 0, 30),), furniture=(Furniture("chair", 2, 0), Furniture("chair", 3, 0)))
+    with pytest.raises(ValueError, match="Furniture.kind"):
+        Furniture("sofa", 2.0, 0.0)
     sc = draw_scenario(4, duration_s=20)
     assert Scenario.from_dict(sc.to_dict()) == sc
+    with_seat = next(p for p in (draw_scenario(s, duration_s=60) for s in range(40)) if p.furniture)
+    back = Scenario.from_dict(with_seat.to_dict())
+    assert back == with_seat and back.key == with_seat.key
+    moved = Scenario.from_dict({**with_seat.to_dict(), "furniture": [
+        {**with_seat.furniture[0].to_dict(), "x": with_seat.furniture[0].x + 0.1}]})
+    assert moved.key != with_seat.key, "the furniture is part of the cache key"
+    old = {k: v for k, v in sc.to_dict().items() if k != "furniture"}    # a plan written before furniture
+    assert Scenario.from_dict(old).furniture == ()
     assert (sc.labels()[sc.segments[-1].start:] == sc.segments[-1].activity).all()
 
 
@@ -163,3 +275,94 @@ def test_cache_hits_repeat_and_disk_round_trip(tmp_path):
     np.testing.assert_array_equal(fresh.qpos, a.qpos)
     assert fresh.camera == a.camera
     assert cache.get(sc, noise=1.0) is not a                               # noise is part of the key
+
+
+# --------------------------------------------------------------------------- furniture in the simulation
+def _find(pred, tr, duration_s=30.0, seeds=range(200)):
+    return next(sc for sc in (draw_scenario(s, duration_s=duration_s, transitions=tr) for s in seeds) if pred(sc))
+
+
+@pytest.fixture(scope="module")
+def chair_fall():
+    """Seated on the plan's chair, the person slides off it: physics with the chair, then getting up."""
+    cat = catalogue()
+    tr = Transitions(fall_probability=1.0, get_up_probability=1.0,
+                     clip_weights={c: float(c in cat.seat_fall) for c in cat.fall})
+    sc = _find(lambda p: GETTING_UP in p.activities, tr)
+    return sc, simulate(sc, noise=0.0)
+
+
+def test_sliding_off_the_chair_starts_on_its_seat_and_ends_on_the_floor(chair_fall):
+    sc, sim = chair_fall
+    i = sc.activities.index(FALLING)
+    seg, meta = sc.segments[i], sim.sequence.meta["segments"][i]
+    assert meta["fall_type"] in catalogue().seat_fall and meta["on_floor"]
+    chair = sc.piece("chair")
+    origin, _, seat_h = chair.anchor()
+    onset = sim.sequence.meta["fall_onset_frame"]
+    assert seg.start < onset < seg.start + 90
+    body = Body(BodyShape(**sim.sequence.meta["body_shape"]))
+    q = sim.qpos[seg.start:onset]
+    assert np.linalg.norm(q[:, :2] - origin, axis=1).max() < 0.15, "seated at the chair's sitting spot"
+    X = body.joints_batch(q)
+    hips = X[:, [J["L_HIP"], J["R_HIP"]], 2].mean(axis=1)
+    assert np.ptp(hips) < 0.04 and hips.min() > seat_h, "the chair carries her until she slips (physics)"
+    assert (sim.sequence.labels[seg.start:seg.end] == FALLING).all()
+
+
+def test_getting_up_continues_from_the_floor_and_ends_standing(chair_fall):
+    sc, sim = chair_fall
+    i = sc.activities.index(GETTING_UP)
+    seg = sc.segments[i]
+    X = clean_joints(sim)
+    k = seg.start
+    assert np.linalg.norm(X[k] - X[k - 1], axis=1).max() < 0.10, "no jump out of the physics pose"
+    assert X[k, J["HEAD"], 2] < 0.7 and X[seg.end - 1, J["HEAD"], 2] > 1.3
+    assert (sim.sequence.labels[seg.start:seg.end] == GETTING_UP).all()
+    step = np.linalg.norm(np.diff(X[seg.start - 30:seg.end], axis=0), axis=2)
+    assert step.max() < 0.15
+
+
+@pytest.fixture(scope="module")
+def couch():
+    tr = Transitions(fall_probability=0.0, weights={LYING_DOWN: 30.0})
+    sc = _find(lambda p: LYING_DOWN in p.activities and p.piece("couch") is not None, tr)
+    return sc, simulate(sc, noise=0.0)
+
+
+def test_lying_down_on_the_couch_lies_on_its_seat(couch):
+    sc, sim = couch
+    seg = sc.segments[sc.activities.index(LYING_DOWN)]
+    origin, yaw, seat_h = sc.piece("couch").anchor()
+    X = clean_joints(sim)
+    lying = X[seg.start + int(4.5 * 30):seg.end]                  # after the 5 s clip at most speed 1.25
+    assert len(lying) > 10
+    torso = lying[:, J["TORSO"]]
+    assert np.all(np.abs(torso[:, 2] - seat_h) < 0.3), "the trunk rests on the seat, not on the floor"
+    axis = lying[:, J["NECK"]] - lying[:, J["TORSO"]]
+    assert np.all(np.abs(axis[:, 2]) < 0.6 * np.linalg.norm(axis, axis=1)), "the body lies, it does not sit"
+    assert np.linalg.norm(torso[:, :2] - origin, axis=1).max() < 0.6
+
+
+@pytest.fixture(scope="module")
+def desk():
+    tr = Transitions(fall_probability=0.0, weights={"working on computer": 20.0, SITTING_DOWN: 5.0})
+    sc = _find(lambda p: p.piece("chair") is not None and p.piece("table") is not None, tr)
+    return sc, simulate(sc, noise=0.0)
+
+
+def test_furniture_occludes_joints_in_the_stream(desk):
+    """The desk in front of the chair hides the knees of the person at it (camera above the desk top)."""
+    from harsim.occlusion import BodyOcclusion, StaticGeoms
+
+    sc, sim = desk
+    body = Body(BodyShape(**sim.sequence.meta["body_shape"]))
+    caster = BodyOcclusion(body)
+    alone = caster.mask(sim.qpos, sim.camera)
+    with_f = caster.mask(sim.qpos, sim.camera, static=StaticGeoms.from_layout(sc.layout))
+    assert (with_f & ~alone).sum() > 0.01 * alone.size, "the couch hides joints the body alone does not"
+    conf = sim.sequence.confidence
+    seen = conf > 0                                              # in the field of view and range
+    by_furniture = with_f & ~alone & seen                        # (a few frames differ: latency, drops)
+    assert (conf[by_furniture] == 0.5).mean() > 0.95, "joints hidden by the desk are reported as inferred"
+    assert (conf[~with_f & seen] == 1.0).mean() > 0.95
