@@ -107,16 +107,20 @@ def _step_streams(actions, active, t, n_frames, resp, seg, onset, label, answere
     """Step every ``active`` stream by `ActivityStreamEnv.step`'s rules, then gather every stream's frame.
 
     ``table`` = (correct, alert, false_alarm, wrong, missed_fall); out: ``reward``,
-    ``flags`` (3, n) = terminated, truncated, fall_answered of the new frame, ``gathered``
-    (4, n) = segment, right response, label code, frame. Returns -1, or the index of a stream
-    stepped past its end (``n + i`` for a bad action of stream i).
+    ``flags`` (4, n) = terminated, truncated, fall_answered of the new frame, done; ``gathered``
+    (5, n) = segment, right response, label code, frame, flat buffer index (row * capacity + frame).
+    Returns ``-1 - (number of streams done)``, or the index of a stream stepped past its end
+    (``n + i`` for a bad action of stream i).
     """
     n = actions.shape[0]
+    cap = resp.shape[1]
+    n_done = 0
     for i in range(n):
         if not active[i]:
             reward[i] = 0.0
             flags[0, i] = False
             flags[1, i] = False
+            flags[3, i] = False
             continue
         ti = t[i]
         a = actions[i]
@@ -157,6 +161,9 @@ def _step_streams(actions, active, t, n_frames, resp, seg, onset, label, answere
         reward[i] = r
         flags[0, i] = term
         flags[1, i] = trunc
+        flags[3, i] = term or trunc
+        if term or trunc:
+            n_done += 1
     for i in range(n):
         ti = t[i]
         s = seg[i, ti]
@@ -164,8 +171,9 @@ def _step_streams(actions, active, t, n_frames, resp, seg, onset, label, answere
         gathered[1, i] = resp[i, ti]
         gathered[2, i] = label[i, ti]
         gathered[3, i] = ti
+        gathered[4, i] = i * cap + ti
         flags[2, i] = answered[i, s] and resp[i, ti] == 4
-    return -1
+    return -1 - n_done
 
 
 class PoolCache(ScenarioCache):
@@ -244,6 +252,7 @@ class _Buffers:
             for k in self.obs:
                 self.obs[k][:, :c] = old["obs"][k]
         self.capacity = capacity
+        self.obs_flat = {k: v.reshape(-1, *v.shape[2:]) for k, v in self.obs.items()}
 
     def ensure(self, n_frames: int, n_segments: int) -> None:
         if n_frames > self.capacity:
@@ -319,6 +328,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         self._vocab_arr = np.empty(0, dtype=object)
         self._loaded = np.zeros(n, np.bool_)
         self._autoreset = np.zeros(n, np.bool_)
+        self._any_done = False
         self._all = np.ones(n, np.bool_)
         self._mask = np.ones(n, np.bool_)     # every info key's mask: all True, shared, read-only
         self._mask.setflags(write=False)
@@ -342,7 +352,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         return {k: (sp[k].shape, sp[k].dtype) for k in ("joints", "confidence")}
 
     def _observe(self, flat: np.ndarray):
-        return {k: v.reshape(-1, *v.shape[2:]).take(flat, axis=0) for k, v in self._buf.obs.items()}
+        return {k: v.take(flat, axis=0) for k, v in self._buf.obs_flat.items()}
 
     def _extra_info(self, info: dict[str, Any], frame: np.ndarray) -> None:
         pass
@@ -439,8 +449,8 @@ class ActivityStreamVectorEnv(VectorEnv):
         n = self.num_envs
         b = self._buf
         reward = np.empty(n, np.float64)
-        flags = np.empty((3, n), np.bool_)
-        gathered = np.empty((4, n), np.int64)
+        flags = np.empty((4, n), np.bool_)
+        gathered = np.empty((5, n), np.int64)
         bad = _step_streams(actions, active, self._t, self._T, b.resp, b.seg, b.onset, b.label, b.answered,
                             self._timeout, self._decay, self.max_episode_steps or 0, self._table, reward, flags,
                             gathered)
@@ -449,7 +459,7 @@ class ActivityStreamVectorEnv(VectorEnv):
                              f"for stream {bad - n}")
         if bad >= 0:
             raise RuntimeError(f"step(): stream {bad} is past the end of its episode: call reset()")
-        return reward, flags, gathered
+        return reward, flags, gathered, -1 - bad
 
     def _info(self, flags: np.ndarray, gathered: np.ndarray, rows: np.ndarray | None = None) -> dict[str, Any]:
         """The infos of the current frames (all streams; or ``rows`` only, the rest zero / None)."""
@@ -469,8 +479,8 @@ class ActivityStreamVectorEnv(VectorEnv):
 
     def _current(self, rows: np.ndarray | None = None):
         """Observation and info of every stream's current frame (no step)."""
-        _, flags, gathered = self._advance(np.zeros(self.num_envs, np.int64), ~self._all)
-        return self._observe(self._buf.flat(gathered[3])), self._info(flags, gathered, rows)
+        _, flags, gathered, _ = self._advance(np.zeros(self.num_envs, np.int64), ~self._all)
+        return self._observe(gathered[4]), self._info(flags, gathered, rows)
 
     # ----------------------------------------------------------------- gym API
     def reset(self, *, seed: int | list[int | None] | None = None, options: Mapping[str, Any] | None = None):
@@ -499,6 +509,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         for i in np.flatnonzero(mask):
             self._reset_one(int(i), seeds[i], options or None)
         self._autoreset[mask] = False
+        self._any_done = bool(self._autoreset.any())
         return self._current(None if mask is self._all else np.flatnonzero(mask))
 
     def step(self, actions):
@@ -511,7 +522,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         a = a.astype(np.int64, copy=False)
         mode = self.autoreset_mode
         active = self._all
-        if self._autoreset.any():
+        if self._any_done:
             if mode == AutoresetMode.NEXT_STEP:
                 for i in np.flatnonzero(self._autoreset):
                     self._reset_one(int(i))
@@ -519,12 +530,11 @@ class ActivityStreamVectorEnv(VectorEnv):
             elif mode == AutoresetMode.DISABLED:
                 raise RuntimeError(f"step(): streams {np.flatnonzero(self._autoreset).tolist()} have ended; "
                                    "with autoreset_mode DISABLED reset them: reset(options={'reset_mask': mask})")
-        reward, flags, gathered = self._advance(a, active)
-        terminated, truncated = flags[0], flags[1]
-        done = terminated | truncated
-        obs = self._observe(self._buf.flat(gathered[3]))
+        reward, flags, gathered, n_done = self._advance(a, active)
+        terminated, truncated, done = flags[0], flags[1], flags[3]
+        obs = self._observe(gathered[4])
         info = self._info(flags, gathered)
-        if mode == AutoresetMode.SAME_STEP and done.any():
+        if n_done and mode == AutoresetMode.SAME_STEP:
             rows = np.flatnonzero(done)
             final_obs = np.full(n, None, dtype=object)
             for i in rows:
@@ -536,6 +546,7 @@ class ActivityStreamVectorEnv(VectorEnv):
             info = {"final_obs": final_obs, "_final_obs": done.copy(), "final_info": final_info,
                     "_final_info": done.copy(), **info}
         self._autoreset = done
+        self._any_done = n_done > 0
         return obs, reward, terminated, truncated, info
 
     def render(self):
@@ -599,8 +610,7 @@ class AssistiveRobotVectorEnv(ActivityStreamVectorEnv):
         return {"obs": env._env._track.obs}
 
     def _observe(self, flat):
-        v = self._buf.obs["obs"]
-        return v.reshape(-1, *v.shape[2:]).take(flat, axis=0)
+        return self._buf.obs_flat["obs"].take(flat, axis=0)
 
     def _draw(self, env, s, seed, opts, noise: float, duration_s: float) -> _Episode:
         gym.Env.reset(env, seed=seed)
