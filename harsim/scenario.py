@@ -542,12 +542,14 @@ def _piece_at_anchor(kind: str, origin, yaw: float, place: int) -> Furniture:
 
 
 def _desk_for(chair: Furniture) -> Furniture:
-    """A table in front of the chair, as models/scene.xml has them (the sitter faces it)."""
+    """A table in front of the chair, as models/scene.xml has them (the sitter's hands on its top)."""
     (cx, cy), cyaw = motions.furniture_body("chair")
     (tx, ty), tyaw = motions.furniture_body("table")
     turn = math.radians(chair.yaw_deg) - cyaw
     c, s = math.cos(turn), math.sin(turn)
     rx, ry = tx - cx, ty - cy
+    scale = _DESK_OFFSET_M / math.hypot(rx, ry)
+    rx, ry = rx * scale, ry * scale
     return Furniture("table", chair.x + c * rx - s * ry, chair.y + s * rx + c * ry,
                      math.degrees(tyaw + turn), chair.place)
 

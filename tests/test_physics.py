@@ -206,3 +206,67 @@ def test_bad_arguments(standing):
         ph.simulate_fall(None, np.random.default_rng(0), t_push=5.0, duration_s=3.0)
     with pytest.raises(ValueError, match="contact_timeconst"):
         ph.track(standing, contact_timeconst=0.001)
+
+
+# --------------------------------------------------------------------------- furniture layouts, resting
+def test_place_furniture_moves_the_pieces_and_removes_the_rest():
+    import copy
+
+    import mujoco
+
+    from harsim.body import build_model
+
+    m = copy.copy(build_model(BodyShape(), scene=True))
+    ph.place_furniture(m, {"chair": (1.0, 2.0, 90.0)})
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    seat = m.geom("chair_seat").id
+    np.testing.assert_allclose(d.geom_xpos[seat], [1.0, 2.0, 0.44], atol=1e-9)
+    back = m.geom("chair_back").id                                # 0.21 m behind the seat: +x turned by 90 deg
+    np.testing.assert_allclose(d.geom_xpos[back][:2], [1.0, 2.21], atol=1e-9)
+    for name in ("table_top", "couch_seat"):
+        g = m.geom(name).id
+        assert m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0 and d.geom_xpos[g][2] < -10
+    assert m.geom_contype[m.geom("wall_back").id] == 1, "the walls stay"
+    geoms = ph.furniture_geoms({"chair": (1.0, 2.0, 90.0)})
+    assert set(geoms["piece"]) == {"chair"} and len(geoms["type"]) == 6          # seat, back, 4 legs
+    with pytest.raises(ValueError, match="unknown piece"):
+        ph.place_furniture(m, {"sofa": (0, 0, 0)})
+    with pytest.raises(ValueError, match="3 finite numbers"):
+        ph.furniture_geoms({"chair": (0, 0)})
+
+
+def test_a_seated_person_is_carried_by_the_chair_of_a_layout():
+    from harsim import motions
+
+    body = Body()
+    seated = motions.play("drinking-water-sitting", body, 2.0, np.random.default_rng(0), variation=0.0)
+    # the clip in its chair's frame; put a chair there, at an arbitrary spot and turn
+    x, y, yaw = 1.2, -0.5, 30.0
+    anchor, a_yaw, _ = motions.furniture_anchor_at("chair", (x, y, yaw))
+    c, s = math.cos(a_yaw), math.sin(a_yaw)
+    q = seated.qpos.copy()
+    q[:, 0], q[:, 1] = anchor[0] + c * seated.qpos[:, 0] - s * seated.qpos[:, 1], \
+        anchor[1] + s * seated.qpos[:, 0] + c * seated.qpos[:, 1]
+    h = a_yaw / 2
+    w1, z1 = math.cos(h), math.sin(h)
+    w, qx, qy, qz = (seated.qpos[:, i].copy() for i in range(3, 7))
+    q[:, 3], q[:, 4], q[:, 5], q[:, 6] = w1 * w - z1 * qz, w1 * qx - z1 * qy, w1 * qy + z1 * qx, w1 * qz + z1 * w
+    mo = Motion(q, FPS, shape=body.shape)
+    on = ph.track(mo, furniture={"chair": (x, y, yaw)})
+    off = ph.track(mo, furniture=False)
+    assert not on.meta["simulation"]["fall"] and on.meta["simulation"]["furniture"] == {"chair": [x, y, yaw]}
+    assert abs(on.qpos[-1, 2] - q[-1, 2]) < 0.03, "the seat holds the pelvis up"
+    assert off.meta["simulation"]["fall"], "without the chair the person sinks (the detector trips)"
+
+
+def test_rest_stop_holds_the_lying_pose():
+    full = ph.simulate_fall(None, np.random.default_rng(4), duration_s=6.0)
+    rest = ph.simulate_fall(None, np.random.default_rng(4), duration_s=6.0, rest_stop_s=0.5)
+    k = rest.meta["simulation"]["rest_from_frame"]
+    assert full.meta["simulation"]["rest_from_frame"] is None
+    assert k is not None and k < len(rest.qpos) - 30
+    np.testing.assert_array_equal(rest.qpos[:k], full.qpos[:k])              # the same until it stops
+    assert (rest.qpos[k:] == rest.qpos[k]).all()
+    assert np.abs(full.qpos[k:, :3] - rest.qpos[k:, :3]).max() < 0.02      # full simulation barely moves on
+    assert rest.meta["simulation"]["on_floor"]
