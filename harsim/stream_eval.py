@@ -27,9 +27,10 @@ refuses to run. Tune on the validation split, report on the test split.
 What is streamed
 ----------------
 * ``episodes`` (default 200) scenarios of ``episode_s`` (60 s) drawn with
-  ``Transitions(fall_probability=1.0)``: daily activities, then a fall (the
-  fall types are the fall clips of the library, drawn at random: at least 200
-  falls over every type, reported per type).
+  ``Transitions(fall_probability=1.0)``: daily activities and a fall (the
+  fall types are the fall clips of the library, taken in turn through
+  ``Transitions.clip_weights``, so 200 falls hold 40 of each of 5 types;
+  reported per type), possibly followed by getting up.
 * fall-free streams of ``stream_s`` (at most 600 s each) adding up to
   ``fall_free_hours`` (default 20 h), ``fall_probability=0.0`` and the
   look-alikes (`harsim.scenario.LOOK_ALIKES`, or jumping and sitting down
@@ -95,7 +96,7 @@ import numpy as np
 
 __all__ = [
     "FallEvent", "StreamScore", "score_stream", "summarize", "alarm_mask", "alarm_events", "answer_names",
-    "segments_of", "falls_of", "look_alikes", "fall_free_plans", "episode_plans", "stream_eval",
+    "segments_of", "falls_of", "look_alikes", "fall_types", "fall_free_plans", "episode_plans", "stream_eval",
     "make_stream_recognizer", "real_data_scores", "plot_timeline", "format_table", "main_stream_eval",
     "MERGE_S", "FALL_FREE_OFFSET", "LOOK_ALIKE_WEIGHT", "FALLING", "GETTING_UP",
 ]
@@ -413,12 +414,33 @@ def look_alikes() -> tuple[str, ...]:
     return out
 
 
-def episode_plans(seed: int, n: int, duration_s: float) -> list:
-    """Fall episodes: ``draw_scenario(s, transitions=Transitions(fall_probability=1.0))`` for s = seed ..."""
+def fall_types() -> tuple[str, ...]:
+    """The fall types of the clip library (its fall clips), sorted."""
+    from .scenario import catalogue
+
+    return tuple(sorted(catalogue().fall))
+
+
+def episode_plans(seed: int, n: int, duration_s: float, *, balanced: bool = True) -> list:
+    """Fall episodes: ``draw_scenario(s, transitions=Transitions(fall_probability=1.0))`` for
+    s = seed .. seed+n-1. ``balanced``: episode i falls with type ``fall_types()[i % n_types]``
+    (``Transitions.clip_weights`` 1 for it, 0 for the other fall clips), so that every type
+    gets n / n_types falls; otherwise the type is drawn at random."""
+    import dataclasses
+
     from .scenario import Transitions, draw_scenario
 
     tr = Transitions(fall_probability=1.0)
-    return [draw_scenario(seed + i, duration_s=duration_s, transitions=tr) for i in range(n)]
+    types = fall_types()
+    can_balance = balanced and types and any(f.name == "clip_weights" for f in dataclasses.fields(Transitions))
+    out = []
+    for i in range(n):
+        t = tr
+        if can_balance:
+            chosen = types[i % len(types)]
+            t = dataclasses.replace(tr, clip_weights={c: float(c == chosen) for c in types})
+        out.append(draw_scenario(seed + i, duration_s=duration_s, transitions=t))
+    return out
 
 
 def fall_free_plans(seed: int, hours: float, stream_s: float = 600.0, *, max_tries: int = 10
@@ -584,6 +606,7 @@ def stream_eval(model=None, *, episodes: int = 200, seed: int | None = None, fal
     from .scenario import catalogue
 
     out["fall_types_missing"] = sorted(set(catalogue().fall) - set(out["falls_per_type"]))
+    out["fall_types"] = list(fall_types())
     out["look_alikes"] = list(la)
     out["look_alike_segments"] = sum(a in la for p in ff_plans for a in p.activities)
     out["fall_free_plans_skipped"] = skipped

@@ -302,3 +302,11 @@ def test_bad_arguments_give_clear_errors(tmp_path, capsys):
     assert "--real-data" in capsys.readouterr().err
     with pytest.raises(ValueError, match="--fall-params needs a fall detector"):
         se.make_stream_recognizer(None, "none", "params.json")
+
+
+def test_episode_plans_take_every_fall_type_in_turn():
+    types = se.fall_types()
+    plans = se.episode_plans(2_000_000, 2 * len(types), 30.0)
+    drawn = [next(s.clip for s in p.segments if s.activity == "falling") for p in plans]
+    assert drawn == list(types) * 2
+    assert [p.seed for p in plans] == list(range(2_000_000, 2_000_000 + 2 * len(types)))
