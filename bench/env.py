@@ -17,9 +17,19 @@ sequence (no agent cost), resets included:
 - `gymnasium.make_vec` of ActivityStream (``vector_sync_sps``,
   ``vector_async_sps``) and of AssistiveRobot with 2 environments, autoreset
   mode NEXT_STEP (Gymnasium's default, stated in the output); steps/s counts
-  environment steps (2 per vector step). Async uses the "spawn" start method:
-  numba's OpenMP layer, used by the occlusion and forest kernels, forbids a
-  fork after it ran;
+  environment steps (2 per vector step). Async uses the platform's default
+  start method (fork on Linux): `harsim` selects numba's fork-safe threading
+  layer on import;
+- the native batched vector env (`harsim.vector_env`, what ``make_vec(id, n)``
+  gives by default): ``vector_native_sps`` for ``--native-envs`` (64)
+  ActivityStream streams and ``assistive_vector_native_sps`` for AssistiveRobot,
+  on a pool of ``--native-scenarios`` (64) distinct 60 s scenarios
+  (`harsim.vector_env.pool_cache`: `harsim.pool.scenario_pool` on disk, seeds
+  0-63 of the training split), every scenario loaded once before the clock
+  starts; ``--native-steps`` env steps, autoresets included;
+- ``async_fork_ok``: ``make_vec(ActivityStream, 2, vectorization_mode="async")``
+  with no other argument, after this process ran simulations and the
+  recognizer, steps with forked workers (true) or fails (false, with the error);
 - the peer: ``gymnasium.make("Humanoid-v5")`` with random actions (MuJoCo
   physics, 5 substeps per step). Gymnasium's MuJoCo envs import ``imageio`` (in
   the ``gymnasium[mujoco]`` extra) for their human-mode frame saving only; when
@@ -27,9 +37,11 @@ sequence (no agent cost), resets included:
   output says so. A raw ``mujoco.mj_step`` loop on Gymnasium's humanoid.xml (5
   steps per env step) is measured as well.
 
-Targets (issue): >= 20,000 steps/s for ActivityStream, >= 5,000 for AssistiveRobot.
+Targets (issue): >= 20,000 steps/s for ActivityStream, >= 5,000 for AssistiveRobot,
+>= 1,000,000 for the native vector env (64 streams), async_fork_ok true.
 ``--json FILE`` writes activity_stream_sps, assistive_robot_sps,
-humanoid_v5_sps, vector_sync_sps, vector_async_sps and the details.
+humanoid_v5_sps, vector_sync_sps, vector_async_sps, vector_native_sps,
+assistive_vector_native_sps, async_fork_ok and the details.
 """
 
 from __future__ import annotations
@@ -59,7 +71,7 @@ from gymnasium.vector import AutoresetMode  # noqa: E402
 from recognizer._io import atomic_write_json  # noqa: E402
 from harsim.envs_registry import ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID, register_envs  # noqa: E402
 
-TARGETS = {"activity_stream_sps": 20_000, "assistive_robot_sps": 5_000}
+TARGETS = {"activity_stream_sps": 20_000, "assistive_robot_sps": 5_000, "vector_native_sps": 1_000_000}
 AUTORESET = AutoresetMode.NEXT_STEP
 NUM_ENVS = 2
 
@@ -155,17 +167,58 @@ def fresh_costs(duration_s: float, seeds=(101, 102, 103)) -> dict[str, float]:
             "scenario_frames": int(np.mean(frames))}
 
 
+def time_native(env_id: str, n_envs: int, n_scenarios: int, duration_s: float, steps: int) -> dict:
+    """Env-steps/s of the native vector env on a pool of ``n_scenarios`` cached scenarios (resets included)."""
+    from harsim.vector_env import pool_cache
+
+    t0 = time.perf_counter()
+    cache = pool_cache(range(n_scenarios), duration_s=duration_s, progress=True)
+    pool_s = time.perf_counter() - t0
+    venv = gym.make_vec(env_id, n_envs, duration_s=duration_s, n_scenarios=n_scenarios, cache=cache)
+    t0 = time.perf_counter()
+    for s in range(n_scenarios):               # every scenario of the pool loaded once (recognizer pass too)
+        venv.reset(options={"scenario": s})
+    load_s = time.perf_counter() - t0
+    sps = time_vector(venv, steps, warmup=50)
+    kind = type(venv).__name__
+    venv.close()
+    return {"sps": sps, "pool_s": pool_s, "load_s": load_s, "class": kind}
+
+
+def async_fork(env_id: str, kw: dict) -> dict:
+    """Does ``make_vec(env_id, 2, vectorization_mode="async")`` step, with the default start method, here?"""
+    import multiprocessing
+
+    out = {"start_method": multiprocessing.get_start_method()}
+    try:
+        venv = gym.make_vec(env_id, 2, vectorization_mode="async", **kw)
+        try:
+            out["worker_methods"] = [p._popen.method for p in venv.processes]
+            venv.reset(seed=0)
+            for _ in range(10):
+                venv.step(np.zeros(2, np.int64))
+            out["ok"] = all(p.is_alive() for p in venv.processes)
+        finally:
+            venv.close()
+    except Exception as exc:  # noqa: BLE001 - report whatever stops it
+        out["ok"], out["error"] = False, f"{type(exc).__name__}: {exc}"
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=30_000)
     ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--scenarios", type=int, default=4, help="size of the scenario pool (n_scenarios)")
+    ap.add_argument("--native-envs", type=int, default=64, help="streams of the native vector env")
+    ap.add_argument("--native-scenarios", type=int, default=64, help="distinct scenarios of its pool")
+    ap.add_argument("--native-steps", type=int, default=256_000, help="env steps timed (all streams)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     register_envs()
     kw = {"duration_s": args.duration_s, "n_scenarios": args.scenarios}
     out: dict = {"steps": args.steps, "duration_s": args.duration_s, "n_scenarios": args.scenarios,
-                 "num_envs": NUM_ENVS, "autoreset_mode": AUTORESET.name, "async_context": "spawn"}
+                 "num_envs": NUM_ENVS, "autoreset_mode": AUTORESET.name, "async_context": "default"}
 
     t0 = time.perf_counter()
     from harsim.wrappers import default_model
@@ -188,10 +241,21 @@ def main(argv=None) -> int:
         out["autoreset_mode_reported"] = str(venv.metadata.get("autoreset_mode"))
         out[f"{prefix}_sync_sps"] = time_vector(venv, args.steps, warm)
         venv.close()
-        venv = gym.make_vec(env_id, NUM_ENVS, vectorization_mode="async",
-                            vector_kwargs={**vk, "context": "spawn"}, **vkw)
+        venv = gym.make_vec(env_id, NUM_ENVS, vectorization_mode="async", vector_kwargs=vk, **vkw)
         out[f"{prefix}_async_sps"] = time_vector(venv, args.steps, warm)
         venv.close()
+
+    fork = async_fork(ACTIVITY_STREAM_ID, vkw)      # after simulations and the recognizer ran here
+    out["async_fork_ok"] = bool(fork["ok"])
+    out["async_fork"] = fork
+    import numba
+
+    out["numba_threading_layer"] = numba.threading_layer()
+    for key, env_id in (("vector_native", ACTIVITY_STREAM_ID), ("assistive_vector_native", ASSISTIVE_ROBOT_ID)):
+        r = time_native(env_id, args.native_envs, args.native_scenarios, args.duration_s, args.native_steps)
+        out[f"{key}_sps"] = r["sps"]
+        out[f"{key}_details"] = {**r, "num_envs": args.native_envs, "n_scenarios": args.native_scenarios,
+                                 "steps": args.native_steps}
 
     out["humanoid_v5_sps"], out["humanoid_v5_note"] = humanoid_v5(args.steps)
     out["humanoid_raw_mj_step_sps"] = humanoid_raw(min(args.steps, 20_000))
@@ -208,6 +272,8 @@ def main(argv=None) -> int:
             (f"ActivityStream make_vec async x{NUM_ENVS}", "vector_async_sps"),
             (f"AssistiveRobot make_vec sync x{NUM_ENVS}", "assistive_vector_sync_sps"),
             (f"AssistiveRobot make_vec async x{NUM_ENVS}", "assistive_vector_async_sps"),
+            (f"ActivityStream native vector x{args.native_envs}", "vector_native_sps"),
+            (f"AssistiveRobot native vector x{args.native_envs}", "assistive_vector_native_sps"),
             ("Humanoid-v5", "humanoid_v5_sps"), ("raw mj_step humanoid.xml (x5)", "humanoid_raw_mj_step_sps")]
     for name, key in rows:
         v = out[key]
@@ -218,7 +284,12 @@ def main(argv=None) -> int:
         tgt = "" if target is None else f"   target {target:,}: {'met' if v >= target else 'MISSED'}"
         print(f"  {name:<38} {v:>12,.0f} steps/s   x{v / peer:6.1f} vs {peer_name}{tgt}")
     print(f"  vector autoreset mode: {AUTORESET.name} (metadata: {out['autoreset_mode_reported']}); "
-          f"async start method: spawn")
+          f"async start method: {fork['start_method']} (default); numba layer {out['numba_threading_layer']}")
+    print(f"  async_fork_ok: {str(out['async_fork_ok']).lower()}   workers {fork.get('worker_methods')}"
+          + (f"   error: {fork['error']}" if "error" in fork else ""))
+    d = out["vector_native_details"]
+    print(f"  native vector pool: {d['n_scenarios']} distinct {args.duration_s:g} s scenarios "
+          f"({d['pool_s']:.1f} s to load/simulate the pool, {d['load_s']:.1f} s to load each once)")
     print(f"  a new {out['scenario_frames']}-frame scenario: {out['scenario_simulation_s']:.2f} s to simulate, "
           f"{out['recognizer_pass_s']:.3f} s for the recognizer; default model {out['default_model_s']:.1f} s")
     print(f"  Humanoid-v5: {out['humanoid_v5_note']}")
