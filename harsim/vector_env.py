@@ -93,52 +93,51 @@ class _Episode(NamedTuple):
     decay: float
     n_segments: int
     answered: np.ndarray
-    resp: np.ndarray
-    seg: np.ndarray
-    onset: np.ndarray
-    label: np.ndarray
+    frames: np.ndarray          # (T, 4) int32: right response, segment, fall onset frame, label code
     obs: dict
     extra: Any = None
 
 
 @njit(cache=True, nogil=True)
-def _step_streams(actions, active, t, n_frames, resp, seg, onset, label, answered, timeout, decay, max_steps,
-                  table, reward, flags, gathered):  # pragma: no cover - compiled
+def _step_streams(actions, active, istate, fstate, frames, answered, max_steps, table, fout, flags,
+                  gathered):  # pragma: no cover - compiled
     """Step every ``active`` stream by `ActivityStreamEnv.step`'s rules, then gather every stream's frame.
 
-    ``table`` = (correct, alert, false_alarm, wrong, missed_fall); out: ``reward``,
-    ``flags`` (4, n) = terminated, truncated, fall_answered of the new frame, done; ``gathered``
-    (5, n) = segment, right response, label code, frame, flat buffer index (row * capacity + frame).
-    Returns ``-1 - (number of streams done)``, or the index of a stream stepped past its end
-    (``n + i`` for a bad action of stream i).
+    ``istate`` (n, 3) = frame, n_frames, fall timeout (frames); ``fstate`` (n, 3) = alert decay per
+    frame, fps, fall onset (s); ``frames`` (n, capacity, 4) = right response, segment, fall onset
+    frame, label code; ``table`` = (correct, alert, false_alarm, wrong, missed_fall). Out:
+    ``fout`` (3, n) = reward, time_s, fall_onset_s; ``flags`` (4, n) = terminated, truncated,
+    fall_answered, done; ``gathered`` (5, n) = segment, right response, label code, frame, flat
+    buffer index (row * capacity + frame). Returns ``-1 - (number of streams done)``, or the index
+    of a stream stepped past its end (``n + i`` for a bad action of stream i).
     """
     n = actions.shape[0]
-    cap = resp.shape[1]
+    cap = frames.shape[1]
     n_done = 0
     for i in range(n):
         if not active[i]:
-            reward[i] = 0.0
+            fout[0, i] = 0.0
             flags[0, i] = False
             flags[1, i] = False
             flags[3, i] = False
             continue
-        ti = t[i]
+        ti = istate[i, 0]
         a = actions[i]
         if a < 0 or a > 4:
             return n + i
-        if ti >= n_frames[i] - 1:
+        if ti >= istate[i, 1] - 1:
             return i
-        right = resp[i, ti]
-        s = seg[i, ti]
+        right = frames[i, ti, 0]
+        s = frames[i, ti, 1]
         r = 0.0
         if a == 4:                                    # alert
             if right == 4:
                 if not answered[i, s]:
                     answered[i, s] = True
-                    d = ti - onset[i, ti]
+                    d = ti - frames[i, ti, 2]
                     if d < 0:
                         d = 0
-                    r = table[1] * math.exp(-d * decay[i])
+                    r = table[1] * math.exp(-d * fstate[i, 0])
             else:
                 r = table[2]
         elif a != 0:                                  # greet / follow / assist
@@ -149,30 +148,32 @@ def _step_streams(actions, active, t, n_frames, resp, seg, onset, label, answere
             else:
                 r = table[3]
         ti += 1
-        t[i] = ti
+        istate[i, 0] = ti
         term = False
-        on = onset[i, ti]
-        if on >= 0 and ti - on > timeout[i] and not answered[i, seg[i, ti]]:
+        on = frames[i, ti, 2]
+        if on >= 0 and ti - on > istate[i, 2] and not answered[i, frames[i, ti, 1]]:
             term = True
             r += table[4]
-        trunc = (not term) and ti >= n_frames[i] - 1
+        trunc = (not term) and ti >= istate[i, 1] - 1
         if max_steps > 0 and ti >= max_steps:         # gymnasium's TimeLimit
             trunc = True
-        reward[i] = r
+        fout[0, i] = r
         flags[0, i] = term
         flags[1, i] = trunc
         flags[3, i] = term or trunc
         if term or trunc:
             n_done += 1
     for i in range(n):
-        ti = t[i]
-        s = seg[i, ti]
+        ti = istate[i, 0]
+        s = frames[i, ti, 1]
         gathered[0, i] = s
-        gathered[1, i] = resp[i, ti]
-        gathered[2, i] = label[i, ti]
+        gathered[1, i] = frames[i, ti, 0]
+        gathered[2, i] = frames[i, ti, 3]
         gathered[3, i] = ti
         gathered[4, i] = i * cap + ti
-        flags[2, i] = answered[i, s] and resp[i, ti] == 4
+        fout[1, i] = ti / fstate[i, 1]
+        fout[2, i] = fstate[i, 2]
+        flags[2, i] = answered[i, s] and frames[i, ti, 0] == 4
     return -1 - n_done
 
 
@@ -240,15 +241,12 @@ class _Buffers:
     def _alloc(self, capacity: int) -> None:
         old = None if self.capacity == 0 else self.__dict__.copy()
         n = self.n
-        self.resp = np.zeros((n, capacity), np.int32)
-        self.seg = np.zeros((n, capacity), np.int32)
-        self.onset = np.full((n, capacity), -1, np.int32)
-        self.label = np.zeros((n, capacity), np.int32)
+        self.frames = np.zeros((n, capacity, 4), np.int32)      # response, segment, fall onset, label
+        self.frames[:, :, 2] = -1
         self.obs = {k: np.zeros((n, capacity, *shape), dtype) for k, (shape, dtype) in self.obs_shapes.items()}
         if old is not None:
             c = old["capacity"]
-            for name in ("resp", "seg", "onset", "label"):
-                getattr(self, name)[:, :c] = old[name]
+            self.frames[:, :c] = old["frames"]
             for k in self.obs:
                 self.obs[k][:, :c] = old["obs"][k]
         self.capacity = capacity
@@ -296,6 +294,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         self.num_envs = int(num_envs)
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
+        self._max_steps = self.max_episode_steps or 0
         if cache is None:
             from . import scenario as _scenario
 
@@ -318,12 +317,11 @@ class ActivityStreamVectorEnv(VectorEnv):
         self._buf = _Buffers(self.num_envs, self._obs_layout())
         self._rows = self._buf.rows
         n = self.num_envs
-        self._t = np.zeros(n, np.int64)
-        self._T = np.zeros(n, np.int64)
-        self._fps = np.ones(n, np.float64)
-        self._fall_onset_s = np.zeros(n, np.float64)
-        self._timeout = np.zeros(n, np.int64)
-        self._decay = np.zeros(n, np.float64)
+        self._istate = np.zeros((n, 3), np.int64)       # frame, n_frames, fall timeout (views below)
+        self._t, self._T, self._timeout = self._istate[:, 0], self._istate[:, 1], self._istate[:, 2]
+        self._fstate = np.ones((n, 3), np.float64)      # alert decay, fps, fall onset (s)
+        self._decay, self._fps, self._fall_onset_s = self._fstate[:, 0], self._fstate[:, 1], self._fstate[:, 2]
+        self._ready = False
         self._vocab: dict[str, int] = {}
         self._vocab_arr = np.empty(0, dtype=object)
         self._loaded = np.zeros(n, np.bool_)
@@ -379,8 +377,9 @@ class ActivityStreamVectorEnv(VectorEnv):
             scenario=s.scenario, sim=s.simulated, noise=noise, stream_key=s.stream_key, T=int(s._T),
             frame=int(s.frame), fps=float(s.fps), fall_onset_s=float(s._fall_onset_s), timeout=int(s._timeout),
             decay=float(s._decay), n_segments=len(s._answered), answered=np.asarray(s._answered, np.bool_),
-            resp=np.asarray(s._resp, np.int32), seg=np.asarray(s._seg, np.int32),
-            onset=np.asarray(s._onset, np.int32), label=self._codes(s._labels), obs=self._frame_obs(env))
+            frames=np.stack([np.asarray(s._resp, np.int32), np.asarray(s._seg, np.int32),
+                             np.asarray(s._onset, np.int32), self._codes(s._labels)], axis=1),
+            obs=self._frame_obs(env))
 
     def _frame_obs(self, env) -> dict[str, np.ndarray]:
         return {"joints": env.joints, "confidence": env.confidence}
@@ -390,10 +389,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         T = ep.T
         b = self._buf
         b.ensure(T, ep.n_segments)
-        b.resp[i, :T] = ep.resp
-        b.seg[i, :T] = ep.seg
-        b.onset[i, :T] = ep.onset
-        b.label[i, :T] = ep.label
+        b.frames[i, :T] = ep.frames
         for k, v in ep.obs.items():
             b.obs[k][i, :T] = v
         b.answered[i] = False
@@ -406,6 +402,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         self._decay[i] = ep.decay
         self._slot[i] = ep
         self._loaded[i] = True
+        self._ready = bool(self._loaded.all())
 
     def _remember(self, key, ep: _Episode) -> _Episode:
         self._episodes[key] = ep
@@ -448,20 +445,20 @@ class ActivityStreamVectorEnv(VectorEnv):
         """Run the kernel (a step of the ``active`` streams); returns reward, flags, gathered."""
         n = self.num_envs
         b = self._buf
-        reward = np.empty(n, np.float64)
+        fout = np.empty((3, n), np.float64)
         flags = np.empty((4, n), np.bool_)
         gathered = np.empty((5, n), np.int64)
-        bad = _step_streams(actions, active, self._t, self._T, b.resp, b.seg, b.onset, b.label, b.answered,
-                            self._timeout, self._decay, self.max_episode_steps or 0, self._table, reward, flags,
-                            gathered)
+        bad = _step_streams(actions, active, self._istate, self._fstate, b.frames, b.answered, self._max_steps,
+                            self._table, fout, flags, gathered)
         if bad >= n:
             raise ValueError(f"actions must be in 0..{len(ACTIONS) - 1}, got {actions[bad - n]!r} "
                              f"for stream {bad - n}")
         if bad >= 0:
             raise RuntimeError(f"step(): stream {bad} is past the end of its episode: call reset()")
-        return reward, flags, gathered, -1 - bad
+        return fout, flags, gathered, -1 - bad
 
-    def _info(self, flags: np.ndarray, gathered: np.ndarray, rows: np.ndarray | None = None) -> dict[str, Any]:
+    def _info(self, fout: np.ndarray, flags: np.ndarray, gathered: np.ndarray,
+              rows: np.ndarray | None = None) -> dict[str, Any]:
         """The infos of the current frames (all streams; or ``rows`` only, the rest zero / None)."""
         frame = gathered[3]
         m = self._mask
@@ -470,8 +467,8 @@ class ActivityStreamVectorEnv(VectorEnv):
             "segment": gathered[0], "_segment": m,
             "response": _ACTION_NAMES.take(gathered[1]), "_response": m,
             "frame": frame, "_frame": m,
-            "time_s": frame / self._fps, "_time_s": m,
-            "fall_onset_s": self._fall_onset_s.copy(), "_fall_onset_s": m,
+            "time_s": fout[1], "_time_s": m,
+            "fall_onset_s": fout[2], "_fall_onset_s": m,
             "fall_answered": flags[2], "_fall_answered": m,
         }
         self._extra_info(info, frame)
@@ -479,8 +476,8 @@ class ActivityStreamVectorEnv(VectorEnv):
 
     def _current(self, rows: np.ndarray | None = None):
         """Observation and info of every stream's current frame (no step)."""
-        _, flags, gathered, _ = self._advance(np.zeros(self.num_envs, np.int64), ~self._all)
-        return self._observe(gathered[4]), self._info(flags, gathered, rows)
+        fout, flags, gathered, _ = self._advance(np.zeros(self.num_envs, np.int64), ~self._all)
+        return self._observe(gathered[4]), self._info(fout, flags, gathered, rows)
 
     # ----------------------------------------------------------------- gym API
     def reset(self, *, seed: int | list[int | None] | None = None, options: Mapping[str, Any] | None = None):
@@ -513,7 +510,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         return self._current(None if mask is self._all else np.flatnonzero(mask))
 
     def step(self, actions):
-        if not self._loaded.all():
+        if not self._ready:
             raise RuntimeError("step() before reset()")
         n = self.num_envs
         a = np.asarray(actions)
@@ -530,10 +527,10 @@ class ActivityStreamVectorEnv(VectorEnv):
             elif mode == AutoresetMode.DISABLED:
                 raise RuntimeError(f"step(): streams {np.flatnonzero(self._autoreset).tolist()} have ended; "
                                    "with autoreset_mode DISABLED reset them: reset(options={'reset_mask': mask})")
-        reward, flags, gathered, n_done = self._advance(a, active)
-        terminated, truncated, done = flags[0], flags[1], flags[3]
+        fout, flags, gathered, n_done = self._advance(a, active)
+        reward, terminated, truncated, done = fout[0], flags[0], flags[1], flags[3]
         obs = self._observe(gathered[4])
-        info = self._info(flags, gathered)
+        info = self._info(fout, flags, gathered)
         if n_done and mode == AutoresetMode.SAME_STEP:
             rows = np.flatnonzero(done)
             final_obs = np.full(n, None, dtype=object)
