@@ -30,13 +30,14 @@ Ordering rules (`draw_scenario`)
   sliding off a chair) starts standing, or for ``falling-from-chair`` seated
   on the chair (a seated run that ends in the fall instead of standing up).
   A standing fall happens at a place no furniture serves when there is one
-  (the person walks there first). Physics takes over
+  (the person walks to the one farthest from the furniture first). Physics takes over
   (`harsim.physics.simulate_fall`) and every frame of the fall and of lying on
   the floor is labelled ``falling``. Then either (``get_up_probability``)
   after 2-4 s on the floor (``fall_lying_s``) a ``getting up`` segment (the
   kinematic ``getting-up`` clip, blended from wherever physics left the body)
   and more activities follow (the fall starts at ``fall_at`` of the stream),
-  or the person lies still until the end (7-10 s in all, ``fall_s``, so that
+  or the person lies still until the end (``fall_s``: 7-10 s in all, up to
+  3.5 s more when the walk away from the furniture was not needed; so that
   an unanswered fall can time out in `harsim.env`).
 * No activity follows itself (an only choice goes on instead); looping
   activities last ``segment_s`` (4-10 s), one-shot clips (sitting down,
@@ -911,18 +912,20 @@ def draw_scenario(rng, *, duration_s: float = 60.0, activities: SequenceABC[str]
     if fall_clip is None:
         fill(T, "any")
     else:
-        if t_fall > st["t"]:
-            fill(t_fall, "seated" if seat_fall else "standing")
         served = {f.place for f in pieces.values()}
         free = [i for i in range(n_places) if i not in served]
-        if not seat_fall and can_walk and st["place"] in served and free:   # fall away from the furniture
-            dest = min(free, key=lambda i: math.dist(places[st["place"]], places[i]))
+        away = not seat_fall and can_walk and bool(free) and bool(pieces)
+        reserve = sec(3.5) if away else 0                 # time to walk away from the furniture first
+        if t_fall - reserve > st["t"]:
+            fill(t_fall - reserve, "seated" if seat_fall else "standing")
+        if away and st["place"] in served:                # fall away from the furniture
+            dest = max(free, key=lambda i: min(_rect_distance(f, places[i]) for f in pieces.values()))
             n = walk_frames(st["place"], dest)
             if T - st["t"] - n >= (n_fall + n_gu if get_up else sec(min(tr.fall_s[0], 6.0))):
                 add(WALKING, clip_for(cat.walk), n, dest)
                 st["place"] = dest
         t_fall = st["t"]
-        n_fall = min(n_fall, T - t_fall)
+        n_fall = T - t_fall if not get_up else min(n_fall, T - t_fall)
         add(FALLING, fall_clip, n_fall, st["place"])
         st["posture"] = "down"
         if get_up and st["t"] < T:
