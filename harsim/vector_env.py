@@ -201,18 +201,19 @@ class PoolCache(ScenarioCache):
 
 
 def pool_cache(seeds, *, duration_s: float = 60.0, activities=None, transitions=None, noise: float = 1.0,
-               recipe=None, workers: int | None = None, progress: bool = False) -> PoolCache:
+               recipe=None, workers: int | None = None, progress: bool = False, keep_qpos: bool = False) -> PoolCache:
     """`PoolCache` of ``harsim.pool.scenario_pool(seeds, ...)`` (simulated once, then loaded from disk).
 
     The pool's streams are stored as float32 (`harsim.pool`), so they equal a
-    fresh `simulate` to 0.1 micrometre, not bit for bit.
+    fresh `simulate` to 0.1 micrometre, not bit for bit. Rendering needs the
+    humanoid's qpos: pass ``keep_qpos=True`` for envs made with ``render_mode``.
     """
     from .pool import draw_plans, simulated_scenarios
     from .scenario import _recipe
 
     rec = _recipe(recipe)
     plans = draw_plans(seeds, duration_s=duration_s, activities=activities, transitions=transitions)
-    sims = simulated_scenarios(plans, rec, noise=noise, workers=workers, progress=progress)
+    sims = simulated_scenarios(plans, rec, noise=noise, workers=workers, progress=progress, keep_qpos=keep_qpos)
     return PoolCache({ScenarioCache.key(p, rec, noise): s for p, s in zip(plans, sims)})
 
 
