@@ -300,10 +300,12 @@ def place_furniture(model: mujoco.MjModel, layout) -> None:
     ``layout`` maps a piece of `FURNITURE_BODIES` to the world pose of its
     body frame: (x, y, yaw_deg), yaw about z from the orientation models/scene.xml
     gives it (0 = as in the scene: chair and couch face -x). A piece not in
-    the layout stops colliding, turns invisible and moves 50 m below the floor
-    (out of every ray and camera). Modify only a private copy of a model
-    (``copy.copy(build_model(shape, scene=True))``): compiled models are shared.
-    The floor and the walls stay.
+    the layout stops colliding and moves 50 m below the floor (out of every
+    ray, contact and camera view); calling again with another layout brings it
+    back (collision bits 1, as in the scene). Modify only a private copy of a
+    model (``copy.copy(build_model(shape, scene=True))``, e.g. a
+    `harsim.render.Renderer`'s ``model``): compiled models are shared. The
+    floor and the walls stay.
     """
     lay = _check_layout(layout)
     for name in FURNITURE_BODIES:
@@ -316,12 +318,12 @@ def place_furniture(model: mujoco.MjModel, layout) -> None:
             model.body_pos[bid] = (x, y, 0.0)
             h = math.radians(yaw) / 2.0
             model.body_quat[bid] = (math.cos(h), 0.0, 0.0, math.sin(h))
+            model.geom_contype[geoms] = 1
+            model.geom_conaffinity[geoms] = 1
         else:
             model.body_pos[bid] = (0.0, 0.0, _AWAY_Z)
             model.geom_contype[geoms] = 0
             model.geom_conaffinity[geoms] = 0
-            model.geom_rgba[geoms, 3] = 0.0
-            model.geom_matid[geoms] = -1
 
 
 def furniture_geoms(layout, shape: BodyShape | None = None) -> dict[str, np.ndarray]:

@@ -228,6 +228,10 @@ def test_place_furniture_moves_the_pieces_and_removes_the_rest():
         g = m.geom(name).id
         assert m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0 and d.geom_xpos[g][2] < -10
     assert m.geom_contype[m.geom("wall_back").id] == 1, "the walls stay"
+    ph.place_furniture(m, {"couch": (3.0, 0.0, 0.0)})                # another layout brings a piece back
+    mujoco.mj_kinematics(m, d)
+    g = m.geom("couch_seat").id
+    assert m.geom_contype[g] == 1 and d.geom_xpos[g][2] > 0 and d.geom_xpos[seat][2] < -10
     geoms = ph.furniture_geoms({"chair": (1.0, 2.0, 90.0)})
     assert set(geoms["piece"]) == {"chair"} and len(geoms["type"]) == 6          # seat, back, 4 legs
     with pytest.raises(ValueError, match="unknown piece"):
