@@ -25,8 +25,16 @@ def _use_forksafe_numba_threads() -> None:
         return
     _os.environ["NUMBA_THREADING_LAYER"] = "forksafe"          # read when numba is imported (and by children)
     numba = _sys.modules.get("numba")
-    if numba is not None:                                       # imported already: set its config too
-        numba.config.THREADING_LAYER = "forksafe"               # effective until its first parallel kernel
+    if numba is None:
+        return
+    numba.config.THREADING_LAYER = "forksafe"                   # imported already: effective until the first
+    parallel = _sys.modules.get("numba.np.ufunc.parallel")      # parallel kernel; after one it is fixed
+    if parallel is not None and getattr(parallel, "_is_initialized", False) and numba.threading_layer() == "omp":
+        import warnings
+
+        warnings.warn("harsim: numba's GNU OpenMP threading layer is already running (a parallel kernel ran "
+                      "before `import harsim`), so a fork (gymnasium's async vector envs) will abort; import "
+                      "harsim first or set NUMBA_THREADING_LAYER=forksafe", RuntimeWarning, stacklevel=3)
 
 
 _use_forksafe_numba_threads()
