@@ -636,8 +636,12 @@ def draw_scenario(rng, *, duration_s: float = 60.0, activities: SequenceABC[str]
         raise ValueError(f"draw_scenario: unknown activities {unknown}; known: {', '.join(sorted(known))}")
     furn_on = bool(tr.furniture)
 
+    kinds_seen: dict[str, str] = {}
+
     def kind_of(clip_name: str) -> str:
-        return motions.get_clip(clip_name).furniture
+        if clip_name not in kinds_seen:
+            kinds_seen[clip_name] = motions.get_clip(clip_name).furniture
+        return kinds_seen[clip_name]
 
     seated_all = [a for a in sorted(cat.seated) if a in allowed and tr.weight(a) > 0]
     lie_ok = bool(cat.lie_down) and LYING_DOWN in allowed and tr.weight(LYING_DOWN) > 0
