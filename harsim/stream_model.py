@@ -52,17 +52,18 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "seed_offset": 0,
     "duration_s": 60.0,
     "noise": 1.0,
-    "window": 45,
+    "window": 30,
     "hop": 5,
     "train_hop": 5,
     "keypose": False,
     "keypose_windows": False,
+    "global_features": True,
     "smooth": 1,
     "smooth_mode": "mean",
     "labels": "majority",
     "transition_share": 0.6,
     "mirror": True,
-    "normalize": False,
+    "normalize": True,
     "n_estimators": 100,
     "unknown_threshold": 0.0,
     "random_state": 20261216,
@@ -77,7 +78,8 @@ _MEMO_LOCK = threading.Lock()
 def stream_config_of(settings: dict[str, Any]) -> StreamConfig:
     """The `StreamConfig` a settings dict describes."""
     return StreamConfig(window=int(settings["window"]), hop=int(settings["hop"]),
-                        keypose=bool(settings["keypose"]), smooth=int(settings["smooth"]),
+                        keypose=bool(settings["keypose"]), global_features=bool(settings["global_features"]),
+                        smooth=int(settings["smooth"]),
                         smooth_mode=str(settings["smooth_mode"]), train_hop=int(settings["train_hop"]))
 
 

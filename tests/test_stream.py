@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import harsim.stream_model as sm  # before any numba parallel kernel (harsim checks the threading layer)
+
 from recognizer.forest import DEForestClassifier
 from recognizer.model import ActivityModel
 from recognizer.online import StreamingRecognizer
@@ -114,3 +116,120 @@ def test_codes_and_errors(model):
         rec.run(np.zeros((10, 14, 3)), np.ones((10, 14)))
     with pytest.raises(ValueError, match="fps"):
         StreamRecognizer(model, fps=0)
+
+
+# --- steady-rate models ----------------------------------------------------------------
+
+import dataclasses  # noqa: E402
+
+from recognizer.model import stream_windows_dataset  # noqa: E402
+from recognizer.selection import StreamConfig  # noqa: E402
+from recognizer.skeleton import Sequence  # noqa: E402
+
+
+def _labelled_stream(seed=0, acts=("wave", "stir", "drink", "still"), n=150):
+    seqs = [make_sequence(a, "s9", seed=seed + i, n_frames=n) for i, a in enumerate(acts)]
+    return Sequence(np.concatenate([s.positions for s in seqs]), np.concatenate([s.confidence for s in seqs]),
+                    fps=30.0, labels=np.concatenate([[a] * n for a in acts]).astype(object),
+                    meta={"id": f"stream-{seed}"})
+
+
+@pytest.fixture(scope="module")
+def steady_model():
+    stream = StreamConfig(window=24, hop=4)
+    cfg = causal_config()
+    X, y = stream_windows_dataset([_labelled_stream(s) for s in (0, 10, 20)], cfg, stream)
+    return ActivityModel(cfg, _forest(thr=0.0), normalize=True, stream=stream).fit_windows(X, y)
+
+
+def test_steady_answer_is_latest_offline_window(steady_model):
+    seq = _labelled_stream(100)
+    track = StreamRecognizer(steady_model).run(seq.positions, seq.confidence)
+    pred = steady_model.predict_steady(seq)
+    ends = pred.windows.bounds[:, 1]
+    k = np.searchsorted(ends, np.arange(len(seq)), side="right") - 1      # latest window closed by t
+    expect = np.where(k >= 0, pred.labels[np.maximum(k, 0)], "none")
+    assert track.activities() == list(expect)
+    np.testing.assert_allclose(track.shares[ends, :len(steady_model.classes_)], pred.proba, atol=1e-6)
+    assert set(track.classes) == set(steady_model.classes_) | {FALLING}
+    assert np.mean(np.array(track.activities()) == seq.labels) > 0.5
+
+
+@pytest.mark.parametrize("mode", ["mean", "ema"])
+def test_smoothed_run_equals_push(steady_model, mode):
+    m = ActivityModel(steady_model.config, steady_model.forest, normalize=True,
+                      stream=dataclasses.replace(steady_model.stream_config, smooth=3, smooth_mode=mode))
+    m.normalizer = steady_model.normalizer
+    seq = _labelled_stream(200)
+    rec = StreamRecognizer(m)
+    track = rec.run(seq.positions, seq.confidence)
+    rec.reset()
+    pred = steady_model.predict_steady(seq)
+    ends = pred.windows.bounds[:, 1]
+    smoothed = []
+    avg = None
+    for i, p in enumerate(pred.proba):
+        if mode == "mean":
+            avg = pred.proba[max(0, i - 2):i + 1].mean(axis=0)
+        else:
+            avg = p if avg is None else p / 3 + (1 - 1 / 3) * avg
+        smoothed.append(int(np.argmax(avg)))
+    names = [str(c) for c in steady_model.classes_]
+    assert [track.activity(int(e)) for e in ends] == [names[s] for s in smoothed]
+    for i in range(len(seq)):
+        a = rec.push(seq.positions[i], seq.confidence[i])
+        assert a.label == track.label[i] and a.since == track.since[i]
+
+
+def test_stream_model_save_load(steady_model, tmp_path):
+    path = steady_model.save(tmp_path / "m.npz")
+    back = ActivityModel.load(path)
+    assert back.stream_config == steady_model.stream_config
+    seq = _labelled_stream(300)
+    a = StreamRecognizer(steady_model).run(seq.positions, seq.confidence)
+    b = StreamRecognizer(back).run(seq.positions, seq.confidence)
+    np.testing.assert_array_equal(a.label, b.label)
+    np.testing.assert_array_equal(a.shares, b.shares)
+    # a damaged stream_config is refused with the file named
+    f = dict(np.load(path, allow_pickle=False))
+    f["stream_config"] = np.array('{"window": 1, "hop": 4}')
+    np.savez(tmp_path / "bad.npz", **f)
+    with pytest.raises(ValueError, match=r"bad\.npz.*StreamConfig\.window"):
+        ActivityModel.load(tmp_path / "bad.npz")
+    f["stream_config"] = np.array('{"windw": 30}')
+    np.savez(tmp_path / "bad2.npz", **f)
+    with pytest.raises(ValueError, match=r"bad2\.npz: stream_config"):
+        ActivityModel.load(tmp_path / "bad2.npz")
+    with pytest.raises(ValueError, match="Approach II"):
+        ActivityModel(dataclasses.replace(causal_config(), approach=1), stream=StreamConfig())
+
+
+# --- harsim.stream_model ---------------------------------------------------------------
+
+def test_train_stream_model_classes_from_data_and_scores():
+    train = [_labelled_stream(s, acts=("wave", "stir", "drink")) for s in (0, 7)]
+    settings = {"n_estimators": 6, "window": 20, "hop": 4, "train_hop": 6}
+    model = sm.train_stream_model(settings, sims=train)
+    assert sorted(model.classes_) == ["drink", "stir", "wave"]          # whatever the streams hold
+    assert model.stream_config == sm.stream_config_of({**sm.TRAINING_SETTINGS, **settings})
+    val = [_labelled_stream(50, acts=("wave", "stir", "drink"))]
+    sc = sm.frame_scores(model, val)
+    track = StreamRecognizer(model).run(val[0].positions, val[0].confidence)
+    acc = np.mean(np.array(track.activities()) == val[0].labels)
+    assert sc["frame_accuracy"] == pytest.approx(acc) and sc["frames"] == len(val[0])
+    assert 0 < sc["coverage"] <= 1 and set(sc["recall"]) == {"wave", "stir", "drink"}
+    # the transition mode adds a class that the stream reports as code -3
+    tmodel = sm.train_stream_model({**settings, "labels": "transition", "transition_share": 0.95}, sims=train)
+    assert "transition" in tmodel.classes_
+    rec = StreamRecognizer(tmodel)
+    assert "transition" not in rec.classes
+
+
+def test_stream_model_settings_checked_and_keyed():
+    with pytest.raises(ValueError, match="unknown key"):
+        sm.train_stream_model({"windows": 3}, sims=[])
+    with pytest.raises(ValueError, match="never test"):
+        sm.train_stream_model({"split": "test"}, sims=[])
+    p1 = sm.stream_model_path()
+    assert p1 == sm.stream_model_path(dict(sm.TRAINING_SETTINGS)) and p1.name.startswith("stream-")
+    assert sm.stream_model_path({"window": 31}) != p1
