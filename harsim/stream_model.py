@@ -48,13 +48,13 @@ __all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_
 #: How `default_stream_model` trains (chosen on validation seeds; see the README).
 TRAINING_SETTINGS: dict[str, Any] = {
     "split": "train",
-    "n_scenarios": 40,
+    "n_scenarios": 80,
     "seed_offset": 0,
     "duration_s": 60.0,
     "noise": 1.0,
     "window": 30,
-    "hop": 5,
-    "train_hop": 5,
+    "hop": 3,
+    "train_hop": 10,
     "keypose": False,
     "keypose_windows": False,
     "global_features": True,

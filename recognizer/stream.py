@@ -11,6 +11,11 @@ returns at every frame the *current* answer: the latest class the model named
 
 When the fall detector confirms a fall (state 2) the answer is ``falling``
 (``classes`` always ends with it when the model does not hold it already).
+With a fall detector, the model's own ``falling`` class is not answered by
+default (``model_falls=False``: the answer is then the best other class), so
+that every ``falling`` answer is a confirmed alarm of the detector: a stream
+benchmark counts a ``falling`` answer as a fall alarm, and the forest alone
+says ``falling`` for look-alikes (lying down) too.
 
 Answers come from the model's windows (`online.StreamingRecognizer`): without a
 ``model.stream_config``, the key-pose windows (an answer at every key pose
@@ -127,9 +132,12 @@ class StreamRecognizer:
         ``armed`` False at every frame.
     fps : float
         Frame rate of the stream (velocities and energies, as offline).
+    model_falls : bool, optional
+        Whether the model's ``falling`` class may be the answer; default: only
+        without a fall detector. The reported shares are the model's either way.
     """
 
-    def __init__(self, model, *, fall_detector=None, fps: float = 30.0):
+    def __init__(self, model, *, fall_detector=None, fps: float = 30.0, model_falls: bool | None = None):
         self.model = model
         self.fps = float(fps)
         if not (math.isfinite(self.fps) and self.fps > 0):
@@ -153,6 +161,11 @@ class StreamRecognizer:
         self._cols = np.array([i for i, c in enumerate(model_classes) if c != TRANSITION_CLASS])
         self._dst = np.array([self.classes.index(model_classes[i]) for i in self._cols])
         self.fall_detector = fall_detector
+        self.model_falls = fall_detector is None if model_falls is None else bool(model_falls)
+        self._mask = None
+        if not self.model_falls and FALLING in model_classes:
+            self._mask = np.ones(len(model_classes))
+            self._mask[model_classes.index(FALLING)] = 0.0
         self.reset()
 
     # -- state ------------------------------------------------------------------------
@@ -187,7 +200,7 @@ class StreamRecognizer:
             else:
                 self._recent.append(shares)
                 shares = sum(self._recent) / len(self._recent)
-        best = int(shares.argmax())
+        best = int(shares.argmax() if self._mask is None else (shares * self._mask).argmax())
         if self._threshold > 0 and shares[best] < self._threshold:
             self._model_label = UNKNOWN_CODE
         else:

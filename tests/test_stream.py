@@ -233,3 +233,28 @@ def test_stream_model_settings_checked_and_keyed():
     p1 = sm.stream_model_path()
     assert p1 == sm.stream_model_path(dict(sm.TRAINING_SETTINGS)) and p1.name.startswith("stream-")
     assert sm.stream_model_path({"window": 31}) != p1
+
+
+def test_model_falling_only_with_detector_confirmation(steady_model):
+    stream = steady_model.stream_config
+    seqs = []
+    for s in (0, 10):
+        q = _labelled_stream(s)
+        q.labels = np.where(q.labels == "drink", FALLING, q.labels).astype(object)   # a class named falling
+        seqs.append(q)
+    X, y = stream_windows_dataset(seqs, causal_config(), stream)
+    model = ActivityModel(causal_config(), _forest(thr=0.0), stream=stream).fit_windows(X, y)
+    test = _labelled_stream(100)
+    alone = StreamRecognizer(model).run(test.positions, test.confidence)
+    assert FALLING in alone.activities()                          # the model says it by itself
+
+    class Never(_FakeFalls):
+        def push(self, frame, conf, t):
+            super().push(frame, conf, t)
+            return 0
+
+    gated = StreamRecognizer(model, fall_detector=Never()).run(test.positions, test.confidence)
+    assert FALLING not in gated.activities() and (gated.label >= 0).any()
+    np.testing.assert_array_equal(gated.shares, alone.shares)     # shares are the model's either way
+    both = StreamRecognizer(model, fall_detector=Never(), model_falls=True).run(test.positions, test.confidence)
+    assert both.activities() == alone.activities()
