@@ -10,8 +10,7 @@ Streams (all from `harsim.pool.scenario_pool`, cached on disk):
   from the library's fall clips);
 * fall-free streams: ``fall_probability=0.0`` with the look-alikes
   (`harsim.scenario.LOOK_ALIKES`, or jumping and sitting down where it does
-  not exist) weighted up x``LOOK_ALIKE_WEIGHT`` and ``getting up`` (from the floor) never
-  chosen (`fall_free_transitions`); ``stream_s`` long, seeds from
+  not exist) weighted up x``LOOK_ALIKE_WEIGHT`` (`fall_free_transitions`); ``stream_s`` long, seeds from
   ``FALL_FREE_OFFSET`` into the split (other people than the fall streams);
   a plan without any look-alike is skipped.
 
@@ -77,20 +76,23 @@ FALLBACK_LOOK_ALIKES = ("jumping", "sitting down")
 
 #: The decision thresholds searched by `fit` (the rest of `FallParams` stays as it is).
 GRID: dict[str, tuple[float, ...]] = {
-    "down_height_m": (0.25, 0.30, 0.35, 0.40, 0.45),
-    "impact_speed_mps": (0.6, 0.9, 1.2),
-    "confirm_s": (0.4, 0.7, 1.0, 1.4),
-    "long_lie_s": (2.5, 4.0, 6.0),
-    "lying_axis_deg": (40.0, 55.0, 70.0),
+    "down_height_m": (0.25, 0.30, 0.35, 0.40),
+    "impact_speed_mps": (0.6, 0.9),
+    "head_impact_speed_mps": (1.2, 1.8),
+    "confirm_s": (0.3, 0.5, 0.7, 1.0),
+    "long_lie_s": (2.5, 4.0),
+    "lying_axis_deg": (40.0, 55.0),
     "head_down_m": (0.4, 0.6),
-    "still_speed_mps": (0.5, 1.0),
+    "head_floor_m": (0.2, 0.3),
+    "still_speed_mps": (0.7, 1.2),
 }
 
 
 #: FallParams fields that only the decision uses (`recognizer._fall_kernels.decide`); the others
 #: (smoothing, up / floor estimation, calibration) shape the signals.
 DECISION_FIELDS = ("down_height_m", "hysteresis_m", "head_down_m", "lying_axis_deg", "impact_speed_mps",
-                   "impact_window_s", "confirm_s", "long_lie_s", "still_speed_mps")
+                   "impact_window_s", "confirm_s", "long_lie_s", "still_speed_mps", "head_floor_m",
+                   "head_impact_speed_mps")
 
 
 _ESTIMATION_INDEX = frozenset(i for i, f in enumerate(_FIELDS) if f not in DECISION_FIELDS)
@@ -143,12 +145,8 @@ def look_alikes() -> tuple[str, ...]:
 
 
 def fall_free_transitions() -> "_scenario.Transitions":
-    """No fall, the look-alikes weighted up x``LOOK_ALIKE_WEIGHT``, and never ``getting up`` (from the
-    floor: it belongs after a fall, and a stream holding one holds a person on the floor)."""
-    weights = {a: LOOK_ALIKE_WEIGHT for a in look_alikes()}
-    if GETTING_UP in _scenario.catalogue().activities:
-        weights[GETTING_UP] = 0.0
-    return _scenario.Transitions(fall_probability=0.0, weights=weights)
+    """No fall, the look-alikes weighted up x``LOOK_ALIKE_WEIGHT`` (as `harsim stream-eval`'s fall-free streams)."""
+    return _scenario.Transitions(fall_probability=0.0, weights={a: LOOK_ALIKE_WEIGHT for a in look_alikes()})
 
 
 def fall_streams(split: str, n: int, *, duration_s: float = 30.0, offset: int = 0, noise: float = 1.0,
@@ -295,7 +293,9 @@ def loosen(p: FallParams) -> FallParams:
                      long_lie_s=p.long_lie_s * 0.8,
                      lying_axis_deg=max(p.lying_axis_deg - 10.0, 15.0),
                      head_down_m=min(p.head_down_m + 0.05, 2.0),
-                     still_speed_mps=p.still_speed_mps * 1.2)
+                     still_speed_mps=p.still_speed_mps * 1.2,
+                     head_floor_m=min(p.head_floor_m + 0.05, 2.0),
+                     head_impact_speed_mps=p.head_impact_speed_mps * 0.8)
 
 
 def fit(falls: SequenceABC[Stream], free: SequenceABC[Stream], *, base: FallParams | None = None,

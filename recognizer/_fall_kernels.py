@@ -35,12 +35,14 @@ P_WINDOW = 5         # s: an impact this long before going down still counts
 P_CONFIRM = 6        # s down after an impact before the alarm is confirmed
 P_LONGLIE = 7        # s down without an impact before the alarm is confirmed
 P_STILL = 8          # trunk speed (m/s) under which the person counts as lying still
-P_SMOOTH = 9         # s: time constant of the position smoothing
-P_GATE = 10          # deg: standing-straight gate for the up / floor estimates
-P_UPTAU = 11         # s: time constant of the up estimate
-P_FLOORTAU = 12      # s: time constant of the floor estimate
-P_CALIB = 13         # floor samples needed before the detector is armed
-N_PARAMS = 14
+P_HEADFLOOR = 9      # head height (m) under which a tilted body is down whatever the trunk height
+P_HEADIMPACT = 10    # downward head speed (m/s) that marks an impact
+P_SMOOTH = 11        # s: time constant of the position smoothing
+P_GATE = 12          # deg: standing-straight gate for the up / floor estimates
+P_UPTAU = 13         # s: time constant of the up estimate
+P_FLOORTAU = 14      # s: time constant of the floor estimate
+P_CALIB = 15         # floor samples needed before the detector is armed
+N_PARAMS = 16
 
 # --- layout of S -------------------------------------------------------------------
 N = 0                # frames processed
@@ -63,7 +65,9 @@ DOWNSINCE = 22       # time the current down episode began
 CONFIRMED = 23       # 1.0 while the confirmed alarm holds
 ARMED = 24           # 1.0 when the last frame was processed armed
 FP = 25              # a point of the floor (3): the feet's running mean, steps clipped along up
-SIZE = 28
+VH = 28              # smoothed vertical speed of the head (m/s)
+HHS = 29             # head height of the previous frame (nan: none)
+SIZE = 30
 
 # signals written per frame into ``sig``
 SIG_HEAD = 0         # head height above the floor (m)
@@ -72,7 +76,8 @@ SIG_VSPEED = 2       # vertical speed of the trunk (m/s, + up)
 SIG_AXIS = 3         # body axis angle from up (deg)
 SIG_SPEED = 4        # trunk speed (m/s)
 SIG_FLOOR = 5        # floor level along up (m, sensor frame)
-N_SIGNALS = 6
+SIG_HVSPEED = 6      # vertical speed of the head (m/s, + up)
+N_SIGNALS = 7
 
 BAD_INPUT = -1
 
@@ -87,6 +92,7 @@ def reset_state(S: np.ndarray) -> None:
     S[:] = 0.0
     S[UY] = 1.0
     S[HS] = np.nan
+    S[HHS] = np.nan
     S[TPREV] = np.nan
     S[LASTFAST] = -np.inf
     S[DOWNSINCE] = np.inf
@@ -106,14 +112,17 @@ def _angle_deg(vx, vy, vz, ux, uy, uz):
 
 
 @njit(cache=True, nogil=True)
-def step(S, P, frame, conf, t, sig):
-    """One frame: update ``S``, write the signals into ``sig``; returns 0 / 1 / 2 (or BAD_INPUT)."""
+def step(S, P, positions, confidence, i, t, signals):
+    """Frame ``i`` of (T, 15, 3) ``positions`` / (T, 15) ``confidence`` at time ``t``: update ``S``,
+    write the signals into ``signals[i]``; returns 0 / 1 / 2 (or BAD_INPUT).
+
+    Whole arrays and an index (no per-frame views: a view costs reference counting)."""
     for j in range(_NJ):
-        c = conf[j]
+        c = confidence[i, j]
         if not (c >= 0.0 and c <= 1.0):
             return BAD_INPUT
         for d in range(3):
-            if not np.isfinite(frame[j, d]):
+            if not np.isfinite(positions[i, j, d]):
                 return BAD_INPUT
     if not np.isfinite(t):
         return BAD_INPUT
@@ -133,15 +142,15 @@ def step(S, P, frame, conf, t, sig):
     S[N] += 1.0
 
     # raw points
-    mhx = 0.5 * (frame[_LHIP, 0] + frame[_RHIP, 0])
-    mhy = 0.5 * (frame[_LHIP, 1] + frame[_RHIP, 1])
-    mhz = 0.5 * (frame[_LHIP, 2] + frame[_RHIP, 2])
-    cx = (frame[_TORSO, 0] + 2.0 * mhx) / 3.0
-    cy = (frame[_TORSO, 1] + 2.0 * mhy) / 3.0
-    cz = (frame[_TORSO, 2] + 2.0 * mhz) / 3.0
-    axx = frame[_NECK, 0] - mhx
-    axy = frame[_NECK, 1] - mhy
-    axz = frame[_NECK, 2] - mhz
+    mhx = 0.5 * (positions[i, _LHIP, 0] + positions[i, _RHIP, 0])
+    mhy = 0.5 * (positions[i, _LHIP, 1] + positions[i, _RHIP, 1])
+    mhz = 0.5 * (positions[i, _LHIP, 2] + positions[i, _RHIP, 2])
+    cx = (positions[i, _TORSO, 0] + 2.0 * mhx) / 3.0
+    cy = (positions[i, _TORSO, 1] + 2.0 * mhy) / 3.0
+    cz = (positions[i, _TORSO, 2] + 2.0 * mhz) / 3.0
+    axx = positions[i, _NECK, 0] - mhx
+    axy = positions[i, _NECK, 1] - mhy
+    axz = positions[i, _NECK, 2] - mhz
 
     # smoothing (exponential, time constant P_SMOOTH)
     pcx, pcy, pcz = S[CX], S[CX + 1], S[CX + 2]
@@ -149,7 +158,7 @@ def step(S, P, frame, conf, t, sig):
     S[CX + 1] += a * (cy - S[CX + 1])
     S[CX + 2] += a * (cz - S[CX + 2])
     for d in range(3):
-        S[HX + d] += a * (frame[_HEAD, d] - S[HX + d])
+        S[HX + d] += a * (positions[i, _HEAD, d] - S[HX + d])
     S[AX] += a * (axx - S[AX])
     S[AX + 1] += a * (axy - S[AX + 1])
     S[AX + 2] += a * (axz - S[AX + 2])
@@ -163,17 +172,17 @@ def step(S, P, frame, conf, t, sig):
     ux, uy, uz = S[UX], S[UY], S[UZ]
 
     # up estimate: the feet -> neck line of a person standing straight
-    mfx = 0.5 * (frame[_LFOOT, 0] + frame[_RFOOT, 0])
-    mfy = 0.5 * (frame[_LFOOT, 1] + frame[_RFOOT, 1])
-    mfz = 0.5 * (frame[_LFOOT, 2] + frame[_RFOOT, 2])
+    mfx = 0.5 * (positions[i, _LFOOT, 0] + positions[i, _RFOOT, 0])
+    mfy = 0.5 * (positions[i, _LFOOT, 1] + positions[i, _RFOOT, 1])
+    mfz = 0.5 * (positions[i, _LFOOT, 2] + positions[i, _RFOOT, 2])
     gate = P[P_GATE]
     trunk_up = _angle_deg(axx, axy, axz, ux, uy, uz) < gate
     legs_up = _angle_deg(mhx - mfx, mhy - mfy, mhz - mfz, ux, uy, uz) < gate
-    feet_ok = conf[_LFOOT] > 0.0 or conf[_RFOOT] > 0.0
+    feet_ok = confidence[i, _LFOOT] > 0.0 or confidence[i, _RFOOT] > 0.0
     if trunk_up and legs_up and dt > 0.0:
-        sx = frame[_NECK, 0] - mfx
-        sy = frame[_NECK, 1] - mfy
-        sz = frame[_NECK, 2] - mfz
+        sx = positions[i, _NECK, 0] - mfx
+        sy = positions[i, _NECK, 1] - mfy
+        sz = positions[i, _NECK, 2] - mfz
         n = math.sqrt(sx * sx + sy * sy + sz * sz)
         if n > 0.5:
             w = 1.0 / (S[NUP] + 2.0)
@@ -196,14 +205,14 @@ def step(S, P, frame, conf, t, sig):
     lo = np.inf
     lf = -1
     for f in (_LFOOT, _RFOOT):
-        if conf[f] > 0.0:
-            h = frame[f, 0] * ux + frame[f, 1] * uy + frame[f, 2] * uz
+        if confidence[i, f] > 0.0:
+            h = positions[i, f, 0] * ux + positions[i, f, 1] * uy + positions[i, f, 2] * uz
             if h < lo:
                 lo = h
                 lf = f
     if not feet_ok and trunk_up and legs_up:
         for f in (_LFOOT, _RFOOT):
-            h = frame[f, 0] * ux + frame[f, 1] * uy + frame[f, 2] * uz
+            h = positions[i, f, 0] * ux + positions[i, f, 1] * uy + positions[i, f, 2] * uz
             if h < lo:
                 lo = h
                 lf = f
@@ -211,15 +220,15 @@ def step(S, P, frame, conf, t, sig):
     if lf >= 0 and hip_h - lo > 0.3:
         if S[NFLOOR] == 0:
             for d in range(3):
-                S[FP + d] = frame[lf, d]
+                S[FP + d] = positions[i, lf, d]
         else:
             w = 1.0 / (S[NFLOOR] + 1.0)
             wt = 1.0 - math.exp(-dt / P[P_FLOORTAU]) if dt > 0.0 else 0.0
             if wt > w:
                 w = wt
-            ex = frame[lf, 0] - S[FP]
-            ey = frame[lf, 1] - S[FP + 1]
-            ez = frame[lf, 2] - S[FP + 2]
+            ex = positions[i, lf, 0] - S[FP]
+            ey = positions[i, lf, 1] - S[FP + 1]
+            ez = positions[i, lf, 2] - S[FP + 2]
             e = ex * ux + ey * uy + ez * uz           # the step along up is clipped to 0.1 m
             c = e
             if c > 0.1:
@@ -241,21 +250,34 @@ def step(S, P, frame, conf, t, sig):
         v = (hc - S[HS]) / dt
         S[VS] += a * (v - S[VS])
     S[HS] = hc
+    if np.isfinite(S[HHS]) and dt > 0.0:
+        vh = (hh - S[HHS]) / dt
+        S[VH] += a * (vh - S[VH])
+    S[HHS] = hh
     armed = S[NFLOOR] >= P[P_CALIB]
     if not armed:
         S[VS] = 0.0
-    sig[SIG_HEAD] = hh
-    sig[SIG_TORSO] = hc
-    sig[SIG_VSPEED] = S[VS]
-    sig[SIG_AXIS] = axis
-    sig[SIG_SPEED] = S[SPEED]
-    sig[SIG_FLOOR] = floor
-    return decide(S, P, sig, armed, t)
+        S[VH] = 0.0
+    signals[i, SIG_HEAD] = hh
+    signals[i, SIG_TORSO] = hc
+    signals[i, SIG_VSPEED] = S[VS]
+    signals[i, SIG_AXIS] = axis
+    signals[i, SIG_SPEED] = S[SPEED]
+    signals[i, SIG_FLOOR] = floor
+    signals[i, SIG_HVSPEED] = S[VH]
+    return decide(S, P, hh, hc, S[VS], S[VH], axis, S[SPEED], armed, t)
 
 
 @njit(cache=True, nogil=True)
-def decide(S, P, sig, armed, t):
-    """The decision part of `step`: from the frame's signals (and ``S``'s decision block) to 0 / 1 / 2."""
+def _down(P, hh, hc, axis, m, tilt):
+    """Down with margins: trunk low and (tilted or head low), or head on the floor with the body tilted."""
+    tilted = axis > P[P_AXIS] - tilt
+    return (hc < P[P_DOWN] + m and (tilted or hh < P[P_HEAD] + m)) or (hh < P[P_HEADFLOOR] + m and tilted)
+
+
+@njit(cache=True, nogil=True)
+def decide(S, P, hh, hc, vs, vh, axis, speed, armed, t):
+    """The decision part of `step`: from one frame's signals (and ``S``'s decision block) to 0 / 1 / 2."""
     S[ARMED] = 1.0 if armed else 0.0
     if not armed:
         S[DOWN] = 0.0
@@ -263,29 +285,25 @@ def decide(S, P, sig, armed, t):
         S[DOWNSINCE] = np.inf
         S[LASTFAST] = -np.inf
         return 0
-    hh = sig[SIG_HEAD]
-    hc = sig[SIG_TORSO]
-    axis = sig[SIG_AXIS]
 
-    # impact: a fast descent of the trunk
-    if sig[SIG_VSPEED] < -P[P_IMPACT]:
+    # impact: a fast descent of the trunk or of the head
+    if vs < -P[P_IMPACT] or vh < -P[P_HEADIMPACT]:
         S[LASTFAST] = t
 
-    # down: trunk low, and lying (axis) or head low too; hysteresis on the way up
+    # down: entered without margins, left only beyond the hysteresis (and 15 deg of axis)
     if S[DOWN] == 0.0:
-        if hc < P[P_DOWN] and (axis > P[P_AXIS] or hh < P[P_HEAD]):
+        if _down(P, hh, hc, axis, 0.0, 0.0):
             S[DOWN] = 1.0
             S[DOWNSINCE] = t
-    else:
-        if hc > P[P_DOWN] + P[P_HYST] or (axis < P[P_AXIS] - 15.0 and hh > P[P_HEAD] + P[P_HYST]):
-            S[DOWN] = 0.0
-            S[DOWNSINCE] = np.inf
-            S[CONFIRMED] = 0.0
+    elif not _down(P, hh, hc, axis, P[P_HYST], 15.0):
+        S[DOWN] = 0.0
+        S[DOWNSINCE] = np.inf
+        S[CONFIRMED] = 0.0
     if S[DOWN] == 0.0:
         return 0
     since = t - S[DOWNSINCE]
     impact = S[LASTFAST] >= S[DOWNSINCE] - P[P_WINDOW]
-    if S[CONFIRMED] == 0.0 and sig[SIG_SPEED] < P[P_STILL]:
+    if S[CONFIRMED] == 0.0 and speed < P[P_STILL]:
         if (impact and since >= P[P_CONFIRM]) or since >= P[P_LONGLIE]:
             S[CONFIRMED] = 1.0
     if S[CONFIRMED] == 1.0:
@@ -297,14 +315,15 @@ def decide(S, P, sig, armed, t):
 def decide_run(S, P, sig, armed, fps, state):
     """`decide` over precomputed signals (T, N_SIGNALS) and armed flags at times i / fps (what fitting uses)."""
     for i in range(sig.shape[0]):
-        state[i] = decide(S, P, sig[i], armed[i], i / fps)
+        state[i] = decide(S, P, sig[i, SIG_HEAD], sig[i, SIG_TORSO], sig[i, SIG_VSPEED], sig[i, SIG_HVSPEED],
+                          sig[i, SIG_AXIS], sig[i, SIG_SPEED], armed[i], i / fps)
 
 
 @njit(cache=True, nogil=True)
 def run(S, P, positions, conf, fps, state, armed, sig):
     """`step` over frames 0..T-1 at times i / fps; returns the first bad frame or -1."""
     for i in range(positions.shape[0]):
-        r = step(S, P, positions[i], conf[i], i / fps, sig[i])
+        r = step(S, P, positions, conf, i, i / fps, sig)
         if r == BAD_INPUT:
             return i
         state[i] = r

@@ -27,10 +27,13 @@ step and no camera pose:
   simulated Kinect report an estimate for untracked joints); only the floor
   needs a foot with confidence > 0.
 * **Decision.** *Down*: trunk centre under ``down_height_m`` and either the
-  body axis over ``lying_axis_deg`` or the head under ``head_down_m``
-  (leaves *down* above ``down_height_m + hysteresis_m``). *Impact*: the
-  trunk's vertical speed under ``-impact_speed_mps`` at most
-  ``impact_window_s`` before going down, or while down. State 1 while down
+  body axis over ``lying_axis_deg`` or the head under ``head_down_m``; or
+  the head under ``head_floor_m`` with the axis over ``lying_axis_deg`` (head
+  on the floor, hips still on a seat). It is left only beyond the margins
+  (``hysteresis_m`` on every height, 15 degrees on the axis). *Impact*: the
+  trunk's vertical speed under ``-impact_speed_mps`` or the head's under
+  ``-head_impact_speed_mps``, at most ``impact_window_s`` before going down,
+  or while down. State 1 while down
   after an impact; state 2 (confirmed) once down for ``confirm_s`` after an
   impact, or ``long_lie_s`` without one (a slow collapse), with the trunk
   speed under ``still_speed_mps`` (lying still); it holds until the person is
@@ -73,6 +76,8 @@ _RANGES: dict[str, tuple[float, float, bool]] = {
     "confirm_s": (0.0, 30.0, False),
     "long_lie_s": (0.0, 600.0, False),
     "still_speed_mps": (0.0, 100.0, True),
+    "head_floor_m": (0.0, 2.0, False),
+    "head_impact_speed_mps": (0.0, 10.0, True),
     "smooth_s": (0.0, 2.0, True),
     "gate_deg": (1.0, 90.0, False),
     "up_time_s": (0.0, 3600.0, True),
@@ -99,6 +104,8 @@ class FallParams:
     confirm_s: float = 1.0
     long_lie_s: float = 4.0
     still_speed_mps: float = 0.6
+    head_floor_m: float = 0.25
+    head_impact_speed_mps: float = 1.5
     smooth_s: float = 0.1
     gate_deg: float = 25.0
     up_time_s: float = 5.0
@@ -171,7 +178,8 @@ class FallTrack:
     state : (T,) int8, 0 / 1 / 2; armed : (T,) bool; head_height, torso_height :
     (T,) m above the estimated floor (torso = trunk centre); vertical_speed :
     (T,) m/s of the trunk (+ up); axis_deg : (T,) body axis angle from up;
-    speed : (T,) trunk speed (m/s); floor : (T,) floor level along the estimated up (sensor frame).
+    speed : (T,) trunk speed (m/s); floor : (T,) floor level along the estimated up (sensor frame);
+    head_vertical_speed : (T,) m/s of the head (+ up).
     """
 
     state: np.ndarray
@@ -183,6 +191,7 @@ class FallTrack:
     speed: np.ndarray
     floor: np.ndarray
     fps: float
+    head_vertical_speed: np.ndarray
 
     def __len__(self) -> int:
         return len(self.state)
@@ -232,7 +241,7 @@ class FallDetector:
         self.params = params
         self._P = params.to_array()
         self._S = _k.new_state()
-        self._sig = np.zeros(_k.N_SIGNALS)
+        self._sig = np.zeros((1, _k.N_SIGNALS))
         self.state = NOTHING
 
     def reset(self) -> None:
@@ -249,20 +258,22 @@ class FallDetector:
     @property
     def signals(self) -> dict[str, float]:
         """The last frame's signals (heights, speeds, axis angle, floor)."""
-        s = self._sig
+        s = self._sig[0]
         return {"head_height": float(s[_k.SIG_HEAD]), "torso_height": float(s[_k.SIG_TORSO]),
                 "vertical_speed": float(s[_k.SIG_VSPEED]), "axis_deg": float(s[_k.SIG_AXIS]),
-                "speed": float(s[_k.SIG_SPEED]), "floor": float(s[_k.SIG_FLOOR])}
+                "speed": float(s[_k.SIG_SPEED]), "floor": float(s[_k.SIG_FLOOR]),
+                "head_vertical_speed": float(s[_k.SIG_HVSPEED])}
 
     def push(self, frame: np.ndarray, confidence: np.ndarray, t: float) -> int:
         """One frame: (15, 3) positions (m), (15,) confidence, time ``t`` (s, non-decreasing) -> 0 / 1 / 2."""
-        frame = np.ascontiguousarray(frame, dtype=np.float64)
-        conf = np.ascontiguousarray(confidence, dtype=np.float64)
+        frame = np.asarray(frame, dtype=np.float64)
+        conf = np.asarray(confidence, dtype=np.float64)
         if frame.shape != (N_JOINTS, 3):
             raise ValueError(f"FallDetector.push: frame must have shape ({N_JOINTS}, 3), got {frame.shape}")
         if conf.shape != (N_JOINTS,):
             raise ValueError(f"FallDetector.push: confidence must have shape ({N_JOINTS},), got {conf.shape}")
-        r = _k.step(self._S, self._P, frame, conf, float(t), self._sig)
+        r = _k.step(self._S, self._P, np.ascontiguousarray(frame[None]), np.ascontiguousarray(conf[None]), 0,
+                    float(t), self._sig)
         if r == _k.BAD_INPUT:
             raise ValueError(self._bad(frame, conf, t, "FallDetector.push"))
         self.state = int(r)
@@ -308,10 +319,11 @@ class FallDetector:
         if bad >= 0:
             raise ValueError(self._bad(pos[bad], conf[bad], bad / fps, f"FallDetector.run: frame {bad}"))
         if T:
-            self._sig[:] = sig[-1]
+            self._sig[0] = sig[-1]
             self.state = int(state[-1])
         return FallTrack(state, armed, sig[:, _k.SIG_HEAD], sig[:, _k.SIG_TORSO], sig[:, _k.SIG_VSPEED],
-                         sig[:, _k.SIG_AXIS], sig[:, _k.SIG_SPEED], sig[:, _k.SIG_FLOOR], fps)
+                         sig[:, _k.SIG_AXIS], sig[:, _k.SIG_SPEED], sig[:, _k.SIG_FLOOR], fps,
+                         sig[:, _k.SIG_HVSPEED])
 
 
 class RealDataCheck(NamedTuple):

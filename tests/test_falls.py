@@ -234,7 +234,8 @@ def test_run_equals_the_push_loop_exactly():
         sig.append(push.signals)
     assert np.array_equal(tr.state, np.array(states, np.int8))
     assert np.array_equal(tr.armed, np.array(armed))
-    for name in ("head_height", "torso_height", "vertical_speed", "axis_deg", "speed", "floor"):
+    for name in ("head_height", "torso_height", "vertical_speed", "axis_deg", "speed", "floor",
+                 "head_vertical_speed"):
         assert np.array_equal(getattr(tr, name), np.array([s[name] for s in sig])), name
     # the detector is left where the push loop ended
     assert det.state == push.state and det.signals == push.signals
