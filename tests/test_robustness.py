@@ -12,6 +12,7 @@ import pytest
 
 from harsim import robustness as R
 from harsim.generate import discover_sources, plan_jobs
+from harsim.motions import list_clips
 from harsim.recipe import Range, load_recipe
 from harsim.sensor import KinectConfig
 
@@ -152,7 +153,7 @@ def test_end_to_end_csv_png_json(smoke_run):
         ("approach2:de-forest", "noise", "0"), ("approach2:de-forest", "noise", "2")]
     for r in rows:
         assert 0.0 <= float(r["precision"]) <= 100.0 and 0.0 <= float(r["recall"]) <= 100.0
-        assert int(r["n_windows"]) > 0 and int(r["n_sequences"]) == 20   # s02: one clip per activity
+        assert int(r["n_windows"]) > 0 and int(r["n_sequences"]) == len(list_clips())   # s02: one clip per activity
         assert 0.0 <= float(r["unknown_share"]) <= 1.0
     png = (root / "out" / "robustness.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"

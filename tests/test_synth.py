@@ -11,6 +11,7 @@ from harsim import demo
 from harsim.augment import variants
 from harsim.dataset import read_dataset
 from harsim.generate import discover_sources, generate, plan_jobs
+from harsim.motions import list_clips
 from harsim.recipe import load_recipe, parse_recipe
 from harsim.synth import synthesize_clip
 from recognizer.skeleton import J
@@ -76,9 +77,9 @@ def test_dataset_identical_whatever_the_workers(smoke, tmp_path):
 
 def test_demo_trains_and_reports(tmp_path):
     report = demo.run(SMOKE, tmp_path, workers=1, progress=False)
-    assert report["sequences"] == 40 and report["failures"] == 0
+    assert report["sequences"] == 2 * len(list_clips()) and report["failures"] == 0
     assert report["train_subjects"] == ["s01"] and report["test_subjects"] == ["s02"]
-    assert 0 <= report["precision"] <= 100 and len(report["activities"]) == 20
+    assert 0 <= report["precision"] <= 100 and len(report["activities"]) == len(list_clips())
     assert Path(report["model"]).is_file() and Path(report["confusion_png"]).stat().st_size > 1000
     assert "average" in demo.format_report(report)
 
