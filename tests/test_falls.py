@@ -181,6 +181,50 @@ def test_the_same_lying_pose_on_the_floor_is_confirmed_after_a_long_lie():
     assert p.long_lie_s <= (on[0] - down) / FPS <= p.long_lie_s + 0.5
 
 
+def _upper_body_tilt(pose: np.ndarray, angle_rad: float) -> np.ndarray:
+    """``pose`` with the joints above the hips turned about the lateral axis through the mid-hips."""
+    out = pose.copy()
+    upper = [JOINTS.index(j) for j in ("HEAD", "NECK", "TORSO", "L_SHOULDER", "L_ELBOW", "R_SHOULDER",
+                                       "R_ELBOW", "L_HAND", "R_HAND")]
+    pivot = 0.5 * (pose[JOINTS.index("L_HIP")] + pose[JOINTS.index("R_HIP")])
+    d, h = pose[upper, 1] - pivot[1], pose[upper, 2] - pivot[2]
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    out[upper, 1] = pivot[1] + d * c - h * s
+    out[upper, 2] = pivot[2] + d * s + h * c
+    return out
+
+
+def test_head_on_the_floor_with_the_hips_on_a_seat_is_a_fall():
+    """Sliding off a chair can leave the hips on the seat and the head on the floor."""
+    slid = _upper_body_tilt(SIT, math.radians(120))
+    n = int(0.6 * FPS)
+    tilt = np.array([_upper_body_tilt(SIT, math.radians(120) * ((k + 1) / n) ** 2) for k in range(n)])
+    world = np.concatenate([hold(STAND, 5), move(STAND, SIT, 1.2), hold(SIT, 3), tilt, hold(slid, 6)])
+    pos, conf = observe(world, seed=7)
+    p = FallParams(down_height_m=0.3, head_floor_m=0.25)
+    tr = FallDetector(p).run(pos, conf, FPS)
+    onset = int(9.2 * FPS)
+    assert (tr.state[:onset] == 0).all()
+    assert np.median(tr.torso_height[-60:]) > p.down_height_m                  # not down by the trunk
+    assert np.median(tr.head_height[-60:]) < p.head_floor_m
+    on = np.flatnonzero(tr.state == 2)
+    assert len(on) and (on[0] - onset) / FPS <= 2.5
+    assert (tr.state[onset:on[0]] == 1).any()                                  # the head's drop is the impact
+    # without the head rule the same stream raises nothing
+    assert (FallDetector(p.replace(head_floor_m=0.0)).run(pos, conf, FPS).state == 0).all()
+
+
+def test_bending_to_pick_something_up_is_not_a_fall():
+    bent = _upper_body_tilt(STAND, math.radians(95))
+    bent[:, 2] = np.maximum(bent[:, 2], 0.08)
+    world = np.concatenate([hold(STAND, 5), move(STAND, bent, 0.6), hold(bent, 3), move(bent, STAND, 0.8),
+                            hold(STAND, 3)])
+    pos, conf = observe(world, seed=8)
+    tr = FallDetector().run(pos, conf, FPS)
+    assert (tr.state == 0).all()
+    assert np.percentile(tr.axis_deg, 95) > 80
+
+
 @pytest.mark.parametrize("pitch,height", [(20.0, 1.6), (-8.0, 0.7)])
 def test_tilted_camera(pitch, height):
     pos, conf, onset = fall_stream(cam_height=height, pitch_deg=pitch)
