@@ -42,9 +42,12 @@ Rendering
     (each stream's single environment is brought to the current frame first).
 Pools of scenarios
     ``n_scenarios`` and ``cache`` / ``disk_cache`` are the single env's; the
-    streams share one `ScenarioCache` (``cache_size`` scenarios per stream in
-    memory, at least ``min(n_scenarios, 256)``), so a pool simulated once
-    (e.g. by `harsim.pool.scenario_pool` on disk) resets every stream cheaply.
+    streams share one `ScenarioCache` (by default ``max(cache_size, 2 *
+    num_envs, min(n_scenarios, 256))`` scenarios in memory). `pool_cache`
+    serves a `harsim.pool.scenario_pool` (simulated once, on disk) from memory:
+    ``make_vec(id, 64, n_scenarios=64, cache=pool_cache(range(64)))`` never
+    simulates. The last ``max(128, 2 * num_envs)`` episodes are also kept as
+    arrays, so a scenario seen before resets by a copy (about 0.1 ms).
 
 Fork safety
     `harsim` selects numba's fork-safe threading layer on import (see
@@ -61,7 +64,6 @@ from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numba import njit
@@ -71,8 +73,9 @@ from .scenario import ScenarioCache
 
 __all__ = ["ActivityStreamVectorEnv", "AssistiveRobotVectorEnv", "PoolCache", "pool_cache"]
 
-_WAIT, _ALERT = ACTIONS.index("wait"), ACTIONS.index("alert")
 _ACTION_NAMES = np.array(ACTIONS, dtype=object)
+if ACTIONS.index("wait") != 0 or ACTIONS.index("alert") != 4:      # the codes _step_streams is written for
+    raise ImportError(f"harsim.vector_env expects wait = 0 and alert = 4 in harsim.env.ACTIONS, got {ACTIONS}")
 _MAX_SHARED_CACHE = 256
 _EPISODE_MEMO = 128
 _RESET_OPTIONS = frozenset({"scenario", "noise", "duration_s"})        # as ActivityStreamEnv.reset
@@ -261,9 +264,6 @@ class _Buffers:
             grown[:, :self.n_segments] = self.answered
             self.answered, self.n_segments = grown, grown.shape[1]
 
-    def flat(self, t: np.ndarray) -> np.ndarray:
-        return self.rows * self.capacity + t
-
 
 class ActivityStreamVectorEnv(VectorEnv):
     """``num_envs`` `ActivityStreamEnv` streams stepped as arrays (see the module docstring).
@@ -282,8 +282,6 @@ class ActivityStreamVectorEnv(VectorEnv):
         duration_s, noise, activities, transitions, n_scenarios, rewards,
         cache, disk_cache, render_width, render_height).
     """
-
-    _single_cls = ActivityStreamEnv
 
     def __init__(self, num_envs: int = 1, *, render_mode: str | None = None, max_episode_steps: int | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, cache_size: int = 8,
@@ -578,8 +576,6 @@ class AssistiveRobotVectorEnv(ActivityStreamVectorEnv):
     the stream's); ``precompute`` is accepted for compatibility, the track is
     always precomputed (the wrapper's per-step pushes give the same values).
     """
-
-    _single_cls = AssistiveRobotEnv
 
     def __init__(self, num_envs: int = 1, *, model=None, precompute: bool = True, max_time_s: float = 10.0,
                  **kwargs) -> None:
