@@ -214,7 +214,7 @@ class TabularAgent:
 
     name = "learned"
 
-    def __init__(self, classes, *, alpha: float = 0.1, gamma: float = 0.5, epsilon: float = 0.2,
+    def __init__(self, classes, *, alpha: float = 0.1, gamma: float = 0.9, epsilon: float = 0.2,
                  prior: float = 0.2, prior_count: float = 3.0, min_visits: int = 10, seed: int = 0):
         self.classes = [str(c) for c in classes]
         self.alpha, self.gamma, self.epsilon = float(alpha), float(gamma), float(epsilon)

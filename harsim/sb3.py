@@ -120,6 +120,23 @@ def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s
     return env
 
 
+def frames_per_step(env, sims, n: int = 4) -> float:
+    """Mean 30 Hz frames per `DecisionPoints` step over the first ``n`` scenarios of the pool
+    (waiting at every decision point: the recognizer's answers do not depend on the actions)."""
+    from .env import WAIT
+
+    frames = steps = 0
+    for sim in list(sims)[:n]:
+        env.reset(options={"simulated": sim})
+        done = False
+        while not done:
+            _, _, te, tr, info = env.step(WAIT)
+            frames += info["frames"]
+            steps += 1
+            done = te or tr
+    return frames / max(steps, 1)
+
+
 def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-ppo.zip", seed: int = 0,
               fall_detector="default", decision_points: bool = True, duration_s: float = 60.0, n_envs: int = 4,
               progress: bool = True, hyper: dict | None = None) -> tuple[Path, int]:
@@ -147,15 +164,17 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
                   learning_rate=3e-4, ent_coef=0.01, gae_lambda=0.9)
         cls = sb3.PPO
     else:
-        kw = dict(learning_rate=5e-4, buffer_size=50_000, learning_starts=1000, batch_size=64,
-                  gamma=0.9 if decision_points else 0.99, train_freq=4, target_update_interval=1000,
-                  exploration_fraction=0.3, exploration_final_eps=0.02)
+        kw = dict(learning_rate=5e-4, buffer_size=100_000, learning_starts=500, batch_size=64,
+                  gamma=0.9 if decision_points else 0.99, train_freq=1, target_update_interval=500,
+                  exploration_fraction=0.5, exploration_final_eps=0.05)
         cls = sb3.DQN
     kw.update(hyper or {})
     model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **kw)
     budget = FrameBudget(frames, progress=progress)
-    # total_timesteps bounds the steps; the frame budget stops first (a step is >= 1 frame)
-    model.learn(total_timesteps=int(frames) + 10_000, callback=budget)
+    # total_timesteps (which DQN's exploration schedule is relative to) is the expected number of
+    # steps in the frame budget; the budget callback stops training at the frame budget itself
+    fps_step = frames_per_step(venv.envs[0], sims) if decision_points else 1.0
+    model.learn(total_timesteps=int(frames / fps_step * 1.5) + 1000, callback=budget)
     path = _zip_path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
