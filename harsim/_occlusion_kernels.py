@@ -168,7 +168,7 @@ def _geoms_world(xpos, xmat, geom_body, geom_pos, geom_mat, gpos, gmat):
                                  + xmat[b, i, 2] * geom_mat[g, 2, k])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _prepare(gpos, gmat, cx, cy, cz, w, w2, lp):
     """Per geom: centre - camera (w), its squared length (w2) and the camera in the geom's frame (lp)."""
     for g in range(gpos.shape[0]):
@@ -183,7 +183,7 @@ def _prepare(gpos, gmat, cx, cy, cz, w, w2, lp):
             lp[g, i] = -(gmat[g, 0, i] * wx + gmat[g, 1, i] * wy + gmat[g, 2, i] * wz)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _segment_hits(ux, uy, uz, d, limit, gmat, w, w2, lp, geom_type, geom_size, geom_rbound, contain_tol):
     """Whether the unit ray (ux, uy, uz) from the camera crosses a geom's surface before ``limit``.
 
