@@ -15,6 +15,22 @@ library offers. Optionally the key-pose windows of the same streams are added
 under ``harsim.paths.cache_dir("models")``, keyed by the settings and
 `harsim.scenario.SIM_VERSION`; other processes load that file.
 
+Choices (per-frame scores of `frame_scores` on 20 VALIDATION scenarios,
+seeds 1,000,000-1,000,019, 36,000 frames; accuracy / macro-F1; the clip library
+changed between some of these runs, so only rows of one run compare exactly):
+
+* run A (40 training scenarios, train_hop 5, 264 features): window 30 / 60 / 90
+  frames 0.749 / 0.710 / 0.639 (window 45: 0.735); smoothing the shares over
+  the last 3 / 6 answers or an EMA costs 1-3 points (0.739, 0.722, 0.730 at
+  window 30): answering late costs more than a noisy answer.
+* run B: labels of the last frame instead of the majority 0.745 vs 0.749;
+  min-max normalisation 0.756 (the DE forest's oblique splits see scales).
+* run C (same data): the 12 global features 0.770 vs 0.755 without.
+* run D (80 scenarios, train_hop 10): 0.769 / 0.705 at hop 5, 0.778 / 0.715
+  at hop 3 (chosen); last-frame labels 0.779 / 0.713; window 20 + last-frame
+  labels 0.781 / 0.713; without the mirrored copies 0.762 / 0.692. Answering
+  every frame (hop 1) 0.782 / 0.720 at 3x the cost per frame.
+
 `frame_scores` is the small per-frame scoring used to choose the settings on
 VALIDATION seeds (share of frames whose current answer is the true label,
 macro-F1 over the activities present, coverage); `harsim.stream_eval` is the
