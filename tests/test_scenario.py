@@ -366,3 +366,22 @@ def test_furniture_occludes_joints_in_the_stream(desk):
     by_furniture = with_f & ~alone & seen                        # (a few frames differ: latency, drops)
     assert (conf[by_furniture] == 0.5).mean() > 0.95, "joints hidden by the desk are reported as inferred"
     assert (conf[~with_f & seen] == 1.0).mean() > 0.95
+
+
+def test_a_chair_fall_without_planned_furniture_gets_a_chair_under_her():
+    """Transitions(furniture=False): no furniture in the plan, yet sliding off a chair needs one (synth.seat_under)."""
+    from harsim import synth
+    from harsim.motion import Motion
+
+    cat = catalogue()
+    tr = Transitions(furniture=False, fall_probability=1.0, get_up_probability=0.0,
+                     clip_weights={c: float(c in cat.seat_fall) for c in cat.fall})
+    sc = _find(lambda p: FALLING in p.activities, tr)
+    assert sc.furniture == ()
+    sim = simulate(sc, noise=0.0)
+    seg = sc.segments[sc.activities.index(FALLING)]
+    meta = sim.sequence.meta["segments"][sc.activities.index(FALLING)]
+    assert meta["fall_type"] in cat.seat_fall and meta["on_floor"]
+    layout = synth.seat_under(Motion(sim.qpos[seg.start:seg.end], 30.0), "chair")
+    origin, _, _ = motions.furniture_anchor_at("chair", layout["chair"])
+    np.testing.assert_allclose(origin, sim.qpos[seg.start, :2], atol=1e-9)   # its sitting spot under the pelvis
