@@ -29,10 +29,14 @@ candidate is *feasible* when, on the training streams, its recall is at least
 ``min_recall`` and neither it nor its *loosened* copy (`loosen`: every
 threshold moved 0.05 m / 20 % / 0.2 s / 10 deg toward firing) raises a
 single false alarm: the margin stands in for the hours of fall-free living
-the training set cannot hold. Among the feasible ones the smallest p90
-delay wins (then the median, then the fewest suspected-state events of the
-loosened copy on the fall-free streams: the widest margin); when none is
-feasible, the fewest misses + 10 x false alarms (``fallback`` in the report). Only
+the training set cannot hold. Among those whose p90 delay is within
+``delay_budget_s`` (2 s, one under the 3 s target), the winner has the
+highest recall of its *tightened* copy (`tighten`: every threshold moved the
+same steps away from firing; the margin on the recall side), then the
+highest recall, then the longest ``confirm_s`` (the strongest "stays down"),
+then the fewest suspected-state events of the loosened copy on the fall-free
+streams, then the smallest delays. When none is feasible: the fewest misses
++ 10 x false alarms (``fallback`` in the report). Only
 training seeds are fitted on; validation seeds are only scored, and the test
 split is never touched (`harsim.seeds.check_split`).
 """
@@ -62,7 +66,7 @@ from .seeds import check_split, split_seeds
 
 _FIELDS = [f.name for f in dataclasses.fields(FallParams)]
 
-__all__ = ["Stream", "fall_streams", "fall_free_streams", "fall_free_transitions", "score", "fit", "loosen",
+__all__ = ["Stream", "fall_streams", "fall_free_streams", "fall_free_transitions", "score", "fit", "loosen", "tighten",
            "look_alikes", "GRID", "DECISION_FIELDS", "main", "LOOK_ALIKE_WEIGHT", "FALL_FREE_OFFSET",
            "FALLBACK_LOOK_ALIKES"]
 
@@ -298,9 +302,22 @@ def loosen(p: FallParams) -> FallParams:
                      head_impact_speed_mps=p.head_impact_speed_mps * 0.8)
 
 
+def tighten(p: FallParams) -> FallParams:
+    """``p`` with every decision threshold moved away from firing (the recall margin `fit` ranks by)."""
+    return p.replace(down_height_m=max(p.down_height_m - 0.05, 0.01),
+                     impact_speed_mps=p.impact_speed_mps * 1.25,
+                     confirm_s=p.confirm_s + 0.2,
+                     long_lie_s=p.long_lie_s * 1.25,
+                     lying_axis_deg=min(p.lying_axis_deg + 10.0, 180.0),
+                     head_down_m=max(p.head_down_m - 0.05, 0.0),
+                     still_speed_mps=p.still_speed_mps * 0.8,
+                     head_floor_m=max(p.head_floor_m - 0.05, 0.0),
+                     head_impact_speed_mps=p.head_impact_speed_mps * 1.25)
+
+
 def fit(falls: SequenceABC[Stream], free: SequenceABC[Stream], *, base: FallParams | None = None,
         grid: dict[str, SequenceABC[float]] | None = None, min_recall: float = 0.99,
-        progress: bool = True) -> tuple[FallParams, dict[str, Any]]:
+        delay_budget_s: float = 2.0, progress: bool = True) -> tuple[FallParams, dict[str, Any]]:
     """Grid search (see the module docstring); returns (best params, a summary of the search)."""
     base = FallParams() if base is None else base
     grid = GRID if grid is None else grid
@@ -325,21 +342,29 @@ def fit(falls: SequenceABC[Stream], free: SequenceABC[Stream], *, base: FallPara
         rl = score(loosen(p), falls, free)
         if rl["false_alarms"] == 0 and rl["episode_false_alarms"] == 0:
             safe.append((p, r, rl))
-    # fastest first (delays are whole frames, so ties are common); then the widest margin
-    safe.sort(key=lambda x: (x[1]["fall_delay_p90_s"], x[1]["fall_delay_median_s"],
-                             x[2]["suspected_false_alarms"], x[1]["suspected_false_alarms"]))
-    if safe:
-        best = safe[0]
+    within = [x for x in safe if x[1]["fall_delay_p90_s"] <= delay_budget_s] or safe
+    tight = {id(x[0]): score(tighten(x[0]), falls, ())["fall_recall"] for x in within}
+    # margin on the recall side first (the tightened copy), then the longest confirmation the delay
+    # budget allows (the strongest "stays down"), then the widest false-alarm margin, then speed
+    within.sort(key=lambda x: (-tight[id(x[0])], -x[1]["fall_recall"], -x[0].confirm_s,
+                               x[2]["suspected_false_alarms"], x[1]["fall_delay_p90_s"],
+                               x[1]["fall_delay_median_s"]))
+    if within:
+        best = within[0]
     else:
         p, r = min(scored, key=lambda pr: (pr[1]["missed"] + 10 * (pr[1]["false_alarms"]
                                                                      + pr[1]["episode_false_alarms"]),
                                            pr[1]["fall_delay_p90_s"] or 1e9))
         best = (p, r, score(loosen(p), falls, free))
+    safe_sorted = within
     top = [{"params": {k: getattr(x[0], k) for k in names}, "delay_median_s": x[1]["fall_delay_median_s"],
-            "delay_p90_s": x[1]["fall_delay_p90_s"], "loosened_suspected_false_alarms": x[2]["suspected_false_alarms"]}
-           for x in safe[:5]]
+            "delay_p90_s": x[1]["fall_delay_p90_s"], "tightened_recall": tight[id(x[0])],
+            "loosened_suspected_false_alarms": x[2]["suspected_false_alarms"]}
+           for x in safe_sorted[:5]]
     p, r, rl = best
-    summary = {"candidates": len(combos), "feasible": len(feasible), "with_margin": len(safe), "top": top,
+    summary = {"candidates": len(combos), "feasible": len(feasible), "with_margin": len(safe),
+               "within_delay_budget": len([x for x in safe if x[1]["fall_delay_p90_s"] <= delay_budget_s]),
+               "delay_budget_s": delay_budget_s, "tightened_recall": tight.get(id(p)), "top": top,
                "grid": {k: list(v) for k, v in grid.items()}, "min_recall": min_recall,
                "train": r, "train_loosened": rl, "seconds": time.perf_counter() - t0}
     summary["fallback"] = not safe
@@ -360,6 +385,7 @@ def main(argv: SequenceABC[str] | None = None) -> int:
     ap.add_argument("--noise", type=float, default=1.0)
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--min-recall", type=float, default=0.99)
+    ap.add_argument("--delay-budget-s", type=float, default=2.0, help="p90 delay (training) a candidate may take")
     ap.add_argument("--no-fit", action="store_true", help="score the default FallParams only")
     ap.add_argument("--real-data", type=Path, default=None,
                     help="CAD-60 folder for the real-data check (default: recognizer.cad60.default_data_dir())")
@@ -372,7 +398,7 @@ def main(argv: SequenceABC[str] | None = None) -> int:
     if a.no_fit:
         params, search = FallParams(), {"train": score(FallParams(), tr_falls, tr_free)}
     else:
-        params, search = fit(tr_falls, tr_free, min_recall=a.min_recall)
+        params, search = fit(tr_falls, tr_free, min_recall=a.min_recall, delay_budget_s=a.delay_budget_s)
     va_falls = fall_streams("validation", a.val_falls, duration_s=a.fall_stream_s, **kw)
     va_free, va_skip = fall_free_streams("validation", a.val_fall_free_hours, stream_s=a.stream_s, **kw)
     val = score(params, va_falls, va_free, detail=True)

@@ -439,9 +439,14 @@ def test_fall_fit_grid_search_keeps_a_margin():
     falls, free = _fit_streams()
     grid = {"down_height_m": (0.3, 0.6), "confirm_s": (0.5, 1.0)}
     p, summary = fall_fit.fit(falls, free, grid=grid, progress=False)
-    # 0.6 m would call the couch (trunk at ~0.5 m) a floor: never chosen; the quicker confirmation wins
-    assert p.down_height_m == 0.3 and p.confirm_s == 0.5
+    # 0.6 m would call the couch (trunk at ~0.5 m) a floor: never chosen; within the 2 s delay
+    # budget the longer confirmation wins
+    assert p.down_height_m == 0.3 and p.confirm_s == 1.0
     assert summary["candidates"] == 4 and not summary["fallback"]
+    assert summary["train"]["fall_delay_p90_s"] <= 2.0
+    # a tighter budget takes the quicker confirmation
+    quick, s2 = fall_fit.fit(falls, free, grid=grid, delay_budget_s=1.5, progress=False)
+    assert quick.confirm_s == 0.5 and s2["train"]["fall_delay_p90_s"] <= 1.5
     assert summary["train"]["fall_recall"] == 1.0 and summary["train_loosened"]["false_alarms"] == 0
     with pytest.raises(ValueError, match="smooth_s"):
         fall_fit.fit(falls, free, grid={"smooth_s": (0.1,)}, progress=False)
