@@ -78,6 +78,7 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "smooth_mode": "mean",
     "labels": "majority",
     "transition_share": 0.6,
+    "transition_answers": True,
     "mirror": True,
     "normalize": True,
     "n_estimators": 100,
@@ -95,7 +96,7 @@ def stream_config_of(settings: dict[str, Any]) -> StreamConfig:
     """The `StreamConfig` a settings dict describes."""
     return StreamConfig(window=int(settings["window"]), hop=int(settings["hop"]),
                         keypose=bool(settings["keypose"]), global_features=bool(settings["global_features"]),
-                        smooth=int(settings["smooth"]),
+                        smooth=int(settings["smooth"]), transition_answers=bool(settings["transition_answers"]),
                         smooth_mode=str(settings["smooth_mode"]), train_hop=int(settings["train_hop"]))
 
 

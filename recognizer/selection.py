@@ -468,6 +468,8 @@ class StreamConfig:
         or an exponential average with weight 1 / smooth on the newest
         (``"ema"``). The current answer is the argmax of the smoothed shares.
     train_hop : hop between the windows cut from training streams.
+    transition_answers : for a model with a ``transition`` class: answer it
+        (True) or answer the best other class (False; `recognizer.stream`).
     """
 
     window: int = 45
@@ -477,6 +479,7 @@ class StreamConfig:
     smooth: int = 1
     smooth_mode: str = "mean"
     train_hop: int = 5
+    transition_answers: bool = True
 
     def __post_init__(self) -> None:
         for name, lo in (("window", 2), ("hop", 1), ("smooth", 1), ("train_hop", 1)):
@@ -485,6 +488,8 @@ class StreamConfig:
                 raise ValueError(f"StreamConfig.{name} must be an integer >= {lo}, got {v!r}")
         if not isinstance(self.keypose, (bool, np.bool_)):
             raise ValueError(f"StreamConfig.keypose must be a bool, got {self.keypose!r}")
+        if not isinstance(self.transition_answers, (bool, np.bool_)):
+            raise ValueError(f"StreamConfig.transition_answers must be a bool, got {self.transition_answers!r}")
         if not isinstance(self.global_features, (bool, np.bool_)):
             raise ValueError(f"StreamConfig.global_features must be a bool, got {self.global_features!r}")
         if self.keypose and self.global_features:

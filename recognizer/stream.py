@@ -15,7 +15,9 @@ With a fall detector, the model's own ``falling`` class is not answered by
 default (``model_falls=False``: the answer is then the best other class), so
 that every ``falling`` answer is a confirmed alarm of the detector: a stream
 benchmark counts a ``falling`` answer as a fall alarm, and the forest alone
-says ``falling`` for look-alikes (lying down) too.
+says ``falling`` for look-alikes (lying down) too. Likewise a model's
+``transition`` class is not answered when ``stream_config.transition_answers``
+is False.
 
 Answers come from the model's windows (`online.StreamingRecognizer`): without a
 ``model.stream_config``, the key-pose windows (an answer at every key pose
@@ -163,9 +165,11 @@ class StreamRecognizer:
         self.fall_detector = fall_detector
         self.model_falls = fall_detector is None if model_falls is None else bool(model_falls)
         self._mask = None
-        if not self.model_falls and FALLING in model_classes:
-            self._mask = np.ones(len(model_classes))
-            self._mask[model_classes.index(FALLING)] = 0.0
+        masked = [FALLING] if not self.model_falls else []
+        if self.stream is not None and not self.stream.transition_answers:
+            masked.append(TRANSITION_CLASS)
+        if any(c in model_classes for c in masked):
+            self._mask = np.array([0.0 if c in masked else 1.0 for c in model_classes])
         self.reset()
 
     # -- state ------------------------------------------------------------------------

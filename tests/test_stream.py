@@ -223,6 +223,13 @@ def test_train_stream_model_classes_from_data_and_scores():
     assert "transition" in tmodel.classes_
     rec = StreamRecognizer(tmodel)
     assert "transition" not in rec.classes
+    t_on = rec.run(val[0].positions, val[0].confidence)
+    assert (t_on.label == TRANSITION).any()                     # windows across the two boundaries
+    tmodel.stream_config = dataclasses.replace(tmodel.stream_config, transition_answers=False)
+    t_off = StreamRecognizer(tmodel).run(val[0].positions, val[0].confidence)
+    assert not (t_off.label == TRANSITION).any()
+    keep = t_on.label >= 0                                      # elsewhere the same answers
+    np.testing.assert_array_equal(t_off.label[keep], t_on.label[keep])
 
 
 def test_stream_model_settings_checked_and_keyed():
