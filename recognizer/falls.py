@@ -90,22 +90,27 @@ _RANGES: dict[str, tuple[float, float, bool]] = {
 class FallParams:
     """The detector's thresholds (see the module docstring for what each does).
 
-    The defaults are the ones fitted on simulated TRAINING people by
-    ``python -m harsim.fall_fit --json out/fall-fit.json`` (grid search; the
-    fixed estimation settings, smooth_s to calibration_frames, were set by hand).
+    The decision thresholds (down_height_m .. head_impact_speed_mps) are the
+    ones fitted on simulated TRAINING people (120 fall streams, 1.5 h of
+    fall-free streams with look-alikes; SIM_VERSION 2) by
+    ``python -m harsim.fall_fit --json out/fall-fit.json --workers 2``
+    (grid search, `harsim.fall_fit.GRID`); on 200 VALIDATION falls and 2 h
+    of fall-free validation streams they gave recall 0.985, delay median
+    1.13 s / p90 1.47 s, 0 false alarms. hysteresis_m, impact_window_s and
+    the estimation settings (smooth_s .. calibration_frames) were set by hand.
     """
 
-    down_height_m: float = 0.35
+    down_height_m: float = 0.30
     hysteresis_m: float = 0.10
-    head_down_m: float = 0.50
-    lying_axis_deg: float = 50.0
-    impact_speed_mps: float = 0.8
+    head_down_m: float = 0.40
+    lying_axis_deg: float = 40.0
+    impact_speed_mps: float = 0.9
     impact_window_s: float = 1.5
-    confirm_s: float = 1.0
-    long_lie_s: float = 4.0
-    still_speed_mps: float = 0.6
-    head_floor_m: float = 0.25
-    head_impact_speed_mps: float = 1.5
+    confirm_s: float = 0.3
+    long_lie_s: float = 2.5
+    still_speed_mps: float = 1.2
+    head_floor_m: float = 0.20
+    head_impact_speed_mps: float = 1.2
     smooth_s: float = 0.1
     gate_deg: float = 25.0
     up_time_s: float = 5.0
