@@ -58,7 +58,7 @@ import numpy as np
 
 from recognizer import _fall_kernels as _k
 from recognizer._io import atomic_write_json
-from recognizer.falls import CONFIRMED, SUSPECTED, FallParams, alarm_onsets, real_data_check
+from recognizer.falls import CONFIRMED, SUSPECTED, FallParams, alarm_onsets, real_data_rows
 
 from . import scenario as _scenario
 from .pool import scenario_pool
@@ -421,10 +421,13 @@ def main(argv: SequenceABC[str] | None = None) -> int:
         from recognizer.cad60 import default_data_dir  # noqa: PLC0415
         root = default_data_dir()
     if root is not None and Path(root).is_dir():
-        rc = real_data_check(root, params)
-        report["real"] = {"real_false_fall_alarms": rc.alarms, "real_minutes": rc.minutes,
-                          "real_armed_share": rc.armed_share,
-                          "alarm_sequences": [r[1] for r in rc.per_sequence if r[3]]}
+        rows = real_data_rows(root, params)
+        frames = sum(r["frames"] for r in rows)
+        report["real"] = {"real_false_fall_alarms": sum(r["alarms"] for r in rows),
+                          "real_minutes": sum(r["frames"] / r["fps"] for r in rows) / 60.0,
+                          "real_armed_share": sum(r["armed"] for r in rows) / frames if frames else None,
+                          "real_sequences": len(rows), "alarm_sequences": [r["id"] for r in rows if r["alarms"]],
+                          "least_armed": sorted(((r["armed"] / r["frames"], r["id"]) for r in rows))[:3]}
     report["seconds"] = time.perf_counter() - t0
     atomic_write_json(a.json, report)
     if a.params_out:

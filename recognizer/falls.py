@@ -60,6 +60,7 @@ from ._io import atomic_write_json
 from .skeleton import N_JOINTS, Sequence
 
 __all__ = ["FallParams", "FallDetector", "FallTrack", "RealDataCheck", "alarm_onsets", "real_data_check",
+           "real_data_rows",
            "NOTHING", "SUSPECTED", "CONFIRMED"]
 
 NOTHING, SUSPECTED, CONFIRMED = 0, 1, 2
@@ -337,28 +338,34 @@ class RealDataCheck(NamedTuple):
     alarms: int
     minutes: float
     armed_share: float
-    per_sequence: tuple
 
 
-def real_data_check(root: str | os.PathLike, params: FallParams | Mapping[str, Any] | None = None, *,
-                    merge_s: float = 5.0) -> RealDataCheck:
-    """Stream every recording of a fall-free CAD-60 folder through a fresh detector.
+def real_data_rows(root: str | os.PathLike, params: FallParams | Mapping[str, Any] | None = None, *,
+                   merge_s: float = 5.0) -> list[dict[str, Any]]:
+    """Stream every recording of a CAD-60 folder through the detector (from a reset each).
 
-    Every confirmed alarm on them is a false alarm. Returns (alarms, minutes,
-    armed_share, per_sequence), ``per_sequence`` holding (subject, id,
-    activity, alarms, armed share) per recording.
+    One dict per recording: ``subject``, ``id``, ``activity``, ``frames``, ``fps``, ``alarms``
+    (confirmed-alarm onsets merged within ``merge_s``), ``armed`` (frames armed).
     """
     from . import cad60  # noqa: PLC0415
 
     det = FallDetector(params)
-    alarms, frames, armed, rows = 0, 0, 0, []
-    minutes = 0.0
+    rows = []
     for seq in cad60.read_dataset(root):
         tr = det.run(seq)
-        n = len(tr.alarms(merge_s))
-        alarms += n
-        frames += len(tr)
-        armed += int(tr.armed.sum())
-        minutes += seq.n_frames / seq.fps / 60.0
-        rows.append((seq.meta.get("subject"), seq.meta.get("id"), seq.activity, n, tr.armed_share))
-    return RealDataCheck(alarms, minutes, armed / frames if frames else 0.0, tuple(rows))
+        rows.append({"subject": seq.meta.get("subject"), "id": seq.meta.get("id"), "activity": seq.activity,
+                     "frames": len(tr), "fps": seq.fps, "alarms": int(len(tr.alarms(merge_s))),
+                     "armed": int(tr.armed.sum())})
+    return rows
+
+
+def real_data_check(root: str | os.PathLike, params: FallParams | Mapping[str, Any] | None = None, *,
+                    merge_s: float = 5.0) -> RealDataCheck:
+    """(alarms, minutes, armed_share) of the detector on the real CAD-60 recordings (`real_data_rows`).
+
+    CAD-60 holds no fall: every confirmed alarm on it is a false alarm.
+    """
+    rows = real_data_rows(root, params, merge_s=merge_s)
+    frames = sum(r["frames"] for r in rows)
+    return RealDataCheck(sum(r["alarms"] for r in rows), sum(r["frames"] / r["fps"] for r in rows) / 60.0,
+                         sum(r["armed"] for r in rows) / frames if frames else 0.0)

@@ -384,10 +384,10 @@ def test_alarm_onsets_merge_within_5_s():
 
 # --------------------------------------------------------------------------- real data, packaging
 def test_no_alarm_on_the_real_cad60_recordings(cad60_dir):
-    r = real_data_check(cad60_dir)
-    assert r.minutes > 30
-    assert r.alarms == 0, [row for row in r.per_sequence if row[3]]
-    assert r.armed_share >= 0.9
+    alarms, minutes, armed_share = real_data_check(cad60_dir)
+    assert minutes > 30
+    assert alarms == 0
+    assert armed_share >= 0.9
 
 
 def test_recognizer_falls_imports_no_simulator():
