@@ -12,13 +12,17 @@ step and no camera pose:
   the first samples, then an exponential average with time constant
   ``up_time_s``). A camera tilted by 15-20 degrees converges within the first
   seconds of standing.
-* **Floor.** The lower tracked foot, projected on the up direction, while the
-  trunk is upright above the feet (standing, walking, sitting on a chair; not
-  lying, not sitting on the floor): a running mean, then an exponential
-  average (``floor_time_s``) with each step clipped to 0.1 m, so that a foot
-  outlier cannot move it. The detector is **armed** (able to fire) once
-  ``calibration_frames`` floor samples are in; it stays armed afterwards,
-  whatever the feet's confidence.
+* **Floor.** The lower tracked foot whenever the hips are at least 0.3 m
+  above it along up (standing, walking, sitting on a seat; not lying, not
+  sitting on the floor); with no foot tracked, the lower foot estimate, only
+  while standing straight. The floor is kept as a point: the running mean of
+  those foot positions, then an exponential average (``floor_time_s``) whose
+  steps along up are clipped to 0.1 m (a foot outlier cannot move it); its
+  level is that point projected on the current up, so it follows the up
+  estimate. The detector is **armed** (able to fire) once
+  ``calibration_frames`` floor samples are in, and stays armed afterwards,
+  whatever the feet's confidence. A person never seen with the hips above the
+  feet (lying from the first frame) leaves it unarmed.
 * **Signals** (`FallTrack`): heights above the floor of the head and of the
   trunk centre (torso joint and the two hips, hips weighted twice), the
   trunk's vertical speed and 3-D speed, the body axis angle (mid-hips ->
@@ -33,8 +37,7 @@ step and no camera pose:
   (``hysteresis_m`` on every height, 15 degrees on the axis). *Impact*: the
   trunk's vertical speed under ``-impact_speed_mps`` or the head's under
   ``-head_impact_speed_mps``, at most ``impact_window_s`` before going down,
-  or while down. State 1 while down
-  after an impact; state 2 (confirmed) once down for ``confirm_s`` after an
+  or while down. State 1 while down after an impact; state 2 (confirmed) once down for ``confirm_s`` after an
   impact, or ``long_lie_s`` without one (a slow collapse), with the trunk
   speed under ``still_speed_mps`` (lying still); it holds until the person is
   up again.
