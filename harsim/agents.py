@@ -98,10 +98,19 @@ class _View:
         c = int(np.argmax(shares))
         return c, float(shares[c])
 
+    #: "recent": any non-wait action of the last ``max_time_s`` counts as answered;
+    #: "answer": only one given since the current answer began. On 30 validation episodes
+    #: the reactive rule returned 2.152 with "recent" and 2.126 with "answer".
+    scope = "recent"
+
     def last_action(self, obs: np.ndarray) -> int:
-        """The last non-wait action while it is recent (since_action < 1), else -1."""
+        """The last non-wait action if it counts as answered (see `scope`), else -1: given
+        within ``max_time_s`` (and, for ``scope = "answer"``, since the current answer began)."""
         one = obs[self.L.last_action]
-        if one.max() < 0.5 or obs[self.L.since_action] >= 1.0:
+        since_action = obs[self.L.since_action]
+        if one.max() < 0.5 or since_action >= 1.0:
+            return -1
+        if self.scope == "answer" and since_action > obs[self.L.since] + 1e-6:
             return -1
         return int(RESPONSE_ACTIONS[int(np.argmax(one))])
 
