@@ -80,6 +80,8 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "transition_share": 0.6,
     "transition_answers": True,
     "mirror": True,
+    "context": 0,
+    "class_weight": "none",
     "normalize": True,
     "n_estimators": 100,
     "unknown_threshold": 0.0,
@@ -97,7 +99,8 @@ def stream_config_of(settings: dict[str, Any]) -> StreamConfig:
     return StreamConfig(window=int(settings["window"]), hop=int(settings["hop"]),
                         keypose=bool(settings["keypose"]), global_features=bool(settings["global_features"]),
                         smooth=int(settings["smooth"]), transition_answers=bool(settings["transition_answers"]),
-                        smooth_mode=str(settings["smooth_mode"]), train_hop=int(settings["train_hop"]))
+                        smooth_mode=str(settings["smooth_mode"]), train_hop=int(settings["train_hop"]),
+                        context=int(settings.get("context", 0)))
 
 
 def _check_settings(s: dict[str, Any]) -> None:

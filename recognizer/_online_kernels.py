@@ -509,23 +509,28 @@ def ring_push(S, ring):
 
 
 @njit(cache=True, nogil=True)
-def slide_features(S, ring, out):
-    """Features of the window [max(0, t - W + 1), t] closing at the current frame t
-    into ``out`` (264, or 276 with the global values): static at both ends, dynamic
-    max/min over `selection._dynamic_range`, then the 12 global features."""
-    W = ring.shape[0]
-    t = int(S[T]) - 1
+def _slide_range(t, W):
+    """[s, e) of `selection._dynamic_range` for the window [max(0, t - W + 1), t]."""
     a = max(0, t - W + 1)
     if t - a >= 2:
-        s, e = a + 1, t
-    else:
-        s = max(a, 1)
-        if s <= t:
-            e = t + 1
-        else:
-            s, e = a, t + 1
-    ra = a % W
-    rt = t % W
+        return a, a + 1, t
+    s = max(a, 1)
+    if s <= t:
+        return a, s, t + 1
+    return a, a, t + 1
+
+
+@njit(cache=True, nogil=True)
+def slide_features(S, ring, W, out):
+    """Features of the window [max(0, t - W + 1), t] closing at the current frame t
+    into ``out[:264]`` (or [:276] with the global values; the ring holds at least the
+    last W frames): static at both ends, dynamic max/min over
+    `selection._dynamic_range`, then the 12 global features."""
+    R = ring.shape[0]
+    t = int(S[T]) - 1
+    a, s, e = _slide_range(t, W)
+    ra = a % R
+    rt = t % R
     for m in range(_NS):
         out[m] = ring[ra, m]
         out[_NS + 2 * _ND + m] = ring[rt, m]
@@ -533,14 +538,14 @@ def slide_features(S, ring, out):
         hi = -np.inf
         lo = np.inf
         for f in range(s, e):
-            v = ring[f % W, _NS + m]
+            v = ring[f % R, _NS + m]
             if v > hi:
                 hi = v
             if v < lo:
                 lo = v
         out[_NS + m] = hi
         out[_NS + _ND + m] = lo
-    if out.shape[0] > N_FEATURES:
+    if ring.shape[1] > RING_WIDTH:
         g = RING_WIDTH
         o = N_FEATURES
         for k in range(3):
@@ -554,10 +559,52 @@ def slide_features(S, ring, out):
             hi = -np.inf
             lo = np.inf
             for f in range(s, e):
-                v = ring[f % W, g + 6 + k]
+                v = ring[f % R, g + 6 + k]
                 if v > hi:
                     hi = v
                 if v < lo:
                     lo = v
             out[o + 5 + k] = hi
             out[o + 7 + k] = lo
+
+
+@njit(cache=True, nogil=True)
+def context_features(S, ring, C, out, o):
+    """Context features (`selection.StreamConfig.context`) of the window
+    [max(0, t - C + 1), t] into ``out[o:]``: max then min of the 72 dynamic features
+    over its `_dynamic_range`; with the global values, then the torso's dy and dh over
+    it and the max / min of its two speeds (as `selection._context_features`)."""
+    R = ring.shape[0]
+    t = int(S[T]) - 1
+    a, s, e = _slide_range(t, C)
+    for m in range(_ND):
+        hi = -np.inf
+        lo = np.inf
+        for f in range(s, e):
+            v = ring[f % R, _NS + m]
+            if v > hi:
+                hi = v
+            if v < lo:
+                lo = v
+        out[o + m] = hi
+        out[o + _ND + m] = lo
+    if ring.shape[1] > RING_WIDTH:
+        g = RING_WIDTH
+        q = o + 2 * _ND
+        ra = a % R
+        rt = t % R
+        out[q] = ring[rt, g + 4] - ring[ra, g + 4]
+        dx = ring[rt, g + 3] - ring[ra, g + 3]
+        dz = ring[rt, g + 5] - ring[ra, g + 5]
+        out[q + 1] = np.sqrt(dx * dx + dz * dz)
+        for k in range(2):
+            hi = -np.inf
+            lo = np.inf
+            for f in range(s, e):
+                v = ring[f % R, g + 6 + k]
+                if v > hi:
+                    hi = v
+                if v < lo:
+                    lo = v
+            out[q + 2 + k] = hi
+            out[q + 4 + k] = lo

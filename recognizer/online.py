@@ -41,7 +41,9 @@ also closes every ``stream.hop`` frames (an `Event` of ``kind="steady"``), so
 an answer never waits for a key pose; a ring of the last ``window`` frames'
 features is all it keeps. Its offline counterpart is
 `selection.sliding_windows` (`ActivityModel.predict_steady`): same bounds,
-features to rounding, same labels and shares.
+features to rounding, same labels and shares. With ``stream.context`` the ring
+keeps the last ``context`` frames and the event's features end with the
+context features of the longer window (`StreamConfig.context`).
 
 Mirroring is a training-time augmentation only: the stream is not mirrored.
 Only Approach II streams: Approach I's windows split a sequence into
@@ -169,7 +171,7 @@ class StreamingRecognizer:
             raise TypeError(f"stream must be a selection.StreamConfig, got {type(stream).__name__}")
         self.stream = stream
         # a model whose steady windows carry the global features classifies those only
-        self._kp_events = stream is None or not stream.global_features
+        self._kp_events = stream is None or not (stream.global_features or stream.context)
         lo = span = None
         if model.normalizer is not None and self._kp_events:
             lo = np.asarray(model.normalizer.min_, dtype=np.float64)
@@ -186,7 +188,7 @@ class StreamingRecognizer:
         self._cal_R = np.empty((self._n_cal, N_JOINTS, 3))
         self._cal_C = np.empty((self._n_cal, N_JOINTS))
         self._ring = None if stream is None else np.zeros(
-            (stream.window, _k.RING_WIDTH + (_k.N_GLOBAL_FRAME if stream.global_features else 0)))
+            (stream.ring_size, _k.RING_WIDTH + (_k.N_GLOBAL_FRAME if stream.global_features else 0)))
         n_steady = _k.N_FEATURES if stream is None else stream.n_features
         self._steady_x = np.zeros(n_steady)
         self._normalize = model.normalizer.transform if model.normalizer is not None else None
@@ -207,7 +209,7 @@ class StreamingRecognizer:
         self._t_kp = math.nan
         self._latest: Event | None = None
         if getattr(self, "_ring", None) is not None:
-            self._times = np.zeros(self.stream.window)
+            self._times = np.zeros(self.stream.ring_size)
 
     @property
     def frames_seen(self) -> int:
@@ -295,7 +297,7 @@ class StreamingRecognizer:
         steady = None
         if self._ring is not None:
             _k.ring_push(S, self._ring)
-            self._times[n % self.stream.window] = t
+            self._times[n % self.stream.ring_size] = t
             if (n + 1) % self.stream.hop == 0:
                 steady = self._steady_event(n)
         if code == 0:
@@ -311,16 +313,20 @@ class StreamingRecognizer:
 
     def _steady_event(self, n) -> Event:
         x = self._steady_x
-        _k.slide_features(self._S, self._ring, x)
+        st = self.stream
+        _k.slide_features(self._S, self._ring, st.window, x)
+        if st.context:
+            _k.context_features(self._S, self._ring, st.context, x,
+                                _k.N_FEATURES + (_k.N_GLOBAL if st.global_features else 0))
         shares = self._proba_one(x if self._normalize is None else self._normalize(x[None])[0])
         best = int(shares.argmax())
         label = self.classes[best]
         if self._threshold > 0 and shares[best] < self._threshold:
             label = UNKNOWN
-        W = self.stream.window
+        W, R = st.window, st.ring_size
         first = max(0, n - W + 1)
-        event = Event(label, shares, self.classes, first, n, float(self._times[first % W]),
-                      float(self._times[n % W]), n, self._steady_x.copy(), False, "steady")
+        event = Event(label, shares, self.classes, first, n, float(self._times[first % R]),
+                      float(self._times[n % R]), n, self._steady_x.copy(), False, "steady")
         self._latest = event
         return event
 

@@ -470,6 +470,13 @@ class StreamConfig:
     train_hop : hop between the windows cut from training streams.
     transition_answers : for a model with a ``transition`` class: answer it
         (True) or answer the best other class (False; `recognizer.stream`).
+    context : 0 (off) or a longer context window in frames (> ``window``): the
+        features then also hold the max and min of the 72 dynamic features over
+        the frames [max(0, t - context + 1), t] (the `_dynamic_range` of that
+        window) and, with ``global_features``, the torso's vertical and
+        horizontal displacement over it and the max and min of its vertical and
+        horizontal speed (`N_CONTEXT_GLOBAL`): context for slow activities while
+        the short window keeps the answer's latency low.
     """
 
     window: int = 45
@@ -480,6 +487,7 @@ class StreamConfig:
     smooth_mode: str = "mean"
     train_hop: int = 5
     transition_answers: bool = True
+    context: int = 0
 
     def __post_init__(self) -> None:
         for name, lo in (("window", 2), ("hop", 1), ("smooth", 1), ("train_hop", 1)):
@@ -497,17 +505,36 @@ class StreamConfig:
                              "have the 264 Approach II features only)")
         if self.smooth_mode not in SMOOTH_MODES:
             raise ValueError(f"StreamConfig.smooth_mode must be one of {SMOOTH_MODES}, got {self.smooth_mode!r}")
+        c = self.context
+        if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or (c != 0 and c <= self.window):
+            raise ValueError(f"StreamConfig.context must be 0 or an integer > window ({self.window}), got {c!r}")
+        if self.keypose and c:
+            raise ValueError("StreamConfig: keypose answers need context=0 (key-pose windows "
+                             "have the 264 Approach II features only)")
 
 
     @property
     def n_features(self) -> int:
-        """Features of a steady window: 264, + `N_GLOBAL` with ``global_features``."""
-        return n_features() + (N_GLOBAL if self.global_features else 0)
+        """Features of a steady window: 264, + `N_GLOBAL` with ``global_features``, + the
+        context features (`N_CONTEXT`, + `N_CONTEXT_GLOBAL` with ``global_features``)."""
+        n = n_features() + (N_GLOBAL if self.global_features else 0)
+        if self.context:
+            n += N_CONTEXT + (N_CONTEXT_GLOBAL if self.global_features else 0)
+        return n
+
+    @property
+    def ring_size(self) -> int:
+        """Frames an online recognizer keeps: max(window, context)."""
+        return max(self.window, self.context)
 
 
 #: Per-frame global values (`global_frame_features`) and window features (`StreamConfig.global_features`).
 N_GLOBAL_FRAME = 8
 N_GLOBAL = 12
+#: Context features (`StreamConfig.context`): max and min of the 72 dynamic features; with
+#: global features also torso dy, dh over the context and max / min of its two speeds.
+N_CONTEXT = 144
+N_CONTEXT_GLOBAL = 6
 GLOBAL_NAMES = ("extent_first", "axis_y_first", "head_over_torso_first", "torso_dy", "torso_dh",
                 "torso_vy_max", "torso_vh_max", "torso_vy_min", "torso_vh_min",
                 "extent_last", "axis_y_last", "head_over_torso_last")
@@ -560,14 +587,32 @@ def sliding_bounds(T: int, window: int, hop: int) -> np.ndarray:
     return np.stack([np.maximum(b - window + 1, 0), b], axis=1).reshape(-1, 2)
 
 
-def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int, G: np.ndarray | None = None) -> Windows:
+def _context_features(dyn: np.ndarray, G: np.ndarray | None, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, `N_CONTEXT` [+ `N_CONTEXT_GLOBAL`]) context features of windows [a_i, b_i]."""
+    rng = np.array([_dynamic_range(int(s), int(e)) for s, e in zip(a, b)], dtype=np.int64).reshape(-1, 2)
+    dmax, dmin = _segment_maxmin(dyn, rng[:, 0], rng[:, 1])
+    parts = [dmax, dmin]
+    if G is not None:
+        gmax, gmin = _segment_maxmin(G[:, 6:8], rng[:, 0], rng[:, 1])
+        dx = G[b, 3] - G[a, 3]
+        dz = G[b, 5] - G[a, 5]
+        parts += [np.stack([G[b, 4] - G[a, 4], np.sqrt(dx * dx + dz * dz)], axis=1), gmax, gmin]
+    return np.concatenate(parts, axis=1)
+
+
+def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int, G: np.ndarray | None = None,
+                    context: int = 0) -> Windows:
     """The steady-rate windows of a preprocessed sequence (see `StreamConfig`): what
     `recognizer.online.StreamingRecognizer` reports frame by frame, from the whole
     sequence at once (same bounds, same features). With ``G`` (the sequence's
-    `global_frame_features`) the `N_GLOBAL` global features follow the 264."""
+    `global_frame_features`) the `N_GLOBAL` global features follow the 264; with
+    ``context`` > 0 the context features of the window of ``context`` frames
+    closing at the same frame follow (`StreamConfig.context`)."""
     P = _check_P(P)
     if window < 2 or hop < 1:
         raise ValueError(f"window must be >= 2 and hop >= 1, got {window} and {hop}")
+    if context and context <= window:
+        raise ValueError(f"context must be 0 or > window ({window}), got {context}")
     bounds = sliding_bounds(P.shape[0], int(window), int(hop))
     static, dyn = _per_frame_features(P, fps)
     X = _bounded_features(static, dyn, bounds[:, 0], bounds[:, 1]) if len(bounds) else \
@@ -578,6 +623,11 @@ def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int, G: np.ndar
         X = np.ascontiguousarray(np.concatenate(
             [X, _global_window_features(G, bounds[:, 0], bounds[:, 1]) if len(bounds)
              else np.zeros((0, N_GLOBAL))], axis=1))
+    if context:
+        ca = np.maximum(bounds[:, 1] - int(context) + 1, 0)
+        n_ctx = N_CONTEXT + (N_CONTEXT_GLOBAL if G is not None else 0)
+        Xc = _context_features(dyn, G, ca, bounds[:, 1]) if len(bounds) else np.zeros((0, n_ctx))
+        X = np.ascontiguousarray(np.concatenate([X, Xc], axis=1))
     return Windows(X=X, bounds=bounds, key_poses=np.zeros(0, dtype=np.int64), fallback=False)
 
 
@@ -601,7 +651,7 @@ def sequence_sliding_windows(seq: Sequence, config: SelectionConfig, stream: Str
         else:
             h = _height_or_raw(R, conf, seq.positions)
         G = global_frame_features(R, h, seq.fps)     # mirroring leaves these values unchanged
-    return sliding_windows(P, seq.fps, stream.window, stream.hop if hop is None else hop, G)
+    return sliding_windows(P, seq.fps, stream.window, stream.hop if hop is None else hop, G, stream.context)
 
 
 def sequence_windows(seq: Sequence, config: SelectionConfig | None = None, *, mirror: bool = False) -> Windows:

@@ -347,6 +347,9 @@ STEADY_CASES = {
     "global-normalised-filled": (StreamConfig(window=17, hop=3), causal_config(fill_untracked=True,
                                                                                calibration_frames=7), True),
     "plain+keypose": (StreamConfig(window=25, hop=5, global_features=False, keypose=True), None, True),
+    "global+context": (StreamConfig(window=12, hop=4, context=45), None, True),
+    "plain+context-filled": (StreamConfig(window=10, hop=3, global_features=False, context=33),
+                              causal_config(fill_untracked=True, calibration_frames=5), False),
 }
 
 
@@ -404,3 +407,38 @@ def test_stream_config_validation():
     with pytest.raises(ValueError, match="smooth_mode"):
         StreamConfig(smooth_mode="median")
     assert StreamConfig().n_features == 276 and StreamConfig(global_features=False).n_features == 264
+    assert StreamConfig(window=30, context=90).n_features == 276 + 144 + 6
+    assert StreamConfig(window=30, context=90, global_features=False).n_features == 264 + 144
+    with pytest.raises(ValueError, match="keypose answers need context=0"):
+        StreamConfig(window=30, context=60, keypose=True, global_features=False)
+    for bad in (30, 10, -1, True, 2.5):
+        with pytest.raises(ValueError, match="StreamConfig.context"):
+            StreamConfig(window=30, context=bad)
+
+
+def test_context_features_from_definition():
+    """The context block of a steady window closing at t: max / min of each dynamic feature
+    over the frames strictly inside [max(0, t - C + 1), t]; torso displacement and speed
+    extremes over the same frames; the short window's features are unchanged."""
+    from recognizer.selection import _per_frame_features, global_frame_features, sliding_windows
+
+    seq = make_sequence("wave", "s9", seed=4, n_frames=80)
+    P = preprocess(seq)
+    G = global_frame_features(seq.positions, 1.7, seq.fps)
+    W, C, hop = 8, 20, 5
+    short = sliding_windows(P, seq.fps, W, hop, G)
+    long = sliding_windows(P, seq.fps, W, hop, G, context=C)
+    np.testing.assert_array_equal(long.X[:, :276], short.X)
+    _, dyn = _per_frame_features(P, seq.fps)
+    for row, (_, t) in zip(long.X, long.bounds):
+        a = max(0, t - C + 1)
+        inner = slice(a + 1, t) if t - a >= 2 else slice(max(a, 1), t + 1)
+        np.testing.assert_array_equal(row[276:276 + 72], dyn[inner].max(axis=0))
+        np.testing.assert_array_equal(row[276 + 72:276 + 144], dyn[inner].min(axis=0))
+        g = row[276 + 144:]
+        assert g[0] == G[t, 4] - G[a, 4]
+        assert g[1] == pytest.approx(np.hypot(G[t, 3] - G[a, 3], G[t, 5] - G[a, 5]), abs=1e-15)
+        np.testing.assert_array_equal(g[2:4], G[inner, 6:8].max(axis=0))
+        np.testing.assert_array_equal(g[4:6], G[inner, 6:8].min(axis=0))
+    with pytest.raises(ValueError, match="context must be 0 or > window"):
+        sliding_windows(P, seq.fps, W, hop, G, context=W)
