@@ -59,7 +59,7 @@ from .paths import cache_dir
 from .scenario import SIM_VERSION
 
 __all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_dataset", "train_stream_model",
-           "default_stream_model", "stream_model_path", "frame_scores", "stream_config_of"]
+           "default_stream_model", "stream_model_path", "frame_scores", "stream_config_of", "CLASS_WEIGHTS", "balanced_resample"]
 
 #: How `default_stream_model` trains (chosen on validation seeds; see the README).
 TRAINING_SETTINGS: dict[str, Any] = {
@@ -90,6 +90,26 @@ TRAINING_SETTINGS: dict[str, Any] = {
 }
 
 
+#: ``class_weight`` settings: "none" (every window once) or "balanced" (as many windows
+#: per class, the same total: `balanced_resample`).
+CLASS_WEIGHTS = ("none", "balanced")
+
+
+def balanced_resample(y: np.ndarray, seed: int) -> np.ndarray:
+    """Row indices drawing round(n / C) windows of each of the C classes of ``y``
+    (without replacement where a class has that many, with replacement otherwise),
+    in increasing order; deterministic given ``seed``."""
+    y = np.asarray(y)
+    classes = np.unique(y)
+    k = int(round(len(y) / len(classes)))
+    rng = np.random.default_rng(seed)
+    idx = []
+    for c in classes:
+        rows = np.flatnonzero(y == c)
+        idx.append(rng.choice(rows, size=k, replace=len(rows) < k))
+    return np.sort(np.concatenate(idx))
+
+
 _MEMO: dict[str, ActivityModel] = {}
 _MEMO_LOCK = threading.Lock()
 
@@ -112,6 +132,9 @@ def _check_settings(s: dict[str, Any]) -> None:
     if s["split"] not in ("train", "validation"):
         raise ValueError(f"stream model settings: split must be 'train' or 'validation' (never test), "
                          f"got {s['split']!r}")
+    if s["class_weight"] not in CLASS_WEIGHTS:
+        raise ValueError(f"stream model settings: class_weight must be one of {CLASS_WEIGHTS}, "
+                         f"got {s['class_weight']!r}")
     if int(s["n_scenarios"]) < 1:
         raise ValueError(f"stream model settings: n_scenarios must be >= 1, got {s['n_scenarios']!r}")
 
@@ -147,6 +170,9 @@ def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, wor
     X, y = stream_windows_dataset(sequences, config, stream, mirror=bool(s["mirror"]), labels=s["labels"],
                                   transition_share=float(s["transition_share"]),
                                   keypose_windows=bool(s["keypose_windows"]))
+    if s["class_weight"] == "balanced":
+        keep = balanced_resample(y, int(s["random_state"]))
+        X, y = X[keep], y[keep]
     forest = DEForestClassifier(n_estimators=int(s["n_estimators"]), unknown_threshold=float(s["unknown_threshold"]),
                                 random_state=int(s["random_state"]), n_jobs=workers)
     return ActivityModel(config, forest, normalize=bool(s["normalize"]), stream=stream).fit_windows(X, y)

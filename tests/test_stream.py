@@ -240,6 +240,24 @@ def test_stream_model_settings_checked_and_keyed():
     p1 = sm.stream_model_path()
     assert p1 == sm.stream_model_path(dict(sm.TRAINING_SETTINGS)) and p1.name.startswith("stream-")
     assert sm.stream_model_path({"window": 31}) != p1
+    assert sm.stream_model_path({"context": 90}) != p1
+    with pytest.raises(ValueError, match="class_weight must be one of"):
+        sm.train_stream_model({"class_weight": "inverse"}, sims=[])
+    assert sm.stream_config_of({**sm.TRAINING_SETTINGS, "context": 90}).context == 90
+
+
+def test_balanced_resample_draws_equal_class_counts():
+    y = np.array(["a"] * 90 + ["b"] * 9 + ["c"] * 21, dtype=object)
+    idx = sm.balanced_resample(y, 7)
+    assert len(idx) == 120 and np.all(np.diff(idx) >= 0)
+    names, counts = np.unique(y[idx], return_counts=True)
+    assert list(names) == ["a", "b", "c"] and list(counts) == [40, 40, 40]
+    # the large class is subsampled without repeats; the small ones are repeated
+    a = idx[y[idx] == "a"]
+    assert len(np.unique(a)) == 40
+    assert set(idx[y[idx] == "b"]) <= set(range(90, 99))
+    np.testing.assert_array_equal(idx, sm.balanced_resample(y, 7))
+    assert not np.array_equal(idx, sm.balanced_resample(y, 8))
 
 
 def test_model_falling_only_with_detector_confirmation(steady_model):
