@@ -64,18 +64,19 @@ reset options
     ``n_scenarios`` is set, so that the scenario cache makes resets cheap).
 Rendering
     ``render_mode="rgb_array"``: the humanoid drawn by MuJoCo from the Kinect's
-    pose (`harsim.render.Renderer`, furniture hidden: the scenario's seat is
-    invisible), the noisy skeleton over it, and the true activity (plus the
+    pose (`harsim.render.Renderer`, with the scenario's furniture where its plan
+    puts it), the noisy skeleton over it, and the true activity (plus the
     recognised one for AssistiveRobot) written on the frame. The OpenGL
     context is created on the first render (``MUJOCO_GL=egl`` headless).
 
 Vector forms
-    ``gymnasium.make_vec(id, n, vectorization_mode="sync" | "async",
-    vector_kwargs={"autoreset_mode": AutoresetMode.NEXT_STEP})`` (NEXT_STEP is
-    Gymnasium's default; SAME_STEP works as well). For "async" pass
-    ``"context": "spawn"`` (or "forkserver") in ``vector_kwargs`` once the
-    parent process has simulated anything: numba's OpenMP layer (occlusion and
-    forest kernels) aborts a child forked after it ran.
+    ``gymnasium.make_vec(id, n)`` gives the native batched `harsim.vector_env`
+    env (the ids' ``vector_entry_point``; ``autoreset_mode=`` NEXT_STEP, the
+    default, SAME_STEP or DISABLED). ``vectorization_mode="sync" | "async"``
+    work as well; "async" with the default fork context too, since importing
+    harsim or recognizer selects numba's fork-safe threading layer (see
+    `harsim`). Rendering in forked workers after the parent rendered hangs in
+    EGL: pass ``vector_kwargs={"context": "spawn"}`` for that.
 
 A simulated 60 s scenario takes about 0.3-0.6 s (physics falls included);
 `harsim.scenario.ScenarioCache` keeps the last ones, so a repeated scenario
@@ -357,8 +358,15 @@ class ActivityStreamEnv(gym.Env):
         if self._renderer is None or self._renderer.shape != shape:
             if self._renderer is not None:
                 self._renderer.close()
-            self._renderer = Renderer(shape, *self.render_size, furniture=False)
+            self._renderer = Renderer(shape, *self.render_size, furniture=True)
+            self._placed = None
         r = self._renderer
+        layout = self.scenario.layout
+        if getattr(self, "_placed", None) != layout:    # the scenario's furniture, where its plan puts it
+            from .physics import place_furniture
+
+            place_furniture(r.model, layout)
+            self._placed = layout
         camera = self.simulated.camera
         rgb = r.render(self.simulated.qpos[t], camera)
         bgr = np.ascontiguousarray(rgb[..., ::-1])
