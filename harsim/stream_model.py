@@ -81,6 +81,7 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "transition_answers": True,
     "mirror": True,
     "context": 0,
+    "context_mode": "dynamic",
     "class_weight": "none",
     "normalize": True,
     "n_estimators": 100,
@@ -120,7 +121,8 @@ def stream_config_of(settings: dict[str, Any]) -> StreamConfig:
                         keypose=bool(settings["keypose"]), global_features=bool(settings["global_features"]),
                         smooth=int(settings["smooth"]), transition_answers=bool(settings["transition_answers"]),
                         smooth_mode=str(settings["smooth_mode"]), train_hop=int(settings["train_hop"]),
-                        context=int(settings.get("context", 0)))
+                        context=int(settings.get("context", 0)),
+                        context_mode=str(settings.get("context_mode", "dynamic")))
 
 
 def _check_settings(s: dict[str, Any]) -> None:

@@ -569,15 +569,17 @@ def slide_features(S, ring, W, out):
 
 
 @njit(cache=True, nogil=True)
-def context_features(S, ring, C, out, o):
+def context_features(S, ring, C, out, o, dynamic):
     """Context features (`selection.StreamConfig.context`) of the window
     [max(0, t - C + 1), t] into ``out[o:]``: max then min of the 72 dynamic features
     over its `_dynamic_range`; with the global values, then the torso's dy and dh over
-    it and the max / min of its two speeds (as `selection._context_features`)."""
+    it and the max / min of its two speeds (as `selection._context_features`);
+    ``dynamic`` False: the global ones only, from ``out[o]``."""
     R = ring.shape[0]
     t = int(S[T]) - 1
     a, s, e = _slide_range(t, C)
-    for m in range(_ND):
+    nd = _ND if dynamic else 0
+    for m in range(nd):
         hi = -np.inf
         lo = np.inf
         for f in range(s, e):
@@ -590,7 +592,7 @@ def context_features(S, ring, C, out, o):
         out[o + _ND + m] = lo
     if ring.shape[1] > RING_WIDTH:
         g = RING_WIDTH
-        q = o + 2 * _ND
+        q = o + 2 * nd
         ra = a % R
         rt = t % R
         out[q] = ring[rt, g + 4] - ring[ra, g + 4]

@@ -317,7 +317,8 @@ class StreamingRecognizer:
         _k.slide_features(self._S, self._ring, st.window, x)
         if st.context:
             _k.context_features(self._S, self._ring, st.context, x,
-                                _k.N_FEATURES + (_k.N_GLOBAL if st.global_features else 0))
+                                _k.N_FEATURES + (_k.N_GLOBAL if st.global_features else 0),
+                                st.context_mode == "dynamic")
         shares = self._proba_one(x if self._normalize is None else self._normalize(x[None])[0])
         best = int(shares.argmax())
         label = self.classes[best]

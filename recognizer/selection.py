@@ -438,6 +438,7 @@ def windows_from_key_poses(P: np.ndarray, fps: float, kp: np.ndarray) -> Windows
 # --- the steady-rate (sliding) windows of a stream -----------------------------------
 
 SMOOTH_MODES = ("mean", "ema")
+CONTEXT_MODES = ("dynamic", "global")
 
 
 @dataclass(frozen=True)
@@ -477,6 +478,9 @@ class StreamConfig:
         horizontal displacement over it and the max and min of its vertical and
         horizontal speed (`N_CONTEXT_GLOBAL`): context for slow activities while
         the short window keeps the answer's latency low.
+    context_mode : which context features: ``"dynamic"`` (all of the above) or
+        ``"global"`` (the `N_CONTEXT_GLOBAL` torso ones only; needs
+        ``global_features``).
     """
 
     window: int = 45
@@ -488,6 +492,7 @@ class StreamConfig:
     train_hop: int = 5
     transition_answers: bool = True
     context: int = 0
+    context_mode: str = "dynamic"
 
     def __post_init__(self) -> None:
         for name, lo in (("window", 2), ("hop", 1), ("smooth", 1), ("train_hop", 1)):
@@ -508,6 +513,11 @@ class StreamConfig:
         c = self.context
         if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or (c != 0 and c <= self.window):
             raise ValueError(f"StreamConfig.context must be 0 or an integer > window ({self.window}), got {c!r}")
+        if self.context_mode not in CONTEXT_MODES:
+            raise ValueError(f"StreamConfig.context_mode must be one of {CONTEXT_MODES}, "
+                             f"got {self.context_mode!r}")
+        if self.context_mode == "global" and not self.global_features:
+            raise ValueError("StreamConfig: context_mode='global' needs global_features=True")
         if self.keypose and c:
             raise ValueError("StreamConfig: keypose answers need context=0 (key-pose windows "
                              "have the 264 Approach II features only)")
@@ -519,7 +529,8 @@ class StreamConfig:
         context features (`N_CONTEXT`, + `N_CONTEXT_GLOBAL` with ``global_features``)."""
         n = n_features() + (N_GLOBAL if self.global_features else 0)
         if self.context:
-            n += N_CONTEXT + (N_CONTEXT_GLOBAL if self.global_features else 0)
+            n += (0 if self.context_mode == "global" else N_CONTEXT) + \
+                (N_CONTEXT_GLOBAL if self.global_features else 0)
         return n
 
     @property
@@ -587,11 +598,14 @@ def sliding_bounds(T: int, window: int, hop: int) -> np.ndarray:
     return np.stack([np.maximum(b - window + 1, 0), b], axis=1).reshape(-1, 2)
 
 
-def _context_features(dyn: np.ndarray, G: np.ndarray | None, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(n, `N_CONTEXT` [+ `N_CONTEXT_GLOBAL`]) context features of windows [a_i, b_i]."""
+def _context_features(dyn: np.ndarray | None, G: np.ndarray | None, a: np.ndarray,
+                      b: np.ndarray) -> np.ndarray:
+    """(n, `N_CONTEXT` [+ `N_CONTEXT_GLOBAL`]) context features of windows [a_i, b_i]
+    (``dyn`` None: the global ones only)."""
     rng = np.array([_dynamic_range(int(s), int(e)) for s, e in zip(a, b)], dtype=np.int64).reshape(-1, 2)
-    dmax, dmin = _segment_maxmin(dyn, rng[:, 0], rng[:, 1])
-    parts = [dmax, dmin]
+    parts = []
+    if dyn is not None:
+        parts += list(_segment_maxmin(dyn, rng[:, 0], rng[:, 1]))
     if G is not None:
         gmax, gmin = _segment_maxmin(G[:, 6:8], rng[:, 0], rng[:, 1])
         dx = G[b, 3] - G[a, 3]
@@ -601,18 +615,20 @@ def _context_features(dyn: np.ndarray, G: np.ndarray | None, a: np.ndarray, b: n
 
 
 def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int, G: np.ndarray | None = None,
-                    context: int = 0) -> Windows:
+                    context: int = 0, context_mode: str = "dynamic") -> Windows:
     """The steady-rate windows of a preprocessed sequence (see `StreamConfig`): what
     `recognizer.online.StreamingRecognizer` reports frame by frame, from the whole
     sequence at once (same bounds, same features). With ``G`` (the sequence's
     `global_frame_features`) the `N_GLOBAL` global features follow the 264; with
     ``context`` > 0 the context features of the window of ``context`` frames
-    closing at the same frame follow (`StreamConfig.context`)."""
+    closing at the same frame follow (`StreamConfig.context`, ``context_mode``)."""
     P = _check_P(P)
     if window < 2 or hop < 1:
         raise ValueError(f"window must be >= 2 and hop >= 1, got {window} and {hop}")
     if context and context <= window:
         raise ValueError(f"context must be 0 or > window ({window}), got {context}")
+    if context_mode not in CONTEXT_MODES or (context_mode == "global" and G is None):
+        raise ValueError(f"context_mode must be one of {CONTEXT_MODES} ('global' needs G), got {context_mode!r}")
     bounds = sliding_bounds(P.shape[0], int(window), int(hop))
     static, dyn = _per_frame_features(P, fps)
     X = _bounded_features(static, dyn, bounds[:, 0], bounds[:, 1]) if len(bounds) else \
@@ -625,8 +641,9 @@ def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int, G: np.ndar
              else np.zeros((0, N_GLOBAL))], axis=1))
     if context:
         ca = np.maximum(bounds[:, 1] - int(context) + 1, 0)
-        n_ctx = N_CONTEXT + (N_CONTEXT_GLOBAL if G is not None else 0)
-        Xc = _context_features(dyn, G, ca, bounds[:, 1]) if len(bounds) else np.zeros((0, n_ctx))
+        dyn_c = None if context_mode == "global" else dyn
+        n_ctx = (0 if dyn_c is None else N_CONTEXT) + (N_CONTEXT_GLOBAL if G is not None else 0)
+        Xc = _context_features(dyn_c, G, ca, bounds[:, 1]) if len(bounds) else np.zeros((0, n_ctx))
         X = np.ascontiguousarray(np.concatenate([X, Xc], axis=1))
     return Windows(X=X, bounds=bounds, key_poses=np.zeros(0, dtype=np.int64), fallback=False)
 
@@ -651,7 +668,8 @@ def sequence_sliding_windows(seq: Sequence, config: SelectionConfig, stream: Str
         else:
             h = _height_or_raw(R, conf, seq.positions)
         G = global_frame_features(R, h, seq.fps)     # mirroring leaves these values unchanged
-    return sliding_windows(P, seq.fps, stream.window, stream.hop if hop is None else hop, G, stream.context)
+    return sliding_windows(P, seq.fps, stream.window, stream.hop if hop is None else hop, G, stream.context,
+                           stream.context_mode)
 
 
 def sequence_windows(seq: Sequence, config: SelectionConfig | None = None, *, mirror: bool = False) -> Windows:

@@ -348,6 +348,7 @@ STEADY_CASES = {
                                                                                calibration_frames=7), True),
     "plain+keypose": (StreamConfig(window=25, hop=5, global_features=False, keypose=True), None, True),
     "global+context": (StreamConfig(window=12, hop=4, context=45), None, True),
+    "global+global-context": (StreamConfig(window=9, hop=2, context=40, context_mode="global"), None, False),
     "plain+context-filled": (StreamConfig(window=10, hop=3, global_features=False, context=33),
                               causal_config(fill_untracked=True, calibration_frames=5), False),
 }
@@ -411,6 +412,11 @@ def test_stream_config_validation():
     assert StreamConfig(window=30, context=90, global_features=False).n_features == 264 + 144
     with pytest.raises(ValueError, match="keypose answers need context=0"):
         StreamConfig(window=30, context=60, keypose=True, global_features=False)
+    assert StreamConfig(window=30, context=90, context_mode="global").n_features == 276 + 6
+    with pytest.raises(ValueError, match="context_mode='global' needs global_features"):
+        StreamConfig(window=30, context=60, context_mode="global", global_features=False)
+    with pytest.raises(ValueError, match="StreamConfig.context_mode"):
+        StreamConfig(window=30, context=60, context_mode="all")
     for bad in (30, 10, -1, True, 2.5):
         with pytest.raises(ValueError, match="StreamConfig.context"):
             StreamConfig(window=30, context=bad)
@@ -440,5 +446,7 @@ def test_context_features_from_definition():
         assert g[1] == pytest.approx(np.hypot(G[t, 3] - G[a, 3], G[t, 5] - G[a, 5]), abs=1e-15)
         np.testing.assert_array_equal(g[2:4], G[inner, 6:8].max(axis=0))
         np.testing.assert_array_equal(g[4:6], G[inner, 6:8].min(axis=0))
+    glob = sliding_windows(P, seq.fps, W, hop, G, context=C, context_mode="global")
+    np.testing.assert_array_equal(glob.X, np.concatenate([short.X, long.X[:, 276 + 144:]], axis=1))
     with pytest.raises(ValueError, match="context must be 0 or > window"):
         sliding_windows(P, seq.fps, W, hop, G, context=W)
