@@ -30,6 +30,20 @@ changed between some of these runs, so only rows of one run compare exactly):
   at hop 3 (chosen); last-frame labels 0.779 / 0.713; window 20 + last-frame
   labels 0.781 / 0.713; without the mirrored copies 0.762 / 0.692. Answering
   every frame (hop 1) 0.782 / 0.720 at 3x the cost per frame.
+* run E (second pass; window 30, hop 3, train_hop 10; scored offline from
+  `ActivityModel.predict_steady`, the latest window's argmax at each frame,
+  which is what `frame_scores` computes without a fall detector): 80 scenarios
+  0.778 / 0.715; multi-scale context (`StreamConfig.context`, max/min of the 72
+  dynamic features + 6 torso-motion features over the last 2-3 s) 0.758 / 0.710
+  at 60 frames, 0.761 / 0.717 at 90; context 60 + last-frame labels
+  0.765 / 0.704; last-frame labels alone 0.779 / 0.713; class-balanced
+  resampling (``class_weight="balanced"``) 0.762 / 0.724. 160 scenarios
+  0.795 / 0.752; + the 6 torso-motion context features only over 90 frames
+  (``context_mode="global"``) 0.799 / 0.760; + the full context over 90
+  frames 0.770 / 0.730 (the 144 dynamic context features cost accuracy near
+  activity changes, which are 44% of the frames); global context over 150
+  frames 0.796 / 0.754; global context 90 + balanced 0.786 / 0.750.
+  Chosen: 160 scenarios, ``context=90``, ``context_mode="global"``.
 
 `frame_scores` is the small per-frame scoring used to choose the settings on
 VALIDATION seeds (share of frames whose current answer is the true label,
@@ -64,7 +78,7 @@ __all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_
 #: How `default_stream_model` trains (chosen on validation seeds; see the README).
 TRAINING_SETTINGS: dict[str, Any] = {
     "split": "train",
-    "n_scenarios": 80,
+    "n_scenarios": 160,
     "seed_offset": 0,
     "duration_s": 60.0,
     "noise": 1.0,
@@ -80,8 +94,8 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "transition_share": 0.6,
     "transition_answers": True,
     "mirror": True,
-    "context": 0,
-    "context_mode": "dynamic",
+    "context": 90,
+    "context_mode": "global",
     "class_weight": "none",
     "normalize": True,
     "n_estimators": 100,

@@ -240,10 +240,10 @@ def test_stream_model_settings_checked_and_keyed():
     p1 = sm.stream_model_path()
     assert p1 == sm.stream_model_path(dict(sm.TRAINING_SETTINGS)) and p1.name.startswith("stream-")
     assert sm.stream_model_path({"window": 31}) != p1
-    assert sm.stream_model_path({"context": 90}) != p1
+    assert sm.stream_model_path({"context": sm.TRAINING_SETTINGS["context"] + 30}) != p1
     with pytest.raises(ValueError, match="class_weight must be one of"):
         sm.train_stream_model({"class_weight": "inverse"}, sims=[])
-    assert sm.stream_config_of({**sm.TRAINING_SETTINGS, "context": 90}).context == 90
+    assert sm.stream_config_of({**sm.TRAINING_SETTINGS, "context": 120}).context == 120
 
 
 def test_balanced_resample_draws_equal_class_counts():
