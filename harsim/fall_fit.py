@@ -62,6 +62,7 @@ from recognizer.falls import CONFIRMED, SUSPECTED, FallParams, alarm_onsets, rea
 
 from . import scenario as _scenario
 from .pool import scenario_pool
+from .stream_eval import FALLBACK_LOOK_ALIKES, falls_of, look_alikes
 from .seeds import check_split, split_seeds
 
 _FIELDS = [f.name for f in dataclasses.fields(FallParams)]
@@ -76,7 +77,6 @@ MERGE_S = 5.0
 #: Fall-free stream seeds start this far into the split (other people than the fall streams).
 FALL_FREE_OFFSET = 500_000
 LOOK_ALIKE_WEIGHT = 4.0
-FALLBACK_LOOK_ALIKES = ("jumping", "sitting down")
 
 #: The decision thresholds searched by `fit` (the rest of `FallParams` stays as it is).
 GRID: dict[str, tuple[float, ...]] = {
@@ -121,31 +121,10 @@ class Stream:
 def _stream(sim, seed: int) -> Stream:
     seq = sim.sequence
     segs = seq.meta.get("segments") or []
-    falls = []
-    for i, s in enumerate(segs):
-        if s.get("activity") != FALLING:
-            continue
-        start, end = int(s["start"]), int(s["end"])
-        onset = s.get("fall_onset_frame")
-        if onset is None:
-            onset = seq.meta.get("fall_onset_frame")
-        onset = start if onset is None else int(onset)
-        if i + 1 < len(segs) and segs[i + 1].get("activity") == GETTING_UP:
-            end = int(segs[i + 1]["end"])
-        falls.append((start, end, onset, str(s.get("clip", FALLING))))
+    falls = [(f.start, f.window_end, f.onset, f.type) for f in falls_of(seq)]
     return Stream(np.ascontiguousarray(seq.positions, dtype=np.float64),
                   np.ascontiguousarray(seq.confidence, dtype=np.float64), float(seq.fps), tuple(falls), int(seed),
                   tuple(str(s.get("activity")) for s in segs))
-
-
-def look_alikes() -> tuple[str, ...]:
-    """The look-alike activities of the clip library."""
-    names = getattr(_scenario, "LOOK_ALIKES", FALLBACK_LOOK_ALIKES)
-    known = set(_scenario.catalogue().activities)
-    out = tuple(a for a in names if a in known)
-    if not out:
-        raise ValueError(f"none of the look-alikes {tuple(names)} is an activity of the clip library")
-    return out
 
 
 def fall_free_transitions() -> "_scenario.Transitions":

@@ -7,10 +7,12 @@ created until a cache writes into it.
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["ROOT", "cache_root", "cache_dir"]
+__all__ = ["ROOT", "cache_root", "cache_dir", "file_lock"]
 
 #: The repository (the folder holding harsim/, models/ and datasets/).
 ROOT = Path(__file__).resolve().parent.parent
@@ -27,3 +29,18 @@ def cache_dir(name: str) -> Path:
     if not name or "/" in name or "\\" in name or name in (".", ".."):
         raise ValueError(f"cache_dir: expected a plain folder name, got {name!r}")
     return cache_root() / name
+
+
+@contextlib.contextmanager
+def file_lock(path: str | os.PathLike) -> Iterator[None]:
+    """An exclusive lock on ``path`` (so parallel processes fill a cache entry once)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        try:
+            import fcntl
+
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        except ImportError:  # pragma: no cover - not POSIX: no lock, at worst computed twice
+            pass
+        yield

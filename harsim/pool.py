@@ -35,7 +35,8 @@ from recognizer._io import atomic_savez
 from recognizer.skeleton import Sequence
 
 from .paths import cache_dir
-from .scenario import Scenario, ScenarioCache, SimulatedScenario, Transitions, _recipe, draw_scenario, simulate
+from .scenario import (Scenario, ScenarioCache, SimulatedScenario, Transitions, _recipe, draw_scenario,
+                       json_default, simulate)
 from .sensor import CameraPose
 
 __all__ = ["scenario_pool", "iter_scenario_pool", "simulated_scenarios", "iter_simulated", "pool_dir",
@@ -60,21 +61,13 @@ def draw_plans(seeds: Iterable[int], *, duration_s: float = 60.0, activities: Se
     return out
 
 
-def _json_default(v):
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    raise TypeError(f"not JSON-able: {type(v).__name__}")
-
-
 def _rounded(sim: SimulatedScenario, keep_qpos: bool) -> SimulatedScenario:
     seq = sim.sequence
     q = sim.qpos.astype(np.float32).astype(np.float64) if keep_qpos else np.zeros((seq.n_frames, 0))
     seq2 = Sequence(positions=seq.positions.astype(np.float32).astype(np.float64),
                     confidence=seq.confidence.astype(np.float32).astype(np.float64), fps=seq.fps,
                     labels=np.asarray([str(v) for v in seq.labels], dtype=object),
-                    meta=json.loads(json.dumps(seq.meta, default=_json_default)))
+                    meta=json.loads(json.dumps(seq.meta, default=json_default)))
     return SimulatedScenario(seq2, q, sim.camera)
 
 
@@ -83,7 +76,7 @@ def _write(path: Path, sim: SimulatedScenario, keep_qpos: bool) -> None:
     arrays = dict(format=np.array(POOL_FORMAT), positions=seq.positions.astype(np.float32),
                   confidence=seq.confidence.astype(np.float32), labels=np.asarray(seq.labels).astype(str),
                   fps=np.array(float(seq.fps)), camera=np.array(json.dumps(sim.camera.to_dict())),
-                  meta=np.array(json.dumps(seq.meta, default=_json_default)))
+                  meta=np.array(json.dumps(seq.meta, default=json_default)))
     if keep_qpos:
         arrays["qpos"] = sim.qpos.astype(np.float32)
     atomic_savez(path, **arrays)

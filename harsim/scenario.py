@@ -1231,7 +1231,8 @@ def _freeze(sim: SimulatedScenario) -> SimulatedScenario:
     return sim
 
 
-def _json_default(v):
+def json_default(v):
+    """``json.dumps(default=...)`` for numpy scalars and arrays (scenario metadata)."""
     if isinstance(v, np.generic):
         return v.item()
     if isinstance(v, np.ndarray):
@@ -1309,7 +1310,7 @@ class ScenarioCache:
         tmp = self.directory / f".{k}.{os.getpid()}.{threading.get_ident()}.tmp.npz"
         np.savez(tmp, positions=seq.positions, confidence=seq.confidence, labels=seq.labels.astype(str),
                  qpos=sim.qpos, fps=np.array(seq.fps), camera=np.array(json.dumps(sim.camera.to_dict())),
-                 meta=np.array(json.dumps(seq.meta, default=_json_default)))
+                 meta=np.array(json.dumps(seq.meta, default=json_default)))
         os.replace(tmp, self._path(k))
 
     def _read(self, k: str) -> SimulatedScenario | None:

@@ -58,7 +58,6 @@ full benchmark.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
@@ -74,7 +73,7 @@ from recognizer.model import LABEL_MODES, ActivityModel, stream_windows_dataset,
 from recognizer.selection import SelectionConfig, StreamConfig, causal_config
 from recognizer.stream import TRANSITION_CLASS, StreamRecognizer
 
-from .paths import cache_dir
+from .paths import cache_dir, file_lock
 from .scenario import SIM_VERSION
 
 __all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_dataset", "train_stream_model",
@@ -207,17 +206,6 @@ def stream_model_path(settings: dict[str, Any] | None = None, directory: str | o
     return folder / f"stream-{key}.npz"
 
 
-@contextlib.contextmanager
-def _file_lock(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as fh:
-        try:
-            import fcntl
-
-            fcntl.flock(fh, fcntl.LOCK_EX)
-        except ImportError:  # pragma: no cover - not POSIX
-            pass
-        yield
 
 
 def default_stream_model(*, directory: str | os.PathLike | None = None, verbose: bool = False,
@@ -229,7 +217,7 @@ def default_stream_model(*, directory: str | os.PathLike | None = None, verbose:
     with _MEMO_LOCK:
         if key in _MEMO:
             return _MEMO[key]
-        with _file_lock(path.parent / ".stream-model.lock"):
+        with file_lock(path.parent / ".stream-model.lock"):
             model = None
             if path.is_file():
                 try:

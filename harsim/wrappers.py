@@ -33,7 +33,6 @@ The model: an `ActivityModel`, a path to a saved one, or None for
 from __future__ import annotations
 
 import collections
-import contextlib
 import hashlib
 import itertools
 import json
@@ -51,6 +50,8 @@ from gymnasium import spaces
 
 from recognizer.model import ActivityModel
 from recognizer.skeleton import UNKNOWN
+
+from .paths import file_lock
 
 __all__ = ["RecognizerObservation", "DecisionPoints", "default_model", "MODEL_DIR", "TRAINING_SETTINGS"]
 
@@ -79,18 +80,6 @@ def _settings_key(settings: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
 
-@contextlib.contextmanager
-def _file_lock(path: Path):
-    """An exclusive lock on ``path`` (so parallel workers train the default model once)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as fh:
-        try:
-            import fcntl
-
-            fcntl.flock(fh, fcntl.LOCK_EX)
-        except ImportError:  # pragma: no cover - not POSIX: no lock, at worst trained twice
-            pass
-        yield
 
 
 def train_default_model(settings: dict[str, Any] | None = None) -> ActivityModel:
@@ -127,7 +116,7 @@ def default_model(*, directory: str | os.PathLike | None = None, verbose: bool =
     with _MEMO_LOCK:
         if key in _MEMO:
             return _MEMO[key]
-        with _file_lock(folder / ".default-model.lock"):
+        with file_lock(folder / ".default-model.lock"):
             if path.is_file():
                 model = ActivityModel.load(path)
             else:
