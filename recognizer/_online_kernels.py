@@ -521,6 +521,31 @@ def _slide_range(t, W):
 
 
 @njit(cache=True, nogil=True)
+def _torso_motion(ring, g, a, t, s, e, out, b):
+    """Torso motion from frame a to t into ``out[b:b + 6]``: vertical displacement, horizontal
+    displacement, then max and min of the two torso speeds over frames [s, e) (ring columns
+    from ``g``: 3-5 torso x/y/z, 6-7 the speeds)."""
+    R = ring.shape[0]
+    ra = a % R
+    rt = t % R
+    out[b] = ring[rt, g + 4] - ring[ra, g + 4]
+    dx = ring[rt, g + 3] - ring[ra, g + 3]
+    dz = ring[rt, g + 5] - ring[ra, g + 5]
+    out[b + 1] = np.sqrt(dx * dx + dz * dz)
+    for k in range(2):
+        hi = -np.inf
+        lo = np.inf
+        for f in range(s, e):
+            v = ring[f % R, g + 6 + k]
+            if v > hi:
+                hi = v
+            if v < lo:
+                lo = v
+        out[b + 2 + k] = hi
+        out[b + 4 + k] = lo
+
+
+@njit(cache=True, nogil=True)
 def slide_features(S, ring, W, out):
     """Features of the window [max(0, t - W + 1), t] closing at the current frame t
     into ``out[:264]`` (or [:276] with the global values; the ring holds at least the
@@ -551,21 +576,7 @@ def slide_features(S, ring, W, out):
         for k in range(3):
             out[o + k] = ring[ra, g + k]
             out[o + 9 + k] = ring[rt, g + k]
-        out[o + 3] = ring[rt, g + 4] - ring[ra, g + 4]
-        dx = ring[rt, g + 3] - ring[ra, g + 3]
-        dz = ring[rt, g + 5] - ring[ra, g + 5]
-        out[o + 4] = np.sqrt(dx * dx + dz * dz)
-        for k in range(2):
-            hi = -np.inf
-            lo = np.inf
-            for f in range(s, e):
-                v = ring[f % R, g + 6 + k]
-                if v > hi:
-                    hi = v
-                if v < lo:
-                    lo = v
-            out[o + 5 + k] = hi
-            out[o + 7 + k] = lo
+        _torso_motion(ring, g, a, t, s, e, out, o + 3)
 
 
 @njit(cache=True, nogil=True)
@@ -592,21 +603,4 @@ def context_features(S, ring, C, out, o, dynamic):
         out[o + _ND + m] = lo
     if ring.shape[1] > RING_WIDTH:
         g = RING_WIDTH
-        q = o + 2 * nd
-        ra = a % R
-        rt = t % R
-        out[q] = ring[rt, g + 4] - ring[ra, g + 4]
-        dx = ring[rt, g + 3] - ring[ra, g + 3]
-        dz = ring[rt, g + 5] - ring[ra, g + 5]
-        out[q + 1] = np.sqrt(dx * dx + dz * dz)
-        for k in range(2):
-            hi = -np.inf
-            lo = np.inf
-            for f in range(s, e):
-                v = ring[f % R, g + 6 + k]
-                if v > hi:
-                    hi = v
-                if v < lo:
-                    lo = v
-            out[q + 2 + k] = hi
-            out[q + 4 + k] = lo
+        _torso_motion(ring, g, a, t, s, e, out, o + 2 * nd)
