@@ -25,7 +25,7 @@ HINGE = 3
 
 
 @njit(cache=True)
-def _quat_to_mat(w, x, y, z, out):
+def quat_to_mat(w, x, y, z, out):
     """Unit rotation matrix of quaternion (w, x, y, z), normalised first."""
     n = np.sqrt(w * w + x * x + y * y + z * z)
     if n < 1e-15:
@@ -47,7 +47,7 @@ def _quat_to_mat(w, x, y, z, out):
 
 
 @njit(cache=True)
-def _axis_angle_to_mat(ax, ay, az, angle, out):
+def axis_angle_to_mat(ax, ay, az, angle, out):
     """Rotation matrix of `angle` about the unit axis (ax, ay, az) (Rodrigues)."""
     c = np.cos(angle)
     s = np.sin(angle)
@@ -64,7 +64,7 @@ def _axis_angle_to_mat(ax, ay, az, angle, out):
 
 
 @njit(cache=True)
-def _matmul_inplace(a, b, tmp):
+def matmul_inplace(a, b, tmp):
     """a <- a @ b for 3x3 matrices (tmp is scratch)."""
     for i in range(3):
         for j in range(3):
@@ -119,7 +119,7 @@ def fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jn
                 xpos[b, 0] = q[a]
                 xpos[b, 1] = q[a + 1]
                 xpos[b, 2] = q[a + 2]
-                _quat_to_mat(q[a + 3], q[a + 4], q[a + 5], q[a + 6], xmat[b])
+                quat_to_mat(q[a + 3], q[a + 4], q[a + 5], q[a + 6], xmat[b])
                 continue
             place_body(b, parent[b], body_pos, body_mat, xpos, xmat)
             for j in range(j0, j0 + nj):
@@ -136,10 +136,10 @@ def fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jn
                     anchor[i] = (xpos[b, i] + xmat[b, i, 0] * jnt_pos[j, 0] + xmat[b, i, 1] * jnt_pos[j, 1]
                                  + xmat[b, i, 2] * jnt_pos[j, 2])
                 if jt == HINGE:
-                    _axis_angle_to_mat(jnt_axis[j, 0], jnt_axis[j, 1], jnt_axis[j, 2], q[a] - qpos0[a], rloc)
+                    axis_angle_to_mat(jnt_axis[j, 0], jnt_axis[j, 1], jnt_axis[j, 2], q[a] - qpos0[a], rloc)
                 else:
-                    _quat_to_mat(q[a], q[a + 1], q[a + 2], q[a + 3], rloc)
-                _matmul_inplace(xmat[b], rloc, tmp)
+                    quat_to_mat(q[a], q[a + 1], q[a + 2], q[a + 3], rloc)
+                matmul_inplace(xmat[b], rloc, tmp)
                 for i in range(3):
                     xpos[b, i] = anchor[i] - (xmat[b, i, 0] * jnt_pos[j, 0] + xmat[b, i, 1] * jnt_pos[j, 1]
                                               + xmat[b, i, 2] * jnt_pos[j, 2])

@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._fk_kernels import FREE, HINGE, SLIDE, _axis_angle_to_mat, _matmul_inplace, _quat_to_mat, place_body
+from ._fk_kernels import FREE, HINGE, SLIDE, axis_angle_to_mat, matmul_inplace, quat_to_mat, place_body
 
 
 @njit(cache=True)
@@ -48,7 +48,7 @@ def fk_frame(q, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_
                 xpos[b, i] = q[a + i]
                 janchor[j0, i] = q[a + i]
                 jaxis[j0, i] = 0.0
-            _quat_to_mat(q[a + 3], q[a + 4], q[a + 5], q[a + 6], xmat[b])
+            quat_to_mat(q[a + 3], q[a + 4], q[a + 5], q[a + 6], xmat[b])
             continue
         place_body(b, parent[b], body_pos, body_mat, xpos, xmat)
         for j in range(j0, j0 + nj):
@@ -64,8 +64,8 @@ def fk_frame(q, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_
                     xpos[b, i] += d * jaxis[j, i]
                     janchor[j, i] += d * jaxis[j, i]
                 continue
-            _axis_angle_to_mat(jnt_axis[j, 0], jnt_axis[j, 1], jnt_axis[j, 2], q[a] - qpos0[a], rloc)
-            _matmul_inplace(xmat[b], rloc, tmp)
+            axis_angle_to_mat(jnt_axis[j, 0], jnt_axis[j, 1], jnt_axis[j, 2], q[a] - qpos0[a], rloc)
+            matmul_inplace(xmat[b], rloc, tmp)
             for i in range(3):
                 xpos[b, i] = janchor[j, i] - (xmat[b, i, 0] * jnt_pos[j, 0] + xmat[b, i, 1] * jnt_pos[j, 1]
                                               + xmat[b, i, 2] * jnt_pos[j, 2])

@@ -45,14 +45,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from recognizer._io import atomic_savez, atomic_write_json
+from recognizer._io import atomic_savez, atomic_write_json, json_safe
 
 from .env import ACTIONS, ALERT, RESPONSE_ACTIONS, WAIT, V1Layout, response_for
 
@@ -477,15 +476,6 @@ def _score_segment(per_activity: dict[str, list[int]], activity: str, actions: s
 
 # --- command line ---------------------------------------------------------------------
 
-def _json_safe(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_json_safe(v) for v in obj]
-    return obj
-
 
 def format_metrics(m: dict) -> str:
     lines = [f"{m['agent']} agent, {m['episodes']} episodes from seed {m['seed']} ({m['hours']:.2f} h of stream)",
@@ -646,6 +636,6 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
         return 1
     print(format_metrics(metrics))
     if args.json:
-        atomic_write_json(args.json, _json_safe(metrics))
+        atomic_write_json(args.json, json_safe(metrics))
         print(f"wrote {args.json}")
     return 0

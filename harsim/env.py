@@ -98,7 +98,7 @@ from gymnasium import spaces
 
 from recognizer.skeleton import N_JOINTS
 
-from .scenario import FALLING, Scenario, ScenarioCache, Transitions, draw_scenario, CACHE_DIR
+from .scenario import FALLING, Scenario, ScenarioCache, Transitions, draw_scenario, resolve_recipe, CACHE_DIR
 
 __all__ = ["ActivityStreamEnv", "AssistiveRobotEnv", "AssistiveRobotV1Env", "V1Layout", "ACTIONS", "RESPONSES",
            "RESPONSE_ACTIONS", "Rewards", "response_for", "default_fall_detector"]
@@ -256,7 +256,7 @@ class ActivityStreamEnv(gym.Env):
             raise ValueError(f"the sensor gives {seq.n_frames} frames for a {scenario.n_frames}-frame "
                              f"scenario: the sensor fps must equal the scenario's ({scenario.fps:g} Hz)")
         self.scenario, self.simulated = scenario, sim
-        self.stream_key = f"{self.cache.key(scenario, _recipe_of(self.recipe), noise)}"
+        self.stream_key = f"{self.cache.key(scenario, resolve_recipe(self.recipe), noise)}"
         self.fps = float(scenario.fps)
         self.joints = np.clip(seq.positions, -JOINT_LIMIT_M, JOINT_LIMIT_M).astype(np.float32)
         self.confidence = seq.confidence.astype(np.float32)
@@ -352,7 +352,7 @@ class ActivityStreamEnv(gym.Env):
 
     def _render_frame(self, t: int) -> np.ndarray:
         from .body import BodyShape
-        from .render import Renderer, _text_box, draw_skeleton
+        from .render import Renderer, text_box, draw_skeleton
 
         shape = BodyShape(**self.simulated.sequence.meta["body_shape"])
         if self._renderer is None or self._renderer.shape != shape:
@@ -374,7 +374,7 @@ class ActivityStreamEnv(gym.Env):
         draw_skeleton(bgr, pix, self.simulated.sequence.confidence[t])
         lines = [f"true: {self._labels[t]}", *self._overlay,
                  f"t = {t / self.fps:5.2f} s   frame {t}   segment {self._seg[t]}"]
-        _text_box(bgr, lines, (8, 8))                     # cv2.putText on a darkened box
+        text_box(bgr, lines, (8, 8))                     # cv2.putText on a darkened box
         return np.ascontiguousarray(bgr[..., ::-1])
 
     def close(self) -> None:
@@ -383,11 +383,6 @@ class ActivityStreamEnv(gym.Env):
             self._renderer = None
         super().close()
 
-
-def _recipe_of(recipe):
-    from .scenario import _recipe
-
-    return _recipe(recipe)
 
 
 class AssistiveRobotEnv(gym.Env):
@@ -627,7 +622,7 @@ class AssistiveRobotV1Env(gym.Env):
         from recognizer.stream import StreamRecognizer
 
         from .seeds import SPLITS
-        from .wrappers import _resolve_model
+        from .wrappers import resolve_model
 
         if not (math.isfinite(max_time_s) and max_time_s > 0):
             raise ValueError(f"max_time_s must be > 0, got {max_time_s!r}")
@@ -643,7 +638,7 @@ class AssistiveRobotV1Env(gym.Env):
 
             self.model, model_key = default_stream_model(), f"stream-default:{stream_model_path().name}"
         else:
-            self.model, model_key = _resolve_model(model)
+            self.model, model_key = resolve_model(model)
         if isinstance(fall_detector, str):
             if fall_detector != "default":
                 raise ValueError(f"fall_detector must be a detector, 'default' or None, got {fall_detector!r}")

@@ -35,7 +35,7 @@ from recognizer._io import atomic_savez
 from recognizer.skeleton import Sequence
 
 from .paths import cache_dir
-from .scenario import (Scenario, ScenarioCache, SimulatedScenario, Transitions, _recipe, draw_scenario,
+from .scenario import (Scenario, ScenarioCache, SimulatedScenario, Transitions, resolve_recipe, draw_scenario,
                        json_default, simulate)
 from .sensor import CameraPose
 
@@ -134,7 +134,7 @@ def iter_simulated(plans: SequenceABC[Scenario], recipe=None, *, noise: float = 
     for p in plans:
         if not isinstance(p, Scenario):
             raise TypeError(f"expected Scenario plans, got {type(p).__name__}")
-    rec = _recipe(recipe)
+    rec = resolve_recipe(recipe)
     folder = Path(directory) if directory is not None else pool_dir()
     paths = [folder / f"{ScenarioCache.key(p, rec, noise)}.npz" for p in plans]
     missing = [i for i, path in enumerate(paths) if not path.is_file()]

@@ -72,6 +72,7 @@ from .body import BodyShape, build_model
 from .sensor import INFERRED, TRACKED, CameraPose
 
 __all__ = [
+    "text_box",
     "Renderer", "RenderError", "render_frames", "write_video", "main_render", "depth_colormap",
     "draw_skeleton", "VIDEO_SUFFIXES", "DEPTH_RANGE", "CAMERA", "COLORS",
 ]
@@ -330,7 +331,7 @@ class Renderer:
                 lines = [] if title is None else [str(title)]
                 stamp = f"t = {t / fps:.2f} s   frame {t}"
                 lines.append(stamp if not text else f"{text}   {stamp}")
-                _text_box(frame, lines, (8, 8))
+                text_box(frame, lines, (8, 8))
                 if skeleton is not None:
                     _legend(frame)
             if k is not None:
@@ -338,7 +339,7 @@ class Renderer:
             if dep is not None:
                 panel = depth_colormap(dep)
                 if label:
-                    _text_box(panel, [f"depth {DEPTH_RANGE[0]:g}-{DEPTH_RANGE[1]:g} m"], (8, 8))
+                    text_box(panel, [f"depth {DEPTH_RANGE[0]:g}-{DEPTH_RANGE[1]:g} m"], (8, 8))
                     _colorbar(panel)
                 frame = np.hstack([frame, panel])
             yield frame
@@ -415,7 +416,8 @@ def _font_scale(img: np.ndarray) -> float:
     return max(0.35, img.shape[0] / 960.0)
 
 
-def _text_box(img: np.ndarray, lines: list[str], origin: tuple[int, int]) -> None:
+def text_box(img: np.ndarray, lines: list[str], origin: tuple[int, int]) -> None:
+    """Write ``lines`` on a darkened box at ``origin`` of a BGR image (in place)."""
     font, scale = cv2.FONT_HERSHEY_SIMPLEX, _font_scale(img)
     th = 1
     sizes = [cv2.getTextSize(s, font, scale, th) for s in lines]

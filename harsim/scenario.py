@@ -137,6 +137,7 @@ from .recipe import Recipe, load_recipe, parse_recipe
 from .sensor import CameraPose, KinectConfig
 
 __all__ = [
+    "resolve_recipe", "json_default",
     "Segment", "Scenario", "Furniture", "Transitions", "SimulatedScenario", "ScenarioCache", "draw_scenario",
     "simulate", "simulate_cached", "catalogue", "blend_frames", "DEFAULT_RECIPE", "CACHE_DIR", "WALKING",
     "FALLING", "SITTING_DOWN", "STANDING_UP", "LYING_DOWN", "GETTING_UP", "LOOK_ALIKES", "SEATS", "SIM_VERSION",
@@ -968,7 +969,8 @@ class SimulatedScenario(NamedTuple):
     camera: CameraPose
 
 
-def _recipe(recipe_or_settings) -> Recipe:
+def resolve_recipe(recipe_or_settings) -> Recipe:
+    """A `Recipe` from a Recipe, a recipe path, a dict of recipe sections or None (datasets/daily-living.toml)."""
     if recipe_or_settings is None:
         return _default_recipe()
     if isinstance(recipe_or_settings, Recipe):
@@ -1184,7 +1186,7 @@ def simulate(scenario: Scenario, recipe_or_settings=None, rng: np.random.Generat
         raise TypeError(f"simulate: expected a Scenario, got {type(scenario).__name__}")
     if not (math.isfinite(noise) and noise >= 0):
         raise ValueError(f"simulate: noise must be >= 0, got {noise!r}")
-    recipe = _recipe(recipe_or_settings)
+    recipe = resolve_recipe(recipe_or_settings)
     if rng is None:
         rng = np.random.default_rng([scenario.seed, _SIM_STREAM])
     g_body, g_person, g_segs, g_sensor = rng.spawn(4)
@@ -1278,7 +1280,7 @@ class ScenarioCache:
 
     def get(self, scenario: Scenario, recipe_or_settings=None, *, noise: float = 1.0) -> SimulatedScenario:
         """The simulated scenario (`simulate` with ``rng=None``), from the cache when it has it."""
-        recipe = _recipe(recipe_or_settings)
+        recipe = resolve_recipe(recipe_or_settings)
         k = self.key(scenario, recipe, noise)
         with self._lock:
             if k in self._items:

@@ -729,24 +729,10 @@ def plot_timeline(labels, track, fps: float, path, *, falls: SequenceABC[FallEve
                 Patch(facecolor=(0.85, 0.1, 0.1), label="fall alarm (confirmed / answer falling)"),
                 Patch(facecolor=(0.3, 0.6, 0.3), label="detector armed")]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from recognizer.evaluate import save_figure
 
+    return save_figure(fig, path)
 
-def _json_safe(v):
-    if isinstance(v, dict):
-        return {str(k): _json_safe(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
 
 
 _EPILOG = """seeds (harsim.seeds): train 0-999,999 (fitting recognizers, fall detectors, agents),
@@ -810,9 +796,9 @@ def main_stream_eval(argv: list[str] | None = None) -> int:
         return 2
     print(format_table(result))
     if args.json:
-        from recognizer._io import atomic_write_json
+        from recognizer._io import atomic_write_json, json_safe
 
-        atomic_write_json(args.json, _json_safe(result))
+        atomic_write_json(args.json, json_safe(result))
         print(f"wrote {args.json}")
     if args.plot and kept is not None:
         plot_timeline(kept["labels"], kept["track"], kept["fps"], args.plot, falls=kept["falls"],

@@ -194,9 +194,9 @@ class PoolCache(ScenarioCache):
         self.pool = dict(pool)
 
     def get(self, scenario, recipe_or_settings=None, *, noise: float = 1.0):
-        from .scenario import _recipe
+        from .scenario import resolve_recipe
 
-        sim = self.pool.get(self.key(scenario, _recipe(recipe_or_settings), noise))
+        sim = self.pool.get(self.key(scenario, resolve_recipe(recipe_or_settings), noise))
         if sim is not None:
             self.hits += 1
             return sim
@@ -212,9 +212,9 @@ def pool_cache(seeds, *, duration_s: float = 60.0, activities=None, transitions=
     humanoid's qpos: pass ``keep_qpos=True`` for envs made with ``render_mode``.
     """
     from .pool import draw_plans, simulated_scenarios
-    from .scenario import _recipe
+    from .scenario import resolve_recipe
 
-    rec = _recipe(recipe)
+    rec = resolve_recipe(recipe)
     plans = draw_plans(seeds, duration_s=duration_s, activities=activities, transitions=transitions)
     sims = simulated_scenarios(plans, rec, noise=noise, workers=workers, progress=progress, keep_qpos=keep_qpos)
     return PoolCache({ScenarioCache.key(p, rec, noise): s for p, s in zip(plans, sims)})

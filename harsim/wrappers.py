@@ -53,7 +53,7 @@ from recognizer.skeleton import UNKNOWN
 
 from .paths import file_lock
 
-__all__ = ["RecognizerObservation", "DecisionPoints", "default_model", "MODEL_DIR", "TRAINING_SETTINGS"]
+__all__ = ["RecognizerObservation", "DecisionPoints", "default_model", "resolve_model", "MODEL_DIR", "TRAINING_SETTINGS"]
 
 ROOT = Path(__file__).resolve().parent.parent
 MODEL_DIR = ROOT / ".cache" / "models"
@@ -129,7 +129,8 @@ def default_model(*, directory: str | os.PathLike | None = None, verbose: bool =
         return model
 
 
-def _resolve_model(model) -> tuple[ActivityModel, str]:
+def resolve_model(model) -> tuple[ActivityModel, str]:
+    """(model, cache token) for an `ActivityModel`, a path to one, or None (`default_model`)."""
     if model is None:
         m = default_model()
         return m, f"default:{_settings_key(TRAINING_SETTINGS)}"
@@ -183,7 +184,7 @@ class RecognizerObservation(gym.Wrapper):
 
         if not (math.isfinite(max_time_s) and max_time_s > 0):
             raise ValueError(f"max_time_s must be > 0, got {max_time_s!r}")
-        self.model, self._model_key = _resolve_model(model)
+        self.model, self._model_key = resolve_model(model)
         self.recognizer = StreamingRecognizer(self.model)    # 30 Hz; re-made at reset for another rate
         self.classes = np.asarray(self.recognizer.classes)
         self.n_classes = len(self.classes)

@@ -521,6 +521,23 @@ def _slide_range(t, W):
 
 
 @njit(cache=True, nogil=True)
+def _window_maxmin(ring, c0, n, s, e, out, o_hi, o_lo):
+    """Max and min over ring frames [s, e) of columns c0 .. c0 + n - 1 into ``out[o_hi + m]`` / ``out[o_lo + m]``."""
+    R = ring.shape[0]
+    for m in range(n):
+        hi = -np.inf
+        lo = np.inf
+        for f in range(s, e):
+            v = ring[f % R, c0 + m]
+            if v > hi:
+                hi = v
+            if v < lo:
+                lo = v
+        out[o_hi + m] = hi
+        out[o_lo + m] = lo
+
+
+@njit(cache=True, nogil=True)
 def _torso_motion(ring, g, a, t, s, e, out, b):
     """Torso motion from frame a to t into ``out[b:b + 6]``: vertical displacement, horizontal
     displacement, then max and min of the two torso speeds over frames [s, e) (ring columns
@@ -532,17 +549,7 @@ def _torso_motion(ring, g, a, t, s, e, out, b):
     dx = ring[rt, g + 3] - ring[ra, g + 3]
     dz = ring[rt, g + 5] - ring[ra, g + 5]
     out[b + 1] = np.sqrt(dx * dx + dz * dz)
-    for k in range(2):
-        hi = -np.inf
-        lo = np.inf
-        for f in range(s, e):
-            v = ring[f % R, g + 6 + k]
-            if v > hi:
-                hi = v
-            if v < lo:
-                lo = v
-        out[b + 2 + k] = hi
-        out[b + 4 + k] = lo
+    _window_maxmin(ring, g + 6, 2, s, e, out, b + 2, b + 4)
 
 
 @njit(cache=True, nogil=True)
@@ -559,17 +566,7 @@ def slide_features(S, ring, W, out):
     for m in range(_NS):
         out[m] = ring[ra, m]
         out[_NS + 2 * _ND + m] = ring[rt, m]
-    for m in range(_ND):
-        hi = -np.inf
-        lo = np.inf
-        for f in range(s, e):
-            v = ring[f % R, _NS + m]
-            if v > hi:
-                hi = v
-            if v < lo:
-                lo = v
-        out[_NS + m] = hi
-        out[_NS + _ND + m] = lo
+    _window_maxmin(ring, _NS, _ND, s, e, out, _NS, _NS + _ND)
     if ring.shape[1] > RING_WIDTH:
         g = RING_WIDTH
         o = N_FEATURES
@@ -586,21 +583,10 @@ def context_features(S, ring, C, out, o, dynamic):
     over its `_dynamic_range`; with the global values, then the torso's dy and dh over
     it and the max / min of its two speeds (as `selection._context_features`);
     ``dynamic`` False: the global ones only, from ``out[o]``."""
-    R = ring.shape[0]
     t = int(S[T]) - 1
     a, s, e = _slide_range(t, C)
     nd = _ND if dynamic else 0
-    for m in range(nd):
-        hi = -np.inf
-        lo = np.inf
-        for f in range(s, e):
-            v = ring[f % R, _NS + m]
-            if v > hi:
-                hi = v
-            if v < lo:
-                lo = v
-        out[o + m] = hi
-        out[o + _ND + m] = lo
+    _window_maxmin(ring, _NS, nd, s, e, out, o, o + _ND)
     if ring.shape[1] > RING_WIDTH:
         g = RING_WIDTH
         _torso_motion(ring, g, a, t, s, e, out, o + 2 * nd)

@@ -17,6 +17,7 @@ in that fold.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence as Seq
 
@@ -296,7 +297,6 @@ def format_report(result: dict) -> str:
 
 def plot_confusion(cm: np.ndarray, row_labels, col_labels, path, title: str):
     """One row-normalised confusion matrix (rows true, columns predicted) as a PNG; returns the path."""
-    from pathlib import Path
 
     import matplotlib
 
@@ -321,17 +321,11 @@ def plot_confusion(cm: np.ndarray, row_labels, col_labels, path, title: str):
     ax.set_xlabel("predicted")
     ax.set_ylabel("true")
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_confusions(result: dict, out_dir) -> list:
     """Write one row-normalised confusion matrix PNG per location; returns the paths."""
-    from pathlib import Path
 
     out_dir = Path(out_dir)
     tag = f"approach{result['approach']}-{result['classifier']}"
@@ -351,3 +345,15 @@ def plot_confusions(result: dict, out_dir) -> list:
 def with_selection(config: EvalConfig, **changes) -> EvalConfig:
     """A copy of ``config`` with selection settings changed."""
     return replace(config, selection=replace(config.selection, **changes))
+
+
+def save_figure(fig, path, *, dpi: int = 110) -> Path:
+    """Lay out, write (parents created) and close a matplotlib figure; returns the path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path

@@ -60,7 +60,7 @@ import numpy as np
 
 from . import _online_kernels as _k
 from .features import ENERGY_UNITS
-from .preprocess import _height_or_raw
+from .preprocess import height_or_raw
 from .selection import SelectionConfig, StreamConfig, causal_config
 from .skeleton import N_JOINTS, UNKNOWN
 
@@ -341,7 +341,7 @@ class StreamingRecognizer:
         self._cal_R[n] = frame
         self._cal_C[n] = confidence
         try:
-            S[_k.H] = _height_or_raw(self._cal_P[:n + 1], self._cal_C[:n + 1], self._cal_R[:n + 1])
+            S[_k.H] = height_or_raw(self._cal_P[:n + 1], self._cal_C[:n + 1], self._cal_R[:n + 1])
         except ValueError as exc:  # a degenerate skeleton (all joints at one point): frame ignored
             S[:] = saved
             raise ValueError(f"frame {n}: {exc}") from None

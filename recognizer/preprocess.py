@@ -180,7 +180,7 @@ FILL_MODES = ("sequence", "causal")
 CALIBRATION_FRAMES = 30
 
 
-def _height_or_raw(P: np.ndarray, confidence: np.ndarray | None, raw: np.ndarray) -> float:
+def height_or_raw(P: np.ndarray, confidence: np.ndarray | None, raw: np.ndarray) -> float:
     """`subject_height` of P, falling back to the skeleton as recorded (``raw``)."""
     try:
         return subject_height(P, confidence)
@@ -215,7 +215,7 @@ def calibration_heights(positions: np.ndarray, confidence: np.ndarray | None = N
     n = min(T, n_cal)
     h = np.empty(T)
     for k in range(n):
-        h[k] = _height_or_raw(P[:k + 1], None if C is None else C[:k + 1], R[:k + 1])
+        h[k] = height_or_raw(P[:k + 1], None if C is None else C[:k + 1], R[:k + 1])
     h[n:] = h[n - 1]
     return h
 
@@ -399,7 +399,7 @@ def preprocess(seq: Sequence, *, mirror: bool = False, fill: bool = False, fill_
     elif height_mode == "calibration":
         h = calibration_heights(P, conf, calibration_frames, raw=seq.positions)
     else:
-        h = _height_or_raw(P, conf, seq.positions)
+        h = height_or_raw(P, conf, seq.positions)
     P = normalize(translate(P), h)
     P = rotate(P, torso_rotations(P, conf))
     if mirror:

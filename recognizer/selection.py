@@ -33,7 +33,7 @@ from .preprocess import (
     FILL_MODES,
     HEIGHT_MODES,
     _check_positions,
-    _height_or_raw,
+    height_or_raw,
     calibration_heights,
     fill_untracked,
     preprocess,
@@ -666,7 +666,7 @@ def sequence_sliding_windows(seq: Sequence, config: SelectionConfig, stream: Str
         if config.height_mode == "calibration":
             h = calibration_heights(R, conf, config.calibration_frames, raw=seq.positions)
         else:
-            h = _height_or_raw(R, conf, seq.positions)
+            h = height_or_raw(R, conf, seq.positions)
         G = global_frame_features(R, h, seq.fps)     # mirroring leaves these values unchanged
     return sliding_windows(P, seq.fps, stream.window, stream.hop if hop is None else hop, G, stream.context,
                            stream.context_mode)
