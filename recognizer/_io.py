@@ -26,6 +26,45 @@ def _umask() -> int:
 _UMASK = _umask()
 
 
+class OutputExistsError(ValueError):
+    """An output target exists and was not written by this project (pass ``--force``)."""
+
+
+def check_output(path: str | os.PathLike, *, force: bool = False, ours=None,
+                 kind: str = "file", what: str = "this command") -> Path:
+    """Check that ``path`` may be written; returns it as a Path.
+
+    ``kind`` is ``"file"`` or ``"dir"``. An existing target is refused
+    (`OutputExistsError`, one line naming the path) unless ``force`` is true
+    or ``ours(path)`` says it is this project's own output (recognised by its
+    format header or manifest), so rewriting one's own output works. Path
+    errors (a folder where a file is wanted, a file among the parents) raise
+    ValueError with one line.
+    """
+    path = Path(path)
+    for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            raise ValueError(f"{path}: {parent} is a file, not a folder")
+    if not path.exists():
+        return path
+    if kind == "file" and path.is_dir():
+        raise ValueError(f"{path} is a folder; {what} writes a file there")
+    if kind == "dir" and not path.is_dir():
+        raise ValueError(f"{path} is a file; {what} writes a folder there")
+    if kind == "dir" and not any(path.iterdir()):
+        return path
+    if force:
+        return path
+    if ours is not None:
+        try:
+            if ours(path):
+                return path
+        except Exception:  # noqa: BLE001 - an unreadable target is simply not ours
+            pass
+    raise OutputExistsError(f"{path} exists and was not written by {what}; "
+                            f"pass --force to overwrite it")
+
+
 def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (parents created); returns the path."""
     path = Path(path)
