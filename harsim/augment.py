@@ -20,7 +20,9 @@ from pathlib import Path
 
 from recognizer._io import atomic_write_json
 from recognizer.cad60 import default_data_dir, read_dataset
-from recognizer.evaluate import EvalConfig, evaluate_cad60, format_report, plot_confusions
+from recognizer.cli import EVALUATE_KEYS, check_json_target, check_plot_targets
+from recognizer.evaluate import EvalConfig, confusion_paths, evaluate_cad60, format_report, plot_confusions
+from recognizer.outputs import marked
 from recognizer.selection import SelectionConfig
 
 from .dataset import read_dataset as read_synthetic
@@ -28,6 +30,7 @@ from .generate import generate
 from .recipe import load_recipe, parse_recipe
 
 SYNTHESIZER = "harsim.synth:synthesize_clip"
+WRITTEN_BY = "harsim evaluate"  # the marker of its JSON and PNGs (recognizer.outputs)
 
 
 def variants(recipe_path: str | os.PathLike, data: Path, *, seed: int | None = None, workers: int = 1,
@@ -91,8 +94,15 @@ def main_evaluate(argv: list[str] | None = None) -> int:
                                    "'baseline' and 'change'")
     ap.add_argument("--plots", help="confusion matrices of the augmented run")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--force", action="store_true",
+                    help="overwrite --json / --plots files that harsim evaluate did not write")
     args = ap.parse_args(argv)
     try:
+        if args.json:
+            check_json_target(args.json, WRITTEN_BY, args.force, EVALUATE_KEYS + ("baseline", "change"))
+        if args.plots:
+            check_plot_targets(args.plots, confusion_paths(args.plots, args.approach, args.classifier).values(),
+                               WRITTEN_BY, args.force)
         data = Path(args.data) if args.data else default_data_dir()
         if data is None or not Path(data).is_dir():
             raise FileNotFoundError("CAD-60 not found: pass --data DIR or set CAD60_DIR")
@@ -112,8 +122,8 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     print(format_change(with_aug, without))
     if args.json:
         result = dict(with_aug, baseline=without, change=change(with_aug, without), variants_folder=str(folder))
-        atomic_write_json(args.json, result)
+        atomic_write_json(args.json, marked(result, WRITTEN_BY))
         print(f"wrote {args.json}")
     if args.plots:
-        plot_confusions(with_aug, args.plots)
+        plot_confusions(with_aug, args.plots, written_by=WRITTEN_BY)
     return 0

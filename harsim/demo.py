@@ -17,18 +17,49 @@ from pathlib import Path
 
 import numpy as np
 
-from recognizer._io import atomic_write_json
+from recognizer._io import atomic_write_json, check_output
 from recognizer.evaluate import confusion, fold_metrics, plot_confusion
+from recognizer.outputs import json_ours, marked, npz_ours, png_ours
 from recognizer.forest import DEForestClassifier
 from recognizer.model import ActivityModel, windows_dataset
 from recognizer.selection import SelectionConfig
 from recognizer.skeleton import UNKNOWN
 
 from .dataset import read_dataset
-from .generate import generate
+from .generate import GenerateError, generate
 from .recipe import load_recipe
 
 DEFAULT_RECIPE = Path(__file__).resolve().parent.parent / "datasets" / "daily-living.toml"
+WRITTEN_BY = "harsim demo"  # the marker of its report JSON and PNG (recognizer.outputs)
+# keys only the demo's report has (reports written before the written_by marker)
+REPORT_KEYS = ("recipe", "dataset", "train_subjects", "test_subjects", "confusion_png", "generate_seconds")
+
+
+def targets(out, recipe_name: str) -> dict[str, Path]:
+    """What the demo writes into ``out``: the dataset folder, the model, the PNG and the report."""
+    out = Path(out)
+    return {"dataset": out / recipe_name, "model": out / f"{recipe_name}-model.npz",
+            "png": out / f"{recipe_name}-confusion.png", "report": out / f"{recipe_name}-report.json"}
+
+
+def _dataset_ours(folder: Path) -> bool:
+    # a folder harsim generate started (run.json) or finished (manifest.json); generate itself then
+    # refuses a run of another recipe or seed
+    return (folder / "run.json").is_file() or (folder / "manifest.json").is_file()
+
+
+def check_targets(out, recipe_name: str, *, force: bool = False) -> dict[str, Path]:
+    """Refuse (one line) any target in ``out`` that the demo did not write, before any work.
+
+    Other files in ``out`` are left alone and do not block the demo.
+    """
+    t = targets(out, recipe_name)
+    check_output(out, force=True, kind="dir", what=WRITTEN_BY)
+    check_output(t["dataset"], force=force, ours=_dataset_ours, kind="dir", what=WRITTEN_BY)
+    check_output(t["model"], force=force, ours=npz_ours(["model_format_version"]), what=WRITTEN_BY)
+    check_output(t["png"], force=force, ours=png_ours(WRITTEN_BY), what=WRITTEN_BY)
+    check_output(t["report"], force=force, ours=json_ours(WRITTEN_BY, REPORT_KEYS), what=WRITTEN_BY)
+    return t
 
 
 def split_subjects(subjects: list[str], test_share: float = 1 / 3) -> tuple[list[str], list[str]]:
@@ -40,12 +71,13 @@ def split_subjects(subjects: list[str], test_share: float = 1 / 3) -> tuple[list
 
 
 def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | None = None,
-        progress: bool = True) -> dict:
+        progress: bool = True, force: bool = False) -> dict:
     recipe = load_recipe(recipe_path)
     if seed is not None:
         recipe = recipe.with_seed(seed)
     out = Path(out)
-    folder = out / recipe.name
+    t = check_targets(out, recipe.name, force=force)
+    folder = t["dataset"]
     t0 = time.perf_counter()
     manifest = generate(recipe, folder, "harsim.synth:synthesize_clip", workers=workers, progress=progress)
     t_gen = time.perf_counter() - t0
@@ -66,13 +98,13 @@ def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | 
     activities = sorted(set(y_te) | set(y))
     metrics = fold_metrics(y_te, y_pred, activities)
     cm = confusion(y_te, y_pred, activities)
-    model_path = model.save(out / f"{recipe.name}-model.npz")
-    plot_path = out / f"{recipe.name}-confusion.png"
+    model_path = model.save(t["model"])
+    plot_path = t["png"]
     prec = float(np.mean([metrics[a][0] for a in activities]))
     rec = float(np.nanmean([metrics[a][1] for a in activities]))
     plot_confusion(cm, activities, activities + [UNKNOWN], plot_path,
                    f"{recipe.name}: trained on {len(train_subj)} subjects, tested on {len(test_subj)}\n"
-                   f"P {prec:.1f} / R {rec:.1f} per window (Approach II + DE forest)")
+                   f"P {prec:.1f} / R {rec:.1f} per window (Approach II + DE forest)", written_by=WRITTEN_BY)
     report = {
         "recipe": str(recipe_path), "seed": recipe.seed, "dataset": str(folder),
         "sequences": manifest["counts"]["sequences"], "frames": manifest["counts"]["frames"],
@@ -85,7 +117,7 @@ def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | 
         "unknown_share": float(np.mean(y_pred == UNKNOWN)),
         "model": str(model_path), "confusion_png": str(plot_path),
     }
-    atomic_write_json(out / f"{recipe.name}-report.json", report)
+    atomic_write_json(t["report"], marked(report, WRITTEN_BY))
     return report
 
 
@@ -112,10 +144,13 @@ def main_demo(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--force", action="store_true",
+                    help="overwrite the dataset, model, PNG and report in --out even if the demo did not write them")
     args = ap.parse_args(argv)
     try:
-        report = run(args.recipe, args.out, workers=args.workers, seed=args.seed, progress=not args.quiet)
-    except (ValueError, OSError) as exc:
+        report = run(args.recipe, args.out, workers=args.workers, seed=args.seed, progress=not args.quiet,
+                     force=args.force)
+    except (ValueError, OSError, GenerateError) as exc:
         print(f"harsim demo: error: {exc}", file=sys.stderr)
         return 1
     print(format_report(report))

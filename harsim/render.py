@@ -48,11 +48,14 @@ import copy
 import dataclasses
 import math
 import os
+import re
 import shutil
+import struct
 import sys
 import tempfile
 import uuid
 import warnings
+import zlib
 from collections.abc import Iterable, Iterator, Sequence as SequenceABC
 from pathlib import Path
 
@@ -488,7 +491,45 @@ def _is_folder_target(path: str | os.PathLike) -> bool:
     return True
 
 
-def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: float = 30.0) -> Path:
+WRITTEN_BY = "harsim render"  # the marker of its videos and PNG frames (recognizer.outputs)
+_FRAME_RE = re.compile(r"frame_\d{5}\.png")
+
+
+def _png_with_marker(png: bytes, what: str) -> bytes:
+    """PNG bytes with a ``written_by`` tEXt chunk inserted after the IHDR chunk."""
+    n = struct.unpack(">I", png[8:12])[0]
+    end = 8 + 12 + n  # signature + IHDR (length, type, data, crc)
+    data = b"written_by\0" + what.encode("latin-1")
+    chunk = struct.pack(">I", len(data)) + b"tEXt" + data + struct.pack(">I", zlib.crc32(b"tEXt" + data))
+    return png[:end] + chunk + png[end:]
+
+
+def frames_folder_ours(folder: str | os.PathLike, what: str = WRITTEN_BY) -> bool:
+    """Is ``folder`` a folder of PNG frames written by `write_video`? (frame_NNNNN.png only, marked or older)"""
+    from recognizer.outputs import WRITTEN_BY as KEY, png_text  # noqa: PLC0415
+
+    names = sorted(p.name for p in Path(folder).iterdir())
+    if not names or not all(_FRAME_RE.fullmatch(n) for n in names):
+        return False
+    text = png_text(Path(folder) / names[0])
+    return text.get(KEY, what) == what
+
+
+def check_video_target(path: str | os.PathLike, *, force: bool = False, what: str = WRITTEN_BY) -> Path:
+    """Refuse (one line) a video file or PNG folder target that ``what`` did not write, unless ``force``."""
+    from recognizer._io import check_output  # noqa: PLC0415
+    from recognizer.outputs import video_ours  # noqa: PLC0415
+
+    folder = _is_folder_target(path)
+    target = Path(os.fspath(path).rstrip("/" + os.sep) or ".")
+    if folder:
+        return check_output(target, force=force, ours=lambda d: frames_folder_ours(d, what), kind="dir",
+                            what=what)
+    return check_output(target, force=force, ours=video_ours(what), kind="file", what=what)
+
+
+def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: float = 30.0, *,
+                force: bool = True, written_by: str = WRITTEN_BY) -> Path:
     """Write BGR uint8 frames to a video file or a folder of PNGs; returns the path written.
 
     * ``.mp4`` / ``.m4v``: MPEG-4 Part 2 (fourcc ``mp4v``) through ``cv2.VideoWriter``;
@@ -502,12 +543,19 @@ def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: floa
     renamed; PNGs go into a temporary folder that is renamed. Frames are
     consumed one at a time (an iterator is never held in memory); all must
     have the size of the first.
+
+    Marked as written by ``written_by``: a video ends with a marker (an MP4
+    ``free`` box, an AVI ``JUNK`` chunk; players skip both), each PNG frame
+    holds a ``written_by`` text chunk. With ``force=False`` an existing target
+    (the AVI fallback included) that does not carry the same marker is refused
+    (`recognizer._io.OutputExistsError`) before anything is written.
     """
     fps = float(fps)
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"write_video: fps must be positive, got {fps!r}")
     folder = _is_folder_target(path)
     target = Path(os.fspath(path).rstrip("/" + os.sep) or ".")
+    check_video_target(path, force=force, what=written_by)
     target.parent.mkdir(parents=True, exist_ok=True)
     it = iter(frames)
     try:
@@ -516,8 +564,8 @@ def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: floa
         raise ValueError("write_video: no frames") from None
     first = _check_frame(first, None)
     if folder:
-        return _write_pngs(first, it, target)
-    return _write_video_file(first, it, target, fps)
+        return _write_pngs(first, it, target, written_by)
+    return _write_video_file(first, it, target, fps, force=force, written_by=written_by)
 
 
 def _check_frame(frame, size) -> np.ndarray:
@@ -534,7 +582,7 @@ def _tmp_name(target: Path, suffix: str = "") -> Path:
     return target.with_name(f".{target.stem}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}{suffix}")
 
 
-def _write_pngs(first: np.ndarray, it: Iterator, target: Path) -> Path:
+def _write_pngs(first: np.ndarray, it: Iterator, target: Path, written_by: str = WRITTEN_BY) -> Path:
     if target.exists() and not target.is_dir():
         raise ValueError(f"write_video: {target} exists and is not a folder")
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
@@ -543,8 +591,10 @@ def _write_pngs(first: np.ndarray, it: Iterator, target: Path) -> Path:
         n = 0
         for frame in _chain(first, it):
             f = _check_frame(frame, size)
-            if not cv2.imwrite(str(tmp / f"frame_{n:05d}.png"), f):
-                raise OSError(f"write_video: cannot write {tmp / f'frame_{n:05d}.png'}")
+            ok, png = cv2.imencode(".png", f)
+            if not ok:
+                raise OSError(f"write_video: cannot encode frame {n} as PNG")
+            (tmp / f"frame_{n:05d}.png").write_bytes(_png_with_marker(png.tobytes(), written_by))
             n += 1
         os.chmod(tmp, 0o777 & ~_umask())
         old = None
@@ -579,7 +629,10 @@ def _open_writer(path: Path, fourcc: str, fps: float, size: tuple[int, int]):
     return w
 
 
-def _write_video_file(first: np.ndarray, it: Iterator, target: Path, fps: float) -> Path:
+def _write_video_file(first: np.ndarray, it: Iterator, target: Path, fps: float, *, force: bool = True,
+                      written_by: str = WRITTEN_BY) -> Path:
+    from recognizer.outputs import append_video_marker  # noqa: PLC0415
+
     suffix = target.suffix.lower()
     fourcc = VIDEO_SUFFIXES[suffix]
     size = first.shape[:2]
@@ -588,6 +641,7 @@ def _write_video_file(first: np.ndarray, it: Iterator, target: Path, fps: float)
     if writer is None and suffix != ".avi":
         tmp.unlink(missing_ok=True)
         fallback = target.with_suffix(".avi")
+        check_video_target(fallback, force=force, what=written_by)
         warnings.warn(f"write_video: OpenCV cannot write {suffix} ({fourcc}) here; writing {fallback} "
                       f"(Motion-JPEG) instead", RuntimeWarning, stacklevel=3)
         target, suffix = fallback, ".avi"
@@ -603,6 +657,7 @@ def _write_video_file(first: np.ndarray, it: Iterator, target: Path, fps: float)
         writer.release()
         if not tmp.exists() or tmp.stat().st_size == 0:
             raise RenderError(f"write_video: OpenCV wrote nothing to {tmp}")
+        append_video_marker(tmp, written_by)
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, target)
     except BaseException:
@@ -634,6 +689,8 @@ def build_parser(prog: str = "harsim render") -> argparse.ArgumentParser:
     p.add_argument("--size", default="640x480", metavar="WxH", help="image size (default 640x480)")
     p.add_argument("--no-skeleton", action="store_true", help="do not draw the skeleton")
     p.add_argument("--no-furniture", action="store_true", help="hide chair, table and couch")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite --out even if harsim render did not write it")
     return p
 
 
@@ -697,7 +754,7 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
         if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
             raise RenderError(f"--seconds must be positive, got {args.seconds}")
         out = args.out if args.out is not None else f"{job.sequence_id}.mp4"
-        _is_folder_target(out)
+        check_video_target(out, force=args.force)
     except (RenderError, ValueError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -719,7 +776,7 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
                                      max_frames=max_frames)
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", RuntimeWarning)
-                path = write_video(frames, out, fps=motion.fps / args.stride)
+                path = write_video(frames, out, fps=motion.fps / args.stride, force=args.force)
             for w in caught:
                 print(f"{prog}: warning: {w.message}", file=sys.stderr)
     except (RenderError, ValueError, OSError) as exc:

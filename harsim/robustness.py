@@ -106,6 +106,9 @@ from typing import Any, Callable, Iterable, Sequence as Seq
 
 import numpy as np
 
+from recognizer._io import atomic_write, check_output
+from recognizer.outputs import json_ours, marked, png_metadata, png_ours
+
 from .recipe import Range, Recipe, RecipeError, load_recipe
 
 __all__ = [
@@ -413,7 +416,7 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
                    out_dir: str | os.PathLike | None = None,
                    cache_dir: str | os.PathLike = DEFAULT_CACHE, workers: int = 1,
                    n_estimators: int = 100, unknown_threshold: float = DEFAULT_UNKNOWN_THRESHOLD,
-                   progress: bool = True, plot: bool = True) -> dict[str, Any]:
+                   progress: bool = True, plot: bool = True, force: bool = False) -> dict[str, Any]:
     """Evaluate recognizers on the recipe's datasets at each level of one factor.
 
     Parameters
@@ -439,6 +442,10 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
         tqdm bars on stderr.
     plot : bool
         Write the PNG.
+    force : bool
+        Overwrite ``robustness.csv`` / ``.png`` / ``.json`` in ``out_dir`` even
+        when this command did not write them (checked before any work, see
+        `check_targets`).
 
     Returns
     -------
@@ -463,6 +470,7 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
     if len(set(names)) != len(names):
         raise ValueError(f"a recognizer is given twice: {names}")
     out = Path(out_dir) if out_dir is not None else Path("out") / f"robustness-{factor}"
+    check_targets(out, plot=plot, force=force)
     seed = recipe.seed % 2**32
     timings: dict[str, float] = {}
 
@@ -570,9 +578,35 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
         "csv": str(csv_path), "png": None if png_path is None else str(png_path),
         "monotone": monotonicity(rows),
     }
-    text = json.dumps(result, indent=2, allow_nan=True, default=str)
-    (out / "robustness.json").write_text(text + "\n", encoding="utf-8")
+    text = json.dumps(marked(result, WRITTEN_BY), indent=2, allow_nan=True, default=str)
+    atomic_write(out / "robustness.json", (text + "\n").encode("utf-8"))
     return result
+
+
+WRITTEN_BY = "harsim robustness"
+# keys only robustness.json has (reports written before the written_by marker)
+ROBUSTNESS_KEYS = ("factor", "levels", "rows", "details", "monotone", "level_recipes")
+
+
+def _csv_ours(path: Path) -> bool:
+    with open(path, encoding="utf-8", errors="replace") as f:
+        return f.readline().rstrip("\r\n") == ",".join(CSV_COLUMNS)
+
+
+def check_targets(out: str | os.PathLike, *, plot: bool = True, force: bool = False) -> None:
+    """Refuse (one line) an output folder whose robustness.csv / .png / .json this command did not write.
+
+    Other files in the folder are left alone and do not block the run; the
+    CSV is recognised by its header row, the PNG and JSON by their
+    ``written_by`` marker (`recognizer.outputs`).
+    """
+    out = Path(out)
+    check_output(out, force=True, kind="dir", what=WRITTEN_BY)
+    check_output(out / "robustness.csv", force=force, ours=_csv_ours, what=WRITTEN_BY)
+    check_output(out / "robustness.json", force=force, ours=json_ours(WRITTEN_BY, ROBUSTNESS_KEYS),
+                 what=WRITTEN_BY)
+    if plot:
+        check_output(out / "robustness.png", force=force, ours=png_ours(WRITTEN_BY), what=WRITTEN_BY)
 
 
 def _bar(total: int, enabled: bool):
@@ -681,7 +715,7 @@ def plot_results(rows: Seq[dict[str, Any]], path: str | os.PathLike, *, factor: 
     fig.tight_layout(rect=(0, 0.09, 1, 1))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, metadata=png_metadata(WRITTEN_BY) if path.suffix.lower() == ".png" else None)
     plt.close(fig)
     return path
 
@@ -729,6 +763,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, metavar="N", help="override the recipe's seed")
     p.add_argument("--no-plot", action="store_true", help="no PNG")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite robustness.csv / .png / .json in --out even if this command did not write them")
     return p
 
 
@@ -754,6 +790,8 @@ def main_robustness(argv: list[str] | None = None) -> int:
         recipe = load_recipe(args.recipe)
         if args.seed is not None:
             recipe = recipe.with_seed(args.seed)
+        check_targets(args.out if args.out is not None else Path("out") / f"robustness-{args.factor}",
+                      plot=not args.no_plot, force=args.force)
     except (ValueError, RecipeError) as exc:
         print(f"harsim robustness: error: {exc}", file=sys.stderr)
         return 2
@@ -761,7 +799,7 @@ def main_robustness(argv: list[str] | None = None) -> int:
         result = run_robustness(recipe, args.factor, levels, models, out_dir=args.out, cache_dir=args.cache,
                                 workers=args.workers, n_estimators=args.trees,
                                 unknown_threshold=args.unknown_threshold, progress=not args.no_progress,
-                                plot=not args.no_plot)
+                                plot=not args.no_plot, force=args.force)
     except (GenerateError, DatasetError, RecipeError, ValueError, OSError) as exc:
         print(f"harsim robustness: error: {exc}", file=sys.stderr)
         return 1

@@ -687,7 +687,8 @@ def _colors(names: SequenceABC[str]) -> dict[str, Any]:
     return out
 
 
-def plot_timeline(labels, track, fps: float, path, *, falls: SequenceABC[FallEvent] = (), title: str = "") -> Path:
+def plot_timeline(labels, track, fps: float, path, *, falls: SequenceABC[FallEvent] = (), title: str = "",
+                  written_by: str | None = None) -> Path:
     """PNG: the true activity and the recognizer's answer as coloured bands over time, the fall
     onset(s), suspected and confirmed fall alarms, the fall detector's armed state."""
     import matplotlib
@@ -731,9 +732,13 @@ def plot_timeline(labels, track, fps: float, path, *, falls: SequenceABC[FallEve
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False)
     from recognizer.evaluate import save_figure
 
-    return save_figure(fig, path)
+    return save_figure(fig, path, written_by=written_by)
 
 
+
+WRITTEN_BY = "harsim stream-eval"  # the marker of its JSON and PNG (recognizer.outputs)
+# keys only this command's JSON has (reports written before the marker)
+STREAM_EVAL_KEYS = ("settings", "fall_types_missing", "look_alike_segments", "fall_free_plans_skipped")
 
 _EPILOG = """seeds (harsim.seeds): train 0-999,999 (fitting recognizers, fall detectors, agents),
 validation 1,000,000-1,999,999 (choosing settings), test 2,000,000-2,999,999 (reported figures;
@@ -777,9 +782,23 @@ def main_stream_eval(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", default=None, metavar="PNG", help="timeline of one episode")
     ap.add_argument("--plot-episode", type=int, default=0, help="which episode --plot shows (default 0)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("--force", action="store_true",
+                    help="overwrite --json / --plot files that harsim stream-eval did not write")
     args = ap.parse_args(argv)
     if args.plot is not None and not 0 <= args.plot_episode < args.episodes:
         ap.error(f"--plot-episode must be in 0..{args.episodes - 1}")
+    try:
+        from recognizer._io import check_output
+        from recognizer.outputs import json_ours, png_ours
+
+        if args.json:
+            check_output(args.json, force=args.force, ours=json_ours(WRITTEN_BY, STREAM_EVAL_KEYS),
+                         what=WRITTEN_BY)
+        if args.plot:
+            check_output(args.plot, force=args.force, ours=png_ours(WRITTEN_BY), what=WRITTEN_BY)
+    except ValueError as exc:
+        print(f"harsim stream-eval: error: {exc}", file=sys.stderr)
+        return 2
     if args.real_data is not None and not Path(args.real_data).is_dir():
         print(f"harsim stream-eval: error: --real-data {args.real_data}: no such folder", file=sys.stderr)
         return 2
@@ -797,11 +816,13 @@ def main_stream_eval(argv: list[str] | None = None) -> int:
     print(format_table(result))
     if args.json:
         from recognizer._io import atomic_write_json, json_safe
+        from recognizer.outputs import marked
 
-        atomic_write_json(args.json, json_safe(result))
+        atomic_write_json(args.json, marked(json_safe(result), WRITTEN_BY))
         print(f"wrote {args.json}")
     if args.plot and kept is not None:
         plot_timeline(kept["labels"], kept["track"], kept["fps"], args.plot, falls=kept["falls"],
+                      written_by=WRITTEN_BY,
                       title=f"episode seed {kept['seed']}: recognizer {result['settings']['recognizer']}, "
                             f"fall detector {result['settings']['fall_detector']}")
         print(f"wrote {args.plot}")

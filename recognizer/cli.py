@@ -65,16 +65,48 @@ class _Progress:
             bar.close()
 
 
-def _write_json(obj, path: str) -> None:
-    from ._io import atomic_write_json
+# keys that only each command's JSON has (files written before the "written_by" marker)
+EVALUATE_KEYS = ("approach", "classifier", "locations", "metric_unit", "overall", "seed_figures")
 
-    atomic_write_json(path, obj)
+
+def _write_json(obj, path: str, what: str) -> None:
+    from ._io import atomic_write_json
+    from .outputs import marked
+
+    atomic_write_json(path, marked(obj, what))
+
+
+def check_json_target(path, what: str, force: bool, legacy_keys=()) -> None:
+    """Refuse (one line) a JSON target that exists and was not written by ``what``, unless ``force``."""
+    from ._io import check_output
+    from .outputs import json_ours
+
+    check_output(path, force=force, ours=json_ours(what, legacy_keys), kind="file", what=what)
+
+
+def check_plot_targets(folder, files, what: str, force: bool) -> None:
+    """A folder of PNGs: path errors for the folder, and each PNG ``what`` writes there must be its own.
+
+    Other files in the folder are left alone, so they do not block the command.
+    """
+    from ._io import check_output
+    from .outputs import png_ours
+
+    check_output(folder, force=True, kind="dir", what=what)
+    for f in files:
+        check_output(f, force=force, ours=png_ours(what), kind="file", what=what)
 
 
 def cmd_evaluate(args) -> int:
     from .cad60 import read_dataset
-    from .evaluate import EvalConfig, evaluate_cad60, format_report, plot_confusions
+    from .evaluate import EvalConfig, confusion_paths, evaluate_cad60, format_report, plot_confusions
 
+    what = "recognizer evaluate"
+    if args.json:
+        check_json_target(args.json, what, args.force, EVALUATE_KEYS)
+    if args.plots:
+        check_plot_targets(args.plots, confusion_paths(args.plots, args.approach, args.classifier).values(),
+                           what, args.force)
     sequences = read_dataset(args.data)
     config = EvalConfig(selection=_selection(args), classifier=args.classifier, seed=args.seed,
                         unknown_threshold=args.unknown_threshold, normalize=args.normalize)
@@ -85,10 +117,10 @@ def cmd_evaluate(args) -> int:
         progress.close()
     print(format_report(result))
     if args.json:
-        _write_json(result, args.json)
+        _write_json(result, args.json, what)
         print(f"wrote {args.json}")
     if args.plots:
-        paths = plot_confusions(result, args.plots)
+        paths = plot_confusions(result, args.plots, written_by=what)
         print(f"wrote {len(paths)} confusion matrices to {args.plots}")
     return 0
 
@@ -96,8 +128,12 @@ def cmd_evaluate(args) -> int:
 def cmd_train(args) -> int:
     from .cad60 import read_dataset
     from .forest import DEForestClassifier
+    from ._io import check_output
     from .model import ActivityModel
+    from .outputs import npz_ours
 
+    check_output(args.out, force=args.force, ours=npz_ours(["model_format_version"]), kind="file",
+                 what="recognizer train")
     sequences = read_dataset(args.data, strict=False)
     if args.activities:
         wanted = set(args.activities)
@@ -118,6 +154,8 @@ def cmd_predict(args) -> int:
     from .cad60 import LABEL_FILE, read_dataset, read_labels, read_sequence
     from .model import ActivityModel
 
+    if args.json:
+        check_json_target(args.json, "recognizer predict", args.force)
     model = ActivityModel.load(args.model)
     target = Path(args.data)
     if (target / LABEL_FILE).is_file():  # one subject folder
@@ -146,7 +184,8 @@ def cmd_predict(args) -> int:
         print(f"{seq.meta.get('id', target.name)}: {pred.sequence_label}{truth}  "
               f"[{len(pred.labels)} windows]")
     if args.json:
-        _write_json(rows, args.json)
+        _write_json({"model": str(args.model), "data": str(args.data), "sequences": rows}, args.json,
+                    "recognizer predict")
         print(f"wrote {args.json}")
     return 0
 
@@ -167,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the full result here")
     p.add_argument("--plots", help="write row-normalised confusion matrices (PNG) to this folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite --json / --plots files that recognizer evaluate did not write")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("train", help="train a DE-forest model on a folder in the CAD-60 format")
@@ -177,23 +218,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--unknown-threshold", type=float, default=0.45)
     p.add_argument("--normalize", action="store_true")
+    p.add_argument("--force", action="store_true", help="overwrite --out even if it is not a model file")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("predict", help="classify sequences with a saved model")
     p.add_argument("--model", required=True)
     p.add_argument("--data", required=True,
                    help="a CAD-60 sequence file, a subject folder, or a folder of subject folders")
-    p.add_argument("--json", help="write per-window predictions here")
+    p.add_argument("--json", help="write per-window predictions here ({'written_by', 'model', 'data', "
+                                  "'sequences': [one row per sequence]})")
+    p.add_argument("--force", action="store_true", help="overwrite --json even if recognizer predict did not "
+                                                       "write it")
     p.set_defaults(func=cmd_predict)
     return parser
 
 
 def main(argv=None) -> int:
+    import warnings
+
     args = build_parser().parse_args(argv)
+    prog = f"recognizer {args.command}"
+
+    def show(message, category, filename, lineno, file=None, line=None):  # one line per warning
+        print(f"{prog}: warning: {message}", file=sys.stderr)
+
     try:
-        return args.func(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = show
+            return args.func(args)
     except (ValueError, OSError) as exc:
-        print(f"recognizer {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return 1
 
 

@@ -109,6 +109,35 @@ def confusion(y_true: np.ndarray, y_pred: np.ndarray, activities: Seq[str]) -> n
     return cm
 
 
+def check_locations(sequences: Seq[Sequence], locations: dict[str, tuple[str, ...]]) -> None:
+    """Refuse data on which a location's figures would be undefined (NaN), before any work.
+
+    Every activity of every location needs sequences of at least 2 subjects
+    (a fold tests one subject and trains on the others; an activity with no
+    test sequence in any fold has no recall), and every subject needs at least
+    one sequence of each location (else its fold has no test set). Raises
+    ValueError with one line naming the location and what is missing.
+    """
+    by_activity: dict[str, set] = {}
+    for s in sequences:
+        by_activity.setdefault(s.activity, set()).add(s.meta["subject"])
+    subjects = sorted({s.meta["subject"] for s in sequences})
+    for loc, activities in locations.items():
+        missing = [a for a in activities if a not in by_activity]
+        if missing:
+            raise ValueError(f"location {loc!r}: no sequences of {missing} in the data, so its recall "
+                             f"would be undefined (nan); the protocol needs every activity of the location: "
+                             f"{list(activities)}")
+        single = [f"{a} (only {sorted(by_activity[a])[0]})" for a in activities if len(by_activity[a]) < 2]
+        if single:
+            raise ValueError(f"location {loc!r}: activities of a single subject: {single}; leave one subject "
+                             "out needs each activity from at least 2 subjects")
+        empty = [subj for subj in subjects if not any(subj in by_activity[a] for a in activities)]
+        if empty:
+            raise ValueError(f"location {loc!r}: subjects {empty} have no sequence of its activities "
+                             f"{list(activities)}, so their folds have no test set")
+
+
 def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
                    progress: Callable[[str, int, int], None] | None = None,
                    locations: dict[str, tuple[str, ...]] | None = None,
@@ -135,6 +164,7 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
     subjects = sorted({s.meta["subject"] for s in sequences})
     if len(subjects) < 2:
         raise ValueError(f"leave-one-subject-out needs at least 2 subjects, got {subjects}")
+    check_locations(sequences, locations_def)
     compile_seconds = warm_up(config)
 
     n_seq = len(sequences)
@@ -295,8 +325,11 @@ def format_report(result: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_confusion(cm: np.ndarray, row_labels, col_labels, path, title: str):
-    """One row-normalised confusion matrix (rows true, columns predicted) as a PNG; returns the path."""
+def plot_confusion(cm: np.ndarray, row_labels, col_labels, path, title: str, *, written_by: str | None = None):
+    """One row-normalised confusion matrix (rows true, columns predicted) as a PNG; returns the path.
+
+    ``written_by`` marks the PNG (a text chunk, see `recognizer.outputs`).
+    """
 
     import matplotlib
 
@@ -321,14 +354,21 @@ def plot_confusion(cm: np.ndarray, row_labels, col_labels, path, title: str):
     ax.set_xlabel("predicted")
     ax.set_ylabel("true")
     ax.set_title(title, fontsize=9)
-    return save_figure(fig, path)
+    return save_figure(fig, path, written_by=written_by)
 
 
-def plot_confusions(result: dict, out_dir) -> list:
+def confusion_paths(out_dir, approach: int, classifier: str, locations=None) -> dict[str, Path]:
+    """Location -> the PNG `plot_confusions` writes for it (known before the run, to check the targets)."""
+    out_dir = Path(out_dir)
+    tag = f"approach{approach}-{classifier}"
+    return {loc: out_dir / f"confusion-{tag}-{loc.replace(' ', '_')}.png"
+            for loc in (LOCATIONS if locations is None else locations)}
+
+
+def plot_confusions(result: dict, out_dir, *, written_by: str | None = None) -> list:
     """Write one row-normalised confusion matrix PNG per location; returns the paths."""
 
-    out_dir = Path(out_dir)
-    tag = f"approach{result['approach']}-{result['classifier']}"
+    targets = confusion_paths(out_dir, result["approach"], result["classifier"], result["locations"])
     paths = []
     for loc, lr in result["locations"].items():
         cm = np.asarray(lr["confusion"], dtype=float)
@@ -337,8 +377,8 @@ def plot_confusions(result: dict, out_dir) -> list:
         title = (f"{loc}: approach {result['approach']}, {result['classifier']}\n"
                  f"P {lr['precision']:.1f} / R {lr['recall']:.1f} (fold means); "
                  "windows pooled over folds, row-normalised")
-        paths.append(plot_confusion(cm[:, :len(cols)], labels[:len(cm)], cols,
-                                    out_dir / f"confusion-{tag}-{loc.replace(' ', '_')}.png", title))
+        paths.append(plot_confusion(cm[:, :len(cols)], labels[:len(cm)], cols, targets[loc], title,
+                                    written_by=written_by))
     return paths
 
 
@@ -347,13 +387,20 @@ def with_selection(config: EvalConfig, **changes) -> EvalConfig:
     return replace(config, selection=replace(config.selection, **changes))
 
 
-def save_figure(fig, path, *, dpi: int = 110) -> Path:
-    """Lay out, write (parents created) and close a matplotlib figure; returns the path."""
+def save_figure(fig, path, *, dpi: int = 110, written_by: str | None = None) -> Path:
+    """Lay out, write (parents created) and close a matplotlib figure; returns the path.
+
+    ``written_by`` (a command name) goes into a PNG text chunk, so that the
+    command recognises its own figure later (`recognizer.outputs.png_ours`).
+    """
     import matplotlib.pyplot as plt
+
+    from .outputs import png_metadata
 
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
+    png = path.suffix.lower() == ".png"  # the other formats' metadata keys are fixed lists
+    fig.savefig(path, dpi=dpi, metadata=png_metadata(written_by) if written_by and png else None)
     plt.close(fig)
     return path

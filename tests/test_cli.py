@@ -28,7 +28,9 @@ def test_train_then_predict(folder, tmp_path, capsys):
     assert main(["train", "--data", str(folder), "--out", str(model), "--approach", "2"]) == 0
     out = tmp_path / "pred.json"
     assert main(["predict", "--model", str(model), "--data", str(folder), "--json", str(out)]) == 0
-    rows = json.loads(out.read_text())
+    report = json.loads(out.read_text())
+    assert report["written_by"] == "recognizer predict"
+    rows = report["sequences"]
     assert len(rows) == 6 and all(r["windows"] for r in rows)
     assert sum(r["predicted"] == r["true"] for r in rows) >= 5  # training data: near perfect
 
