@@ -508,6 +508,39 @@ its agent file is SB3's .zip, which holds pickled objects: load only files you t
 Budgets count 30 Hz frames (--steps) or episodes; seeds come from the training split."""
 
 
+def check_agent_target(out, algo: str, *, force: bool = False) -> None:
+    """Refuse (one line) an agent file that harsim train-agent did not write, before training.
+
+    A tabular agent .npz is recognised by its arrays (format_version, Q, N,
+    meta), an SB3 .zip by the ``<file>.json`` description beside it (its
+    ``format``); that description is a target too.
+    """
+    from recognizer._io import check_output
+    from recognizer.outputs import npz_ours
+
+    what = "harsim train-agent"
+    if algo == "tabular":
+        check_output(out, force=force, ours=npz_ours(["format_version", "Q", "N", "meta"]), what=what)
+        return
+    from .sb3 import META_FORMAT, _meta_path, _zip_path
+
+    def described(meta_path) -> bool:
+        try:
+            meta = json.loads(Path(meta_path).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return False
+        return isinstance(meta, dict) and meta.get("format") == META_FORMAT
+
+    path = _zip_path(out)
+    check_output(path, force=force, ours=lambda p: described(_meta_path(p)), what=what)
+    check_output(_meta_path(path), force=force, ours=described, what=what)
+
+
+EVAL_WRITTEN_BY = "harsim evaluate-agent"  # the marker of its --json report
+# keys only its report has (reports written before the written_by marker)
+EVAL_KEYS = ("agent", "episodes", "mean_return", "fall_detection_rate", "correct_response_share")
+
+
 def main_train_agent(argv: list[str] | None = None) -> int:
     from .seeds import TRAIN
 
@@ -529,6 +562,8 @@ def main_train_agent(argv: list[str] | None = None) -> int:
                     help="ppo/dqn: one step per recognizer answer (harsim.wrappers.DecisionPoints) or per frame")
     ap.add_argument("--out", default=None, help="agent file (default out/agent.npz, out/agent-<algo>.zip)")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--force", action="store_true", help="overwrite --out even if it is not an agent file "
+                                                       "harsim train-agent wrote")
     args = ap.parse_args(argv)
     if args.steps is not None and args.steps < 1 or args.episodes is not None and args.episodes < 1:
         ap.error("--steps / --episodes must be >= 1")
@@ -546,6 +581,7 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     out = args.out or ("out/agent.npz" if args.algo == "tabular" else f"out/agent-{args.algo}.zip")
     detector = None if args.no_fall_detector else "default"
     try:
+        check_agent_target(out, args.algo, force=args.force)
         sims = episode_pool(range(args.seed, args.seed + n_pool), duration_s=args.duration,
                             progress=not args.quiet)
         if args.algo == "tabular":
@@ -616,6 +652,8 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--json", default=None)
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--force", action="store_true",
+                    help="overwrite --json even if harsim evaluate-agent did not write it")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
@@ -625,6 +663,12 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
               "ppo|dqn)", file=sys.stderr)
         return 1
     try:
+        if args.json:
+            from recognizer._io import check_output
+            from recognizer.outputs import json_ours
+
+            check_output(args.json, force=args.force, ours=json_ours(EVAL_WRITTEN_BY, EVAL_KEYS),
+                         what=EVAL_WRITTEN_BY)
         sims = episode_pool(range(args.seed, args.seed + args.episodes), duration_s=args.duration,
                             progress=not args.quiet)
         env = make_env(args.recognizer, duration_s=args.duration,
@@ -636,6 +680,8 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
         return 1
     print(format_metrics(metrics))
     if args.json:
-        atomic_write_json(args.json, json_safe(metrics))
+        from recognizer.outputs import marked
+
+        atomic_write_json(args.json, marked(json_safe(metrics), EVAL_WRITTEN_BY))
         print(f"wrote {args.json}")
     return 0
