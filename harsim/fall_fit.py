@@ -368,7 +368,21 @@ def main(argv: SequenceABC[str] | None = None) -> int:
     ap.add_argument("--no-fit", action="store_true", help="score the default FallParams only")
     ap.add_argument("--real-data", type=Path, default=None,
                     help="CAD-60 folder for the real-data check (default: recognizer.cad60.default_data_dir())")
+    ap.add_argument("--force", action="store_true",
+                    help="overwrite --json / --params-out even if harsim.fall_fit did not write them")
     a = ap.parse_args(argv)
+    what = "harsim.fall_fit"
+    try:
+        from recognizer._io import check_output  # noqa: PLC0415
+        from recognizer.outputs import json_ours  # noqa: PLC0415
+
+        check_output(a.json, force=a.force, ours=json_ours(what, ("params", "look_alikes", "fall_clips",
+                                                                 "validation")), what=what)
+        if a.params_out:
+            check_output(a.params_out, force=a.force, ours=lambda p: FallParams.load(p) is not None, what=what)
+    except ValueError as exc:
+        print(f"python -m harsim.fall_fit: error: {exc}", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     kw = dict(noise=a.noise, workers=a.workers)
     tr_falls = fall_streams("train", a.train_falls, duration_s=a.fall_stream_s, **kw)
@@ -408,7 +422,9 @@ def main(argv: SequenceABC[str] | None = None) -> int:
                           "real_sequences": len(rows), "alarm_sequences": [r["id"] for r in rows if r["alarms"]],
                           "least_armed": sorted(((r["armed"] / r["frames"], r["id"]) for r in rows))[:3]}
     report["seconds"] = time.perf_counter() - t0
-    atomic_write_json(a.json, report)
+    from recognizer.outputs import marked  # noqa: PLC0415
+
+    atomic_write_json(a.json, marked(report, what))
     if a.params_out:
         params.save(a.params_out)
     v = report["validation"]
