@@ -9,3 +9,8 @@ import os as _os
 _os.environ.setdefault("NUMBA_THREADING_LAYER", "forksafe")
 
 __version__ = "0.1.0"
+
+# the one error type of every bad model / forest / fall-parameter / agent file (recognizer.validate)
+from .validate import ModelFileError, ModelFileNotFoundError  # noqa: E402
+
+__all__ = ["ModelFileError", "ModelFileNotFoundError", "__version__"]

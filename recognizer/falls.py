@@ -49,7 +49,6 @@ numba kernel, `recognizer._fall_kernels.step`, runs both).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -61,6 +60,7 @@ import numpy as np
 from . import _fall_kernels as _k
 from ._io import atomic_write_json
 from .skeleton import N_JOINTS, Sequence
+from .validate import ModelFileError, read_json_file
 
 __all__ = ["FallParams", "FallDetector", "FallTrack", "RealDataCheck", "alarm_onsets", "real_data_check",
            "real_data_rows",
@@ -87,6 +87,10 @@ _RANGES: dict[str, tuple[float, float, bool]] = {
     "up_time_s": (0.0, 3600.0, True),
     "floor_time_s": (0.0, 3600.0, True),
     "calibration_frames": (1.0, 10000.0, False),
+    "slump_trunk_m": (0.0, 1.5, False),
+    "slump_head_m": (0.0, 2.0, False),
+    "tilt_impact_deg": (15.0, 180.0, False),
+    "tilt_impact_speed_mps": (0.0, 10.0, True),
 }
 
 
@@ -120,6 +124,10 @@ class FallParams:
     up_time_s: float = 5.0
     floor_time_s: float = 3.0
     calibration_frames: int = 15
+    slump_trunk_m: float = 0.0
+    slump_head_m: float = 0.0
+    tilt_impact_deg: float = 45.0
+    tilt_impact_speed_mps: float = 1.5
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -167,17 +175,19 @@ class FallParams:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FallParams":
-        """Read a JSON file written by `save` (or by hand); every value is validated."""
+        """Read a JSON file written by `save` (or by hand, or a ``fall_fit`` report); every value
+        is validated. Raises `recognizer.validate.ModelFileError` (a ValueError, one line naming
+        the file) for a bad file, `recognizer.validate.ModelFileNotFoundError` (also a
+        FileNotFoundError) when it does not exist."""
         path = Path(path)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError) as e:
-            raise ValueError(f"{path}: cannot read fall-detector parameters ({e})") from None
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON ({e})") from None
+        data = read_json_file(path, what="fall-detector parameters")
         if isinstance(data, dict) and "params" in data and isinstance(data["params"], dict):
             data = data["params"]          # a fall_fit report holds its fitted params under "params"
-        return cls.from_dict(data, source=str(path))
+        try:
+            return cls.from_dict(data, source=str(path))
+        except ValueError as e:
+            msg, head = str(e), f"{path}: "
+            raise ModelFileError(path, msg[len(head):] if msg.startswith(head) else msg) from None
 
 
 @dataclass(frozen=True, eq=False)

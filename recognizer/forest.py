@@ -11,17 +11,18 @@ import io
 import json
 import numbers
 import time
-import zipfile
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Mapping
 
 import numba
 import numpy as np
 
 from . import _forest_kernels as _k
 from ._io import atomic_write
+from .validate import ModelFileError, check_forest_arrays, read_npz
 
-__all__ = ["DEForestClassifier", "NotFittedError", "seed_random_forest", "UNKNOWN", "FORMAT_VERSION"]
+__all__ = ["DEForestClassifier", "NotFittedError", "ModelFileError", "seed_random_forest", "UNKNOWN", "FORMAT_VERSION"]
 
 #: Version of the .npz layout written by `DEForestClassifier.save`.
 FORMAT_VERSION = 1
@@ -34,11 +35,6 @@ _ARENA_BYTES = 256 * 2**20
 _PARAM_NAMES = (
     "n_estimators", "max_features", "n_pop", "n_iter", "mutation", "crossover",
     "chi2_threshold", "unknown_threshold", "bootstrap", "n_jobs", "random_state",
-)
-_MODEL_KEYS = (
-    "classes", "n_features_in", "max_features_", "n_nodes", "tree_offsets",
-    "children_left", "children_right", "features", "coefficients", "values",
-    "fit_seconds",
 )
 
 
@@ -531,61 +527,68 @@ class DEForestClassifier:
 
     @classmethod
     def load(cls, path):
-        """Read a forest written by `save` (``allow_pickle=False``).
+        """Read a forest written by `save` (no pickle; every array validated).
 
         Raises
         ------
-        ValueError
-            If the file is not such a .npz, or its ``format_version`` is not
-            `FORMAT_VERSION`.
+        recognizer.validate.ModelFileNotFoundError
+            If the file does not exist (a FileNotFoundError and a ValueError).
+        recognizer.validate.ModelFileError
+            A ValueError whose one-line message names the file and what is wrong,
+            for any other file: not such a .npz, damaged, another ``format_version``
+            than `FORMAT_VERSION`, or arrays that fail `from_arrays`' checks.
         """
-        try:
-            data = np.load(path, allow_pickle=False)
-        except FileNotFoundError:
-            raise
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-            raise ValueError(f"{path!s} is not a saved DEForestClassifier (.npz): {e}") from e
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise ValueError(f"{path!s} is not a saved DEForestClassifier (.npz archive).")
-        with data:
-            arrays = {key: data[key] for key in data.files}
+        arrays = read_npz(path, what="saved DEForestClassifier")
         return cls.from_arrays(arrays, where=str(path))
 
     @classmethod
-    def from_arrays(cls, arrays: dict, *, where: str = "forest arrays"):
-        """A fitted forest from the arrays of `to_arrays` (validated)."""
-        path = where
-        if "format_version" not in arrays:
-            raise ValueError(f"{path!s} has no format_version: not a saved DEForestClassifier.")
-        version = int(arrays["format_version"])
-        if version != FORMAT_VERSION:
-            raise ValueError(f"{path!s} has format_version {version}; this code reads "
-                             f"format_version {FORMAT_VERSION} only.")
-        missing = [key for key in ("params", "classes_object", *_MODEL_KEYS) if key not in arrays]
-        if missing:
-            raise ValueError(f"{path!s} lacks {missing}: not a complete saved DEForestClassifier.")
-        est = cls(**json.loads(str(arrays["params"])))
-        classes = arrays["classes"]
-        est.classes_ = classes.astype(object) if bool(arrays["classes_object"]) else classes
-        est.n_features_in_ = int(arrays["n_features_in"])
-        est.max_features_ = int(arrays["max_features_"])
-        est.n_nodes_ = arrays["n_nodes"].astype(np.int64)
-        est.tree_offsets_ = arrays["tree_offsets"].astype(np.int64)
-        est.children_left_ = np.ascontiguousarray(arrays["children_left"], np.int32)
-        est.children_right_ = np.ascontiguousarray(arrays["children_right"], np.int32)
-        est.features_ = np.ascontiguousarray(arrays["features"], np.int32)
-        est.coefficients_ = np.ascontiguousarray(arrays["coefficients"], np.float64)
-        est.values_ = np.ascontiguousarray(arrays["values"], np.float64)
-        est.fit_seconds_ = float(arrays["fit_seconds"])
-        n_total = int(est.tree_offsets_[-1])
-        shapes_ok = (
-            est.children_left_.shape == est.children_right_.shape == (n_total,)
-            and est.features_.shape == est.coefficients_.shape == (n_total, est.max_features_)
-            and est.values_.shape == (n_total, len(est.classes_))
-            and len(est.n_nodes_) + 1 == len(est.tree_offsets_)
-        )
-        if not shapes_ok:
-            raise ValueError(f"{path!s} holds inconsistent forest arrays.")
+    def from_arrays(cls, arrays: dict, *, where: str = "forest arrays", prefix: str = ""):
+        """A fitted forest from the arrays of `to_arrays`, validated before any kernel sees them.
+
+        Every key, dtype, shape and count is checked, every tree must be a
+        complete binary tree with in-range feature indices, coefficients and
+        class fractions finite (`recognizer.validate.check_forest_arrays`), and
+        the saved parameters valid and consistent with the trees. ``where``
+        names the source in messages and ``prefix`` is put before key names
+        (``"forest."`` inside an `ActivityModel` file).
+
+        Raises
+        ------
+        recognizer.validate.ModelFileError
+            One line naming ``where``, the key and what is wrong.
+        """
+        if not isinstance(arrays, Mapping):
+            raise ModelFileError(where, f"expected a mapping of arrays, got {type(arrays).__name__}")
+        a = check_forest_arrays(arrays, where, prefix=prefix, format_version=FORMAT_VERSION,
+                                param_names=_PARAM_NAMES)
+        try:
+            est = cls(**a["params"])
+            p = est._validate_params(a["n_features_in"])
+        except (TypeError, ValueError) as e:
+            raise ModelFileError(where, f"{prefix}params: {e}") from None
+        n_trees = len(a["n_nodes"])
+        if p["n_estimators"] != n_trees:
+            raise ModelFileError(where, f"{prefix}params: n_estimators is {p['n_estimators']} but the file "
+                                        f"holds {n_trees} trees")
+        if p["k"] != a["max_features_"]:
+            raise ModelFileError(where, f"{prefix}max_features_ is {a['max_features_']} but params "
+                                        f"(max_features={est.max_features!r}, {a['n_features_in']} features) "
+                                        f"give {p['k']}")
+        classes = a["classes"]
+        if est.unknown_threshold > 0 and np.any(classes.astype(str) == UNKNOWN):
+            raise ModelFileError(where, f"{prefix}classes: a class is named {UNKNOWN!r} while "
+                                        f"unknown_threshold > 0 (ambiguous answers)")
+        est.classes_ = classes.astype(object) if a["classes_object"] else classes
+        est.n_features_in_ = a["n_features_in"]
+        est.max_features_ = a["max_features_"]
+        est.n_nodes_ = a["n_nodes"]
+        est.tree_offsets_ = a["tree_offsets"]
+        est.children_left_ = a["children_left"]
+        est.children_right_ = a["children_right"]
+        est.features_ = a["features"]
+        est.coefficients_ = a["coefficients"]
+        est.values_ = a["values"]
+        est.fit_seconds_ = a["fit_seconds"]
         est._set_model()
         return est
 

@@ -21,6 +21,8 @@ from .features import MinMaxNormalizer
 from .forest import DEForestClassifier
 from .selection import SelectionConfig, StreamConfig, Windows, sequence_sliding_windows, sequence_windows
 from .skeleton import Sequence
+from .validate import (ModelFileError, bool_scalar, config_from_json, int_scalar, json_scalar, read_npz,
+                       real_array)
 
 MODEL_FORMAT_VERSION = 2
 #: Versions `ActivityModel.load` reads (1: no stream_config).
@@ -206,45 +208,63 @@ class ActivityModel:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ActivityModel":
+        """Read a model written by `save`; the file is untrusted input, checked in full.
+
+        No pickle: the .npz is read array by array (`recognizer.validate.read_npz`),
+        the format version, every key, the JSON configs (known fields of the right
+        types), the normaliser (finite, one min and max per forest feature) and the
+        forest (`DEForestClassifier.from_arrays`) are validated before use.
+
+        Raises
+        ------
+        recognizer.validate.ModelFileNotFoundError
+            The file does not exist (a FileNotFoundError and a ModelFileError).
+        recognizer.validate.ModelFileError
+            A ValueError with one line naming the file, the key and what is wrong.
+        """
         path = Path(path)
+        f = read_npz(path, what="recognizer model")
+        if "model_format_version" not in f:
+            raise ModelFileError(path, "not a recognizer model file (no model_format_version)")
+        version = int_scalar(f, "model_format_version", path)
+        if version not in READABLE_VERSIONS:
+            raise ModelFileError(path, f"model format version {version}, this recognizer reads "
+                                       f"{', '.join(map(str, READABLE_VERSIONS))}")
+        known = {"model_format_version", "selection_config", "normalize", "normalizer.min", "normalizer.max"}
+        if version >= 2:
+            known.add("stream_config")
+        extra = sorted(k for k in f if k not in known and not k.startswith("forest."))
+        if extra:
+            raise ModelFileError(path, f"unknown key(s) {extra} in a version {version} model file")
+        config = config_from_json(SelectionConfig, json_scalar(f, "selection_config", path), path,
+                                  "selection_config")
+        stream = None
+        if "stream_config" in f:
+            stream = config_from_json(StreamConfig, json_scalar(f, "stream_config", path), path, "stream_config")
+        normalize = bool_scalar(f, "normalize", path)
+        has = ("normalizer.min" in f, "normalizer.max" in f)
+        if has[0] != has[1]:
+            raise ModelFileError(path, "normalizer.min and normalizer.max come together")
+        if has[0] != normalize:
+            raise ModelFileError(path, f"normalize is {normalize} but the file "
+                                       f"{'has' if has[0] else 'has no'} normalizer")
+        forest = DEForestClassifier.from_arrays({k[len("forest."):]: v for k, v in f.items()
+                                                 if k.startswith("forest.")}, where=path, prefix="forest.")
         try:
-            f = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{path}: not a recognizer model file ({exc})") from None
-        with f:
-            if "model_format_version" not in f.files:
-                raise ValueError(f"{path}: not a recognizer model file (no model_format_version)")
-            version = int(f["model_format_version"])
-            if version not in READABLE_VERSIONS:
-                raise ValueError(f"{path}: model format version {version}, this recognizer reads "
-                                 f"{', '.join(map(str, READABLE_VERSIONS))}")
-            config = SelectionConfig(**json.loads(str(f["selection_config"])))
-            stream = None
-            if "stream_config" in f.files:
-                if version < 2:
-                    raise ValueError(f"{path}: stream_config in a version {version} model file")
-                stream = _load_stream_config(str(f["stream_config"]), path)
-            forest_arrays = {k[len("forest."):]: f[k] for k in f.files if k.startswith("forest.")}
-            model = cls(config, normalize=bool(f["normalize"]), stream=stream)
-            if "normalizer.min" in f.files:
-                model.normalizer = MinMaxNormalizer()
-                model.normalizer.min_ = f["normalizer.min"]
-                model.normalizer.max_ = f["normalizer.max"]
-        model.forest = DEForestClassifier.from_arrays(forest_arrays, where=f"{path} (forest)")
+            model = cls(config, forest, normalize=normalize, stream=stream)
+        except (TypeError, ValueError) as exc:
+            raise ModelFileError(path, str(exc)) from None
+        if normalize:
+            lo = real_array(f, "normalizer.min", path)
+            hi = real_array(f, "normalizer.max", path)
+            d = forest.n_features_in_
+            for key, a in (("normalizer.min", lo), ("normalizer.max", hi)):
+                if a.shape != (d,):
+                    raise ModelFileError(path, f"{key} has shape {a.shape}, expected ({d},) "
+                                               f"(forest.n_features_in)")
+            if (lo > hi).any():
+                j = int(np.flatnonzero(lo > hi)[0])
+                raise ModelFileError(path, f"normalizer column {j}: min {lo[j]} is above max {hi[j]}")
+            model.normalizer = MinMaxNormalizer()
+            model.normalizer.min_, model.normalizer.max_ = lo, hi
         return model
-
-
-def _load_stream_config(text: str, path: Path) -> StreamConfig:
-    """A `StreamConfig` from its saved JSON; ValueError naming the file and field."""
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: stream_config is not JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: stream_config must be a JSON object")
-    try:
-        return StreamConfig(**data)
-    except TypeError as exc:
-        raise ValueError(f"{path}: stream_config: {exc}") from None
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
