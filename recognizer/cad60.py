@@ -15,6 +15,20 @@ Millimetres exist only in the files: a `Sequence` holds metres. Everything a
 file holds beyond positions and confidence (frame numbers, orientations and
 their confidence, whether ``END`` ends with a newline) is kept in
 ``Sequence.meta`` so that `write_sequence` gives back the file byte for byte.
+
+What is refused and what is reported (docs/validation.md):
+
+* errors (`Cad60FormatError`, naming file, line and column): anything that is
+  not the format, a non-finite value, a fractional frame number, a confidence
+  outside [0, 1], frame numbers that do not increase (a repeated or
+  decreasing frame number: the frames are out of order or duplicated; gaps
+  are fine, a tracker drops frames), a label file that is not UTF-8 text
+  (binary, NUL bytes, bad UTF-8), a malformed, repeated or unknown label;
+* counted warnings (`Cad60Warning`, one per subject folder, the data is still
+  read): sequence files the label file does not list (skipped), and sequences
+  shorter than `MIN_FRAMES` frames (1 s; kept: a short sequence gives one
+  window, whose velocities cover less than a second; CAD-60's shortest
+  holds 147 frames).
 """
 
 from __future__ import annotations
@@ -32,13 +46,14 @@ from ._io import atomic_write as _atomic_write
 from .skeleton import JOINTS, N_JOINTS, Sequence
 
 __all__ = [
-    "ACTIVITIES", "COLUMN_NAMES", "EXTRA_ACTIVITIES", "FPS", "LABEL_FILE", "LOCATIONS", "N_COLUMNS",
+    "ACTIVITIES", "COLUMN_NAMES", "EXTRA_ACTIVITIES", "FPS", "LABEL_FILE", "LOCATIONS", "MIN_FRAMES", "N_COLUMNS",
     "SHORT_NAMES", "Cad60FormatError", "Cad60Warning", "default_data_dir", "read_dataset", "read_labels",
     "read_sequence", "write_dataset", "write_sequence",
 ]
 
 FPS = 30.0
 LABEL_FILE = "activityLabel.txt"
+MIN_FRAMES = 30  # shorter sequences are read but reported (1 s at 30 Hz; CAD-60's shortest: 147)
 N_ORI_JOINTS = 11  # joints 1..11 carry an orientation; hands and feet do not
 N_COLUMNS = 1 + N_ORI_JOINTS * 14 + (N_JOINTS - N_ORI_JOINTS) * 4  # 171
 
@@ -154,7 +169,8 @@ def read_sequence(path: str | os.PathLike, *, activity: str | None = None,
     Cad60FormatError
         The file is empty, truncated (no ``END``), has text after ``END``, a
         line with the wrong number of values, a value that is not a finite
-        number, a fractional frame number or a confidence outside [0, 1].
+        number, a fractional frame number, a frame number that does not
+        increase (repeated or decreasing) or a confidence outside [0, 1].
     """
     path = Path(path)
     raw = path.read_bytes()
@@ -189,6 +205,12 @@ def read_sequence(path: str | os.PathLike, *, activity: str | None = None,
     if frac.any():
         r = int(np.argmax(frac))
         raise Cad60FormatError(path, r + 1, f"column 1 (frame number): not an integer: {frames[r]!r}")
+    steps = np.diff(frames)
+    if (steps <= 0).any():
+        r = int(np.argmax(steps <= 0)) + 1
+        how = "repeats" if steps[r - 1] == 0 else "is smaller than"
+        raise Cad60FormatError(path, r + 1, f"column 1 (frame number): {frames[r]:.0f} {how} the previous "
+                                            f"line's {frames[r - 1]:.0f}; frame numbers must increase")
     for cols in (_PCONF_COLS, _OCONF_COLS):
         vals = data[:, cols]
         out = (vals < 0) | (vals > 1)
@@ -263,7 +285,8 @@ def read_labels(folder: str | os.PathLike, *, strict: bool = True) -> dict[str, 
         The subject folder (or the label file itself).
     strict : bool, default=True
         Only CAD-60's activity names (plus ``still`` and ``random``) are valid.
-        ``False`` accepts any name, for your own recordings in the CAD-60 layout.
+        ``False`` accepts any name (UTF-8 text without commas), for your own
+        recordings in the CAD-60 layout.
 
     Returns
     -------
@@ -273,8 +296,9 @@ def read_labels(folder: str | os.PathLike, *, strict: bool = True) -> dict[str, 
     Raises
     ------
     Cad60FormatError
-        A line is not ``<id>,<activity name>[,]``, repeats an id, names an
-        unknown activity or a sequence file that does not exist.
+        The file is not UTF-8 text (binary, a NUL byte, bad UTF-8), a line is
+        not ``<id>,<activity name>[,]``, repeats an id, names an unknown
+        activity or a sequence file that does not exist.
     FileNotFoundError
         There is no label file.
     """
@@ -284,8 +308,18 @@ def read_labels(folder: str | os.PathLike, *, strict: bool = True) -> dict[str, 
     if not label_path.is_file():
         raise FileNotFoundError(f"{folder}: no {LABEL_FILE}")
     labels: dict[str, str] = {}
-    text = label_path.read_text(encoding="utf-8", errors="replace")
-    for n, line in enumerate(text.splitlines(), start=1):
+    raw = label_path.read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line_no = raw[:exc.start].count(b"\n") + 1
+        col = exc.start - (raw.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise Cad60FormatError(label_path, line_no, f"column {col}: not UTF-8 text (byte "
+                                                    f"0x{raw[exc.start]:02x}); is this a label file?") from None
+    if "\0" in text:
+        i = text.index("\0")
+        raise Cad60FormatError(label_path, text.count("\n", 0, i) + 1, "a NUL byte: a binary file, not a label file")
+    for n, line in enumerate(text.split("\n"), start=1):
         line = line.strip()
         if not line:
             continue
@@ -330,7 +364,9 @@ def read_dataset(root: str | os.PathLike, *, subjects: Iterable[str | int] | Non
     Warns
     -----
     Cad60Warning
-        For each sequence file that its folder's label file does not list.
+        Once per subject folder, counted: the sequence files its label file
+        does not list (skipped), and the sequences shorter than `MIN_FRAMES`
+        frames (kept).
     """
     root = Path(root)
     if not root.is_dir():
@@ -351,21 +387,31 @@ def read_dataset(root: str | os.PathLike, *, subjects: Iterable[str | int] | Non
     sequences = []
     for folder in folders:
         labels = read_labels(folder, strict=strict)
-        for f in sorted(folder.glob("*.txt")):
-            if f.name != LABEL_FILE and f.stem not in labels:
-                warnings.warn(f"{f}: not listed in {folder / LABEL_FILE}; skipped",
-                              Cad60Warning, stacklevel=2)
+        unlisted = [f.name for f in sorted(folder.glob("*.txt")) if f.name != LABEL_FILE and f.stem not in labels]
+        if unlisted:
+            warnings.warn(f"{folder}: {len(unlisted)} sequence file{'s' * (len(unlisted) > 1)} not listed in "
+                          f"{LABEL_FILE}, skipped: {_few(unlisted)}", Cad60Warning, stacklevel=2)
         n_frames = 0
+        short = []
         for seq_id in sorted(labels):
             seq = read_sequence(folder / f"{seq_id}.txt", activity=labels[seq_id],
                                 subject=folder.name, seq_id=seq_id)
             seq.meta["locations"] = _locations_of(labels[seq_id])
             sequences.append(seq)
             n_frames += seq.n_frames
+            if seq.n_frames < MIN_FRAMES:
+                short.append(f"{seq_id}.txt ({seq.n_frames} frame{'s' * (seq.n_frames > 1)})")
+        if short:
+            warnings.warn(f"{folder}: {len(short)} sequence{'s' * (len(short) > 1)} shorter than {MIN_FRAMES} "
+                          f"frames ({MIN_FRAMES / FPS:g} s), kept: {_few(short)}", Cad60Warning, stacklevel=2)
         if progress:
             print(f"{folder}: {len(labels)} sequences, {n_frames} frames", file=sys.stderr)
     sequences.sort(key=lambda s: (_natural_key(s.meta["subject"]), s.meta["id"]))
     return sequences
+
+
+def _few(names: list[str], n: int = 5) -> str:
+    return ", ".join(names[:n]) + (f", ... ({len(names) - n} more)" if len(names) > n else "")
 
 
 def _locations_of(activity: str) -> tuple[str, ...]:
@@ -408,6 +454,9 @@ def write_sequence(seq: Sequence, path: str | os.PathLike) -> Path:
     frames = _meta_array(meta, "frame_numbers", (T,), np.arange(1, T + 1))
     if (frames != np.round(frames)).any():
         raise ValueError("meta['frame_numbers'] must be integers")
+    if (np.diff(frames) <= 0).any():
+        raise ValueError("meta['frame_numbers'] must increase (read_sequence refuses repeated or "
+                         "decreasing frame numbers)")
     ori = _meta_array(meta, "orientation", (T, N_ORI_JOINTS, 3, 3),
                       np.broadcast_to(np.eye(3), (T, N_ORI_JOINTS, 3, 3)))
     oconf = _meta_array(meta, "orientation_confidence", (T, N_ORI_JOINTS),

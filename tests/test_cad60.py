@@ -79,6 +79,10 @@ def _malformed_cases():
                                     4, ["frame number"]),
         "confidence above 1": (lambda L: "\n".join(L[:11] + [_set_field(L[11], 15, "2")] + L[12:] + ["END"]),
                                12, ["column 15", "HEAD position confidence", "[0, 1]"]),
+        "repeated frame number": (lambda L: "\n".join(L[:5] + [_set_field(L[5], 1, "5")] + L[6:] + ["END"]),
+                                  6, ["column 1", "5 repeats", "increase"]),
+        "decreasing frame number": (lambda L: "\n".join(L[:40] + [_set_field(L[40], 1, "2")] + L[41:] + ["END"]),
+                                    41, ["column 1", "2 is smaller than", "40"]),
         "negative orientation confidence": (
             lambda L: "\n".join(L[:11] + [_set_field(L[11], 11, "-1")] + L[12:] + ["END"]),
             12, ["column 11", "HEAD orientation confidence"]),
@@ -360,3 +364,75 @@ def test_real_first_frame_values(cad60_dir):
     assert seq.confidence[0, J["HEAD"]] == 1.0
     assert seq.meta["id"] == "0512164529" and not seq.activity  # no label given
     assert seq.n_frames == 1351 and seq.meta["end_newline"] is False
+
+
+# --- issue 8: frame order, undecodable label files, short sequences -------------------
+def test_frame_number_gaps_are_accepted(synthetic_sequence, tmp_path):
+    lines = _frame_lines(synthetic_sequence, tmp_path)
+    lines = [_set_field(line, 1, str(3 * i + 7)) for i, line in enumerate(lines)]  # dropped frames
+    path = tmp_path / "gaps.txt"
+    path.write_text("\n".join(lines + ["END"]))
+    np.testing.assert_array_equal(read_sequence(path).meta["frame_numbers"], 3 * np.arange(len(lines)) + 7)
+
+
+def test_write_refuses_frame_numbers_that_do_not_increase(synthetic_sequence, tmp_path):
+    synthetic_sequence.meta["frame_numbers"] = np.r_[1, 2, 2, np.arange(4, synthetic_sequence.n_frames + 1)]
+    with pytest.raises(ValueError, match="must increase"):
+        write_sequence(synthetic_sequence, tmp_path / "x.txt")
+
+
+@pytest.mark.parametrize("raw, line, words", [
+    (b"0000000001,drinking water,\n0000000002,drink\xff\xfeing,\n", 2, ["column 17", "not UTF-8", "0xff"]),
+    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", 1, ["not UTF-8", "0x89"]),
+    (b"0000000001,drinking water,\n\x00\x00\x00\n", 2, ["NUL", "binary"]),
+])
+def test_undecodable_label_file_is_an_error(tmp_path, synthetic_sequence, raw, line, words):
+    folder = _subject_folder(tmp_path, synthetic_sequence)
+    (folder / "activityLabel.txt").write_bytes(raw)
+    for strict in (True, False):
+        with pytest.raises(Cad60FormatError) as info:
+            read_labels(folder, strict=strict)
+        message = str(info.value)
+        assert message.startswith(f"{folder / 'activityLabel.txt'}, line {line}:"), message
+        assert "\n" not in message
+        for word in words:
+            assert word in message, message
+
+
+def test_label_file_with_utf8_bom_and_crlf(tmp_path, synthetic_sequence):
+    folder = _subject_folder(tmp_path, synthetic_sequence)
+    (folder / "activityLabel.txt").write_bytes(b"\xef\xbb\xbf0000000001,drinking water,\r\n"
+                                               b"0000000002,drinking water,\r\n")
+    assert read_labels(folder) == {"0000000001": "drinking water", "0000000002": "drinking water"}
+
+
+def test_short_sequences_are_kept_and_counted_once_per_folder(tmp_path, synthetic_sequence):
+    folder = tmp_path / "data1"
+    ids = [f"{i:010d}" for i in range(1, 5)]
+    lengths = [1, 5, cad60.MIN_FRAMES, 60]
+    for seq_id, T in zip(ids, lengths):
+        short = Sequence(synthetic_sequence.positions[:T], synthetic_sequence.confidence[:T], fps=30.0,
+                         activity="drinking water", meta={"id": seq_id, "subject": "data1"})
+        write_sequence(short, folder / f"{seq_id}.txt")
+    (folder / "activityLabel.txt").write_text("".join(f"{i},drinking water,\n" for i in ids))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        seqs = read_dataset(tmp_path)
+    assert [s.n_frames for s in seqs] == lengths  # kept
+    mine = [w for w in caught if issubclass(w.category, Cad60Warning)]
+    assert len(mine) == 1, [str(w.message) for w in mine]
+    message = str(mine[0].message)
+    assert "2 sequences shorter than 30 frames" in message
+    assert "0000000001.txt (1 frame)" in message and "0000000002.txt (5 frames)" in message
+    assert "0000000003" not in message and "0000000004" not in message
+
+
+def test_unlisted_files_are_counted_once_per_folder(tmp_path, synthetic_sequence):
+    folder = _subject_folder(tmp_path, synthetic_sequence, ids=("0000000001", "0000000002", "0000000003"),
+                             labels_text="0000000001,drinking water,\n")
+    assert folder.name == "data1"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        read_dataset(tmp_path)
+    mine = [str(w.message) for w in caught if issubclass(w.category, Cad60Warning)]
+    assert len(mine) == 1 and "2 sequence files not listed" in mine[0], mine
