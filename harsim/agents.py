@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from recognizer._io import atomic_savez, atomic_write_json, json_safe
+from recognizer.validate import ModelFileError, int_scalar, json_scalar, read_npz, real_array
 
 from .env import ACTIONS, ALERT, RESPONSE_ACTIONS, WAIT, V1Layout, response_for
 
@@ -303,27 +305,81 @@ class TabularAgent:
 
     @classmethod
     def load(cls, path) -> "TabularAgent":
-        try:
-            f = np.load(path, allow_pickle=False)
-        except (OSError, EOFError, ValueError) as exc:
-            raise ValueError(f"{path}: cannot read the agent ({exc})") from None
-        if not isinstance(f, np.lib.npyio.NpzFile):
-            raise ValueError(f"{path}: not a harsim agent file (.npz)")
-        with f:
-            version = int(f["format_version"]) if "format_version" in f.files else None
-            if version != AGENT_FORMAT_VERSION:
-                hint = " (an AssistiveRobot-v0 agent: retrain it with harsim train-agent)" if version == 1 else ""
-                raise ValueError(f"{path}: not a harsim agent file of format {AGENT_FORMAT_VERSION}{hint}")
-            try:
-                meta, Q, N = json.loads(str(f["meta"])), np.array(f["Q"]), np.array(f["N"])
-            except (KeyError, ValueError) as exc:
-                raise ValueError(f"{path}: damaged agent file ({exc})") from None
-        agent = cls(meta["classes"], alpha=meta["alpha"], gamma=meta["gamma"], epsilon=meta["epsilon"],
+        """Read an agent written by `save`: untrusted input, checked before use (no pickle).
+
+        The .npz is read with `recognizer.validate.read_npz`; its keys, format version, the
+        ``meta`` JSON (known fields of the right types: classes, learning settings, the state
+        shape) and ``Q`` / ``N`` (finite, ``N >= 0``, shape (states, actions) matching the
+        classes) are validated. Raises `recognizer.ModelFileError` (a ValueError, one line
+        naming the file) or `recognizer.ModelFileNotFoundError` (also a FileNotFoundError).
+        """
+        f = read_npz(path, what="harsim agent")
+        version = int_scalar(f, "format_version", path) if "format_version" in f else None
+        if version != AGENT_FORMAT_VERSION:
+            hint = " (an AssistiveRobot-v0 agent: retrain it with harsim train-agent)" if version == 1 else ""
+            raise ModelFileError(path, f"not a harsim agent file of format {AGENT_FORMAT_VERSION}{hint}")
+        extra = sorted(set(f) - {"format_version", "Q", "N", "meta"})
+        if extra:
+            raise ModelFileError(path, f"unknown key(s) {extra} in a harsim agent file")
+        meta = json_scalar(f, "meta", path)
+        if not isinstance(meta, dict):
+            raise ModelFileError(path, f"meta: expected a JSON object, got {type(meta).__name__}")
+        unknown = sorted(str(k) for k in meta if k not in _META_CHECKS)
+        if unknown:
+            raise ModelFileError(path, f"meta: unknown field(s) {unknown}")
+        for key, (required, ok, want) in _META_CHECKS.items():
+            if key not in meta:
+                if required:
+                    raise ModelFileError(path, f"meta: missing field {key!r}")
+                continue
+            if not ok(meta[key]):
+                raise ModelFileError(path, f"meta.{key} must be {want}, got {_clip(meta[key])}")
+        classes = meta["classes"]
+        if len(set(classes)) != len(classes):
+            raise ModelFileError(path, "meta.classes holds duplicate names")
+        shape = (len(classes) + 1, len(SHARE_BINS) + 1, 2, 3, 2)
+        if tuple(meta["shape"]) != shape:
+            raise ModelFileError(path, f"meta.shape {meta['shape']} does not match {list(shape)} "
+                                       f"({len(classes)} classes)")
+        Q = real_array(f, "Q", path, ndim=2)
+        N = real_array(f, "N", path, ndim=2)
+        want_q = (int(np.prod(shape)), len(ACTIONS))
+        for key, arr in (("Q", Q), ("N", N)):
+            if arr.shape != want_q:
+                raise ModelFileError(path, f"{key} has shape {arr.shape}, expected {want_q} "
+                                           f"(states x actions for {len(classes)} classes)")
+        if (N < 0).any():
+            raise ModelFileError(path, "N holds negative visit counts")
+        agent = cls(classes, alpha=meta["alpha"], gamma=meta["gamma"], epsilon=meta["epsilon"],
                     prior=meta.get("prior", 0.2), prior_count=meta["prior_count"], min_visits=meta["min_visits"])
-        if tuple(meta["shape"]) != agent.shape or Q.shape != agent.Q.shape or N.shape != agent.Q.shape:
-            raise ValueError(f"{path}: agent state shape {meta['shape']} does not match {agent.shape}")
-        agent.Q, agent.N = Q.astype(float), N.astype(float)
+        agent.Q, agent.N = Q, N
         return agent
+
+
+def _clip(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _real_in(lo: float, hi: float):
+    return lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and lo <= v <= hi
+
+
+#: The fields of a `TabularAgent` file's ``meta``: (required, check, what it must be).
+_META_CHECKS = {
+    "classes": (True, lambda v: isinstance(v, list) and len(v) >= 1 and all(isinstance(c, str) for c in v),
+                "a non-empty list of class names"),
+    "alpha": (True, _real_in(0.0, 1.0), "a number in [0, 1]"),
+    "gamma": (True, _real_in(0.0, 1.0), "a number in [0, 1]"),
+    "epsilon": (True, _real_in(0.0, 1.0), "a number in [0, 1]"),
+    "prior": (False, _real_in(-1e6, 1e6), "a finite number"),
+    "prior_count": (True, _real_in(0.0, 1e12), "a finite number >= 0"),
+    "min_visits": (True, lambda v: isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 2**62,
+                   "an integer >= 0"),
+    "shape": (True, lambda v: isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool)
+                                                           for x in v), "a list of integers"),
+    "env": (False, lambda v: v == "harsim/AssistiveRobot-v1", '"harsim/AssistiveRobot-v1"'),
+}
 
 
 # --- environment loop ---------------------------------------------------------------
@@ -617,13 +673,19 @@ so load only agent files you trust; the project's own files (.npz) never unpickl
 
 
 def load_agent(kind: str, path, classes):
-    """The agent ``kind`` (oracle / reactive / learned / sb3), from ``path`` where it needs a file."""
+    """The agent ``kind`` (oracle / reactive / learned / sb3), from ``path`` where it needs a file.
+
+    A learned agent's .npz is validated in full (`TabularAgent.load`); an sb3 .zip is a pickle
+    that stable-baselines3 unpickles (`harsim.sb3.load_sb3` says so on stderr). A bad file raises
+    `recognizer.ModelFileError` (a ValueError) naming it, also when its classes differ from
+    ``classes``."""
     if kind == "oracle":
         return OracleAgent(classes)
     if kind == "reactive":
         return ReactiveAgent(classes)
     if kind == "learned":
-        agent = TabularAgent.load(path or "out/agent.npz")
+        path = path or "out/agent.npz"
+        agent = TabularAgent.load(path)
     elif kind == "sb3":
         if not path:
             raise ValueError("--agent sb3 needs --model FILE (from harsim train-agent --algo ppo|dqn)")
@@ -633,7 +695,7 @@ def load_agent(kind: str, path, classes):
     else:
         raise ValueError(f"unknown agent {kind!r}")
     if agent.classes != [str(c) for c in classes]:
-        raise ValueError(f"{path}: trained for classes {agent.classes}, the recognizer has {list(classes)}")
+        raise ModelFileError(path, f"trained for classes {agent.classes}, the recognizer has {list(classes)}")
     return agent
 
 
