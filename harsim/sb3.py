@@ -20,15 +20,15 @@ models and agents) are read with ``allow_pickle=False``.
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from recognizer._io import atomic_write_json
+from recognizer.validate import ModelFileError, ModelFileNotFoundError, read_json_file
 
-__all__ = ["SB3Agent", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS"]
+__all__ = ["SB3Agent", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE"]
 
 ALGOS = ("ppo", "dqn")
 META_FORMAT = 1
@@ -187,31 +187,51 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
     return path, int(budget.frames)
 
 
-def load_sb3(path) -> SB3Agent:
+#: The one-line notice `load_sb3` prints to stderr before stable-baselines3 unpickles a file.
+PICKLE_NOTICE = ("harsim: {path} is a stable-baselines3 file: it holds pickled Python objects that are "
+                 "unpickled now; load only agent files you trust")
+
+
+def load_sb3(path, *, notice: bool = True) -> SB3Agent:
     """An `SB3Agent` from ``train_sb3``'s files.
 
     **The .zip is unpickled by stable-baselines3 (cloudpickle): load only files you trust.**
+    Unpickling can run arbitrary code, so no validation of the .zip makes a hostile file safe;
+    this path is kept apart from the project's own formats (.npz, read without pickle by
+    `recognizer.validate`). With ``notice`` (the default) one line saying so goes to stderr
+    before the unpickling. The JSON description beside it is validated first; a missing or bad
+    file raises `recognizer.ModelFileError` (a ValueError) naming it.
     """
     sb3 = require_sb3()
     path = _zip_path(path)
     meta_path = _meta_path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such SB3 agent file")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{meta_path}: cannot read the agent's description ({exc})") from None
+        raise ModelFileNotFoundError(path, "no such SB3 agent file")
+    meta = read_json_file(meta_path, what="SB3 agent description")
     if not isinstance(meta, dict) or meta.get("format") != META_FORMAT or meta.get("algo") not in ALGOS:
-        raise ValueError(f"{meta_path}: not a harsim SB3 agent description (format {META_FORMAT})")
+        raise ModelFileError(meta_path, f"not a harsim SB3 agent description (format {META_FORMAT}, "
+                                        f"algo one of {ALGOS})")
+    classes = meta.get("classes")
+    if not (isinstance(classes, list) and classes and all(isinstance(c, str) for c in classes)
+            and len(set(classes)) == len(classes)):
+        raise ModelFileError(meta_path, "classes must be a non-empty list of distinct class names")
+    if not isinstance(meta.get("decision_points"), bool):
+        raise ModelFileError(meta_path, "decision_points must be true or false")
+    if notice:
+        print(PICKLE_NOTICE.format(path=path), file=sys.stderr)
     cls = sb3.PPO if meta["algo"] == "ppo" else sb3.DQN
     try:
         model = cls.load(path, device="cpu")
-    except Exception as exc:  # SB3 raises many kinds on a bad zip
-        raise ValueError(f"{path}: cannot load the {meta['algo']} policy ({type(exc).__name__}: {exc})") from None
-    n = len(meta["classes"])
-    from .env import V1Layout
+    except Exception as exc:  # noqa: BLE001 - SB3 raises many kinds on a bad zip
+        text = " ".join(str(exc).split())[:160]
+        raise ModelFileError(path, f"cannot load the {meta['algo']} policy ({type(exc).__name__}: {text})") from None
+    n = len(classes)
+    from .env import ACTIONS, V1Layout
 
-    if model.observation_space.shape != (V1Layout(n).size,):
-        raise ValueError(f"{path}: policy observation shape {model.observation_space.shape} does not fit "
-                         f"{n} classes")
-    return SB3Agent(model, meta["classes"], decision_points=meta["decision_points"], algo=meta["algo"])
+    if getattr(model.observation_space, "shape", None) != (V1Layout(n).size,):
+        raise ModelFileError(path, f"policy observation shape {getattr(model.observation_space, 'shape', None)} "
+                                   f"does not fit {n} classes")
+    if getattr(model.action_space, "n", None) != len(ACTIONS):
+        raise ModelFileError(path, f"policy action space {model.action_space} is not the {len(ACTIONS)} actions "
+                                   f"of AssistiveRobot-v1")
+    return SB3Agent(model, classes, decision_points=meta["decision_points"], algo=meta["algo"])

@@ -50,6 +50,7 @@ from gymnasium import spaces
 
 from recognizer.model import ActivityModel
 from recognizer.skeleton import UNKNOWN
+from recognizer.validate import ModelFileError, ModelFileNotFoundError
 
 from .paths import file_lock
 
@@ -130,13 +131,23 @@ def default_model(*, directory: str | os.PathLike | None = None, verbose: bool =
 
 
 def resolve_model(model) -> tuple[ActivityModel, str]:
-    """(model, cache token) for an `ActivityModel`, a path to one, or None (`default_model`)."""
+    """(model, cache token) for an `ActivityModel`, a path to one, or None (`default_model`).
+
+    A path is read by `ActivityModel.load` (validated in full: a bad file raises
+    `recognizer.ModelFileError`, a ValueError naming it; a missing one
+    `recognizer.ModelFileNotFoundError`, also a FileNotFoundError)."""
     if model is None:
         m = default_model()
         return m, f"default:{_settings_key(TRAINING_SETTINGS)}"
     if isinstance(model, (str, os.PathLike)):
         path = Path(model).resolve()
-        key = f"file:{path}:{path.stat().st_mtime_ns}"
+        try:
+            stamp = path.stat().st_mtime_ns
+        except FileNotFoundError:
+            raise ModelFileNotFoundError(path, "cannot read the recognizer model file: no such file") from None
+        except OSError as exc:
+            raise ModelFileError(path, f"cannot read the recognizer model file ({exc.strerror or exc})") from None
+        key = f"file:{path}:{stamp}"
         with _MEMO_LOCK:
             if key not in _MEMO:
                 _MEMO[key] = ActivityModel.load(path)
