@@ -7,6 +7,9 @@ A dataset is a folder::
         manifest.json       recipe, seed, versions, counts, ordered sequence ids,
                             per-sequence entries, failures (see harsim.generate)
         parts/<id>.parquet  one finished sequence each (what a rerun resumes from)
+        parts/<id>.parquet.sha256
+                            the part's sha256 (``sha256sum -c`` format), written
+                            before the part; a rerun redoes a part that does not match
         run.json            the recipe fingerprint of the run that owns the folder
 
 ``frames.parquet`` has one row per frame (`FRAME_COLUMNS`, in this order):
@@ -43,9 +46,22 @@ numbers, bools, lists, dicts) go to the manifest's per-sequence ``meta``;
 array-valued metadata (e.g. CAD-60 orientations) is not stored.
 
 Every file is written under a temporary name and renamed when complete, so an
-interrupted write never leaves a partial file. Writing the same content twice
-gives byte-identical files (fixed row groups, compression and metadata; no
-timestamps).
+interrupted write never leaves a partial file (a leftover ``.<name>.*.tmp`` is
+removed by the next ``harsim generate`` on the folder). Writing the same
+content twice gives byte-identical files (fixed row groups, compression and
+metadata; no timestamps).
+
+Checksums
+---------
+Every part has a sha256 sidecar; `finalize` builds ``frames.parquet`` only
+from parts that match theirs, and the manifest records ``parts_sha256`` (per
+sequence id), ``frames_sha256`` and ``manifest_sha256`` (the sha256 of the
+manifest's canonical JSON without that key: sorted keys, no spaces).
+`read_dataset` and the exports check the manifest and ``frames.parquet``
+against them by default (``verify=False`` skips it), so one flipped bit
+anywhere in ``frames.parquet`` or in a value of ``manifest.json`` is an error
+naming the file; every read error names the file. Manifests of format 1
+(before checksums) carry ``frames_sha256`` only; it is still checked.
 """
 
 from __future__ import annotations
@@ -57,6 +73,7 @@ import io
 import json
 import os
 import pickle
+import pickletools
 import re
 import tempfile
 from collections.abc import Iterable, Iterator, Mapping
@@ -69,16 +86,18 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from recognizer import cad60
+from recognizer._io import OutputExistsError, check_output
 from recognizer.skeleton import JOINTS, N_JOINTS, Sequence
 
 __all__ = [
     "FORMAT_VERSION", "FRAMES_FILE", "FRAME_COLUMNS", "FRAME_SCHEMA", "MANIFEST_FILE", "PARTS_DIR",
-    "DatasetError", "export_cad60", "export_pyskl", "finalize", "frames_to_sequences", "part_bytes",
-    "part_path", "read_dataset", "read_manifest", "read_part_info", "sequence_to_frame_table",
-    "write_part",
+    "DatasetError", "checksum_path", "export_cad60", "export_pyskl", "finalize", "frames_to_sequences",
+    "is_dataset_folder", "part_bytes", "part_path", "read_dataset", "read_manifest", "read_part_info",
+    "sequence_to_frame_table", "verify_part", "write_part",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2                # of manifest.json (2: parts_sha256 and manifest_sha256)
+PARQUET_FORMAT = 1                # the ``harsim.format`` key of the Parquet files
 FRAMES_FILE = "frames.parquet"
 MANIFEST_FILE = "manifest.json"
 PARTS_DIR = "parts"
@@ -99,7 +118,7 @@ FRAME_COLUMNS: tuple[str, ...] = (
 _TYPES = {"sequence_id": pa.string(), "frame": pa.int32(), "time": pa.float64(),
           "label": pa.string(), "subject": pa.string(), "activity": pa.string(), "fps": pa.float64()}
 FRAME_SCHEMA = pa.schema([pa.field(c, _TYPES.get(c, pa.float32()), nullable=False) for c in FRAME_COLUMNS],
-                         metadata={_FORMAT_KEY: str(FORMAT_VERSION).encode()})
+                         metadata={_FORMAT_KEY: str(PARQUET_FORMAT).encode()})
 _RESERVED_META = frozenset({"id", "subject", "source", "seed", "frame_numbers", "time"})
 
 
@@ -322,29 +341,124 @@ def write_part(seq: Sequence, folder: str | os.PathLike) -> Path:
 
 
 def write_part_bytes(folder: str | os.PathLike, sequence_id: str, data: bytes) -> Path:
-    """Atomically store part bytes made by `part_bytes` (e.g. in a worker process)."""
+    """Atomically store part bytes made by `part_bytes` (e.g. in a worker process).
+
+    The sha256 sidecar (`checksum_path`) is written first, then the part: a
+    part on disk always has its sidecar, and a run killed between the two
+    leaves a sidecar without a part (the job is simply redone).
+    """
     path = part_path(folder, sequence_id)
+    digest = hashlib.sha256(data).hexdigest()
+    _atomic_write_bytes(checksum_path(path), f"{digest}  {path.name}\n".encode("ascii"))
     _atomic_write_bytes(path, data)
     return path
 
 
-def read_part_info(path: str | os.PathLike) -> dict[str, Any]:
-    """The sequence entry stored in a part's metadata (reads the footer only).
+def checksum_path(part: str | os.PathLike) -> Path:
+    """The sha256 sidecar of a part: ``parts/<id>.parquet.sha256``."""
+    part = Path(part)
+    return part.with_name(part.name + CHECKSUM_SUFFIX)
 
-    Raises
-    ------
-    DatasetError
-        The file is not a complete part of this format.
-    """
+
+CHECKSUM_SUFFIX = ".sha256"
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+def _read_checksum(part: Path) -> str:
+    side = checksum_path(part)
     try:
-        schema = pq.read_schema(path)
-    except (OSError, pa.ArrowException) as exc:
-        raise DatasetError(f"{path}: not a readable Parquet part ({exc})") from None
+        text = side.read_bytes().decode("ascii")
+    except FileNotFoundError:
+        raise DatasetError(f"{part}: no checksum file {side.name}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{side}: unreadable checksum file ({exc})") from None
+    fields = text.split()
+    if len(fields) != 2 or not _HEX64.fullmatch(fields[0]) or fields[1] != part.name \
+            or text != f"{fields[0]}  {part.name}\n":
+        raise DatasetError(f"{side}: not a sha256 line for {part.name}")
+    return fields[0]
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: not found") from None
+    except IsADirectoryError:
+        raise DatasetError(f"{path}: is a folder, not a file") from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+
+
+def _verified_part_bytes(path: Path) -> tuple[bytes, str]:
+    """A part's bytes and sha256, checked against its sidecar."""
+    want = _read_checksum(path)
+    data = _read_bytes(path)
+    got = hashlib.sha256(data).hexdigest()
+    if got != want:
+        raise DatasetError(f"{path}: damaged: its sha256 {got[:16]}... does not match "
+                           f"{checksum_path(path).name} ({want[:16]}...)")
+    return data, got
+
+
+def _parquet_file(source: Any, path: str | os.PathLike) -> pq.ParquetFile:
+    try:
+        return pq.ParquetFile(source)
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises many kinds on a damaged file
+        raise DatasetError(f"{path}: not a readable Parquet file ({type(exc).__name__}: {exc})") from None
+
+
+def _read_table(pf: pq.ParquetFile, path: str | os.PathLike) -> pa.Table:
+    try:
+        return pf.read()
+    except Exception as exc:  # noqa: BLE001 - e.g. a ZSTD or Thrift error inside a damaged page
+        raise DatasetError(f"{path}: damaged Parquet data ({type(exc).__name__}: {exc})") from None
+
+
+def _part_entry(schema: pa.Schema, path: str | os.PathLike) -> dict[str, Any]:
     raw = (schema.metadata or {}).get(_PART_KEY)
     if raw is None:
         raise DatasetError(f"{path}: not a harsim part (no {_PART_KEY.decode()} metadata)")
     _check_schema(schema, path)
-    return json.loads(raw)
+    try:
+        entry = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path}: damaged {_PART_KEY.decode()} metadata ({exc})") from None
+    if not isinstance(entry, dict) or not isinstance(entry.get("id"), str) \
+            or not isinstance(entry.get("activity"), str) or not isinstance(entry.get("frames"), int):
+        raise DatasetError(f"{path}: malformed {_PART_KEY.decode()} metadata")
+    return entry
+
+
+def read_part_info(path: str | os.PathLike) -> dict[str, Any]:
+    """The sequence entry stored in a part's metadata (reads the footer only; no checksum).
+
+    Raises
+    ------
+    DatasetError
+        The file is not a complete part of this format (the message names it).
+    """
+    pf = _parquet_file(str(path), path)
+    return _part_entry(pf.schema_arrow, path)
+
+
+def verify_part(path: str | os.PathLike) -> dict[str, Any]:
+    """Check a part against its sha256 sidecar, then read its sequence entry.
+
+    Returns
+    -------
+    dict
+        The part's sequence entry (as `read_part_info`).
+
+    Raises
+    ------
+    DatasetError
+        No sidecar, a sha256 mismatch (bytes changed anywhere in the file), or
+        not a harsim part; the message names the file.
+    """
+    path = Path(path)
+    data, _ = _verified_part_bytes(path)
+    return _part_entry(_parquet_file(pa.BufferReader(data), path).schema_arrow, path)
 
 
 def _check_schema(schema: pa.Schema, path: str | os.PathLike) -> None:
@@ -375,8 +489,10 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
         Parts to join, in the order the rows will have (the job order).
     manifest : mapping
         The caller's fields (recipe, seed, versions, failures, ...). This adds
-        ``format``, ``frames_file``, ``frames_sha256``, ``counts`` (merged with the
-        caller's), ``sequence_ids`` and ``sequences`` (one entry each, from the parts).
+        ``format``, ``format_version``, ``frames_file``, ``frames_sha256``,
+        ``counts`` (merged with the caller's), ``sequence_ids``, ``sequences``
+        (one entry each, from the parts), ``parts_sha256`` and, last,
+        ``manifest_sha256``.
 
     Returns
     -------
@@ -387,13 +503,18 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
     Raises
     ------
     DatasetError
-        A part is missing or malformed (the message names it).
+        A part is missing, does not match its sha256 sidecar, or is malformed
+        (the message names it); nothing is written then. No sequence at all:
+        an empty dataset is never written.
     """
     folder = Path(folder)
     ids = list(sequence_ids)
     if len(set(ids)) != len(ids):
         raise DatasetError(f"{folder}: finalize: repeated sequence ids")
+    if not ids:
+        raise DatasetError(f"{folder}: finalize: no sequence to write (an empty dataset is never written)")
     entries = []
+    part_digests: dict[str, str] = {}
     frames_path = folder / FRAMES_FILE
     with _atomic_path(frames_path) as tmp:
         writer = pq.ParquetWriter(tmp, FRAME_SCHEMA, compression=COMPRESSION,
@@ -406,10 +527,16 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
                 path = part_path(folder, seq_id)
                 if not path.is_file():
                     raise DatasetError(f"{path}: part of sequence {seq_id!r} not found")
-                entries.append(read_part_info(path))
+                data, part_digests[seq_id] = _verified_part_bytes(path)
+                pf = _parquet_file(pa.BufferReader(data), path)
+                entries.append(_part_entry(pf.schema_arrow, path))
                 if entries[-1].get("id") != seq_id:
                     raise DatasetError(f"{path}: holds sequence {entries[-1].get('id')!r}, not {seq_id!r}")
-                table = pq.read_table(path).replace_schema_metadata(FRAME_SCHEMA.metadata)
+                table = _read_table(pf, path)
+                if table.num_rows != entries[-1]["frames"]:
+                    raise DatasetError(f"{path}: {table.num_rows} rows, its metadata says "
+                                       f"{entries[-1]['frames']} frames")
+                table = table.replace_schema_metadata(FRAME_SCHEMA.metadata)
                 buffered.append(table)
                 n_buffered += table.num_rows
                 while n_buffered >= ROW_GROUP_SIZE:  # row groups of exactly ROW_GROUP_SIZE rows
@@ -418,9 +545,8 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
                                        row_group_size=ROW_GROUP_SIZE)
                     rest = joined.slice(ROW_GROUP_SIZE)
                     buffered, n_buffered = [rest], rest.num_rows
-            if n_buffered or not ids:
-                tail = pa.concat_tables(buffered) if buffered else FRAME_SCHEMA.empty_table()
-                writer.write_table(tail.combine_chunks(), row_group_size=ROW_GROUP_SIZE)
+            if n_buffered:
+                writer.write_table(pa.concat_tables(buffered).combine_chunks(), row_group_size=ROW_GROUP_SIZE)
         digest = _sha256(tmp)
 
     per_activity: dict[str, dict[str, int]] = {}
@@ -437,44 +563,131 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
     out = {"format": "harsim-dataset", "format_version": FORMAT_VERSION}
     out.update({k: v for k, v in manifest.items() if k not in ("counts", "sequence_ids", "sequences")})
     out.update({"counts": counts, "failures": failures, "frames_file": FRAMES_FILE,
-                "frames_sha256": digest, "sequence_ids": ids, "sequences": entries})
+                "frames_sha256": digest, "sequence_ids": ids, "sequences": entries,
+                "parts_sha256": part_digests})
+    out.pop(_MANIFEST_DIGEST_KEY, None)
+    out[_MANIFEST_DIGEST_KEY] = manifest_digest(out)
     text = json.dumps(out, indent=2, ensure_ascii=False, allow_nan=False) + "\n"
     _atomic_write_bytes(folder / MANIFEST_FILE, text.encode("utf-8"))
     return out
 
 
 # --- Reading ------------------------------------------------------------------------
-def read_manifest(folder: str | os.PathLike) -> dict[str, Any]:
-    """The dataset's ``manifest.json``.
+_MANIFEST_DIGEST_KEY = "manifest_sha256"
+
+
+def manifest_digest(manifest: Mapping[str, Any]) -> str:
+    """sha256 of the manifest's canonical JSON without ``manifest_sha256`` (sorted keys, no spaces)."""
+    body = {k: v for k, v in manifest.items() if k != _MANIFEST_DIGEST_KEY}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def read_manifest(folder: str | os.PathLike, *, verify: bool = True) -> dict[str, Any]:
+    """The dataset's ``manifest.json``, checked.
+
+    Parameters
+    ----------
+    folder : path-like
+    verify : bool, default=True
+        Check ``manifest_sha256`` (format 2): any changed value is an error.
 
     Raises
     ------
     DatasetError
-        It is missing (the generation did not finish: rerun it to resume) or not JSON.
+        It is missing (the generation did not finish: rerun it to resume), not
+        JSON, not a harsim manifest, of an unknown format version, malformed
+        (the field is named) or does not match its checksum.
     """
     path = Path(folder) / MANIFEST_FILE
     if not path.is_file():
         hint = (" (the generation did not finish; rerun harsim generate with the same --out to resume)"
                 if (Path(folder) / PARTS_DIR).is_dir() else "")
-        raise DatasetError(f"{path}: not found: not a harsim dataset folder{hint}")
+        what = "is a folder" if path.is_dir() else "not found"
+        raise DatasetError(f"{path}: {what}: not a harsim dataset folder{hint}")
+    raw = _read_bytes(path)
     try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        manifest = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise DatasetError(f"{path}: not valid JSON: {exc}") from None
     if not isinstance(manifest, dict) or manifest.get("format") != "harsim-dataset":
         raise DatasetError(f"{path}: not a harsim dataset manifest")
-    if manifest.get("format_version", 0) > FORMAT_VERSION:
-        raise DatasetError(f"{path}: format version {manifest['format_version']} is newer than this "
+    version = manifest.get("format_version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise DatasetError(f"{path}: format_version: expected 1 or 2, got {version!r}")
+    if version > FORMAT_VERSION:
+        raise DatasetError(f"{path}: format version {version} is newer than this "
                            f"harsim reads ({FORMAT_VERSION}); upgrade harsim")
+    if verify and version >= 2:
+        want = manifest.get(_MANIFEST_DIGEST_KEY)
+        if not isinstance(want, str) or not _HEX64.fullmatch(want):
+            raise DatasetError(f"{path}: {_MANIFEST_DIGEST_KEY}: missing or not a sha256 "
+                               f"(pass verify=False / --no-verify to read it anyway)")
+        if manifest_digest(manifest) != want:
+            raise DatasetError(f"{path}: damaged or edited: its content does not match its "
+                               f"{_MANIFEST_DIGEST_KEY} (pass verify=False / --no-verify to read it anyway)")
+    _check_manifest(manifest, path)
     return manifest
 
 
-def read_dataset(folder: str | os.PathLike) -> list[Sequence]:
+def _check_manifest(m: dict[str, Any], path: Path) -> None:
+    """The fields `read_dataset` relies on have the right shape (a hand-made manifest may not)."""
+    def bad(key: str, what: str) -> DatasetError:
+        return DatasetError(f"{path}: {key}: {what}")
+
+    name = m.get("frames_file", FRAMES_FILE)
+    if not isinstance(name, str) or not name or name != Path(name).name or name in (".", ".."):
+        raise bad("frames_file", f"expected a file name in the folder, got {name!r}")
+    ids = m.get("sequence_ids")
+    if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+        raise bad("sequence_ids", "expected a list of strings")
+    seqs = m.get("sequences", [])
+    if not isinstance(seqs, list) or not all(isinstance(e, dict) and isinstance(e.get("id"), str)
+                                             and isinstance(e.get("meta", {}), dict) for e in seqs):
+        raise bad("sequences", "expected a list of entries with an 'id' string and a 'meta' table")
+    digest = m.get("frames_sha256")
+    if digest is not None and (not isinstance(digest, str) or not _HEX64.fullmatch(digest)):
+        raise bad("frames_sha256", f"not a sha256: {digest!r}")
+
+
+def is_dataset_folder(folder: str | os.PathLike) -> bool:
+    """True when `folder` holds a harsim dataset or an unfinished ``harsim generate`` run of one.
+
+    Recognised by a ``manifest.json`` of format ``harsim-dataset``, a
+    ``run.json`` of format ``harsim-run``, or nothing but the files a run
+    creates first (its lock file and temporary files). What ``harsim generate
+    --out`` may write into without ``--force``.
+    """
+    folder = Path(folder)
+    for name, fmt in ((MANIFEST_FILE, "harsim-dataset"), ("run.json", "harsim-run")):
+        try:
+            data = json.loads((folder / name).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+            continue
+        if isinstance(data, dict) and data.get("format") == fmt:
+            return True
+    entries = list(folder.iterdir())
+    return bool(entries) and all(e.is_file() and (e.name == ".harsim.lock" or _is_temp_name(e.name))
+                                 for e in entries)
+
+
+def _is_temp_name(name: str) -> bool:
+    """A name `_atomic_path` gives its temporary files: ``.<target>.<random>.tmp``."""
+    return name.startswith(".") and name.endswith(".tmp") and name.count(".") >= 3
+
+
+def read_dataset(folder: str | os.PathLike, *, verify: bool = True) -> list[Sequence]:
     """Read a dataset folder written by `finalize` (``harsim generate``).
 
     Parameters
     ----------
     folder : path-like
+    verify : bool, default=True
+        Check the manifest against its ``manifest_sha256`` and ``frames.parquet``
+        against ``frames_sha256`` (a single changed bit is an error). False
+        skips both (a little faster; the structural checks stay).
 
     Returns
     -------
@@ -486,24 +699,39 @@ def read_dataset(folder: str | os.PathLike) -> list[Sequence]:
     Raises
     ------
     DatasetError
-        ``manifest.json`` or ``frames.parquet`` is missing, a column is missing or
-        of the wrong type, or the frames do not match the manifest.
+        ``manifest.json`` or ``frames.parquet`` is missing, damaged (a checksum
+        mismatch), unreadable, a column is missing or of the wrong type, or the
+        frames do not match the manifest. The message names the file.
     """
     folder = Path(folder)
-    manifest = read_manifest(folder)
+    manifest = read_manifest(folder, verify=verify)
     path = folder / manifest.get("frames_file", FRAMES_FILE)
     if not path.is_file():
         raise DatasetError(f"{path}: not found (listed by {folder / MANIFEST_FILE})")
+    data = _read_bytes(path)
+    if verify:
+        want = manifest.get("frames_sha256")
+        if want is None:
+            raise DatasetError(f"{folder / MANIFEST_FILE}: frames_sha256: missing (pass verify=False / "
+                               f"--no-verify to read {path.name} unchecked)")
+        got = hashlib.sha256(data).hexdigest()
+        if got != want:
+            raise DatasetError(f"{path}: damaged: its sha256 {got[:16]}... does not match the manifest's "
+                               f"frames_sha256 {want[:16]}...; rerun harsim generate with the same --out "
+                               f"to rebuild it from the parts")
+    pf = _parquet_file(pa.BufferReader(data), path)
+    _check_schema(pf.schema_arrow, path)
+    table = _read_table(pf, path)
     try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as exc:
-        raise DatasetError(f"{path}: not a readable Parquet file ({exc})") from None
-    _check_schema(table.schema, path)
-    sequences = frames_to_sequences(table, where=str(path))
+        sequences = frames_to_sequences(table, where=str(path))
+    except DatasetError:
+        raise
+    except (ValueError, TypeError, pa.ArrowException) as exc:
+        raise DatasetError(f"{path}: {exc}") from None
     by_id = {e["id"]: e for e in manifest.get("sequences", [])}
-    got = [s.meta["id"] for s in sequences]
-    if got != list(manifest.get("sequence_ids", [])):
-        raise DatasetError(f"{path}: its sequences {got[:5]}... do not match the sequence_ids of "
+    got_ids = [s.meta["id"] for s in sequences]
+    if got_ids != list(manifest.get("sequence_ids", [])):
+        raise DatasetError(f"{path}: its sequences {got_ids[:5]}... do not match the sequence_ids of "
                            f"{folder / MANIFEST_FILE}")
     for seq in sequences:
         entry = by_id.get(seq.meta["id"], {})
@@ -512,30 +740,70 @@ def read_dataset(folder: str | os.PathLike) -> list[Sequence]:
     return sequences
 
 
-def _as_sequences(data: Iterable[Sequence] | str | os.PathLike) -> list[Sequence]:
+def _as_sequences(data: Iterable[Sequence] | str | os.PathLike, verify: bool = True) -> list[Sequence]:
     if isinstance(data, (str, os.PathLike)):
-        return read_dataset(data)
+        return read_dataset(data, verify=verify)
     return list(data)
 
 
 # --- Exports ------------------------------------------------------------------------
 ID_MAP_FILE = "harsim_ids.csv"
+ID_MAP_HEADER = ("cad60_subject", "cad60_id", "subject", "sequence_id", "activity")
 
 
-def export_cad60(data: Iterable[Sequence] | str | os.PathLike, out_dir: str | os.PathLike) -> list[Path]:
+def _cad60_export_rows(folder: Path) -> list[list[str]] | None:
+    """The rows of a previous `export_cad60` in `folder` (its id map), or None if it holds none."""
+    try:
+        text = (folder / ID_MAP_FILE).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return None
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows or tuple(rows[0]) != ID_MAP_HEADER:
+        return None
+    return rows[1:]
+
+
+def _is_cad60_export(folder: Path) -> bool:
+    return _cad60_export_rows(folder) is not None
+
+
+def _remove_cad60_export(folder: Path) -> None:
+    """Delete the files a previous export listed in its id map (nothing else), then the map."""
+    rows = _cad60_export_rows(folder) or []
+    subjects = set()
+    for row in rows:
+        if len(row) >= 2 and re.fullmatch(r"data\d+", row[0]) and re.fullmatch(r"\d{10}", row[1]):
+            (folder / row[0] / f"{row[1]}.txt").unlink(missing_ok=True)
+            subjects.add(row[0])
+    for subject in subjects:
+        (folder / subject / cad60.LABEL_FILE).unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            (folder / subject).rmdir()  # only when empty
+    (folder / ID_MAP_FILE).unlink(missing_ok=True)
+
+
+def export_cad60(data: Iterable[Sequence] | str | os.PathLike, out_dir: str | os.PathLike, *,
+                 force: bool = False, verify: bool = True) -> list[Path]:
     """Export sequences as a CAD-60 folder that any CAD-60 tool (and `recognizer.cad60`) reads.
 
     Subjects become ``data1`` .. ``dataN`` in natural order of their names; sequences
     are numbered ``0000000001``, ``0000000002``, ... in the given order (both
     deterministic). ``<out_dir>/harsim_ids.csv`` maps them back (columns
-    cad60_subject, cad60_id, subject, sequence_id, activity). Positions are
-    written in millimetres with 0.1 mm resolution.
+    cad60_subject, cad60_id, subject, sequence_id, activity); it is written
+    first and marks the folder as this export's. Positions are written in
+    millimetres with 0.1 mm resolution.
 
     Parameters
     ----------
     data : iterable of Sequence, or a dataset folder
     out_dir : path-like
-        Must not exist or be empty.
+        A new or empty folder, or a previous export (it has ``harsim_ids.csv``):
+        the files that export listed are deleted first, other files are kept.
+    force : bool, default=False
+        Also write into a non-empty folder that is not an export (files of the
+        same names are overwritten).
+    verify : bool, default=True
+        When `data` is a folder: check its checksums (see `read_dataset`).
 
     Returns
     -------
@@ -549,12 +817,15 @@ def export_cad60(data: Iterable[Sequence] | str | os.PathLike, out_dir: str | os
     Raises
     ------
     DatasetError
-        `out_dir` is not empty.
+        `data` is a damaged or malformed dataset folder.
+    recognizer._io.OutputExistsError
+        `out_dir` is not empty and not an export (without `force`).
+    ValueError
+        `out_dir` is a file or below one.
     """
-    seqs = _as_sequences(data)
-    out_dir = Path(out_dir)
-    if out_dir.exists() and any(out_dir.iterdir()):
-        raise DatasetError(f"{out_dir}: not empty; export to a new folder")
+    out_dir = check_output(out_dir, kind="dir", force=force, ours=_is_cad60_export,
+                           what="harsim export --to cad60")
+    seqs = _as_sequences(data, verify)
     subjects = sorted({_subject_of(s) for s in seqs}, key=cad60._natural_key)
     folder_of = {name: f"data{i}" for i, name in enumerate(subjects, start=1)}
     renamed, rows = [], []
@@ -564,15 +835,17 @@ def export_cad60(data: Iterable[Sequence] | str | os.PathLike, out_dir: str | os
         renamed.append(Sequence(positions=seq.positions, confidence=seq.confidence, fps=seq.fps,
                                 labels=seq.labels, activity=seq.activity, meta=meta))
         rows.append([meta["subject"], cad_id, _subject_of(seq), str(seq.meta.get("id", "")), seq.activity])
-    # activities outside CAD-60's twelve (falling, waving with arm, ...) are written
-    # as they are: read them back with recognizer.cad60.read_dataset(..., strict=False)
-    written = cad60.write_dataset(renamed, out_dir, strict=False)
+    if out_dir.is_dir() and _is_cad60_export(out_dir):
+        _remove_cad60_export(out_dir)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["cad60_subject", "cad60_id", "subject", "sequence_id", "activity"])
+    w.writerow(ID_MAP_HEADER)
     w.writerows(rows)
+    # the id map first: a killed export leaves a folder recognised (and cleaned) as ours
     _atomic_write_bytes(out_dir / ID_MAP_FILE, buf.getvalue().encode("utf-8"))
-    return written
+    # activities outside CAD-60's twelve (falling, waving with arm, ...) are written
+    # as they are: read them back with recognizer.cad60.read_dataset(..., strict=False)
+    return cad60.write_dataset(renamed, out_dir, strict=False)
 
 
 def _subject_of(seq: Sequence) -> str:
@@ -583,13 +856,37 @@ def _subject_of(seq: Sequence) -> str:
 PYSKL_IMG_SHAPE = (480, 640)  # Kinect v1 depth image (height, width)
 
 
+PYSKL_MARK = ("harsim", "pyskl-export")  # the pickle's first key and its value
+
+
+def _is_pyskl_export(path: Path) -> bool:
+    """True for a pickle written by `export_pyskl` (read as opcodes, never unpickled)."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    strings: list[str] = []
+    try:
+        for op, arg, _ in pickletools.genops(io.BytesIO(head)):
+            if "UNICODE" in op.name and isinstance(arg, str):
+                strings.append(arg)
+                if len(strings) == 2:
+                    break
+            elif op.name not in ("PROTO", "FRAME", "EMPTY_DICT", "MEMOIZE", "MARK", "BINPUT", "PUT"):
+                return False
+    except Exception:  # noqa: BLE001 - not a pickle, or a truncated one: not ours
+        return False
+    return tuple(strings) == PYSKL_MARK
+
+
 def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | os.PathLike,
                  splits: Mapping[str, Iterable[str]] | None = None, *,
-                 label_names: Iterable[str] | None = None) -> dict[str, Any]:
+                 label_names: Iterable[str] | None = None, force: bool = False,
+                 verify: bool = True) -> dict[str, Any]:
     """Export sequences as a PySKL annotation pickle (PySKL's own format, for its 3D skeleton models).
 
-    The pickle holds ``{"split": {name: [frame_dir, ...]}, "annotations": [...],
-    "label_names": [...]}``; each annotation has ``frame_dir`` (the sequence id),
+    The pickle holds ``{"harsim": "pyskl-export", "split": {name: [frame_dir,
+    ...]}, "annotations": [...], "label_names": [...]}`` (PySKL reads
+    ``split`` and ``annotations``; the first key marks the file as this
+    export's, so a rerun may replace it); each annotation has ``frame_dir`` (the sequence id),
     ``label`` (int index into ``label_names``), ``img_shape`` and
     ``original_shape`` ((480, 640), the Kinect v1 depth image), ``total_frames``
     T, ``keypoint`` float32 [1, T, 15, 3] (metres, sensor frame, `JOINTS` order)
@@ -607,6 +904,10 @@ def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | o
     label_names : iterable of str, optional
         The class order (to share indices between datasets); default the sorted
         activity names found.
+    force : bool, default=False
+        Replace an existing file that is not an export of this function.
+    verify : bool, default=True
+        When `data` is a folder: check its checksums (see `read_dataset`).
 
     Returns
     -------
@@ -616,10 +917,14 @@ def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | o
     Raises
     ------
     DatasetError
-        Repeated sequence ids, a split naming an unknown id, or an activity
-        missing from `label_names`.
+        A damaged dataset folder, repeated sequence ids, a split naming an
+        unknown id, or an activity missing from `label_names`.
+    recognizer._io.OutputExistsError
+        `out_path` exists and is not a previous export (without `force`).
     """
-    seqs = _as_sequences(data)
+    out_path = check_output(out_path, kind="file", force=force, ours=_is_pyskl_export,
+                            what="harsim export --to pyskl")
+    seqs = _as_sequences(data, verify)
     ids = [str(s.meta.get("id", "")) for s in seqs]
     if len(set(ids)) != len(ids):
         dup = sorted({i for i in ids if ids.count(i) > 1})
@@ -654,7 +959,7 @@ def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | o
             "keypoint": seq.positions.astype(np.float32)[None],
             "keypoint_score": seq.confidence.astype(np.float32)[None],
         })
-    out = {"split": split, "annotations": annotations, "label_names": names}
+    out = {PYSKL_MARK[0]: PYSKL_MARK[1], "split": split, "annotations": annotations, "label_names": names}
     _atomic_write_bytes(Path(out_path), pickle.dumps(out, protocol=4))
     return out
 
@@ -702,23 +1007,32 @@ _UMASK = _read_umask()
 
 
 def main_export(argv: list[str] | None = None) -> int:
-    """``harsim export DATASET --to {cad60,pyskl} --out PATH``."""
+    """``harsim export DATASET --to {cad60,pyskl} --out PATH [--force] [--no-verify]``.
+
+    Returns 0, or 2 with one line on stderr (a damaged or malformed dataset, an
+    existing target that is not a previous export, a path error).
+    """
     import argparse
     import sys
 
     ap = argparse.ArgumentParser(prog="harsim export", description="Export a generated dataset.")
     ap.add_argument("dataset", help="a folder written by `harsim generate`")
     ap.add_argument("--to", choices=("cad60", "pyskl"), required=True)
-    ap.add_argument("--out", required=True, help="CAD-60: a new folder; PySKL: a .pkl file")
+    ap.add_argument("--out", required=True,
+                    help="CAD-60: a new or empty folder, or a previous export; PySKL: a .pkl file")
+    ap.add_argument("--force", action="store_true",
+                    help="write over a target that is not a previous harsim export")
+    ap.add_argument("--no-verify", action="store_true",
+                    help="skip the checksums of the dataset (faster; the structure is still checked)")
     args = ap.parse_args(argv)
     try:
         if args.to == "cad60":
-            written = export_cad60(args.dataset, args.out)
+            written = export_cad60(args.dataset, args.out, force=args.force, verify=not args.no_verify)
             print(f"wrote {len(written)} CAD-60 sequence files to {args.out} (ids mapped in {ID_MAP_FILE})")
         else:
-            ann = export_pyskl(args.dataset, args.out)
+            ann = export_pyskl(args.dataset, args.out, force=args.force, verify=not args.no_verify)
             print(f"wrote {len(ann['annotations'])} annotations, splits {sorted(ann['split'])}, to {args.out}")
-    except (DatasetError, OSError, ValueError) as exc:
+    except (DatasetError, OutputExistsError, OSError, ValueError) as exc:
         print(f"harsim export: error: {exc}", file=sys.stderr)
-        return 1
+        return 2
     return 0

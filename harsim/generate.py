@@ -19,14 +19,26 @@ Guarantees
   So the same recipe and seed give byte-identical ``frames.parquet`` and
   ``manifest.json`` whatever ``workers`` and ``engine`` (the manifest records
   neither, nor any time), provided the synthesizer draws only from these seeds.
-- Resume: a job whose part exists (with the job's id and seed) is not run
-  again. Parts are written under a temporary name and renamed when complete,
-  so an interrupted run (Ctrl-C, a killed machine) loses at most the jobs in
-  flight. ``run.json`` records the recipe fingerprint: a folder started by
-  another recipe or seed is refused instead of mixed.
+- Resume: a job whose part exists, matches its sha256 sidecar and holds the
+  job's id and seed is not run again; a part that does not match (bytes
+  changed anywhere in it, no sidecar, unreadable) is deleted and redone, and
+  the run says so ("redid 2 damaged parts: ..."). Parts and sidecars are
+  written under a temporary name and renamed when complete, so an interrupted
+  run (Ctrl-C, kill -9, a killed machine) loses at most the jobs in flight;
+  the temporary files it leaves are removed by the next run. Every run
+  rebuilds ``frames.parquet`` and ``manifest.json`` from the verified parts,
+  so a run killed at any point and rerun gives the same bytes in every file
+  of the folder as an uninterrupted run (tested with kill -9 at random points,
+  during the final write too). ``run.json`` records the recipe fingerprint: a
+  folder started by another recipe or seed is refused instead of mixed.
+- Before any work the recipe's size is checked (`harsim.recipe.size_estimate`:
+  jobs, frames and memory per job from the job counts, without building the
+  job list) against its ``[limits]``; the output folder must be new, empty, or
+  a harsim dataset / run (else ``force``).
 - A job that raises is recorded in the manifest's ``failures`` (job index, id,
   seed, source, exception) and printed; every other job still completes and
-  the dataset is finalized without it. A rerun retries failed jobs.
+  the dataset is finalized without it. A rerun retries failed jobs. When every
+  job fails, no dataset is written (`NoSequencesError`).
 
 The synthesizer must be importable by the workers: a top-level function of a
 module (passed as the function or as ``"package.module:function"``). It must
@@ -39,6 +51,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import importlib
 import importlib.metadata
 import json
@@ -57,14 +70,16 @@ from typing import Any
 
 import numpy as np
 
+from recognizer._io import OutputExistsError, check_output
 from recognizer.skeleton import Sequence
 
 from . import dataset
-from .recipe import Recipe, RecipeError, load_recipe
+from .recipe import Recipe, RecipeError, check_size, load_recipe, size_estimate
 
 __all__ = [
-    "DEFAULT_SYNTHESIZER", "ClipJob", "GenerateError", "discover_sources", "generate",
-    "job_seed", "main_generate", "plan_jobs", "resolve_synthesizer", "subject_seed",
+    "DEFAULT_SYNTHESIZER", "ClipJob", "GenerateError", "NoSequencesError", "discover_sources",
+    "estimate_run", "generate", "job_seed", "main_generate", "plan_jobs", "resolve_synthesizer",
+    "subject_seed",
 ]
 
 DEFAULT_SYNTHESIZER = "harsim.synth:synthesize_clip"
@@ -78,6 +93,14 @@ Synthesizer = Callable[["ClipJob", Recipe], Sequence]
 
 class GenerateError(RuntimeError):
     """The run cannot start or continue (bad synthesizer, foreign output folder, no Ray, ...)."""
+
+
+class NoSequencesError(GenerateError):
+    """Every job failed: no dataset was written. ``failures`` lists them (as the manifest would)."""
+
+    def __init__(self, message: str, failures: list[dict[str, Any]]) -> None:
+        super().__init__(message)
+        self.failures = failures
 
 
 # --- Jobs ---------------------------------------------------------------------------
@@ -205,6 +228,51 @@ def discover_sources(recipe: Recipe) -> dict[str, list[str]]:
     return found
 
 
+def _selected_refs(recipe: Recipe, available: Mapping[str, SequenceABC[str]]) -> tuple[list[str], dict]:
+    """The activities of the run, in order, and their usable source refs (checked like `plan_jobs`)."""
+    src = recipe.sources
+    wanted_subjects = set(src.cad60_subjects)
+
+    def usable(ref: str) -> bool:
+        kind, _, name = ref.partition(":")
+        if kind == "builtin":
+            return src.builtin
+        if kind == "cad60":
+            return src.cad60 is not None and (not wanted_subjects or name.split("/")[0] in wanted_subjects)
+        raise RecipeError(f"{recipe.path or recipe.name}: unknown source kind in ref {ref!r}")
+
+    refs = {a: [r for r in rs if usable(r)] for a, rs in available.items()}
+    refs = {a: rs for a, rs in refs.items() if rs}
+    if src.activities:
+        absent = [a for a in src.activities if a not in refs]
+        if absent:
+            raise RecipeError(f"{recipe.path or recipe.name}: sources.activities: {absent} not offered "
+                              f"by the enabled sources; available: {sorted(refs)}")
+        return list(src.activities), refs
+    return sorted(refs), refs
+
+
+def estimate_run(recipe: Recipe, available: Mapping[str, SequenceABC[str]]):
+    """The size of the run (`harsim.recipe.SizeEstimate`) from the job counts, without the job list.
+
+    Each built-in activity makes ``subjects.count * clips.per_activity`` jobs;
+    each CAD-60 recording ``clips.per_activity`` jobs, its length estimated from
+    its file size (see `harsim.recipe.size_estimate`). Fast for any count.
+    """
+    activities, refs = _selected_refs(recipe, available)
+    n_builtin = sum(1 for a in activities if any(r.startswith("builtin:") for r in refs[a]))
+    recorded = []
+    for a in activities:
+        for ref in refs[a]:
+            if ref.startswith("cad60:") and recipe.sources.cad60 is not None:
+                try:
+                    recorded.append((recipe.sources.cad60 / f"{ref.split(':', 1)[1]}.txt").stat().st_size)
+                except OSError:
+                    recorded.append(0)  # a missing file fails its job, with its name
+    return size_estimate(recipe, builtin_jobs=n_builtin * recipe.subjects.count * recipe.clips.per_activity,
+                         recorded_bytes=recorded)
+
+
 def plan_jobs(recipe: Recipe, available: Mapping[str, SequenceABC[str]]) -> list[ClipJob]:
     """Expand a recipe into its jobs, deterministically.
 
@@ -228,30 +296,12 @@ def plan_jobs(recipe: Recipe, available: Mapping[str, SequenceABC[str]]) -> list
     Raises
     ------
     RecipeError
-        ``sources.activities`` names an activity no enabled source has, or the
-        recipe yields no job.
+        ``sources.activities`` names an activity no enabled source has, the
+        recipe yields no job, or the run is over the recipe's ``[limits]``
+        (checked first, from the counts: a huge recipe is refused at once).
     """
-    src = recipe.sources
-    wanted_subjects = set(src.cad60_subjects)
-
-    def usable(ref: str) -> bool:
-        kind, _, name = ref.partition(":")
-        if kind == "builtin":
-            return src.builtin
-        if kind == "cad60":
-            return src.cad60 is not None and (not wanted_subjects or name.split("/")[0] in wanted_subjects)
-        raise RecipeError(f"{recipe.path or recipe.name}: unknown source kind in ref {ref!r}")
-
-    refs = {a: [r for r in rs if usable(r)] for a, rs in available.items()}
-    refs = {a: rs for a, rs in refs.items() if rs}
-    if src.activities:
-        absent = [a for a in src.activities if a not in refs]
-        if absent:
-            raise RecipeError(f"{recipe.path or recipe.name}: sources.activities: {absent} not offered "
-                              f"by the enabled sources; available: {sorted(refs)}")
-        activities = list(src.activities)
-    else:
-        activities = sorted(refs)
+    check_size(recipe, estimate_run(recipe, available))
+    activities, refs = _selected_refs(recipe, available)
 
     jobs: list[ClipJob] = []
     per = recipe.clips.per_activity
@@ -381,7 +431,7 @@ def package_versions() -> dict[str, str | None]:
 
 def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer | str, *,
              workers: int = 1, engine: str = "local", progress: bool = True,
-             available: Mapping[str, SequenceABC[str]] | None = None) -> dict[str, Any]:
+             available: Mapping[str, SequenceABC[str]] | None = None, force: bool = False) -> dict[str, Any]:
     """Run a recipe into a dataset folder, resuming what a previous run finished.
 
     Parameters
@@ -389,7 +439,9 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
     recipe : Recipe
     out_dir : path-like
         The dataset folder (created). A folder of an unfinished run of the same
-        recipe and seed is resumed; one of another recipe is refused.
+        recipe and seed is resumed (its parts verified, damaged ones redone), a
+        finished one rebuilt from its parts; one of another recipe is refused,
+        and so is a non-empty folder that is not a harsim dataset or run.
     synthesize : function or "module:function"
         ``synthesize(job, recipe) -> Sequence``; a top-level importable function.
     workers : int, default=1
@@ -403,6 +455,9 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
         Show a tqdm progress bar on stderr.
     available : mapping, optional
         Source refs per activity (see `plan_jobs`); default `discover_sources`.
+    force : bool, default=False
+        Write into a non-empty folder that is not a harsim dataset (its other
+        files are left alone; a run of another recipe is still refused).
 
     Returns
     -------
@@ -414,24 +469,44 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
 
     Raises
     ------
-    GenerateError, RecipeError
-        Before any work: bad arguments, synthesizer, sources, or a foreign folder.
+    GenerateError, RecipeError, recognizer._io.OutputExistsError
+        Before any work: bad arguments, synthesizer, sources, a run over the
+        recipe's ``[limits]``, or a foreign folder. `NoSequencesError` (a
+        GenerateError) when every job failed: nothing is written then.
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise GenerateError(f"workers must be an int >= 1, got {workers!r}")
     if engine not in ("local", "ray"):
         raise GenerateError(f"engine must be 'local' or 'ray', got {engine!r}")
     synth, synth_name = resolve_synthesizer(synthesize)
+    try:
+        out = check_output(out_dir, kind="dir", force=force, ours=dataset.is_dataset_folder,
+                           what="harsim generate")
+    except OutputExistsError as exc:
+        raise OutputExistsError(f"{exc} (it holds no harsim dataset)") from None
+    except ValueError as exc:
+        raise GenerateError(str(exc)) from None
     jobs = plan_jobs(recipe, discover_sources(recipe) if available is None else available)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GenerateError(f"{out}: cannot create the folder ({exc.strerror or exc})") from None
+    say = functools.partial(print, file=sys.stderr)
     with _lock(out):
-        _claim(out, recipe, synth_name, len(jobs))
         parts = out / dataset.PARTS_DIR
+        stale = _remove_temporaries(out)  # left by a killed run; we hold the lock
+        if stale:
+            say(f"harsim generate: {out}: removed {stale} temporary file{'s' * (stale > 1)} "
+                f"left by an interrupted run")
+        _claim(out, recipe, synth_name, len(jobs))
         parts.mkdir(exist_ok=True)
-        for stale in parts.glob(".*.tmp"):  # left by a killed run; we hold the lock
-            stale.unlink(missing_ok=True)
-        pending = [j for j in jobs if not _finished(out, j)]
+        pending, damaged = [], {}
+        for job in jobs:
+            state = _part_state(out, job)
+            if state is not None:
+                pending.append(job)
+                if state:
+                    damaged[job.sequence_id] = state
         failures: dict[int, dict[str, Any]] = {}
         bar = _progress(total=len(jobs), initial=len(jobs) - len(pending), desc=recipe.name,
                         disable=not progress)
@@ -449,7 +524,17 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
                     bar.write(f"harsim: job {job.index} {job.sequence_id} (seed {job.seed}) failed: "
                               f"{result['error']}\n{result['traceback'].rstrip()}", file=sys.stderr)
                 bar.update(1)
+        if damaged:
+            redone = [i for i in damaged if i not in {f["sequence_id"] for f in failures.values()}]
+            say(f"harsim generate: {out}: redid {len(redone)} damaged part{'s' * (len(redone) != 1)}"
+                + (f": {', '.join(f'{i} ({damaged[i]})' for i in redone)}" if redone else "")
+                + (f" ({len(damaged) - len(redone)} more failed)" if len(redone) < len(damaged) else ""))
         done = [j.sequence_id for j in jobs if j.index not in failures]
+        if not done:
+            listed = [failures[i] for i in sorted(failures)]
+            raise NoSequencesError(f"{out}: every one of the {len(jobs)} jobs failed (the first: "
+                                   f"{listed[0]['sequence_id']}: {listed[0]['error']}); no dataset written",
+                                   listed)
         manifest = {
             "name": recipe.name,
             "seed": recipe.seed,
@@ -462,15 +547,43 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
         return dataset.finalize(out, done, manifest)
 
 
-def _finished(out: Path, job: ClipJob) -> bool:
+def _part_state(out: Path, job: ClipJob) -> str | None:
+    """None: the job's part is there and sound. "": no part (run the job). Else why it is damaged.
+
+    A damaged part (and its sidecar) is deleted here, so a run killed before
+    redoing it does not trust it either.
+    """
     path = dataset.part_path(out, job.sequence_id)
-    if not path.is_file():
-        return False
+    if not path.exists() and not path.is_symlink():
+        return ""
     try:
-        info = dataset.read_part_info(path)
-    except dataset.DatasetError:
-        return False  # unreadable: redo it
-    return info.get("id") == job.sequence_id and info.get("seed") == job.seed
+        info = dataset.verify_part(path)
+        if info.get("id") != job.sequence_id or info.get("seed") != job.seed:
+            reason = f"holds {info.get('id')!r} seed {info.get('seed')!r}"
+        else:
+            return None
+    except dataset.DatasetError as exc:
+        text = str(exc)
+        reason = text[len(str(path)) + 2:] if text.startswith(f"{path}: ") else text
+    for victim in (path, dataset.checksum_path(path)):
+        with contextlib.suppress(FileNotFoundError, IsADirectoryError):
+            victim.unlink()
+    if path.is_dir():
+        raise GenerateError(f"{path}: is a folder where a part belongs; remove it")
+    return reason
+
+
+def _remove_temporaries(out: Path) -> int:
+    """Delete the temporary files of interrupted atomic writes (``.<name>.<random>.tmp``)."""
+    n = 0
+    for folder in (out, out / dataset.PARTS_DIR):
+        if not folder.is_dir():
+            continue
+        for entry in folder.iterdir():
+            if dataset._is_temp_name(entry.name) and entry.is_file():
+                entry.unlink(missing_ok=True)
+                n += 1
+    return n
 
 
 def _claim(out: Path, recipe: Recipe, synth_name: str, n_jobs: int) -> None:
@@ -608,18 +721,28 @@ def build_parser(prog: str = "harsim generate") -> argparse.ArgumentParser:
     p.add_argument("--synthesizer", default=DEFAULT_SYNTHESIZER, metavar="MODULE:FUNCTION",
                    help=f"clip synthesizer (default {DEFAULT_SYNTHESIZER})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true",
+                   help="write into a non-empty folder that is not a harsim dataset")
+    p.add_argument("--max-jobs", type=int, default=None, metavar="N",
+                   help="refuse a run of more jobs (default: the recipe's limits.max_jobs, 100000)")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help="refuse a run of more frames (default: limits.max_frames, 50000000)")
+    p.add_argument("--max-job-memory", type=float, default=None, metavar="GIB",
+                   help="refuse jobs estimated to need more memory (default: limits.max_job_memory_gib, 4)")
     return p
 
 
 def main_generate(argv: list[str] | None = None) -> int:
-    """``harsim generate RECIPE --out DIR [--workers N] [--engine {local,ray}] [--seed N] [--synthesizer M:F]``.
+    """``harsim generate RECIPE --out DIR [--workers N] [--engine {local,ray}] [--seed N] [--synthesizer M:F]
+    [--force] [--max-jobs N] [--max-frames N] [--max-job-memory GIB]``.
 
     Returns
     -------
     int
         0 when every job succeeded, 1 when some failed (the dataset holds the
-        others and the manifest lists the failures), 2 for a bad recipe or
-        arguments (nothing was run), 130 when interrupted (rerun to resume).
+        others and the manifest lists the failures; when all failed, nothing is
+        written), 2 for a bad recipe, output folder or arguments (nothing was
+        run; one line on stderr), 130 when interrupted (rerun to resume).
     """
     args = build_parser().parse_args(argv)
     t0 = time.perf_counter()
@@ -627,10 +750,22 @@ def main_generate(argv: list[str] | None = None) -> int:
         recipe = load_recipe(args.recipe)
         if args.seed is not None:
             recipe = recipe.with_seed(args.seed)
+        if (args.max_jobs, args.max_frames, args.max_job_memory) != (None, None, None):
+            recipe = recipe.with_limits(max_jobs=args.max_jobs, max_frames=args.max_frames,
+                                        max_job_memory_gib=args.max_job_memory)
         manifest = generate(recipe, args.out, args.synthesizer, workers=args.workers,
-                            engine=args.engine, progress=not args.no_progress)
-    except (RecipeError, GenerateError, dataset.DatasetError) as exc:
+                            engine=args.engine, progress=not args.no_progress, force=args.force)
+    except NoSequencesError as exc:
         print(f"harsim generate: error: {exc}", file=sys.stderr)
+        for f in exc.failures:
+            print(f"  failed: job {f['index']} {f['sequence_id']} seed {f['seed']}: {f['error']}", file=sys.stderr)
+        return 1
+    except (RecipeError, GenerateError, dataset.DatasetError, OutputExistsError) as exc:
+        print(f"harsim generate: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"harsim generate: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"harsim generate: interrupted; finished sequences are kept in {args.out}/parts: "

@@ -14,7 +14,7 @@ two-number list ``[lo, hi]`` with ``lo <= hi``, sampled uniformly per clip;
 
     name = "daily-living"            # str, required, not empty
     seed = 2024                      # int >= 0, required (harsim generate --seed overrides it)
-    fps = 30.0                       # float > 0, frame rate of the generated streams
+    fps = 30.0                       # float in (0, 1000], frame rate of the generated streams
     description = ""                 # str
 
     [sources]
@@ -34,7 +34,8 @@ two-number list ``[lo, hi]`` with ``lo <= hi``, sampled uniformly per clip;
     per_activity = 1                 # int >= 1: builtin: clips per subject and activity;
                                      # CAD-60: variants per recorded sequence
     duration_s = [4.0, 8.0]          # range > 0, length of a builtin clip (CAD-60
-                                     # variants keep the recording's length)
+                                     # variants keep the recording's length); at
+                                     # least 2 frames (duration_s lo * fps >= 2)
 
     [perturb]
     speed = [1.0, 1.0]               # range > 0, playback speed factor
@@ -56,7 +57,20 @@ two-number list ``[lo, hi]`` with ``lo <= hi``, sampled uniformly per clip;
 
     [sensor]
     noise = 1.0                      # float >= 0, scale of the Kinect noise model (0 = clean)
-    # any other key is passed to harsim.sensor.KinectConfig and must be one of its fields
+    # any other key is passed to harsim.sensor.KinectConfig and must be one of its
+    # fields, of its type and in its range (checked here, named sensor.<key>), e.g.
+    # p_drop and drop_burst in [0, 1), jitter_rho in [0, 1), latency_frames an int
+    # >= 0, untracked "estimate" or "hold", the switches (drops, bias, ...) true/false
+
+    [limits]                         # the size of the whole run, checked before any work
+    max_jobs = 100000                # int >= 1, sequences (jobs) in the run
+    max_frames = 50000000            # int >= 1, frames in the dataset (an upper estimate)
+    max_job_memory_gib = 4.0         # float > 0, memory one job needs (an estimate)
+    # Not part of the dataset: not in Recipe.to_dict or the fingerprint. The
+    # estimate (`size_estimate`) uses the largest clip (clips.duration_s hi * fps /
+    # perturb.speed lo frames; a CAD-60 recording: its file size / 1600 bytes per
+    # line) and JOB_BYTES_PER_FRAME; harsim generate --max-jobs / --max-frames /
+    # --max-job-memory override them. Too big a run is refused naming the keys.
 
 Examples
 --------
@@ -76,13 +90,14 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Sequence as SequenceABC
 from typing import Any, Mapping
 
 import numpy as np
 
 __all__ = [
-    "Camera", "Clips", "Perturb", "Range", "Recipe", "RecipeError", "Sensor", "Sources",
-    "Subjects", "load_recipe", "parse_recipe",
+    "Camera", "Clips", "Limits", "Perturb", "Range", "Recipe", "RecipeError", "Sensor", "SizeEstimate",
+    "Sources", "Subjects", "check_size", "load_recipe", "parse_recipe", "size_estimate",
 ]
 
 
@@ -115,6 +130,7 @@ class Range:
 # Each dataclass field carries its validation in `metadata`: kind (str, int, float,
 # bool, range, prob, path, names) and bounds. One generic parser reads them all.
 _REQUIRED = object()
+MAX_FPS = 1000.0  # the top-level fps key's bound (a Kinect v1 streams at 30 Hz)
 
 
 def _spec(default: Any, kind: str, *, lo: float | None = None, hi: float | None = None,
@@ -187,12 +203,21 @@ class Sensor:
 
 
 @dataclass(frozen=True)
+class Limits:
+    """Refusal thresholds for the size of a run (see `size_estimate`); not part of the dataset."""
+
+    max_jobs: int = _spec(100_000, "int", lo=1)
+    max_frames: int = _spec(50_000_000, "int", lo=1)
+    max_job_memory_gib: float = _spec(4.0, "float", lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
 class Recipe:
     """A validated recipe. Build it with `load_recipe` or `parse_recipe`."""
 
     name: str = _spec(_REQUIRED, "str")
     seed: int = _spec(_REQUIRED, "int", lo=0)
-    fps: float = _spec(30.0, "float", lo=0.0, lo_open=True)
+    fps: float = _spec(30.0, "float", lo=0.0, hi=MAX_FPS, lo_open=True)
     description: str = _spec("", "str")
     sources: Sources = field(default_factory=Sources)
     subjects: Subjects = field(default_factory=Subjects)
@@ -200,6 +225,8 @@ class Recipe:
     perturb: Perturb = field(default_factory=Perturb)
     camera: Camera = field(default_factory=Camera)
     sensor: Sensor = field(default_factory=Sensor)
+    # How big a run may get: checked before any work, not part of the dataset (to_dict, fingerprint).
+    limits: Limits = field(default_factory=Limits, compare=False)
     # Where it was read from (for messages and relative paths); not part of the recipe.
     path: str | None = field(default=None, compare=False, repr=False)
 
@@ -207,7 +234,7 @@ class Recipe:
         """Plain TOML/JSON-able dict (ranges as lists, cad60 resolved); `parse_recipe` reads it back."""
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
-            if f.name == "path":
+            if f.name in ("path", "limits"):
                 continue
             value = getattr(self, f.name)
             if f.name == "sensor":
@@ -224,6 +251,16 @@ class Recipe:
             raise RecipeError(f"{self.path or self.name}: seed: expected an int >= 0, got {seed!r}")
         return dataclasses.replace(self, seed=int(seed))
 
+    def with_limits(self, **limits: Any) -> "Recipe":
+        """The same recipe with other `Limits` (keys as in ``[limits]``; None keeps a value), validated."""
+        data = {**{f.name: getattr(self.limits, f.name) for f in dataclasses.fields(Limits)},
+                **{k: v for k, v in limits.items() if v is not None}}
+        ctx = _Context(self.path or self.name, Path.cwd())
+        new = _parse_section(ctx, "limits", Limits, data)
+        out = dataclasses.replace(self, limits=new)
+        check_size(out, size_estimate(out, builtin_jobs=_builtin_jobs_at_least(out)))
+        return out
+
     def fingerprint(self) -> str:
         """sha256 of the canonical JSON of `to_dict` (same recipe and seed, same fingerprint)."""
         text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
@@ -232,7 +269,7 @@ class Recipe:
 
 _SECTIONS: dict[str, type] = {
     "sources": Sources, "subjects": Subjects, "clips": Clips,
-    "perturb": Perturb, "camera": Camera, "sensor": Sensor,
+    "perturb": Perturb, "camera": Camera, "sensor": Sensor, "limits": Limits,
 }
 
 
@@ -334,7 +371,141 @@ def parse_recipe(data: Mapping[str, Any], source: str = "<recipe>", *,
         raise ctx.error("sources", "no source: set sources.builtin = true or sources.cad60 = <folder>")
     if sources.cad60_subjects and sources.cad60 is None:
         raise ctx.error("sources.cad60_subjects", "given without sources.cad60")
-    return Recipe(**values, path=source)
+    clips: Clips = values["clips"]
+    if sources.builtin and clips.duration_s.lo * values.get("fps", 30.0) < 2.0:
+        raise ctx.error("clips.duration_s", f"clips from {clips.duration_s.lo:g} s at fps "
+                                            f"{values.get('fps', 30.0):g} have fewer than 2 frames")
+    recipe = Recipe(**values, path=source)
+    _check_sensor_config(ctx, recipe)
+    # the size of the run, as far as it is known without the sources (harsim generate checks it all)
+    check_size(recipe, size_estimate(recipe, builtin_jobs=_builtin_jobs_at_least(recipe)))
+    return recipe
+
+
+def _check_sensor_config(ctx: "_Context", recipe: Recipe) -> None:
+    """Build the job's KinectConfig once here: its range checks, named with the recipe's keys."""
+    if not recipe.sensor.options:
+        return
+    from harsim.sensor import KinectConfig  # noqa: PLC0415 (importable: _kinect_config_fields checked it)
+
+    kwargs = recipe.sensor.config_kwargs()
+    for key, value in [("noise", kwargs["noise"]), *recipe.sensor.options]:
+        try:
+            KinectConfig(**{key: value})
+        except (ValueError, TypeError) as exc:
+            raise ctx.error(f"sensor.{key}", _without_class(str(exc), key)) from None
+    try:
+        KinectConfig(**kwargs, fps=recipe.fps)
+    except (ValueError, TypeError) as exc:
+        raise ctx.error("sensor", _without_class(str(exc), None)) from None
+
+
+def _without_class(message: str, key: str | None) -> str:
+    """``"KinectConfig.p_drop must be in [0, 1), got 2.0"`` -> ``"must be in [0, 1), got 2.0"``."""
+    if key is not None and message.startswith(f"KinectConfig.{key} "):
+        return message[len(f"KinectConfig.{key} "):]
+    return message.replace("KinectConfig.", "sensor.")
+
+
+# --- The size of a run ----------------------------------------------------------------
+JOB_BYTES_PER_FRAME = 32 * 1024
+"""Peak memory of one job per frame of its clip (an upper estimate): measured with
+tracemalloc on the simulator's synthesizer, 16 KB per frame for a fall (physics), 4 KB
+for a clip without physics; doubled for what tracemalloc does not see."""
+READ_BYTES_PER_FRAME = 600
+"""Memory of one frame in a `read_dataset` result (float64 positions and confidences, label)."""
+CAD60_BYTES_PER_LINE = 1600
+"""A CAD-60 sequence file holds about 1,680 bytes per frame (1,663 at least in the real
+data): its frame count is estimated as its size / this, rounded up."""
+
+
+@dataclass(frozen=True)
+class SizeEstimate:
+    """How big a run is: jobs, frames (upper estimates) and memory, before any work."""
+
+    jobs: int
+    frames: int
+    frames_per_job: int
+    job_memory_bytes: int
+    dataset_memory_bytes: int
+    what_per_job: str  # where frames_per_job comes from, with the recipe's key names
+    what_jobs: str
+
+    def describe(self) -> str:
+        return (f"{self.jobs:,} jobs, up to {self.frames:,} frames (at most {self.frames_per_job:,} per "
+                f"sequence), about {self.job_memory_bytes / 2**30:.2f} GiB per job, "
+                f"{self.dataset_memory_bytes / 2**30:.2f} GiB to read the dataset back")
+
+
+def _builtin_frames_per_job(recipe: Recipe) -> int:
+    return int(math.ceil(recipe.clips.duration_s.hi * recipe.fps / recipe.perturb.speed.lo)) + 1
+
+
+def _builtin_jobs_at_least(recipe: Recipe) -> int:
+    """Built-in jobs the recipe makes at least (one activity unless sources.activities lists them)."""
+    if not recipe.sources.builtin:
+        return 0
+    return recipe.subjects.count * recipe.clips.per_activity * max(1, len(recipe.sources.activities))
+
+
+def size_estimate(recipe: Recipe, *, builtin_jobs: int, recorded_bytes: SequenceABC[int] = ()) -> SizeEstimate:
+    """The size of a run from its job counts (no job list is built: any count is fast).
+
+    Parameters
+    ----------
+    recipe : Recipe
+    builtin_jobs : int
+        Jobs of built-in clips (``subjects.count * clips.per_activity`` per activity).
+    recorded_bytes : sequence of int
+        The file size of each CAD-60 recording used (each makes
+        ``clips.per_activity`` jobs).
+
+    Returns
+    -------
+    SizeEstimate
+        Upper estimates: each built-in clip counts ``duration_s hi * fps / speed lo``
+        frames (+1), each recording its size / `CAD60_BYTES_PER_LINE` / speed lo.
+    """
+    per = recipe.clips.per_activity
+    f_builtin = _builtin_frames_per_job(recipe) if builtin_jobs else 0
+    f_rec = [int(math.ceil(b / CAD60_BYTES_PER_LINE / recipe.perturb.speed.lo)) + 1 for b in recorded_bytes]
+    frames = builtin_jobs * f_builtin + per * sum(f_rec)
+    longest = max([f_builtin, *f_rec])
+    if f_rec and max(f_rec) > f_builtin:
+        what = (f"the longest CAD-60 recording, {max(recorded_bytes):,} bytes, at perturb.speed from "
+                f"{recipe.perturb.speed.lo:g}")
+    else:
+        what = (f"clips.duration_s up to {recipe.clips.duration_s.hi:g} s at fps {recipe.fps:g}, "
+                f"perturb.speed from {recipe.perturb.speed.lo:g}")
+    parts = []
+    if builtin_jobs:
+        parts.append(f"{builtin_jobs:,} built-in (subjects.count x clips.per_activity x activities)")
+    if recorded_bytes:
+        parts.append(f"{per * len(recorded_bytes):,} CAD-60 (recordings x clips.per_activity)")
+    return SizeEstimate(jobs=builtin_jobs + per * len(recorded_bytes), frames=frames, frames_per_job=longest,
+                        job_memory_bytes=longest * JOB_BYTES_PER_FRAME,
+                        dataset_memory_bytes=frames * READ_BYTES_PER_FRAME,
+                        what_per_job=what, what_jobs=" + ".join(parts) or "none")
+
+
+def check_size(recipe: Recipe, est: SizeEstimate) -> None:
+    """Refuse a run over `recipe.limits` (`RecipeError` naming the keys); fast for any size."""
+    src = recipe.path or recipe.name
+    lim = recipe.limits
+    if est.jobs > lim.max_jobs:
+        raise RecipeError(f"{src}: size: {est.jobs:,} jobs ({est.what_jobs}) is over limits.max_jobs = "
+                          f"{lim.max_jobs:,}; lower the counts, or raise [limits] max_jobs "
+                          f"(harsim generate --max-jobs)")
+    if est.job_memory_bytes > lim.max_job_memory_gib * 2**30:
+        raise RecipeError(f"{src}: size: one sequence of up to {est.frames_per_job:,} frames ({est.what_per_job}) "
+                          f"needs about {est.job_memory_bytes / 2**30:.3g} GiB, over limits.max_job_memory_gib "
+                          f"= {lim.max_job_memory_gib:g}; shorten the clips, or raise [limits] "
+                          f"max_job_memory_gib (harsim generate --max-job-memory)")
+    if est.frames > lim.max_frames:
+        raise RecipeError(f"{src}: size: up to {est.frames:,} frames in all ({est.jobs:,} jobs of up to "
+                          f"{est.frames_per_job:,} frames; about {est.dataset_memory_bytes / 2**30:.3g} GiB "
+                          f"to read back) is over limits.max_frames = {lim.max_frames:,}; lower the counts "
+                          f"or durations, or raise [limits] max_frames (harsim generate --max-frames)")
 
 
 def _parse_section(ctx: "_Context", name: str, cls: type, data: Mapping[str, Any]) -> Any:

@@ -87,8 +87,10 @@ def test_bad_ids_are_refused(tmp_path):
 def test_write_part_is_atomic(tmp_path, monkeypatch):
     path = D.write_part(make_seq(0), tmp_path)
     assert path == tmp_path / "parts" / "seq-00.parquet"
-    assert sorted(p.name for p in (tmp_path / "parts").iterdir()) == ["seq-00.parquet"]  # no temp left
+    listing = ["seq-00.parquet", "seq-00.parquet.sha256"]
+    assert sorted(p.name for p in (tmp_path / "parts").iterdir()) == listing  # no temp left
     assert D.read_part_info(path)["seed"] == 1000
+    assert D.checksum_path(path).read_text() == f"{sha(path)}  seq-00.parquet\n"
     before = path.read_bytes()
 
     def crash(fd):  # the process dies after writing the bytes, before the rename
@@ -99,8 +101,9 @@ def test_write_part_is_atomic(tmp_path, monkeypatch):
         D.write_part(make_seq(1), tmp_path)
     with pytest.raises(KeyboardInterrupt):
         D.write_part(make_seq(0, T=5), tmp_path)  # a crashing rewrite keeps the old part whole
-    assert sorted(p.name for p in (tmp_path / "parts").iterdir()) == ["seq-00.parquet"]
+    assert sorted(p.name for p in (tmp_path / "parts").iterdir()) == listing
     assert path.read_bytes() == before
+    assert D.verify_part(path)["id"] == "seq-00"
 
 
 def test_finalize_is_byte_identical(tmp_path, monkeypatch):
@@ -157,14 +160,17 @@ def test_read_dataset_errors_name_the_file(tmp_path):
         D.read_dataset(tmp_path)
     table = pq.read_table(tmp_path / "moved.parquet").drop_columns(["R_FOOT_conf"])
     pq.write_table(table, tmp_path / "frames.parquet")
+    with pytest.raises(D.DatasetError, match=r"frames\.parquet: damaged: its sha256 .* does not match "
+                                             r"the manifest's frames_sha256"):
+        D.read_dataset(tmp_path)
     with pytest.raises(D.DatasetError, match=r"frames\.parquet: not the harsim frame schema: "
                                              r"missing columns \['R_FOOT_conf'\]"):
-        D.read_dataset(tmp_path)
+        D.read_dataset(tmp_path, verify=False)
     table = pq.read_table(tmp_path / "moved.parquet")
     table = table.set_column(1, "frame", table.column("frame").cast(pa.float64()))
     pq.write_table(table, tmp_path / "frames.parquet")
     with pytest.raises(D.DatasetError, match=r"wrong types \['frame \(double, expected int32\)'\]"):
-        D.read_dataset(tmp_path)
+        D.read_dataset(tmp_path, verify=False)
     (tmp_path / "manifest.json").write_text("{")
     with pytest.raises(D.DatasetError, match=r"manifest\.json: not valid JSON"):
         D.read_dataset(tmp_path)
@@ -186,8 +192,11 @@ def test_export_cad60_reads_back(tmp_path):
         assert b.activity == seq.activity and b.n_frames == seq.n_frames
         np.testing.assert_allclose(b.positions, seq.positions.astype(np.float32), atol=6e-5)
         np.testing.assert_allclose(b.confidence, seq.confidence)
-    with pytest.raises(D.DatasetError, match="not empty"):
-        D.export_cad60(seqs, tmp_path / "cad")
+    again = D.export_cad60(seqs[:2], tmp_path / "cad")  # its own export: rewritten, the extra file gone
+    assert [p.relative_to(tmp_path / "cad").as_posix() for p in again] == \
+        ["data1/0000000002.txt", "data2/0000000001.txt"]
+    assert sorted(s.meta["id"] for s in cad60.read_dataset(tmp_path / "cad")) == ["0000000001", "0000000002"]
+    assert not (tmp_path / "cad" / "data2" / "0000000003.txt").exists()
 
 
 def test_export_cad60_keeps_other_activity_names(tmp_path):
@@ -202,8 +211,24 @@ def test_export_cli(tmp_path, capsys):
     build(tmp_path / "ds", [make_seq(0, "drinking water", "s01"), make_seq(1, "falling", "s02")])
     assert D.main_export([str(tmp_path / "ds"), "--to", "pyskl", "--out", str(tmp_path / "a.pkl")]) == 0
     assert D.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "cad")]) == 0
-    assert D.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "cad")]) == 1
-    assert "not empty" in capsys.readouterr().err
+    assert D.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "cad")]) == 0
+    assert D.main_export([str(tmp_path / "ds"), "--to", "pyskl", "--out", str(tmp_path / "a.pkl")]) == 0
+    capsys.readouterr()
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    (tmp_path / "other.pkl").write_bytes(pickle.dumps({"split": {}, "annotations": []}))
+    for target, to in (("foreign", "cad60"), ("other.pkl", "pyskl"), ("ds/manifest.json", "cad60"),
+                       ("foreign", "pyskl")):
+        assert D.main_export([str(tmp_path / "ds"), "--to", to, "--out", str(tmp_path / target)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("harsim export: error: ") and err.count("\n") == 1 and target in err
+    assert (tmp_path / "foreign" / "notes.txt").read_text() == "mine"
+    assert D.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "foreign"),
+                          "--force"]) == 0
+    assert (tmp_path / "foreign" / "notes.txt").read_text() == "mine"
+    assert len(cad60.read_dataset(tmp_path / "foreign", strict=False)) == 2
+    assert D.main_export([str(tmp_path / "ds"), "--to", "pyskl", "--out", str(tmp_path / "other.pkl"),
+                          "--force"]) == 0
 
 
 def test_export_pyskl_layout_and_splits(tmp_path):

@@ -172,9 +172,13 @@ def test_bad_synthesizers_fail_before_any_work(smoke, tmp_path):
     assert not (tmp_path / "a").exists()
 
 
-def test_wrong_return_is_a_job_failure(smoke, tmp_path):
-    m = run(smoke, tmp_path / "out", "builtins:dict")
-    assert m["counts"]["failures"] == 6 and "TypeError" in m["failures"][0]["error"]
+def test_wrong_return_is_a_job_failure_and_no_empty_dataset_is_written(smoke, tmp_path):
+    from harsim.generate import NoSequencesError
+
+    with pytest.raises(NoSequencesError, match="every one of the 6 jobs failed") as err:
+        run(smoke, tmp_path / "out", "builtins:dict")
+    assert len(err.value.failures) == 6 and "TypeError" in err.value.failures[0]["error"]
+    assert not (tmp_path / "out" / D.MANIFEST_FILE).exists() and not (tmp_path / "out" / D.FRAMES_FILE).exists()
 
 
 def _cad60_recipe(tmp_path: Path) -> Path:
