@@ -8,6 +8,7 @@ back by ``recognizer predict`` and by the online recognizer.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import asdict, dataclass
@@ -19,7 +20,8 @@ import numpy as np
 from ._io import atomic_savez
 from .features import MinMaxNormalizer
 from .forest import DEForestClassifier
-from .selection import SelectionConfig, StreamConfig, Windows, sequence_sliding_windows, sequence_windows
+from .selection import (SelectionConfig, StreamConfig, Windows, n_features, sequence_sliding_windows,
+                        sequence_windows)
 from .skeleton import Sequence
 from .validate import (ModelFileError, bool_scalar, config_from_json, int_scalar, json_scalar, read_npz,
                        real_array)
@@ -238,9 +240,11 @@ class ActivityModel:
             raise ModelFileError(path, f"unknown key(s) {extra} in a version {version} model file")
         config = config_from_json(SelectionConfig, json_scalar(f, "selection_config", path), path,
                                   "selection_config")
-        stream = None
+        stream, absent = None, []
         if "stream_config" in f:
-            stream = config_from_json(StreamConfig, json_scalar(f, "stream_config", path), path, "stream_config")
+            data = json_scalar(f, "stream_config", path)
+            stream = config_from_json(StreamConfig, data, path, "stream_config")
+            absent = [k.name for k in dataclasses.fields(StreamConfig) if k.name not in data]
         normalize = bool_scalar(f, "normalize", path)
         has = ("normalizer.min" in f, "normalizer.max" in f)
         if has[0] != has[1]:
@@ -254,6 +258,13 @@ class ActivityModel:
             model = cls(config, forest, normalize=normalize, stream=stream)
         except (TypeError, ValueError) as exc:
             raise ModelFileError(path, str(exc)) from None
+        want = stream.n_features if stream is not None else n_features(config)
+        if forest.n_features_in_ != want:
+            raise ModelFileError(path, f"forest.n_features_in is {forest.n_features_in_} but the "
+                                       f"{'stream_config' if stream is not None else 'selection_config'} "
+                                       f"windows have {want} features"
+                                       + (f" (it lacks the later stream_config field(s) {absent}: written by an "
+                                          f"older version)" if absent else ""))
         if normalize:
             lo = real_array(f, "normalizer.min", path)
             hi = real_array(f, "normalizer.max", path)
