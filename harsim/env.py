@@ -57,11 +57,23 @@ info
     ``fall_onset_s`` (of the scenario's fall, -1.0 without one),
     ``fall_answered`` (an alert was given during the current fall).
 reset options
-    ``scenario``: a `harsim.scenario.Scenario` or a seed int (`draw_scenario`);
-    ``noise``: factor on the recipe's sensor noise (0 = exact joints);
-    ``duration_s``: length of a drawn scenario. Without ``scenario`` one is
+    ``scenario``: a `harsim.scenario.Scenario` (of at least 2 frames) or a
+    seed int >= 0 (`draw_scenario`); ``noise``: factor on the recipe's sensor
+    noise, a finite number in [0, `MAX_NOISE`] (0 = exact joints);
+    ``duration_s``: length of a drawn scenario, a finite number of seconds
+    giving at least `MIN_FRAMES` frames at 30 Hz (0.05 s: one step needs two
+    frames) and at most `MAX_DURATION_S` (1 h). Without ``scenario`` one is
     drawn from ``self.np_random`` (from ``range(n_scenarios)`` when
     ``n_scenarios`` is set, so that the scenario cache makes resets cheap).
+    Any other name, a bool, a string, NaN / inf or a value out of range is
+    refused at reset (ValueError naming the option); the constructor's
+    ``duration_s`` and ``noise`` follow the same rules.
+Actions
+    An integer in ``0..4`` (`ACTIONS`): a Python int, a numpy integer scalar
+    or a 0-d integer array (what SB3 and Gymnasium's vector envs pass). Bools
+    (``Discrete.contains(True)`` is true in Gymnasium), floats (also 2.0),
+    strings, other arrays and out-of-range values are refused (ValueError
+    naming the action): see `check_action`.
 Rendering
     ``render_mode="rgb_array"``: the humanoid drawn by MuJoCo from the Kinect's
     pose (`harsim.render.Renderer`, with the scenario's furniture where its plan
@@ -98,10 +110,12 @@ from gymnasium import spaces
 
 from recognizer.skeleton import N_JOINTS
 
-from .scenario import FALLING, Scenario, ScenarioCache, Transitions, draw_scenario, resolve_recipe, CACHE_DIR
+from .scenario import (FALLING, Scenario, ScenarioCache, SimulatedScenario, Transitions, draw_scenario,
+                       resolve_recipe, CACHE_DIR)
 
 __all__ = ["ActivityStreamEnv", "AssistiveRobotEnv", "AssistiveRobotV1Env", "V1Layout", "ACTIONS", "RESPONSES",
-           "RESPONSE_ACTIONS", "Rewards", "response_for", "default_fall_detector"]
+           "RESPONSE_ACTIONS", "Rewards", "response_for", "default_fall_detector", "check_action",
+           "check_reset_options", "MIN_FRAMES", "MAX_DURATION_S", "MAX_NOISE"]
 
 #: The robot's responses, in action order.
 ACTIONS: tuple[str, ...] = ("wait", "greet", "follow", "assist", "alert")
@@ -118,6 +132,94 @@ RESPONSES: dict[str, str] = {
 }
 
 JOINT_LIMIT_M = 10.0
+SCENARIO_FPS = 30.0       # the rate draw_scenario plans at (the env's default)
+MIN_FRAMES = 2            # a step moves from one frame to the next: an episode needs two
+MAX_DURATION_S = 3600.0   # one drawn scenario: 108,000 frames, ~0.1 GB simulated
+MAX_NOISE = 100.0         # factor on the recipe's sensor noise
+
+
+def check_action(action, n: int = len(ACTIONS)) -> int:
+    """``action`` as an int in ``0..n-1``; anything else raises ValueError naming it.
+
+    Accepted: a Python int, a numpy integer scalar, a 0-d integer array.
+    Refused: bools (Python and numpy), floats (2.0 too), strings, arrays of
+    another shape or dtype, out-of-range values.
+    """
+    value = action
+    if isinstance(value, np.ndarray):
+        if value.ndim != 0 or value.dtype.kind not in "iu":
+            raise ValueError(f"action must be an integer in 0..{n - 1} ({', '.join(ACTIONS[:n])}), got an "
+                             f"array of {value.dtype} with shape {value.shape}: {action!r}")
+        value = value[()]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"action must be an integer in 0..{n - 1} ({', '.join(ACTIONS[:n])}), got "
+                         f"{action!r} of type {type(action).__name__}")
+    a = int(value)
+    if not 0 <= a < n:
+        raise ValueError(f"action must be in 0..{n - 1} ({', '.join(ACTIONS[:n])}), got {action!r}")
+    return a
+
+
+def _real(name: str, value) -> float:
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a number, got {value!r} of type {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return v
+
+
+def check_noise(value, name: str = "options['noise']") -> float:
+    """The noise factor as a float in [0, MAX_NOISE]; ValueError naming ``name`` otherwise."""
+    v = _real(name, value)
+    if not 0.0 <= v <= MAX_NOISE:
+        raise ValueError(f"{name} must be in [0, {MAX_NOISE:g}] (a factor on the recipe's sensor noise), "
+                         f"got {value!r}")
+    return v
+
+
+def check_duration(value, name: str = "options['duration_s']") -> float:
+    """A scenario length in seconds giving MIN_FRAMES..MAX_DURATION_S; ValueError naming ``name`` otherwise."""
+    v = _real(name, value)
+    lo = (MIN_FRAMES - 0.5) / SCENARIO_FPS
+    if round(v * SCENARIO_FPS) < MIN_FRAMES or v > MAX_DURATION_S:
+        raise ValueError(f"{name} must give at least {MIN_FRAMES} frames at {SCENARIO_FPS:g} Hz (>= {lo:.3f} s; "
+                         f"an episode steps from frame to frame) and be at most {MAX_DURATION_S:g} s, "
+                         f"got {value!r}")
+    return v
+
+
+def check_reset_options(options: Mapping[str, Any] | None, known=frozenset({"scenario", "noise", "duration_s"})
+                        ) -> dict[str, Any]:
+    """Reset options checked (names and values); returns a new dict with ``noise`` / ``duration_s`` as floats.
+
+    ValueError (one line, naming the option) for an unknown name or a bad
+    value; ``scenario`` must be a `Scenario` of at least MIN_FRAMES frames or
+    a seed int >= 0.
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise ValueError(f"reset: options must be a dict, got {type(options).__name__}")
+    opts = dict(options)
+    unknown = sorted(map(repr, set(opts) - set(known)))
+    if unknown:
+        raise ValueError(f"reset: unknown options {', '.join(unknown)}; known: {sorted(known)}")
+    if "noise" in opts:
+        opts["noise"] = check_noise(opts["noise"])
+    if "duration_s" in opts:
+        opts["duration_s"] = check_duration(opts["duration_s"])
+    if "scenario" in opts and opts["scenario"] is not None:
+        sc = opts["scenario"]
+        if isinstance(sc, Scenario):
+            if sc.n_frames < MIN_FRAMES:
+                raise ValueError(f"options['scenario'] has {sc.n_frames} frame(s); an episode needs "
+                                 f"at least {MIN_FRAMES}")
+        elif isinstance(sc, (bool, np.bool_)) or not isinstance(sc, (int, np.integer)) or sc < 0:
+            raise ValueError(f"options['scenario'] must be a Scenario or a seed int >= 0, got {sc!r}")
+    return opts
 
 
 def response_for(activity: str) -> str:
@@ -193,8 +295,8 @@ class ActivityStreamEnv(gym.Env):
             raise ValueError(f"n_scenarios must be a positive int or None, got {n_scenarios!r}")
         self.render_mode = render_mode
         self.recipe = recipe
-        self.duration_s = float(duration_s)
-        self.noise = float(noise)
+        self.duration_s = check_duration(duration_s, "duration_s")
+        self.noise = check_noise(noise, "noise")
         self.activities = None if activities is None else tuple(activities)
         self.transitions = transitions
         self.n_scenarios = None if n_scenarios is None else int(n_scenarios)
@@ -238,13 +340,10 @@ class ActivityStreamEnv(gym.Env):
         return sc
 
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
+        options = check_reset_options(options, _RESET_OPTIONS)
         super().reset(seed=seed)
-        options = dict(options or {})
-        unknown = sorted(set(options) - _RESET_OPTIONS)
-        if unknown:
-            raise ValueError(f"reset: unknown options {unknown}; known: {sorted(_RESET_OPTIONS)}")
-        noise = float(options.get("noise", self.noise))
-        duration_s = float(options.get("duration_s", self.duration_s))
+        noise = options.get("noise", self.noise)
+        duration_s = options.get("duration_s", self.duration_s)
         scenario = self._scenario(options.get("scenario"), duration_s)
         sim = self.cache.get(scenario, self.recipe, noise=noise)
         self._load(scenario, sim, noise)
@@ -303,9 +402,7 @@ class ActivityStreamEnv(gym.Env):
     def step(self, action):
         if self.scenario is None:
             raise RuntimeError("step() before reset()")
-        a = int(action)
-        if not 0 <= a < len(ACTIONS):
-            raise ValueError(f"action must be in 0..{len(ACTIONS) - 1}, got {action!r}")
+        a = check_action(action)
         t = self._t
         if t >= self._T - 1:
             raise RuntimeError("step() after the end of the episode: call reset()")
@@ -424,12 +521,13 @@ class AssistiveRobotEnv(gym.Env):
         return self._env.classes
 
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
+        check_reset_options(options, _RESET_OPTIONS)  # before any state changes (the stream checks again)
         super().reset(seed=seed)
         # the stream gets its seed from this env's generator: one seed drives both
         return self._env.reset(seed=int(self.np_random.integers(0, 2 ** 63)), options=options)
 
     def step(self, action):
-        return self._env.step(action)
+        return self._env.step(check_action(action))
 
     def render(self):
         return self._env.render()
@@ -715,9 +813,12 @@ class AssistiveRobotV1Env(gym.Env):
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
         from .seeds import SPLITS
 
-        super().reset(seed=seed)
-        options = dict(options or {})
+        options = check_reset_options(options, _RESET_OPTIONS | {"simulated"})
         sim = options.pop("simulated", None)
+        if sim is not None and not (isinstance(sim, SimulatedScenario) and "scenario" in sim.sequence.meta):
+            raise ValueError(f"options['simulated'] must be a harsim.scenario.SimulatedScenario (from "
+                             f"harsim.scenario.simulate or a pool), got {type(sim).__name__}")
+        super().reset(seed=seed)
         base = self.stream
         if sim is None and "scenario" not in options:
             if self.scenarios is not None:
@@ -741,8 +842,8 @@ class AssistiveRobotV1Env(gym.Env):
         return self._obs(0), self._annotate(info, 0)
 
     def step(self, action):
-        _, reward, terminated, truncated, info = self.stream.step(action)
-        a = int(action)
+        a = check_action(action)
+        _, reward, terminated, truncated, info = self.stream.step(a)
         if a != WAIT:
             self._last_action, self._action_frame = a, self.stream.frame - 1
         t = self.stream.frame

@@ -68,7 +68,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numba import njit
 
-from .env import ACTIONS, ActivityStreamEnv, AssistiveRobotEnv
+from .env import ACTIONS, ActivityStreamEnv, AssistiveRobotEnv, check_reset_options
 from .scenario import ScenarioCache
 
 __all__ = ["ActivityStreamVectorEnv", "AssistiveRobotVectorEnv", "PoolCache", "pool_cache"]
@@ -420,12 +420,9 @@ class ActivityStreamVectorEnv(VectorEnv):
         seen before is copied from memory, a new one goes through the single env's own reset."""
         env = self.envs[i]
         s = self._stream(env)
-        opts = dict(options or {})
-        unknown = sorted(set(opts) - _RESET_OPTIONS)
-        if unknown:
-            raise ValueError(f"reset: unknown options {unknown}; known: {sorted(_RESET_OPTIONS)}")
-        noise = float(opts.get("noise", s.noise))
-        duration_s = float(opts.get("duration_s", s.duration_s))
+        opts = check_reset_options(options, _RESET_OPTIONS)
+        noise = opts.get("noise", s.noise)
+        duration_s = opts.get("duration_s", s.duration_s)
         self._install(i, self._draw(env, s, seed, opts, noise, duration_s))
 
     def _draw(self, env, s, seed, opts, noise: float, duration_s: float) -> _Episode:
@@ -513,8 +510,13 @@ class ActivityStreamVectorEnv(VectorEnv):
             raise RuntimeError("step() before reset()")
         n = self.num_envs
         a = np.asarray(actions)
+        if not isinstance(actions, np.ndarray) and a.ndim == 1 and not all(
+                isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_)) for x in actions):
+            a = np.asarray(actions, dtype=object)   # a list mixing bools or floats into ints: refused below
         if a.shape != (n,) or a.dtype.kind not in "iu":
-            raise ValueError(f"actions must be an int array of shape ({n},), got {a.dtype} {a.shape}")
+            raise ValueError(f"actions must be an integer array of shape ({n},) with values in "
+                             f"0..{len(ACTIONS) - 1} (no bools, floats or strings), got {a.dtype} {a.shape}: "
+                             f"{_short(actions)}")
         a = a.astype(np.int64, copy=False)
         mode = self.autoreset_mode
         active = self._all
@@ -687,6 +689,11 @@ def _row(obs, i: int):
     if isinstance(obs, dict):
         return {k: v[i] for k, v in obs.items()}
     return obs[i]
+
+
+def _short(value, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _only(info: dict[str, Any], n: int, rows: np.ndarray) -> dict[str, Any]:

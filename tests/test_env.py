@@ -340,3 +340,82 @@ def test_decision_points_sum_rewards_and_count_frames(v1):
             break
     assert total_frames == len(per_frame) and total_reward == pytest.approx(sum(per_frame))
     assert ends[:-1] == [p for p in points if p < len(per_frame)][:len(ends) - 1]
+
+
+# --------------------------------------------------------------------------- issue 8: inputs
+BAD_ACTIONS = [True, False, np.bool_(True), 2.7, 2.0, np.float64(1.0), "3", b"1", None, [1], (1,),
+               np.array([1]), np.array([[0]]), np.array(1.0), np.array(True), np.array("1"), 5, -1, np.int64(9),
+               np.uint8(200), 2 ** 70]
+GOOD_ACTIONS = [0, 4, np.int64(3), np.int32(2), np.uint8(1), np.array(2), np.array(4, np.uint16)]
+
+
+@pytest.mark.parametrize("env_id", IDS + ("harsim/AssistiveRobot-v1",))
+@pytest.mark.filterwarnings("ignore:.*out of date.*:DeprecationWarning")
+def test_only_integer_actions_in_the_space_are_accepted(env_id):
+    env = gym.make(env_id, duration_s=2.0)
+    env.reset(seed=0, options={"scenario": 7})
+    base = env.unwrapped
+    base = getattr(base, "stream", base)         # v0 / v1: the frame counter is the stream's
+    frame = base.frame
+    for action in BAD_ACTIONS:
+        with pytest.raises(ValueError, match="action") as info:
+            env.step(action)
+        message = str(info.value)
+        assert "\n" not in message and (repr(action)[:20] in message or "array" in message), message
+        assert base.frame == frame, f"{action!r} moved the episode"
+    for action in GOOD_ACTIONS:
+        env.step(action)
+    assert base.frame == frame + len(GOOD_ACTIONS)
+    env.close()
+
+
+BAD_OPTIONS = [
+    ({"speed": 2}, "unknown options 'speed'"),
+    ({"duration_s": float("nan")}, "duration_s"),
+    ({"duration_s": float("inf")}, "duration_s"),
+    ({"duration_s": -3.0}, "duration_s"),
+    ({"duration_s": 0.0}, "duration_s"),
+    ({"duration_s": 0.04}, "at least 2 frames"),      # one frame: no step possible
+    ({"duration_s": 1e7}, "at most 3600"),
+    ({"duration_s": "5"}, "duration_s"),
+    ({"duration_s": True}, "duration_s"),
+    ({"noise": float("nan")}, "noise"),
+    ({"noise": -0.5}, "noise"),
+    ({"noise": "1"}, "noise"),
+    ({"noise": 1e9}, "noise"),
+    ({"scenario": -1}, "scenario"),
+    ({"scenario": 2.5}, "scenario"),
+    ({"scenario": True}, "scenario"),
+    ({"scenario": "7"}, "scenario"),
+    ({"scenario": Scenario((Segment("still", "still", 0, 1),), seed=0)}, "scenario"),
+]
+
+
+@pytest.mark.parametrize("env_id", IDS + ("harsim/AssistiveRobot-v1",))
+@pytest.mark.filterwarnings("ignore:.*out of date.*:DeprecationWarning")
+def test_bad_reset_options_are_refused_naming_the_option(env_id):
+    env = gym.make(env_id, duration_s=2.0)
+    env.reset(seed=0)          # gymnasium's passive checker needs its first reset to succeed
+    for options, words in BAD_OPTIONS:
+        with pytest.raises(ValueError, match="options|duration_s|noise|scenario") as info:
+            env.reset(seed=0, options=options)
+        assert words in str(info.value) and "\n" not in str(info.value), (options, str(info.value))
+    # the shortest episode that can step: 2 frames (0.05 s at 30 Hz)
+    env.reset(seed=0, options={"scenario": 3, "duration_s": 0.05})
+    _, _, terminated, truncated, _ = env.step(0)
+    assert terminated or truncated
+    env.close()
+
+
+def test_v1_simulated_option_must_be_a_simulated_scenario():
+    env = gym.make("harsim/AssistiveRobot-v1", duration_s=2.0)
+    with pytest.raises(ValueError, match="simulated"):
+        env.reset(options={"simulated": "scenario.npz"})
+    env.close()
+
+
+def test_constructor_duration_and_noise_are_checked():
+    for kw, word in (({"duration_s": float("nan")}, "duration_s"), ({"duration_s": 0.01}, "duration_s"),
+                     ({"noise": -1.0}, "noise")):
+        with pytest.raises(ValueError, match=word):
+            ActivityStreamEnv(**kw)

@@ -196,3 +196,27 @@ def test_async_fork_after_kernels_in_the_parent(cache):
         assert reward.shape == (2,) and list(info["frame"]) == [3, 3]
     finally:
         venv.close()
+
+
+@pytest.mark.parametrize("actions", [np.array([True, False]), np.array([1.0, 2.0]), np.array([2.7, 0]),
+                                     np.array(["1", "2"]), [True, 0], [1, 2.0], np.array([[0, 1]]),
+                                     np.array(1), np.array([0, -1]), np.array([0, 5]), np.array([0, 2 ** 40])])
+def test_bad_actions_are_refused_naming_them(cache, actions):
+    venv = gym.make_vec(ACTIVITY_STREAM_ID, 2, **kwargs(cache))
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="actions") as info:
+        venv.step(actions)
+    assert "\n" not in str(info.value)
+    obs, *_ = venv.step([0, np.int64(1)])        # a list of ints is fine; nothing moved before
+    assert obs["joints"].shape[0] == 2
+    venv.close()
+
+
+@pytest.mark.parametrize("options, word", [({"duration_s": float("nan")}, "duration_s"),
+                                           ({"duration_s": 0.03}, "duration_s"), ({"noise": -1}, "noise"),
+                                           ({"scenario": 1.5}, "scenario")])
+def test_bad_reset_options_are_refused_naming_them(cache, options, word):
+    venv = gym.make_vec(ACTIVITY_STREAM_ID, 2, **kwargs(cache))
+    with pytest.raises(ValueError, match=word):
+        venv.reset(options=options)
+    venv.close()
