@@ -405,14 +405,19 @@ def _parquet_file(source: Any, path: str | os.PathLike) -> pq.ParquetFile:
     try:
         return pq.ParquetFile(source)
     except Exception as exc:  # noqa: BLE001 - pyarrow raises many kinds on a damaged file
-        raise DatasetError(f"{path}: not a readable Parquet file ({type(exc).__name__}: {exc})") from None
+        raise DatasetError(f"{path}: not a readable Parquet file ({_one_line(exc)})") from None
 
 
 def _read_table(pf: pq.ParquetFile, path: str | os.PathLike) -> pa.Table:
     try:
         return pf.read()
     except Exception as exc:  # noqa: BLE001 - e.g. a ZSTD or Thrift error inside a damaged page
-        raise DatasetError(f"{path}: damaged Parquet data ({type(exc).__name__}: {exc})") from None
+        raise DatasetError(f"{path}: damaged Parquet data ({_one_line(exc)})") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    """``Type: message`` on one line (pyarrow's messages span several)."""
+    return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
 def _part_entry(schema: pa.Schema, path: str | os.PathLike) -> dict[str, Any]:
@@ -727,7 +732,7 @@ def read_dataset(folder: str | os.PathLike, *, verify: bool = True) -> list[Sequ
     except DatasetError:
         raise
     except (ValueError, TypeError, pa.ArrowException) as exc:
-        raise DatasetError(f"{path}: {exc}") from None
+        raise DatasetError(f"{path}: {' '.join(str(exc).split())}") from None
     by_id = {e["id"]: e for e in manifest.get("sequences", [])}
     got_ids = [s.meta["id"] for s in sequences]
     if got_ids != list(manifest.get("sequence_ids", [])):

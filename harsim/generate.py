@@ -526,8 +526,9 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
                 bar.update(1)
         if damaged:
             redone = [i for i in damaged if i not in {f["sequence_id"] for f in failures.values()}]
+            shown = ", ".join(f"{i} ({damaged[i]})" for i in redone[:5]) + (", ..." if len(redone) > 5 else "")
             say(f"harsim generate: {out}: redid {len(redone)} damaged part{'s' * (len(redone) != 1)}"
-                + (f": {', '.join(f'{i} ({damaged[i]})' for i in redone)}" if redone else "")
+                + (f": {shown}" if redone else "")
                 + (f" ({len(damaged) - len(redone)} more failed)" if len(redone) < len(damaged) else ""))
         done = [j.sequence_id for j in jobs if j.index not in failures]
         if not done:
