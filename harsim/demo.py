@@ -43,9 +43,11 @@ def targets(out, recipe_name: str) -> dict[str, Path]:
 
 
 def _dataset_ours(folder: Path) -> bool:
-    # a folder harsim generate started (run.json) or finished (manifest.json); generate itself then
-    # refuses a run of another recipe or seed
-    return (folder / "run.json").is_file() or (folder / "manifest.json").is_file()
+    # a folder harsim generate started or finished (harsim.dataset.is_dataset_folder); generate itself
+    # then refuses a run of another recipe or seed
+    from .dataset import is_dataset_folder
+
+    return is_dataset_folder(folder)
 
 
 def check_targets(out, recipe_name: str, *, force: bool = False) -> dict[str, Path]:
@@ -79,7 +81,8 @@ def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | 
     t = check_targets(out, recipe.name, force=force)
     folder = t["dataset"]
     t0 = time.perf_counter()
-    manifest = generate(recipe, folder, "harsim.synth:synthesize_clip", workers=workers, progress=progress)
+    manifest = generate(recipe, folder, "harsim.synth:synthesize_clip", workers=workers, progress=progress,
+                        force=force)
     t_gen = time.perf_counter() - t0
     seqs = read_dataset(folder)
     subjects = sorted({s.meta["subject"] for s in seqs})
