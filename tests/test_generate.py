@@ -237,3 +237,71 @@ def test_jobs_are_plain_values(smoke):
     assert ClipJob(**job.to_dict()) == job
     assert job.kind == "builtin" and job.source_name == "brush-a" and job.source_path(smoke) is None
     assert job.rng().integers(1 << 30) == np.random.default_rng(job.seed).integers(1 << 30)
+
+
+# --- issue 8: outputs never clobber, the size is checked before any work ----------------------
+def test_out_must_be_new_empty_or_a_harsim_dataset(tmp_path, capsys):
+    recipe = _cad60_recipe(tmp_path)
+    base = [str(recipe), "--no-progress", "--synthesizer", "gen_support:synthesize", "--out"]
+    a_file = tmp_path / "a-file"
+    a_file.write_text("x")
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("mine")
+    for target in (a_file, a_file / "below", foreign):
+        assert main_generate(base + [str(target)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("harsim generate: error: ") and err.count("\n") == 1, err
+        assert str(target) in err
+    assert "pass --force" in err and (foreign / "thesis.tex").read_text() == "mine"
+    assert sorted(p.name for p in foreign.iterdir()) == ["thesis.tex"]
+    assert main_generate(base + [str(foreign), "--force"]) == 0
+    assert (foreign / "thesis.tex").read_text() == "mine" and (foreign / "manifest.json").is_file()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main_generate(base + [str(empty)]) == 0
+    first = digest(empty)
+    assert main_generate(base + [str(empty)]) == 0  # its own dataset: rebuilt, same bytes
+    assert digest(empty) == first
+    (empty / "manifest.json").unlink()
+    (empty / "frames.parquet").unlink()
+    assert main_generate(base + [str(empty)]) == 0  # an unfinished run (run.json, parts): resumed
+    assert digest(empty) == first
+
+
+def test_size_is_checked_from_the_counts_before_any_folder_is_made(smoke, tmp_path, capsys):
+    import tracemalloc
+
+    wide = parse_recipe({**smoke.to_dict(), "subjects": {"count": 40_000}}, source="wide.toml")
+    assert wide.limits.max_jobs == 100_000  # 40,000 jobs per activity pass the load-time check
+    tracemalloc.start()
+    try:
+        with pytest.raises(RecipeError, match=r"wide\.toml: size: 120,000 jobs .* over limits\.max_jobs"):
+            run(wide, tmp_path / "out")  # 3 activities: refused before the job list is built
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20 * 2**20 and not (tmp_path / "out").exists()
+    recipe = _cad60_recipe(tmp_path)
+    args = [str(recipe), "--no-progress", "--synthesizer", "gen_support:synthesize", "--out", str(tmp_path / "o")]
+    assert main_generate(args + ["--max-jobs", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "size: 4 jobs (4 CAD-60 (recordings x clips.per_activity)) is over limits.max_jobs = 3" in err
+    assert main_generate(args + ["--max-frames", "3"]) == 2  # 4 empty recording files: 1 frame each
+    assert "up to 4 frames in all (4 jobs of up to 1 frames; " in capsys.readouterr().err
+    assert main_generate(args + ["--max-job-memory", "-1"]) == 2
+    assert "limits.max_job_memory_gib: must be > 0" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+    assert main_generate(args + ["--max-jobs", "4"]) == 0
+
+
+def test_cad60_recordings_are_sized_from_their_files(tmp_path):
+    from harsim.generate import discover_sources, estimate_run
+
+    cad = gen_support.fake_cad60(tmp_path / "cad")
+    (cad / "data1" / "0512164500.txt").write_bytes(b"x" * 1600 * 300)
+    r = parse_recipe({"name": "c", "seed": 3, "sources": {"builtin": False, "cad60": str(cad)},
+                      "clips": {"per_activity": 2}, "perturb": {"speed": [0.5, 1.0]}})
+    est = estimate_run(r, discover_sources(r))
+    assert (est.jobs, est.frames_per_job) == (8, 601) and est.frames == 2 * (601 + 3 * 1)
+    assert est.job_memory_bytes == 601 * 32 * 1024

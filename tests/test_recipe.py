@@ -209,3 +209,87 @@ def test_equal_recipes_compare_equal_whatever_their_path():
     a = parse_recipe(minimal(), source="a.toml")
     b = parse_recipe(minimal(), source="b.toml")
     assert a == b and a.fingerprint() == b.fingerprint() and isinstance(a, Recipe)
+
+
+# --- issue 8: every [sensor] value and the size of the run, checked at load -----------------
+@pytest.mark.parametrize("key, value, words", [
+    ("p_drop", 2.0, "must be in [0, 1), got 2.0"),
+    ("p_drop", 1.0, "must be in [0, 1)"),
+    ("p_drop", -0.1, "must be in [0, 1)"),
+    ("drop_burst", 1.0, "must be in [0, 1)"),
+    ("jitter_rho", 1.0, "must be in [0, 1)"),
+    ("outlier_prob", 1.5, "must be in [0, 1]"),
+    ("holt_smoothing", 1.0, "must be in [0, 1)"),
+    ("quantum", 0.0, "must be in (0, inf]"),
+    ("bias_sd", -1.0, "must be in [0, inf]"),
+    ("axial_a", float("nan"), "got nan"),
+    ("lateral_px", float("inf"), "got inf"),
+    ("latency_frames", -5, "must be an integer >= 0, got -5"),
+    ("latency_frames", 2.0, "expected an int"),
+    ("untracked", "blur", "must be 'hold' or 'estimate', got 'blur'"),
+    ("untracked", 3, "expected a string"),
+    ("drops", "yes", "expected true or false"),
+    ("holt_filter", 0, "expected true or false"),
+])
+def test_sensor_values_are_checked_at_load_with_the_recipes_key(key, value, words):
+    with pytest.raises(RecipeError) as err:
+        parse_recipe(minimal(sensor={key: value}), source="r.toml")
+    msg = str(err.value)
+    assert msg.startswith(f"r.toml: sensor.{key}: ") and words in msg, msg
+    assert "KinectConfig" not in msg and "\n" not in msg
+
+
+def test_sensor_values_in_range_are_kept():
+    r = parse_recipe(minimal(sensor={"p_drop": 0.0, "latency_frames": 0, "untracked": "hold",
+                                     "jitter_rho": 0.0, "holt_filter": True}))
+    assert dict(r.sensor.options)["untracked"] == "hold" and parse_recipe(r.to_dict()) == r
+
+
+@pytest.mark.parametrize("data, words", [
+    (minimal(subjects={"count": 100_000_000}),
+     ["size: 100,000,000 jobs", "subjects.count", "limits.max_jobs = 100,000", "--max-jobs"]),
+    (minimal(clips={"duration_s": [1e9, 1e9]}),
+     ["size: one sequence of up to 30,000,000,001 frames", "clips.duration_s up to 1e+09 s",
+      "limits.max_job_memory_gib = 4", "--max-job-memory"]),
+    (minimal(clips={"duration_s": [4.0, 8.0]}, perturb={"speed": [1e-6, 1.0]}),
+     ["size: one sequence of up to", "perturb.speed from 1e-06"]),
+    (minimal(fps=1e9), ["fps: must be <= 1000"]),
+    (minimal(subjects={"count": 20_000}, clips={"per_activity": 5, "duration_s": [60.0, 100.0]}),
+     ["size: up to 300,", "frames in all", "limits.max_frames = 50,000,000", "GiB to read back"]),
+    (minimal(limits={"max_frames": 500}), ["limits.max_frames = 500;", "up to 964 frames in all"]),
+    (minimal(clips={"duration_s": [0.01, 0.05]}), ["clips.duration_s: clips from 0.01 s at fps 30 have fewer than 2"]),
+])
+def test_too_big_runs_are_refused_at_load(data, words):
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        with pytest.raises(RecipeError) as err:
+            parse_recipe(data, source="r.toml")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    msg = str(err.value)
+    assert msg.startswith("r.toml: ") and "\n" not in msg
+    assert all(w in msg for w in words), msg
+    assert peak < 20 * 2**20  # refused from the counts: nothing big was allocated first
+
+
+def test_limits_are_configurable_and_not_part_of_the_dataset():
+    base = parse_recipe(minimal())
+    assert (base.limits.max_jobs, base.limits.max_frames, base.limits.max_job_memory_gib) == \
+        (100_000, 50_000_000, 4.0)
+    big = parse_recipe(minimal(subjects={"count": 200_000}, clips={"duration_s": [2.0, 2.0]},
+                               limits={"max_jobs": 1_000_000, "max_frames": 100_000_000}))
+    assert big.limits.max_jobs == 1_000_000 and "limits" not in big.to_dict()
+    same = parse_recipe(minimal(limits={"max_frames": 10_000}))
+    assert same == base and same.fingerprint() == base.fingerprint()
+    assert base.with_limits(max_frames=10_000).limits.max_frames == 10_000
+    with pytest.raises(RecipeError, match=r"limits\.max_frames = 10; "):
+        base.with_limits(max_frames=10)
+    with pytest.raises(RecipeError, match=r"limits\.max_job_memory_gib: must be > 0"):
+        base.with_limits(max_job_memory_gib=0.0)
+    with pytest.raises(RecipeError, match=r"limits\.max_jobs: expected an int"):
+        parse_recipe(minimal(limits={"max_jobs": 1.5}))
+    with pytest.raises(RecipeError, match=r"limits\.max_rows: unknown key"):
+        parse_recipe(minimal(limits={"max_rows": 1}))
