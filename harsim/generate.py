@@ -499,6 +499,8 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
             say(f"harsim generate: {out}: removed {stale} temporary file{'s' * (stale > 1)} "
                 f"left by an interrupted run")
         _claim(out, recipe, synth_name, len(jobs))
+        if parts.exists() and not parts.is_dir():
+            raise GenerateError(f"{parts}: is a file where the dataset's parts folder belongs; remove it")
         parts.mkdir(exist_ok=True)
         pending, damaged = [], {}
         for job in jobs:
@@ -567,10 +569,9 @@ def _part_state(out: Path, job: ClipJob) -> str | None:
         text = str(exc)
         reason = text[len(str(path)) + 2:] if text.startswith(f"{path}: ") else text
     for victim in (path, dataset.checksum_path(path)):
-        with contextlib.suppress(FileNotFoundError, IsADirectoryError):
-            victim.unlink()
-    if path.is_dir():
-        raise GenerateError(f"{path}: is a folder where a part belongs; remove it")
+        if victim.is_dir() and not victim.is_symlink():
+            raise GenerateError(f"{victim}: is a folder where a file of the dataset belongs; remove it")
+        victim.unlink(missing_ok=True)
     return reason
 
 

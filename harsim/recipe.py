@@ -319,6 +319,8 @@ def load_recipe(path: str | os.PathLike) -> Recipe:
         raise RecipeError(f"{path}: not a UTF-8 text file") from None
     except tomllib.TOMLDecodeError as exc:
         raise RecipeError(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise RecipeError(f"{path}: not a usable TOML file: nested too deeply") from None
     return parse_recipe(data, source=str(path), base_dir=path.resolve().parent)
 
 

@@ -293,3 +293,13 @@ def test_limits_are_configurable_and_not_part_of_the_dataset():
         parse_recipe(minimal(limits={"max_jobs": 1.5}))
     with pytest.raises(RecipeError, match=r"limits\.max_rows: unknown key"):
         parse_recipe(minimal(limits={"max_rows": 1}))
+
+
+def test_pathological_toml_is_a_clean_error(tmp_path):
+    deep = tmp_path / "deep.toml"
+    deep.write_text('name = "x"\nseed = 1\ndescription = ' + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(RecipeError, match=r"deep\.toml: not a usable TOML file: nested too deeply"):
+        load_recipe(deep)
+    (tmp_path / "folder.toml").mkdir()
+    with pytest.raises(RecipeError, match=r"folder\.toml: cannot read the recipe"):
+        load_recipe(tmp_path / "folder.toml")
