@@ -94,6 +94,7 @@ EXTRA_ACTIVITIES: tuple[str, ...] = ("still", "random")
 _KNOWN = frozenset(ACTIVITIES) | frozenset(EXTRA_ACTIVITIES)
 
 _ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+_MAX_ID = 200  # characters of a sequence id (its file name <id>.txt must fit the file system's 255)
 _SUBJECT_RE = re.compile(r"data\d+")
 
 # --- Column layout (0-based) -------------------------------------------------
@@ -332,7 +333,14 @@ def read_labels(folder: str | os.PathLike, *, strict: bool = True) -> dict[str, 
         if strict and activity not in _KNOWN:
             raise Cad60FormatError(label_path, n, f"unknown activity {activity!r}; "
                                                   f"known: {sorted(_KNOWN)}")
-        if not (folder / f"{seq_id}.txt").is_file():
+        if len(seq_id) > _MAX_ID:
+            raise Cad60FormatError(label_path, n, f"sequence id of {len(seq_id)} characters (at most {_MAX_ID}): "
+                                                  f"{seq_id[:20]!r}...")
+        try:
+            exists = (folder / f"{seq_id}.txt").is_file()
+        except OSError as exc:  # e.g. a name the file system refuses
+            raise Cad60FormatError(label_path, n, f"cannot look for {seq_id}.txt: {exc.strerror or exc}") from None
+        if not exists:
             raise Cad60FormatError(label_path, n, f"labels {seq_id}.txt, which does not exist "
                                                   f"in {folder}")
         labels[seq_id] = activity

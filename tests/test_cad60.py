@@ -206,6 +206,7 @@ def test_read_labels_tolerates_missing_comma_and_blank_lines(tmp_path, synthetic
     ("0000000001,drinking water,\n0000000002,drinking water,\n0000000003,drinking water,\n",
      3, ["0000000003.txt", "does not exist"]),
     ("0000000001,drinking water,\n0000000001,drinking water,\n", 2, ["twice"]),
+    ("0000000001,drinking water,\n" + "9" * 400 + ",drinking water,\n", 2, ["400 characters", "at most 200"]),
 ])
 def test_read_labels_errors_name_file_and_line(tmp_path, synthetic_sequence, text, line, words):
     folder = _subject_folder(tmp_path, synthetic_sequence, labels_text=text)
