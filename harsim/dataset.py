@@ -55,11 +55,12 @@ Checksums
 ---------
 Every part has a sha256 sidecar; `finalize` builds ``frames.parquet`` only
 from parts that match theirs, and the manifest records ``parts_sha256`` (per
-sequence id), ``frames_sha256`` and ``manifest_sha256`` (the sha256 of the
-manifest's canonical JSON without that key: sorted keys, no spaces).
+sequence id), ``frames_sha256`` and, as its last key, ``manifest_sha256``: the
+sha256 of ``manifest.json``'s own bytes with that value's 64 hex digits set to
+``0`` (`manifest_digest`).
 `read_dataset` and the exports check the manifest and ``frames.parquet``
 against them by default (``verify=False`` skips it), so one flipped bit
-anywhere in ``frames.parquet`` or in a value of ``manifest.json`` is an error
+anywhere in ``frames.parquet`` or ``manifest.json`` is an error
 naming the file; every read error names the file. Manifests of format 1
 (before checksums) carry ``frames_sha256`` only; it is still checked.
 """
@@ -571,9 +572,13 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
                 "frames_sha256": digest, "sequence_ids": ids, "sequences": entries,
                 "parts_sha256": part_digests})
     out.pop(_MANIFEST_DIGEST_KEY, None)
-    out[_MANIFEST_DIGEST_KEY] = manifest_digest(out)
-    text = json.dumps(out, indent=2, ensure_ascii=False, allow_nan=False) + "\n"
-    _atomic_write_bytes(folder / MANIFEST_FILE, text.encode("utf-8"))
+    out[_MANIFEST_DIGEST_KEY] = _BLANK_DIGEST  # last: the sha256 of the file with these zeros
+    text = (json.dumps(out, indent=2, ensure_ascii=False, allow_nan=False) + "\n").encode("utf-8")
+    out[_MANIFEST_DIGEST_KEY] = manifest_digest(text)
+    blank = f'"{_MANIFEST_DIGEST_KEY}": "{_BLANK_DIGEST}"'.encode("ascii")
+    head, _, tail = text.rpartition(blank)
+    signed = f'"{_MANIFEST_DIGEST_KEY}": "{out[_MANIFEST_DIGEST_KEY]}"'.encode("ascii")
+    _atomic_write_bytes(folder / MANIFEST_FILE, head + signed + tail)
     return out
 
 
@@ -581,11 +586,18 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
 _MANIFEST_DIGEST_KEY = "manifest_sha256"
 
 
-def manifest_digest(manifest: Mapping[str, Any]) -> str:
-    """sha256 of the manifest's canonical JSON without ``manifest_sha256`` (sorted keys, no spaces)."""
-    body = {k: v for k, v in manifest.items() if k != _MANIFEST_DIGEST_KEY}
-    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+_BLANK_DIGEST = "0" * 64
+
+
+def manifest_digest(text: bytes) -> str:
+    """The ``manifest_sha256`` of a manifest file: the sha256 of its bytes with the digest's 64 hex
+    digits (the last ``"manifest_sha256": "..."`` in the file) replaced by zeros."""
+    marker = f'"{_MANIFEST_DIGEST_KEY}": "'.encode("ascii")
+    at = text.rfind(marker)
+    if at < 0:
+        return hashlib.sha256(text).hexdigest()
+    start = at + len(marker)
+    return hashlib.sha256(text[:start] + _BLANK_DIGEST.encode("ascii") + text[start + 64:]).hexdigest()
 
 
 def read_manifest(folder: str | os.PathLike, *, verify: bool = True) -> dict[str, Any]:
@@ -630,7 +642,7 @@ def read_manifest(folder: str | os.PathLike, *, verify: bool = True) -> dict[str
         if not isinstance(want, str) or not _HEX64.fullmatch(want):
             raise DatasetError(f"{path}: {_MANIFEST_DIGEST_KEY}: missing or not a sha256 "
                                f"(pass verify=False / --no-verify to read it anyway)")
-        if manifest_digest(manifest) != want:
+        if manifest_digest(raw) != want:
             raise DatasetError(f"{path}: damaged or edited: its content does not match its "
                                f"{_MANIFEST_DIGEST_KEY} (pass verify=False / --no-verify to read it anyway)")
     _check_manifest(manifest, path)
