@@ -10,6 +10,15 @@ Figures: ``fit_ratio`` = DE fit seconds / sklearn fit seconds (target <= 1.0),
 ``predict_latency_ratio`` = DE single-window latency / sklearn ``predict_proba``
 on one row (target <= 0.01). Compile time is measured apart: once with an
 empty numba cache in a fresh interpreter, once loading from the cache.
+
+Loading (issue 8: model files are untrusted input, read and validated in full):
+``load_validate_ms`` = `DEForestClassifier.load` of the fitted 100-tree forest
+(read without pickle, CRC-checked, every array and tree checked; target well
+under 50 ms), ``validate_ms`` = the checks alone
+(`recognizer.validate.check_forest_arrays`), ``model_load_ms`` = the same
+forest in an `ActivityModel` file, and ``default_*_load_ms`` = the cached
+default recognizers of harsim when present (not trained here). Best of
+``--load-repeats``. ``--load-only`` fits the DE forest once and measures loading only.
 """
 
 from __future__ import annotations
@@ -81,12 +90,58 @@ def latency_us(fn, n: int) -> float:
     return statistics.median(samples) / 1000.0
 
 
+def load_timings(de, repeats: int) -> dict:
+    """Best-of-``repeats`` load + validation times (ms) of ``de`` saved, and of harsim's cached defaults."""
+    import tempfile
+
+    from recognizer.forest import _PARAM_NAMES
+    from recognizer.model import ActivityModel
+    from recognizer.validate import check_forest_arrays, read_npz
+
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = de.save(Path(tmp) / "forest.npz")
+        DEForestClassifier.load(path)
+        out["load_validate_ms"] = 1e3 * best_of(lambda: DEForestClassifier.load(path), repeats)
+        arrays = read_npz(path)
+        out["validate_ms"] = 1e3 * best_of(lambda: check_forest_arrays(arrays, path, param_names=_PARAM_NAMES),
+                                           repeats)
+        model = ActivityModel(SelectionConfig(approach=2), de).save(Path(tmp) / "model.npz")
+        out["model_load_ms"] = 1e3 * best_of(lambda: ActivityModel.load(model), repeats)
+        out["forest_nodes"] = int(de.tree_offsets_[-1])
+        out["forest_file_bytes"] = path.stat().st_size
+    try:
+        from harsim.stream_model import stream_model_path
+        from harsim.wrappers import MODEL_DIR, TRAINING_SETTINGS, _settings_key
+    except ImportError:
+        return out
+    for name, p in (("default_model", MODEL_DIR / f"default-{_settings_key(TRAINING_SETTINGS)}.npz"),
+                    ("default_stream_model", stream_model_path())):
+        if p.is_file():
+            ActivityModel.load(p)
+            n = repeats if p.stat().st_size < 50e6 else max(1, repeats // 5)
+            out[f"{name}_load_ms"] = 1e3 * best_of(lambda: ActivityModel.load(p), n)
+            out[f"{name}_bytes"] = p.stat().st_size
+    return out
+
+
+def print_load_timings(t: dict) -> None:
+    print(f"load     DE forest ({t['forest_nodes']} nodes, {t['forest_file_bytes']} bytes) load + validate "
+          f"{t['load_validate_ms']:.1f} ms (target well under 50), checks alone {t['validate_ms']:.1f} ms, "
+          f"as an ActivityModel {t['model_load_ms']:.1f} ms")
+    for name in ("default_model", "default_stream_model"):
+        if f"{name}_load_ms" in t:
+            print(f"load     harsim {name} ({t[name + '_bytes'] / 1e6:.0f} MB) {t[name + '_load_ms']:.0f} ms")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="CAD-60 folder (default: $CAD60_DIR or ../shared/data/cad60)")
     ap.add_argument("--location", default="office", choices=list(LOCATIONS))
     ap.add_argument("--test-subject", default="data1")
     ap.add_argument("--repeats", type=int, default=3, help="fits per forest (best is kept)")
+    ap.add_argument("--load-repeats", type=int, default=20, help="loads per file timed (best is kept)")
+    ap.add_argument("--load-only", action="store_true", help="fit the DE forest once, measure loading only")
     ap.add_argument("--json", help="write the figures here")
     args = ap.parse_args(argv)
 
@@ -100,6 +155,15 @@ def main(argv=None) -> int:
     X, y = fold_training_set(Path(data), args.location, args.test_subject)
     print(f"training set: {args.location}, test subject {args.test_subject}: {X.shape[0]} windows x "
           f"{X.shape[1]} features, {len(set(y))} classes")
+
+    if args.load_only:
+        de = DEForestClassifier(random_state=0, n_jobs=1).fit(X, y)
+        timings = load_timings(de, args.load_repeats)
+        print_load_timings(timings)
+        if args.json:
+            atomic_write_json(args.json, timings)
+            print(f"wrote {args.json}")
+        return 0
 
     t0 = time.perf_counter()
     DEForestClassifier(n_estimators=2, random_state=0, n_jobs=1).fit(X[:50], y[:50]).predict_proba_one(X[0])
@@ -132,6 +196,7 @@ def main(argv=None) -> int:
         "sklearn_nodes_per_tree": sk_nodes,
         "threads": 1,
         "cpu_count": os.cpu_count(),
+        **load_timings(de, args.load_repeats),
     }
     print(f"fit      DE forest {de_fit:8.3f} s   sklearn RF {sk_fit:8.3f} s   ratio {out['fit_ratio']:.3f} "
           f"(target <= 1.0)")
@@ -139,6 +204,7 @@ def main(argv=None) -> int:
           f"(target <= 0.01; one window)")
     print(f"nodes per tree: DE {de_nodes:.1f}, sklearn {sk_nodes:.1f}; numba compile {compile_seconds:.2f} s "
           f"(empty cache), {cached_compile_seconds:.2f} s (from cache)")
+    print_load_timings(out)
     if args.json:
         atomic_write_json(args.json, out)
         print(f"wrote {args.json}")

@@ -32,9 +32,12 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import io
 import json
 import math
 import os
+import re
+import struct
 import zipfile
 from pathlib import Path
 from typing import Any, Mapping
@@ -52,6 +55,7 @@ MAX_NPZ_BYTES = 1 << 30
 MAX_JSON_BYTES = 1 << 20
 
 _INT32_MAX = 2**31 - 1
+_CHUNK = 1 << 18
 
 
 class ModelFileError(ValueError):
@@ -105,16 +109,43 @@ def _open_checked(path: Path, what: str, limit: int) -> int:
     return st.st_size
 
 
+# the header numpy writes for plain arrays; anything else goes through numpy's own parser
+_HEADER = re.compile(r"\{'descr': '([<>|=]?[a-zA-Z][0-9]*)', 'fortran_order': (True|False), "
+                     r"'shape': \(((?:[0-9]+, ?)*[0-9]*)\), \} *\n")
+
+
 def _read_header(member) -> tuple[tuple[int, ...], bool, np.dtype]:
-    version = np.lib.format.read_magic(member)
+    """(shape, fortran_order, dtype) of a .npy member, read like numpy does (a fast path for the
+    headers numpy writes, numpy's parser for the rest)."""
+    magic = member.read(8)
+    if len(magic) != 8 or magic[:6] != b"\x93NUMPY":
+        raise ValueError("not a .npy array (bad magic)")
+    version = (magic[6], magic[7])
     if version == (1, 0):
-        return np.lib.format.read_array_header_1_0(member)
+        size = struct.unpack("<H", member.read(2))[0]
+    elif version in ((2, 0), (3, 0)):
+        size = struct.unpack("<I", member.read(4))[0]
+    else:
+        raise ValueError(f"unsupported .npy format version {version}")
+    if size > 10000:
+        raise ValueError(f"a .npy header of {size} bytes")
+    header = member.read(size)
+    if len(header) != size:
+        raise ValueError("truncated .npy header")
+    m = _HEADER.fullmatch(header.decode("latin1" if version < (3, 0) else "utf8"))
+    if m:
+        shape = tuple(int(x) for x in m.group(3).replace(" ", "").split(",") if x)
+        return shape, m.group(2) == "True", np.dtype(m.group(1))
+    fake = io.BytesIO(magic + (struct.pack("<H", size) if version == (1, 0) else struct.pack("<I", size)) + header)
+    np.lib.format.read_magic(fake)
+    if version == (1, 0):
+        return np.lib.format.read_array_header_1_0(fake)
     if version == (2, 0):
-        return np.lib.format.read_array_header_2_0(member)
+        return np.lib.format.read_array_header_2_0(fake)
     reader = getattr(np.lib.format, "_read_array_header", None)
-    if version == (3, 0) and reader is not None:
-        return reader(member, version)
-    raise ValueError(f"unsupported .npy format version {version}")
+    if reader is None:
+        raise ValueError(f"unsupported .npy format version {version}")
+    return reader(fake, version)
 
 
 def read_npz(path: str | os.PathLike, *, what: str = "model") -> dict[str, np.ndarray]:
@@ -181,8 +212,8 @@ def _read_members(fh, path: Path, what: str) -> dict[str, np.ndarray]:
                 if nbytes:
                     view = memoryview(flat.view(np.uint8))
                     got = 0
-                    while got < nbytes:
-                        n = member.readinto(view[got:])
+                    while got < nbytes:   # in chunks that stay in cache (one big read copies thrice)
+                        n = member.readinto(view[got:got + _CHUNK])
                         if not n:
                             raise ModelFileError(path, f"{key}: truncated array data")
                         got += n

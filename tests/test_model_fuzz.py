@@ -550,14 +550,7 @@ def run_case(case: dict, loader: str, rows: dict, classes: list[str]) -> str:
     from recognizer.forest import DEForestClassifier
     from recognizer.model import ActivityModel
 
-    path, expect = Path(case["path"]), case["expect"]
-    arrays = None
-    if loader == "DEForestClassifier.from_arrays" or case["family"] in ("forest", "model", "agent"):
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {kk: z[kk] for kk in z.files}
-        except Exception:  # noqa: BLE001 - numpy cannot read it: the loaders must refuse it on their own
-            arrays = None
+    path, expect, arrays = Path(case["path"]), case["expect"], case["arrays"]
     if loader == "DEForestClassifier.from_arrays" and arrays is None:
         return "n/a"
     prefix = "forest." if case["family"] == "model" else ""
@@ -618,9 +611,17 @@ def main(manifest: str, base: str) -> int:
     classes = json.loads((b / "classes.json").read_text())
     out = []
     for case in cases:
+        arrays = None               # the arrays as numpy reads them (None: numpy cannot either)
+        if case["family"] != "params":
+            try:
+                with np.load(case["path"], allow_pickle=False) as z:
+                    arrays = {kk: z[kk] for kk in z.files}
+            except Exception:  # noqa: BLE001 - then the loaders must refuse it on their own
+                arrays = None
         for loader in LOADERS[case["family"]]:
             print(f"{case['path']} {loader}", file=sys.stderr, flush=True)   # the last line names a crash
-            out.append({**case, "loader": loader, "outcome": run_case(case, loader, rows, classes)})
+            outcome = run_case({**case, "arrays": arrays}, loader, rows, classes)
+            out.append({**case, "loader": loader, "outcome": outcome})
     print(json.dumps(out))
     return 0
 
@@ -686,11 +687,23 @@ def _one_clean_line(proc, name: str, code: int) -> None:
 
 
 def test_recognizer_predict_refuses_bad_models(base, tmp_path):
-    for label, path in _bad_files(base, tmp_path).items():
-        proc = subprocess.run([sys.executable, "-m", "recognizer.cli", "predict", "--model", str(path),
-                               "--data", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, env=_env(),
-                              timeout=120)
-        _one_clean_line(proc, path.name, 1)
+    bad = list(_bad_files(base, tmp_path).values())
+    argv = lambda p: ["predict", "--model", str(p), "--data", str(tmp_path)]  # noqa: E731
+    # one real process end to end: exit code and stderr as a user sees them
+    proc = subprocess.run([sys.executable, "-m", "recognizer.cli", *argv(bad[0])], capture_output=True, text=True,
+                          cwd=ROOT, env=_env(), timeout=120)
+    _one_clean_line(proc, bad[0].name, 1)
+    _in_one_process("recognizer.cli", [argv(p) for p in bad[1:]], [p.name for p in bad[1:]], _env())
+
+
+def _in_one_process(module: str, runs: list[list[str]], names: list[str], env: dict) -> None:
+    """Each argv through ``module.main`` in one subprocess (a crash fails): rc 1, one line naming the file."""
+    proc = subprocess.run([sys.executable, "-c", _CLI_SNIPPET.replace("harsim.cli", module), json.dumps(runs)],
+                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-800:]
+    for argv, name, (rc, err) in zip(runs, names, json.loads(proc.stdout.strip().splitlines()[-1])):
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert rc == 1 and "Traceback" not in err and len(lines) == 1 and name in lines[0], (argv, rc, err)
 
 
 _CLI_SNIPPET = """
@@ -722,17 +735,8 @@ def test_evaluate_agent_refuses_bad_recognizers_and_agents(base, tmp_path):
     runs += [["evaluate-agent", "--agent", "learned", "--model", str(p), "--recognizer", str(base / "model.npz"),
               *common] for p in agents]
     env = {**_env(), "HARSIM_CACHE": str(tmp_path / "cache")}
-    # one real process end to end: exit code and stderr as a user sees them
-    proc = subprocess.run([sys.executable, "-m", "harsim.cli", *runs[0]], capture_output=True, text=True,
-                          cwd=ROOT, env=env, timeout=300)
-    _one_clean_line(proc, bad["out-of-range child"].name, 1)
-    proc = subprocess.run([sys.executable, "-c", _CLI_SNIPPET, json.dumps(runs[1:])], capture_output=True,
-                          text=True, cwd=ROOT, env=env, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-800:]
-    for argv, (rc, err) in zip(runs[1:], json.loads(proc.stdout.strip().splitlines()[-1])):
-        name = Path(argv[argv.index("--model") + 1] if "--model" in argv else argv[argv.index("--recognizer") + 1]).name
-        lines = [ln for ln in err.splitlines() if ln.strip()]
-        assert rc == 1 and "Traceback" not in err and len(lines) == 1 and name in lines[0], (argv, rc, err)
+    names = [Path(r[r.index("--model") + 1] if "--model" in r else r[r.index("--recognizer") + 1]).name for r in runs]
+    _in_one_process("harsim.cli", runs, names, env)
 
 
 def test_missing_files_keep_file_not_found_semantics(tmp_path):
