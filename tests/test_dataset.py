@@ -262,3 +262,36 @@ def test_manifest_is_plain_json(tmp_path):
     m = build(tmp_path, [make_seq(0, arr=np.zeros(3), n=np.int64(4))])
     on_disk = json.loads((tmp_path / "manifest.json").read_text())
     assert on_disk == m and on_disk["sequences"][0]["meta"] == {"n": 4}
+
+
+def test_an_interrupted_cad60_export_is_recognised_and_redone(tmp_path, monkeypatch):
+    seqs = [make_seq(0, "drinking water", "s01"), make_seq(1, "falling", "s02")]
+    real = D.cad60.write_dataset
+
+    def dies(*args, **kwargs):  # killed after the id map, before any sequence file
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(D.cad60, "write_dataset", dies)
+    with pytest.raises(KeyboardInterrupt):
+        D.export_cad60(seqs, tmp_path / "cad")
+    assert [p.name for p in (tmp_path / "cad").iterdir()] == [D.ID_MAP_FILE]
+    monkeypatch.setattr(D.cad60, "write_dataset", real)
+    (tmp_path / "cad" / "data1").mkdir()
+    (tmp_path / "cad" / "data1" / "mine.txt").write_text("kept")  # not the export's: left alone
+    assert len(D.export_cad60(seqs, tmp_path / "cad")) == 2
+    assert (tmp_path / "cad" / "data1" / "mine.txt").read_text() == "kept"
+    assert len(cad60.read_dataset(tmp_path / "cad", strict=False)) == 2
+
+
+def test_pyskl_export_is_recognised_without_unpickling(tmp_path):
+    out = tmp_path / "a.pkl"
+    D.export_pyskl([make_seq(0)], out)
+    with open(out, "rb") as f:
+        assert next(iter(pickle.load(f))) == "harsim"
+    assert D._is_pyskl_export(out)
+    for data in (b"", b"garbage", pickle.dumps({"split": {}, "harsim": "pyskl-export"}),
+                 pickle.dumps({"harsim": "other"}), pickle.dumps(["harsim", "pyskl-export"])):
+        out.write_bytes(data)
+        assert not D._is_pyskl_export(out)
+        with pytest.raises(D.OutputExistsError, match="pass --force"):
+            D.export_pyskl([make_seq(0)], out)
