@@ -20,7 +20,7 @@ from pathlib import Path
 
 from recognizer._io import atomic_write_json
 from recognizer.cad60 import default_data_dir, read_dataset
-from recognizer.cli import EVALUATE_KEYS, check_json_target, check_plot_targets
+from recognizer.cli import EVALUATE_KEYS, check_json_target, check_plot_targets, one_line_warnings
 from recognizer.evaluate import EvalConfig, confusion_paths, evaluate_cad60, format_report, plot_confusions
 from recognizer.outputs import marked
 from recognizer.selection import SelectionConfig
@@ -79,6 +79,11 @@ def format_change(with_aug: dict, without: dict) -> str:
 
 
 def main_evaluate(argv: list[str] | None = None) -> int:
+    with one_line_warnings("harsim evaluate"):
+        return _main_evaluate(argv)
+
+
+def _main_evaluate(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harsim evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="CAD-60 folder (default: $CAD60_DIR or ../shared/data/cad60)")

@@ -753,6 +753,13 @@ from the physics onset, clipped at 0; one already on before the segment does not
 
 
 def main_stream_eval(argv: list[str] | None = None) -> int:
+    from recognizer.cli import one_line_warnings
+
+    with one_line_warnings("harsim stream-eval"):
+        return _main_stream_eval(argv)
+
+
+def _main_stream_eval(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="harsim stream-eval", epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="The stream benchmark: seeded scenarios scored per frame on the recognizer's current\n"

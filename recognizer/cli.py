@@ -233,18 +233,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv=None) -> int:
+def one_line_warnings(prog: str):
+    """A context in which each warning prints as one line ``<prog>: warning: <message>`` on stderr."""
     import warnings
 
+    ctx = warnings.catch_warnings()
+
+    class _Ctx:
+        def __enter__(self):
+            ctx.__enter__()
+
+            def show(message, category, filename, lineno, file=None, line=None):
+                print(f"{prog}: warning: {message}", file=sys.stderr)
+
+            warnings.showwarning = show
+            return self
+
+        def __exit__(self, *exc):
+            return ctx.__exit__(*exc)
+
+    return _Ctx()
+
+
+def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     prog = f"recognizer {args.command}"
-
-    def show(message, category, filename, lineno, file=None, line=None):  # one line per warning
-        print(f"{prog}: warning: {message}", file=sys.stderr)
-
     try:
-        with warnings.catch_warnings():
-            warnings.showwarning = show
+        with one_line_warnings(prog):
             return args.func(args)
     except (ValueError, OSError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)

@@ -54,3 +54,19 @@ def test_train_accepts_own_activity_names(tmp_path):
     model = tmp_path / "own.npz"
     assert main(["train", "--data", str(tmp_path / "own"), "--out", str(model)]) == 0
     assert main(["predict", "--model", str(model), "--data", str(tmp_path / "own" / "data1")]) == 0
+
+
+def test_warnings_are_one_line(folder, tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy)
+    first = sorted((copy / "data1").glob("1*.txt"))[0]
+    shutil.copy(first, copy / "data1" / "0000000042.txt")           # a file the label file does not list
+    model = tmp_path / "m.npz"
+    assert main(["train", "--data", str(folder), "--out", str(model)]) == 0
+    capsys.readouterr()
+    assert main(["predict", "--model", str(model), "--data", str(copy)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"recognizer predict: warning: {copy / 'data1'}: 1 sequence file not listed in "
+                   "activityLabel.txt, skipped: 0000000042.txt"], err
