@@ -68,7 +68,7 @@ import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 from gymnasium.vector import AutoresetMode  # noqa: E402
 
-from recognizer._io import atomic_write_json  # noqa: E402
+from recognizer.outputs import check_report, write_report  # noqa: E402
 from harsim.envs_registry import ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID, register_envs  # noqa: E402
 
 TARGETS = {"activity_stream_sps": 20_000, "assistive_robot_sps": 5_000, "vector_native_sps": 1_000_000}
@@ -214,7 +214,15 @@ def main(argv=None) -> int:
     ap.add_argument("--native-scenarios", type=int, default=64, help="distinct scenarios of its pool")
     ap.add_argument("--native-steps", type=int, default=256_000, help="env steps timed (all streams)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--force", action="store_true", help="overwrite --json even if this bench did not write it")
     args = ap.parse_args(argv)
+    if args.json:
+        try:
+            check_report(args.json, "bench/env.py", force=args.force,
+                         legacy_keys=("async_fork_ok", "numba_threading_layer", "humanoid_v5_sps"))
+        except ValueError as exc:
+            print(f"bench/env.py: error: {exc}", file=sys.stderr)
+            return 2
     register_envs()
     kw = {"duration_s": args.duration_s, "n_scenarios": args.scenarios}
     out: dict = {"steps": args.steps, "duration_s": args.duration_s, "n_scenarios": args.scenarios,
@@ -294,7 +302,7 @@ def main(argv=None) -> int:
           f"{out['recognizer_pass_s']:.3f} s for the recognizer; default model {out['default_model_s']:.1f} s")
     print(f"  Humanoid-v5: {out['humanoid_v5_note']}")
     if args.json:
-        atomic_write_json(args.json, out)
+        write_report(args.json, out, "bench/env.py")
     return 0
 
 

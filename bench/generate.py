@@ -49,7 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import mujoco  # noqa: E402
 import numba  # noqa: E402
 
-from recognizer._io import atomic_write_json  # noqa: E402
+from recognizer.outputs import check_report, write_report  # noqa: E402
 from harsim import motions, perturb  # noqa: E402
 from harsim.body import Body  # noqa: E402
 from harsim.occlusion import CONTAIN_TOL, BodyOcclusion, body_geomgroups  # noqa: E402
@@ -195,7 +195,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU")
     ap.add_argument("--json", type=Path, default=None, help="write the figures to this file")
+    ap.add_argument("--force", action="store_true", help="overwrite --json even if this bench did not write it")
     args = ap.parse_args(argv)
+    if args.json:
+        try:
+            check_report(args.json, "bench/generate.py", force=args.force,
+                         legacy_keys=("ratio_vs_loop", "loop_frames_per_second", "meets_target"))
+        except ValueError as exc:
+            print(f"bench/generate.py: error: {exc}", file=sys.stderr)
+            return 2
 
     pinned = None
     if not args.no_pin and hasattr(os, "sched_setaffinity"):
@@ -262,10 +270,10 @@ def main(argv=None) -> dict:
           f"{'met' if result['meets_target'] else 'NOT met'}   occlusion masks agree on "
           f"{result['occlusion_agreement_vs_loop']:.4%} of the loop's joint-frames")
     if args.json is not None:
-        atomic_write_json(args.json, result)
+        write_report(args.json, result, "bench/generate.py")
         print(f"wrote {args.json}")
     return result
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

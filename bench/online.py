@@ -54,7 +54,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from recognizer._io import atomic_write_json  # noqa: E402
+from recognizer.outputs import check_report, write_report  # noqa: E402
 from recognizer.cad60 import LOCATIONS, default_data_dir, read_dataset  # noqa: E402
 from recognizer.forest import DEForestClassifier  # noqa: E402
 from recognizer.model import ActivityModel  # noqa: E402
@@ -245,6 +245,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="CAD-60 folder (default: $CAD60_DIR or ../shared/data/cad60)")
     ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--force", action="store_true", help="overwrite --json even if this bench did not write it")
     ap.add_argument("--frames", type=int, default=200_000, help="length of the stream (default 200,000)")
     ap.add_argument("--trees", type=int, default=100, help="trees of the forest (default 100)")
     ap.add_argument("--repeats", type=int, default=3, help="streaming passes (median kept)")
@@ -253,6 +254,13 @@ def main(argv=None) -> int:
     ap.add_argument("--agreement", action="store_true",
                     help="CAD-60: default-config model offline vs online over the seed's 20 folds (minutes)")
     args = ap.parse_args(argv)
+    if args.json:
+        try:
+            check_report(args.json, "bench/online.py", force=args.force,
+                         legacy_keys=("ratio_vs_offline", "us_per_frame", "frames_per_second"))
+        except ValueError as exc:
+            print(f"bench/online.py: error: {exc}", file=sys.stderr)
+            return 2
 
     import numba
 
@@ -378,7 +386,7 @@ def main(argv=None) -> int:
             print(json.dumps({k: v for k, v in ag.items() if k != "per_location"}, indent=1), flush=True)
     print(f"frames_per_second {fps_online:,.0f}, ratio_vs_offline {ratio:,.0f} (stream of {N} frames)")
     if args.json:
-        atomic_write_json(args.json, out)
+        write_report(args.json, out, "bench/online.py")
     return 0
 
 

@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import mujoco  # noqa: E402
 import numba  # noqa: E402
 
-from recognizer._io import atomic_write_json  # noqa: E402
+from recognizer.outputs import check_report, write_report  # noqa: E402
 from harsim.body import Body  # noqa: E402
 from harsim.retarget import SolverSettings, estimate_camera, fit_shape, retarget  # noqa: E402
 from recognizer.cad60 import default_data_dir, read_dataset  # noqa: E402
@@ -88,10 +88,18 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=None,
                     help="CAD-60 folder (default: $CAD60_DIR or ../shared/data/cad60)")
     ap.add_argument("--json", type=Path, default=None, help="write the figures to this file")
+    ap.add_argument("--force", action="store_true", help="overwrite --json even if this bench did not write it")
     ap.add_argument("--limit", type=int, default=None, help="only the first N sequences")
     ap.add_argument("--peer-frames", type=int, default=300, help="frames per sequence for the MuJoCo-loop peer")
     ap.add_argument("--peer-sequences", type=int, default=4, help="sequences for the MuJoCo-loop peer")
     args = ap.parse_args(argv)
+    if args.json:
+        try:
+            check_report(args.json, "bench/retarget.py", force=args.force,
+                         legacy_keys=("ratio_vs_mujoco_loop", "per_joint_mean_residual_mm"))
+        except ValueError as exc:
+            print(f"bench/retarget.py: error: {exc}", file=sys.stderr)
+            return 2
 
     data = args.data or default_data_dir()
     if data is None or not Path(data).is_dir():
@@ -177,7 +185,7 @@ def main(argv=None) -> int:
     print(f"per iteration: ours {out['microseconds_per_iteration']:.1f} us ({out['mean_iterations']:.1f} per frame, "
           f"incl. re-seeds), peer {out['peer_microseconds_per_iteration']:.1f} us ({out['peer_mean_iterations']:.1f})")
     if args.json is not None:
-        atomic_write_json(args.json, out)
+        write_report(args.json, out, "bench/retarget.py")
         print(f"wrote {args.json}")
     return 0
 

@@ -29,8 +29,8 @@ import zipfile
 from pathlib import Path
 from typing import Callable, Iterable
 
-__all__ = ["WRITTEN_BY", "append_video_marker", "json_ours", "marked", "npz_ours", "png_metadata",
-           "png_ours", "png_text", "video_ours"]
+__all__ = ["WRITTEN_BY", "append_video_marker", "check_report", "json_ours", "marked", "npz_ours",
+           "png_metadata", "png_ours", "png_text", "video_ours", "write_report"]
 
 WRITTEN_BY = "written_by"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -66,6 +66,20 @@ def json_ours(what: str, legacy_keys: Iterable[str] = ()) -> Callable[[Path], bo
         return bool(legacy) and legacy <= obj.keys()
 
     return ours
+
+
+def check_report(path, what: str, *, force: bool = False, legacy_keys: Iterable[str] = ()) -> Path:
+    """`recognizer._io.check_output` for a JSON report written by ``what`` (its marker or ``legacy_keys``)."""
+    from ._io import check_output
+
+    return check_output(path, force=force, ours=json_ours(what, legacy_keys), kind="file", what=what)
+
+
+def write_report(path, obj: dict, what: str) -> Path:
+    """``obj`` marked as written by ``what``, as indented JSON, atomically."""
+    from ._io import atomic_write_json
+
+    return atomic_write_json(path, marked(obj, what))
 
 
 def png_metadata(what: str) -> dict:
