@@ -138,6 +138,9 @@ MAX_DURATION_S = 3600.0   # one drawn scenario: 108,000 frames, ~0.1 GB simulate
 MAX_NOISE = 100.0         # factor on the recipe's sensor noise
 
 
+_NP_INTS = frozenset(np.dtype(c).type for c in "bhilqpBHILQP")   # numpy's integer scalar types
+
+
 def check_action(action, n: int = len(ACTIONS)) -> int:
     """``action`` as an int in ``0..n-1``; anything else raises ValueError naming it.
 
@@ -145,6 +148,12 @@ def check_action(action, n: int = len(ACTIONS)) -> int:
     Refused: bools (Python and numpy), floats (2.0 too), strings, arrays of
     another shape or dtype, out-of-range values.
     """
+    if type(action) is int and 0 <= action < n:        # the common cases first: a few hundred ns
+        return action
+    if type(action) in _NP_INTS:
+        a = int(action)
+        if 0 <= a < n:
+            return a
     value = action
     if isinstance(value, np.ndarray):
         if value.ndim != 0 or value.dtype.kind not in "iu":
