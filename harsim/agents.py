@@ -313,14 +313,12 @@ class TabularAgent:
         classes) are validated. Raises `recognizer.ModelFileError` (a ValueError, one line
         naming the file) or `recognizer.ModelFileNotFoundError` (also a FileNotFoundError).
         """
-        f = read_npz(path, what="harsim agent")
+        f = read_npz(path, what="harsim agent", known=("format_version", "Q", "N", "meta"),
+                     scalars=("format_version", "meta"))
         version = int_scalar(f, "format_version", path) if "format_version" in f else None
         if version != AGENT_FORMAT_VERSION:
             hint = " (an AssistiveRobot-v0 agent: retrain it with harsim train-agent)" if version == 1 else ""
             raise ModelFileError(path, f"not a harsim agent file of format {AGENT_FORMAT_VERSION}{hint}")
-        extra = sorted(set(f) - {"format_version", "Q", "N", "meta"})
-        if extra:
-            raise ModelFileError(path, f"unknown key(s) {extra} in a harsim agent file")
         meta = json_scalar(f, "meta", path)
         if not isinstance(meta, dict):
             raise ModelFileError(path, f"meta: expected a JSON object, got {type(meta).__name__}")
@@ -367,8 +365,8 @@ def _real_in(lo: float, hi: float):
 
 #: The fields of a `TabularAgent` file's ``meta``: (required, check, what it must be).
 _META_CHECKS = {
-    "classes": (True, lambda v: isinstance(v, list) and len(v) >= 1 and all(isinstance(c, str) for c in v),
-                "a non-empty list of class names"),
+    "classes": (True, lambda v: isinstance(v, list) and 1 <= len(v) <= 1000 and all(isinstance(c, str) for c in v),
+                "a list of 1 to 1000 class names"),
     "alpha": (True, _real_in(0.0, 1.0), "a number in [0, 1]"),
     "gamma": (True, _real_in(0.0, 1.0), "a number in [0, 1]"),
     "epsilon": (True, _real_in(0.0, 1.0), "a number in [0, 1]"),

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import _forest_kernels as _k
 from ._io import atomic_write
-from .validate import ModelFileError, check_forest_arrays, read_npz
+from .validate import FOREST_KEYS, FOREST_SCALARS, ModelFileError, check_forest_arrays, read_npz
 
 __all__ = ["DEForestClassifier", "NotFittedError", "ModelFileError", "seed_random_forest", "UNKNOWN", "FORMAT_VERSION"]
 
@@ -538,7 +538,7 @@ class DEForestClassifier:
             for any other file: not such a .npz, damaged, another ``format_version``
             than `FORMAT_VERSION`, or arrays that fail `from_arrays`' checks.
         """
-        arrays = read_npz(path, what="saved DEForestClassifier")
+        arrays = read_npz(path, what="saved DEForestClassifier", known=FOREST_KEYS, scalars=FOREST_SCALARS)
         return cls.from_arrays(arrays, where=str(path))
 
     @classmethod

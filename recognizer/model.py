@@ -23,8 +23,8 @@ from .forest import DEForestClassifier
 from .selection import (SelectionConfig, StreamConfig, Windows, n_features, sequence_sliding_windows,
                         sequence_windows)
 from .skeleton import Sequence
-from .validate import (ModelFileError, bool_scalar, config_from_json, int_scalar, json_scalar, read_npz,
-                       real_array)
+from .validate import (FOREST_KEYS, FOREST_SCALARS, ModelFileError, bool_scalar, config_from_json, int_scalar,
+                       json_scalar, read_npz, real_array)
 
 MODEL_FORMAT_VERSION = 2
 #: Versions `ActivityModel.load` reads (1: no stream_config).
@@ -225,19 +225,15 @@ class ActivityModel:
             A ValueError with one line naming the file, the key and what is wrong.
         """
         path = Path(path)
-        f = read_npz(path, what="recognizer model")
+        f = read_npz(path, what="recognizer model", known=_MODEL_KEYS, scalars=_MODEL_SCALARS)
         if "model_format_version" not in f:
             raise ModelFileError(path, "not a recognizer model file (no model_format_version)")
         version = int_scalar(f, "model_format_version", path)
         if version not in READABLE_VERSIONS:
             raise ModelFileError(path, f"model format version {version}, this recognizer reads "
                                        f"{', '.join(map(str, READABLE_VERSIONS))}")
-        known = {"model_format_version", "selection_config", "normalize", "normalizer.min", "normalizer.max"}
-        if version >= 2:
-            known.add("stream_config")
-        extra = sorted(k for k in f if k not in known and not k.startswith("forest."))
-        if extra:
-            raise ModelFileError(path, f"unknown key(s) {extra} in a version {version} model file")
+        if version < 2 and "stream_config" in f:
+            raise ModelFileError(path, f"stream_config in a version {version} model file")
         config = config_from_json(SelectionConfig, json_scalar(f, "selection_config", path), path,
                                   "selection_config")
         stream, absent = None, []
@@ -245,6 +241,7 @@ class ActivityModel:
             data = json_scalar(f, "stream_config", path)
             stream = config_from_json(StreamConfig, data, path, "stream_config")
             absent = [k.name for k in dataclasses.fields(StreamConfig) if k.name not in data]
+        _check_frame_counts(config, stream, path)
         normalize = bool_scalar(f, "normalize", path)
         has = ("normalizer.min" in f, "normalizer.max" in f)
         if has[0] != has[1]:
@@ -279,3 +276,25 @@ class ActivityModel:
             model.normalizer = MinMaxNormalizer()
             model.normalizer.min_, model.normalizer.max_ = lo, hi
         return model
+
+
+_MODEL_KEYS = frozenset({"model_format_version", "selection_config", "normalize", "normalizer.min", "normalizer.max",
+                         "stream_config", *(f"forest.{k}" for k in FOREST_KEYS)})
+_MODEL_SCALARS = frozenset({"model_format_version", "selection_config", "normalize", "stream_config",
+                            *(f"forest.{k}" for k in FOREST_SCALARS)})
+
+#: Largest frame count a model file's configs may hold (one hour at 30 Hz): a recognizer keeps
+#: rings of that many frames, so a larger value is a damaged (or hostile) file, not a model.
+MAX_CONFIG_FRAMES = 30 * 3600
+
+
+def _check_frame_counts(config: SelectionConfig, stream: StreamConfig | None, path: Path) -> None:
+    fields = [("selection_config", config, ("window", "calibration_frames"))]
+    if stream is not None:
+        fields.append(("stream_config", stream, ("window", "hop", "smooth", "train_hop", "context")))
+    for field, cfg, names in fields:
+        for name in names:
+            v = getattr(cfg, name)
+            if v > MAX_CONFIG_FRAMES:
+                raise ModelFileError(path, f"{field}.{name} is {v} frames, more than the {MAX_CONFIG_FRAMES} "
+                                           f"(1 h at 30 Hz) a model may hold")

@@ -46,11 +46,13 @@ import numpy as np
 
 __all__ = ["ModelFileError", "ModelFileNotFoundError", "read_npz", "read_json_file", "json_scalar",
            "config_from_json", "check_forest_arrays", "int_scalar", "real_scalar", "bool_scalar",
-           "real_array", "MAX_NPZ_BYTES", "MAX_JSON_BYTES"]
+           "real_array", "MAX_NPZ_BYTES", "MAX_NPZ_MEMBERS", "MAX_JSON_BYTES"]
 
 #: Largest total uncompressed size of an .npz model or agent file `read_npz` reads
 #: (the default stream recognizer is about 190 MB).
 MAX_NPZ_BYTES = 1 << 30
+#: Most arrays an .npz model or agent file may hold (a model has about 20).
+MAX_NPZ_MEMBERS = 256
 #: Largest JSON parameter file `read_json_file` reads.
 MAX_JSON_BYTES = 1 << 20
 
@@ -148,7 +150,8 @@ def _read_header(member) -> tuple[tuple[int, ...], bool, np.dtype]:
     return reader(fake, version)
 
 
-def read_npz(path: str | os.PathLike, *, what: str = "model") -> dict[str, np.ndarray]:
+def read_npz(path: str | os.PathLike, *, what: str = "model", known=None,
+             scalars=()) -> dict[str, np.ndarray]:
     """Every array of the .npz archive ``path`` (no pickle), each read and CRC-checked in full.
 
     Raises `ModelFileNotFoundError` when the file is missing and `ModelFileError`
@@ -156,7 +159,9 @@ def read_npz(path: str | os.PathLike, *, what: str = "model") -> dict[str, np.nd
     file, a .npy, text), a damaged archive (truncated, bit flips: BadZipFile,
     zlib and CRC errors), members that are not .npy arrays or hold Python objects,
     a header whose shape and dtype do not match the member's size, a total
-    uncompressed size over `MAX_NPZ_BYTES`.
+    uncompressed size over `MAX_NPZ_BYTES` (or more than `MAX_NPZ_MEMBERS` arrays).
+    ``known`` (a collection or a predicate of key names) refuses other keys, and keys in
+    ``scalars`` must be 0-d, both from the headers, before any data is read.
     """
     path = Path(path)
     _open_checked(path, what, MAX_NPZ_BYTES)
@@ -172,7 +177,7 @@ def read_npz(path: str | os.PathLike, *, what: str = "model") -> dict[str, np.nd
             raise ModelFileError(path, f"not a {what} file (.npz archive): it does not start as a zip archive")
         fh.seek(0)
         try:
-            return _read_members(fh, path, what)
+            return _read_members(fh, path, what, known, frozenset(scalars))
         except ModelFileError:
             raise
         except MemoryError:
@@ -181,10 +186,15 @@ def read_npz(path: str | os.PathLike, *, what: str = "model") -> dict[str, np.nd
             raise ModelFileError(path, f"damaged {what} file ({_short(exc)})") from None
 
 
-def _read_members(fh, path: Path, what: str) -> dict[str, np.ndarray]:
+def _read_members(fh, path: Path, what: str, known, scalars) -> dict[str, np.ndarray]:
+    if known is not None and not callable(known):
+        known = frozenset(known).__contains__
     out: dict[str, np.ndarray] = {}
     with zipfile.ZipFile(fh) as zf:
         infos = zf.infolist()
+        if len(infos) > MAX_NPZ_MEMBERS:
+            raise ModelFileError(path, f"{len(infos)} members: more than the {MAX_NPZ_MEMBERS} arrays a "
+                                       f"{what} file may hold")
         total = sum(int(i.file_size) for i in infos)
         if total > MAX_NPZ_BYTES:
             raise ModelFileError(path, f"its arrays take {total} bytes uncompressed, more than the "
@@ -196,11 +206,15 @@ def _read_members(fh, path: Path, what: str) -> dict[str, np.ndarray]:
             key = name[:-4]
             if key in out:
                 raise ModelFileError(path, f"key {key!r} appears twice")
+            if known is not None and not known(key):
+                raise ModelFileError(path, f"not a {what} file: unknown key {key!r}")
             with zf.open(info) as member:
                 shape, fortran, dtype = _read_header(member)
                 if dtype.hasobject:
                     raise ModelFileError(path, f"{key}: holds Python objects (dtype {dtype}); "
                                                f"{what} files hold plain arrays only")
+                if key in scalars and tuple(shape) != ():
+                    raise ModelFileError(path, f"{key}: expected a scalar, its header says shape {tuple(shape)}")
                 count = math.prod(int(s) for s in shape)
                 nbytes = count * dtype.itemsize
                 header_bytes = member.tell()
@@ -384,6 +398,10 @@ FOREST_KEYS = (
     "format_version", "params", "classes", "classes_object", "n_features_in", "max_features_", "n_nodes",
     "tree_offsets", "children_left", "children_right", "features", "coefficients", "values", "fit_seconds",
 )
+
+
+#: The 0-d keys of a saved forest.
+FOREST_SCALARS = ("format_version", "params", "classes_object", "n_features_in", "max_features_", "fit_seconds")
 
 
 def check_forest_arrays(arrays: Mapping[str, Any], where: Any, *, prefix: str = "",
