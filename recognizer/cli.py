@@ -76,12 +76,11 @@ def _write_json(obj, path: str, what: str) -> None:
     atomic_write_json(path, marked(obj, what))
 
 
-def check_json_target(path, what: str, force: bool, legacy_keys=()) -> None:
+def check_json_target(path, what: str, force: bool, legacy_keys=(), legacy_without=()) -> None:
     """Refuse (one line) a JSON target that exists and was not written by ``what``, unless ``force``."""
-    from ._io import check_output
-    from .outputs import json_ours
+    from .outputs import check_report
 
-    check_output(path, force=force, ours=json_ours(what, legacy_keys), kind="file", what=what)
+    check_report(path, what, force=force, legacy_keys=legacy_keys, legacy_without=legacy_without)
 
 
 def check_plot_targets(folder, files, what: str, force: bool) -> None:
@@ -103,7 +102,7 @@ def cmd_evaluate(args) -> int:
 
     what = "recognizer evaluate"
     if args.json:
-        check_json_target(args.json, what, args.force, EVALUATE_KEYS)
+        check_json_target(args.json, what, args.force, EVALUATE_KEYS, ("baseline", "change"))
     if args.plots:
         check_plot_targets(args.plots, confusion_paths(args.plots, args.approach, args.classifier).values(),
                            what, args.force)

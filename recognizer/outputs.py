@@ -43,13 +43,16 @@ def marked(obj: dict, what: str) -> dict:
     return {WRITTEN_BY: what, **{k: v for k, v in obj.items() if k != WRITTEN_BY}}
 
 
-def json_ours(what: str, legacy_keys: Iterable[str] = ()) -> Callable[[Path], bool]:
+def json_ours(what: str, legacy_keys: Iterable[str] = (), legacy_without: Iterable[str] = ()
+              ) -> Callable[[Path], bool]:
     """A predicate: is ``path`` a JSON report written by ``what``?
 
     True when its top-level object has ``written_by == what``, or has no
-    ``written_by`` key and every key of ``legacy_keys`` (when given).
+    ``written_by`` key, every key of ``legacy_keys`` (when given) and none of
+    ``legacy_without`` (keys another command's older report adds).
     """
     legacy = frozenset(legacy_keys)
+    without = frozenset(legacy_without)
 
     def ours(path: Path) -> bool:
         path = Path(path)
@@ -63,16 +66,18 @@ def json_ours(what: str, legacy_keys: Iterable[str] = ()) -> Callable[[Path], bo
             return False
         if WRITTEN_BY in obj:
             return obj[WRITTEN_BY] == what
-        return bool(legacy) and legacy <= obj.keys()
+        return bool(legacy) and legacy <= obj.keys() and not (without & obj.keys())
 
     return ours
 
 
-def check_report(path, what: str, *, force: bool = False, legacy_keys: Iterable[str] = ()) -> Path:
+def check_report(path, what: str, *, force: bool = False, legacy_keys: Iterable[str] = (),
+                 legacy_without: Iterable[str] = ()) -> Path:
     """`recognizer._io.check_output` for a JSON report written by ``what`` (its marker or ``legacy_keys``)."""
     from ._io import check_output
 
-    return check_output(path, force=force, ours=json_ours(what, legacy_keys), kind="file", what=what)
+    return check_output(path, force=force, ours=json_ours(what, legacy_keys, legacy_without), kind="file",
+                        what=what)
 
 
 def write_report(path, obj: dict, what: str) -> Path:

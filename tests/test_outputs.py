@@ -282,3 +282,16 @@ def test_video_marker_layout():
     chunk = outputs._video_marker(Path("a.avi"), "harsim render")
     assert chunk[:4] == b"JUNK" and struct.unpack("<I", chunk[4:8])[0] == len(chunk) - 8
     assert (len(chunk) - 8) % 2 == 0
+
+
+def test_legacy_keys_tell_recognizer_evaluate_from_harsim_evaluate(tmp_path):
+    from recognizer.cli import EVALUATE_KEYS, check_json_target
+
+    old = {k: 0 for k in EVALUATE_KEYS}
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps(old))
+    check_json_target(p, "recognizer evaluate", False, EVALUATE_KEYS, ("baseline", "change"))
+    p.write_text(json.dumps(dict(old, baseline={}, change={})))            # an older harsim evaluate report
+    with pytest.raises(OutputExistsError):
+        check_json_target(p, "recognizer evaluate", False, EVALUATE_KEYS, ("baseline", "change"))
+    check_json_target(p, "harsim evaluate", False, EVALUATE_KEYS + ("baseline", "change"))
