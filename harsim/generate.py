@@ -527,11 +527,7 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
                               f"{result['error']}\n{result['traceback'].rstrip()}", file=sys.stderr)
                 bar.update(1)
         if damaged:
-            redone = [i for i in damaged if i not in {f["sequence_id"] for f in failures.values()}]
-            shown = ", ".join(f"{i} ({damaged[i]})" for i in redone[:5]) + (", ..." if len(redone) > 5 else "")
-            say(f"harsim generate: {out}: redid {len(redone)} damaged part{'s' * (len(redone) != 1)}"
-                + (f": {shown}" if redone else "")
-                + (f" ({len(damaged) - len(redone)} more failed)" if len(redone) < len(damaged) else ""))
+            _report_redone(say, out, damaged, {f["sequence_id"] for f in failures.values()})
         done = [j.sequence_id for j in jobs if j.index not in failures]
         if not done:
             listed = [failures[i] for i in sorted(failures)]
@@ -548,6 +544,21 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
             "failures": [failures[i] for i in sorted(failures)],
         }
         return dataset.finalize(out, done, manifest)
+
+
+def _report_redone(say, out: Path, damaged: dict[str, str], failed: set[str]) -> None:
+    """One line per kind: parts that did not match their checksum, parts that had none."""
+    unchecked = {i: r for i, r in damaged.items() if r.startswith("no checksum file")}
+    for group, what in (({i: r for i, r in damaged.items() if i not in unchecked}, "damaged part"),
+                        (unchecked, "part without a checksum file (written by an older harsim)")):
+        if not group:
+            continue
+        redone = [i for i in group if i not in failed]
+        shown = ", ".join(f"{i} ({group[i]})" if what == "damaged part" else i for i in redone[:5])
+        plural = what.replace("part", "parts", 1) if len(redone) != 1 else what
+        say(f"harsim generate: {out}: redid {len(redone)} {plural}" + (f": {shown}" if redone else "")
+            + (", ..." if len(redone) > 5 else "")
+            + (f" ({len(group) - len(redone)} more failed)" if len(redone) < len(group) else ""))
 
 
 def _part_state(out: Path, job: ClipJob) -> str | None:

@@ -243,9 +243,9 @@ def test_damaged_parts_are_detected_redone_and_reported(tmp_path, monkeypatch, c
     run()
     err = capsys.readouterr().err
     assert "removed 2 temporary files left by an interrupted run" in err
-    assert "redid 4 damaged parts: " in err
-    assert f"{a} (damaged: its sha256 " in err and f"{b} (no checksum file {b}.parquet.sha256)" in err
-    assert f"{c} (damaged: " in err and f"{d} (holds '{e}'" in err
+    assert "redid 3 damaged parts: " in err
+    assert f"{a} (damaged: its sha256 " in err and f"{c} (damaged: " in err and f"{d} (holds '{e}'" in err
+    assert f"redid 1 part without a checksum file (written by an older harsim): {b}\n" in err
     calls = sorted(p.name for p in markers.iterdir())
     assert len(calls) == len(ids) + 4 and {f"{x}.1" for x in (a, b, c, d)} <= set(calls)
     assert folder_digest(out) == ref  # every file as before the damage
