@@ -295,3 +295,30 @@ def test_legacy_keys_tell_recognizer_evaluate_from_harsim_evaluate(tmp_path):
     with pytest.raises(OutputExistsError):
         check_json_target(p, "recognizer evaluate", False, EVALUATE_KEYS, ("baseline", "change"))
     check_json_target(p, "harsim evaluate", False, EVALUATE_KEYS + ("baseline", "change"))
+
+
+def test_demo_rewrites_its_own_outputs_and_nothing_else(tmp_path):
+    from recognizer.evaluate import plot_confusion
+
+    from harsim.demo import WRITTEN_BY, check_targets, targets
+
+    out = tmp_path / "out"
+    t = targets(out, "smoke")
+    t["dataset"].mkdir(parents=True)
+    (t["dataset"] / "run.json").write_text(json.dumps({"format": "harsim-run"}))
+    np.savez(t["model"], model_format_version=np.array(2))
+    plot_confusion(np.eye(2), ["a", "b"], ["a", "b"], t["png"], "t", written_by=WRITTEN_BY)
+    t["report"].write_text(json.dumps(outputs.marked({}, WRITTEN_BY)))
+    foreign(out / "cad60-approach2-de-forest.json")                        # another command's file: not in the way
+    assert check_targets(out, "smoke") == t
+    for key in ("model", "png", "report"):
+        keep = t[key].read_bytes()
+        t[key].write_bytes(FOREIGN)
+        with pytest.raises(OutputExistsError, match=t[key].name):
+            check_targets(out, "smoke")
+        check_targets(out, "smoke", force=True)
+        t[key].write_bytes(keep)
+    (t["dataset"] / "run.json").unlink()
+    foreign(t["dataset"] / "notes.txt")
+    with pytest.raises(OutputExistsError, match="smoke"):
+        check_targets(out, "smoke")
