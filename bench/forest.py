@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recognizer._io import atomic_write_json  # noqa: E402
+from recognizer.outputs import check_report, write_report  # noqa: E402
 from recognizer.cad60 import LOCATIONS, default_data_dir, read_dataset  # noqa: E402
 from recognizer.forest import DEForestClassifier, seed_random_forest  # noqa: E402
 from recognizer.model import windows_dataset  # noqa: E402
@@ -143,7 +143,15 @@ def main(argv=None) -> int:
     ap.add_argument("--load-repeats", type=int, default=20, help="loads per file timed (best is kept)")
     ap.add_argument("--load-only", action="store_true", help="fit the DE forest once, measure loading only")
     ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--force", action="store_true", help="overwrite --json even if this bench did not write it")
     args = ap.parse_args(argv)
+    if args.json:
+        try:
+            check_report(args.json, "bench/forest.py", force=args.force,
+                         legacy_keys=("fit_ratio", "predict_latency_ratio", "de_nodes_per_tree"))
+        except ValueError as exc:
+            print(f"bench/forest.py: error: {exc}", file=sys.stderr)
+            return 2
 
     data = Path(args.data) if args.data else default_data_dir()
     if data is None or not Path(data).is_dir():
@@ -161,7 +169,7 @@ def main(argv=None) -> int:
         timings = load_timings(de, args.load_repeats)
         print_load_timings(timings)
         if args.json:
-            atomic_write_json(args.json, timings)
+            write_report(args.json, timings, "bench/forest.py")
             print(f"wrote {args.json}")
         return 0
 
@@ -206,7 +214,7 @@ def main(argv=None) -> int:
           f"(empty cache), {cached_compile_seconds:.2f} s (from cache)")
     print_load_timings(out)
     if args.json:
-        atomic_write_json(args.json, out)
+        write_report(args.json, out, "bench/forest.py")
         print(f"wrote {args.json}")
     return 0
 
