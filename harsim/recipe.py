@@ -444,10 +444,17 @@ def _builtin_frames_per_job(recipe: Recipe) -> int:
 
 
 def _builtin_jobs_at_least(recipe: Recipe) -> int:
-    """Built-in jobs the recipe makes at least (one activity unless sources.activities lists them)."""
-    if not recipe.sources.builtin:
+    """Built-in jobs the recipe makes at least, known without the sources: every listed activity
+    when the built-in clips are the only source (each must be offered), else at least one activity
+    when none is listed (all of the catalogue), else none (a listed one may be CAD-60's only)."""
+    src = recipe.sources
+    if not src.builtin:
         return 0
-    return recipe.subjects.count * recipe.clips.per_activity * max(1, len(recipe.sources.activities))
+    if src.activities:
+        n = len(src.activities) if src.cad60 is None else 0
+    else:
+        n = 1
+    return recipe.subjects.count * recipe.clips.per_activity * n
 
 
 def size_estimate(recipe: Recipe, *, builtin_jobs: int, recorded_bytes: SequenceABC[int] = ()) -> SizeEstimate:
