@@ -23,9 +23,9 @@ tree a complete binary tree (each internal node's two children lie in its own
 tree after it, each node but the root has exactly one parent, leaves have both
 children -1), every used feature index in ``[0, n_features_in)`` and leaves'
 feature slots -1, finite coefficients, and finite non-negative leaf class
-fractions whose rows sum to 1. All checks are vectorised numpy: a 100-tree
-model of 27,000 nodes is read and checked in a few milliseconds
-(``python bench/forest.py``).
+fractions whose rows sum to 1. All checks are vectorised numpy: harsim's
+default recognizer (100 trees, 27,210 nodes, 7.5 MB) loads in about 15 ms,
+7 ms to read and 6.5 ms to check (``python bench/forest.py --load-only``).
 """
 
 from __future__ import annotations
@@ -348,8 +348,9 @@ def real_array(arrays, key, where, *, shown=None, ndim: int = 1, finite: bool = 
         raise ModelFileError(where, f"{shown}: expected a {ndim}-D array of real numbers, got {_describe(a)}")
     a = np.ascontiguousarray(a, dtype=np.float64)
     # a finite sum is the fast proof; an infinite one may still be an overflow of finite values
-    if finite and a.size and not np.isfinite(a.sum()) and not np.isfinite(a).all():
-        _not_finite(a, where, shown)
+    with np.errstate(all="ignore"):     # no RuntimeWarning lines from a damaged file
+        if finite and a.size and not np.isfinite(a.sum()) and not np.isfinite(a).all():
+            _not_finite(a, where, shown)
     return a
 
 
@@ -495,6 +496,15 @@ def check_forest_arrays(arrays: Mapping[str, Any], where: Any, *, prefix: str = 
                                     f"(nodes x {n_classes} classes)")
 
     _check_trees(where, name, offsets, n_nodes, left, right, features, d)
+    with np.errstate(all="ignore"):     # no RuntimeWarning lines from a damaged file
+        _check_values(values, where, name, n_classes)
+    out.update(n_nodes=n_nodes, tree_offsets=offsets, children_left=left, children_right=right,
+               features=features, coefficients=coefficients, values=values)
+    return out
+
+
+def _check_values(values, where, name, n_classes) -> None:
+    """Finite, non-negative class fractions whose rows sum to 1."""
     # min >= 0 fails on NaN too; the row sums catch +inf
     if values.size and not values.min() >= 0:
         if not np.isfinite(values).all():
@@ -508,9 +518,6 @@ def check_forest_arrays(arrays: Mapping[str, Any], where: Any, *, prefix: str = 
             _not_finite(values, where, name("values"))
         i = int(np.flatnonzero(off)[0])
         raise ModelFileError(where, f"{name('values')}: node {i}'s class fractions sum to {sums[i]:.6g}, not 1")
-    out.update(n_nodes=n_nodes, tree_offsets=offsets, children_left=left, children_right=right,
-               features=features, coefficients=coefficients, values=values)
-    return out
 
 
 def _check_trees(where, name, offsets, n_nodes, left, right, features, d) -> None:

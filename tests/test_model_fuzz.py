@@ -640,7 +640,9 @@ def test_corrupted_files_give_clean_errors_or_reference_answers(base, tmp_path):
     cases = make_cases(base, tmp_path)
     manifest = tmp_path / "cases.json"
     manifest.write_text(json.dumps(cases))
-    proc = subprocess.run([sys.executable, __file__, str(manifest), str(base)], capture_output=True, text=True,
+    # RuntimeWarnings are errors there: a damaged file must not print warning lines either
+    proc = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", __file__, str(manifest), str(base)],
+                          capture_output=True, text=True,
                           cwd=ROOT, env=_env(), timeout=600)
     assert proc.returncode == 0, (f"the loader subprocess died with {proc.returncode} (a crash?); last file: "
                                   f"{proc.stderr.strip().splitlines()[-3:]}")
