@@ -11,7 +11,8 @@ through every loader: `DEForestClassifier.load` / ``from_arrays``,
 `TabularAgent.load`, `harsim.agents.load_agent`, `FallParams.load`. Each
 answer must be a one-line `recognizer.ModelFileError` naming the file, or a
 model whose predictions equal a plain-Python traversal of the same arrays;
-a segfault ends the subprocess, which fails the test.
+a segfault ends the subprocess, which fails the test. The subprocess also
+puts 1,500 forests with random elements replaced through ``from_arrays``.
 """
 
 from __future__ import annotations
@@ -626,8 +627,51 @@ def main(manifest: str, base: str) -> int:
             print(f"{case['path']} {loader}", file=sys.stderr, flush=True)   # the last line names a crash
             outcome = run_case({**case, "arrays": arrays}, loader, rows, classes)
             out.append({**case, "loader": loader, "outcome": outcome})
-    print(json.dumps(out))
+    print(json.dumps({"files": out, "random": random_mutations(b / "forest.npz", rows["forest"], RANDOM_EDITS)}))
     return 0
+
+
+RANDOM_EDITS = 1500
+
+
+def random_mutations(path: Path, X, n: int) -> dict:
+    """``n`` forests with 1-3 random elements of their node arrays replaced (indices around the
+    bounds, -1, NaN, inf, ...), straight through ``from_arrays``: a clean error or the reference."""
+    from recognizer import ModelFileError
+    from recognizer.forest import DEForestClassifier
+
+    rng = np.random.default_rng(SEED)
+    base = dict(np.load(path, allow_pickle=False))
+    n_nodes = len(base["children_left"])
+    keys = ("children_left", "children_right", "features", "coefficients", "values", "n_nodes", "tree_offsets")
+    counts, bad = Counter(), []
+    for it in range(n):
+        a = {k: v.copy() for k, v in base.items()}
+        for _ in range(int(rng.integers(1, 4))):
+            arr = a[keys[int(rng.integers(len(keys)))]]
+            idx = tuple(int(rng.integers(s)) for s in arr.shape)
+            if arr.dtype.kind == "f":
+                v = (np.nan, np.inf, -np.inf, 0.0, 1e308, -1.0, float(rng.normal()), 0.5)[int(rng.integers(8))]
+            else:
+                v = (int(rng.integers(-5, n_nodes + 5)), -1, 0, 2**31 - 1, int(rng.integers(0, 12)), idx[0],
+                     idx[0] + 1)[int(rng.integers(7))]
+            arr[idx] = v
+        print(f"random edit {it}", file=sys.stderr, flush=True)
+        try:
+            est = DEForestClassifier.from_arrays(a, where="random edit")
+        except ModelFileError as exc:
+            counts["error"] += 1
+            if "\n" in str(exc):
+                bad.append(f"{it}: not one line: {exc!r}")
+            continue
+        except Exception as exc:  # noqa: BLE001
+            bad.append(f"{it}: {type(exc).__name__}: {exc}")
+            continue
+        counts["ok"] += 1
+        res = _check_forest(est, a, X)
+        if res != "ok":
+            bad.append(f"{it}: {res}")
+    return {"error": counts["error"], "ok": counts["ok"], "bad": bad}
 
 
 # --- the tests -----------------------------------------------------------------------------------
@@ -646,7 +690,10 @@ def test_corrupted_files_give_clean_errors_or_reference_answers(base, tmp_path):
                           cwd=ROOT, env=_env(), timeout=600)
     assert proc.returncode == 0, (f"the loader subprocess died with {proc.returncode} (a crash?); last file: "
                                   f"{proc.stderr.strip().splitlines()[-3:]}")
-    results = json.loads(proc.stdout.strip().splitlines()[-1])
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    results, rand = report["files"], report["random"]
+    assert not rand["bad"], rand["bad"][:20]
+    assert rand["error"] + rand["ok"] == RANDOM_EDITS and rand["error"] > 0 and rand["ok"] > 0
     assert len(results) == sum(len(LOADERS[c["family"]]) for c in cases)
     wrong = []
     for r in results:
@@ -660,6 +707,8 @@ def test_corrupted_files_give_clean_errors_or_reference_answers(base, tmp_path):
     outcomes = Counter((r["family"], r["outcome"]) for r in results)
     print("\ncorrupted files per family:", dict(files), "total", len(cases))
     print("outcomes (family, outcome): count:", dict(sorted(outcomes.items())))
+    print(f"random in-memory edits through from_arrays: {rand['error']} clean errors, {rand['ok']} loaded and "
+          f"equal to the reference")
     assert len(cases) >= 300
     # every family was refused many times and the harmless edits were checked against the reference
     for fam in LOADERS:
