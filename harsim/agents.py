@@ -562,6 +562,15 @@ its agent file is SB3's .zip, which holds pickled objects: load only files you t
 Budgets count 30 Hz frames (--steps) or episodes; seeds come from the training split."""
 
 
+def _duration_or_error(ap, duration: float) -> None:
+    from .env import check_duration
+
+    try:
+        check_duration(duration, "--duration")
+    except ValueError as exc:
+        ap.error(str(exc))
+
+
 def check_agent_target(out, algo: str, *, force: bool = False) -> None:
     """Refuse (one line) an agent file that harsim train-agent did not write, before training.
 
@@ -621,6 +630,7 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.steps is not None and args.steps < 1 or args.episodes is not None and args.episodes < 1:
         ap.error("--steps / --episodes must be >= 1")
+    _duration_or_error(ap, args.duration)
     fpe = int(round(args.duration * 30))
     if args.episodes is None and args.steps is None:
         if args.algo == "tabular":
@@ -717,6 +727,7 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
+    _duration_or_error(ap, args.duration)
     _seeds_or_error(ap, args.seed, args.episodes, ("train", "validation", "test"), "evaluation")
     if args.agent == "sb3" and not args.model:
         print("harsim evaluate-agent: error: --agent sb3 needs --model FILE (from harsim train-agent --algo "

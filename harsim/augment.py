@@ -108,14 +108,14 @@ def _main_evaluate(argv: list[str] | None = None) -> int:
         if args.plots:
             check_plot_targets(args.plots, confusion_paths(args.plots, args.approach, args.classifier).values(),
                                WRITTEN_BY, args.force)
+        config = EvalConfig(selection=SelectionConfig(approach=args.approach), classifier=args.classifier,
+                            seed=args.seed, unknown_threshold=args.unknown_threshold)
         data = Path(args.data) if args.data else default_data_dir()
         if data is None or not Path(data).is_dir():
             raise FileNotFoundError("CAD-60 not found: pass --data DIR or set CAD60_DIR")
         sequences = read_dataset(data)
         synth, folder = variants(args.augment, Path(data), seed=args.recipe_seed, workers=args.workers,
                                  cache=args.cache, progress=not args.quiet)
-        config = EvalConfig(selection=SelectionConfig(approach=args.approach), classifier=args.classifier,
-                            seed=args.seed, unknown_threshold=args.unknown_threshold)
         without = evaluate_cad60(sequences, config)
         with_aug = evaluate_cad60(sequences, config, augment=synth)
     except (ValueError, OSError) as exc:
