@@ -23,6 +23,12 @@ the fall-free streams, merged within 5 s (`recognizer.falls.alarm_onsets`),
 per hour; alarms of fall streams outside the fall window are counted beside
 (``episode_false_alarms``).
 
+Training falls are the fall streams plus ``--train-episodes`` balanced 60 s
+episodes drawn as `harsim stream-eval` draws them (`fall_episodes`, seeds from
+``EPISODE_OFFSET`` into the split), so that every fall type weighs as in the
+benchmark; validation reports both kinds apart (``validation``,
+``validation_episodes``).
+
 Fitting (`fit`): a grid over the decision thresholds (``GRID``; the
 estimation settings, smoothing to calibration, stay at their defaults). A
 candidate is *feasible* when, on the training streams, its recall is at least
@@ -36,7 +42,10 @@ same steps away from firing; the margin on the recall side), then the
 highest recall, then the longest ``confirm_s`` (the strongest "stays down"),
 then the fewest suspected-state events of the loosened copy on the fall-free
 streams, then the smallest delays. When none is feasible: the fewest misses
-+ 10 x false alarms (``fallback`` in the report). Only
++ 10 x false alarms, then the fewest alarms of the loosened copy
+(``fallback`` in the report). ``GRID`` is the second stage (the slumped
+rule) over the first stage's lying-rule thresholds (``GRID_STAGE1``, now
+`FallParams`' defaults). Only
 training seeds are fitted on; validation seeds are only scored, and the test
 split is never touched (`harsim.seeds.check_split`).
 """
@@ -67,9 +76,9 @@ from .seeds import check_split, split_seeds
 
 _FIELDS = [f.name for f in dataclasses.fields(FallParams)]
 
-__all__ = ["Stream", "fall_streams", "fall_free_streams", "fall_free_transitions", "score", "fit", "loosen", "tighten",
-           "look_alikes", "GRID", "DECISION_FIELDS", "main", "LOOK_ALIKE_WEIGHT", "FALL_FREE_OFFSET",
-           "FALLBACK_LOOK_ALIKES"]
+__all__ = ["Stream", "fall_streams", "fall_episodes", "fall_free_streams", "fall_free_transitions", "score", "fit",
+           "loosen", "tighten", "look_alikes", "GRID", "GRID_STAGE1", "DECISION_FIELDS", "main", "LOOK_ALIKE_WEIGHT",
+           "EPISODE_OFFSET", "FALL_FREE_OFFSET", "FALLBACK_LOOK_ALIKES"]
 
 FALLING = "falling"
 GETTING_UP = "getting up"
@@ -79,7 +88,10 @@ FALL_FREE_OFFSET = 500_000
 LOOK_ALIKE_WEIGHT = 4.0
 
 #: The decision thresholds searched by `fit` (the rest of `FallParams` stays as it is).
-GRID: dict[str, tuple[float, ...]] = {
+#: The first stage (SIM_VERSION 2, 120 training fall streams): it fitted the lying rule's thresholds
+#: that are `FallParams`' defaults now (down_height_m 0.30, impact 0.9, head impact 1.2, confirm 0.3,
+#: long lie 2.5, axis 40, head down 0.4, head floor 0.2, still 1.2).
+GRID_STAGE1: dict[str, tuple[float, ...]] = {
     "down_height_m": (0.25, 0.30, 0.35, 0.40),
     "impact_speed_mps": (0.6, 0.9),
     "head_impact_speed_mps": (1.2, 1.8),
@@ -91,12 +103,28 @@ GRID: dict[str, tuple[float, ...]] = {
     "still_speed_mps": (0.7, 1.2),
 }
 
+#: The second stage, the default: the slumped rule (falls that end half reclined on the floor or against
+#: furniture: trunk and head low after a tilted impact) on top of the first stage's lying rule.
+GRID: dict[str, tuple[float, ...]] = {
+    "slump_trunk_m": (0.45, 0.6, 0.8),
+    "slump_head_m": (1.0, 1.2),
+    "tilt_impact_deg": (45.0, 50.0, 55.0),
+    "tilt_impact_speed_mps": (1.5, 1.8),
+    "tilt_trunk_speed_mps": (0.9, 1.1, 1.3),
+    "confirm_s": (0.3, 1.0),
+}
+
+#: Balanced benchmark-style training episodes (`harsim.stream_eval.episode_plans`) start this far into
+#: the training split: other people than the random-type fall streams and the fall-free streams.
+EPISODE_OFFSET = 300_000
+
 
 #: FallParams fields that only the decision uses (`recognizer._fall_kernels.decide`); the others
 #: (smoothing, up / floor estimation, calibration) shape the signals.
 DECISION_FIELDS = ("down_height_m", "hysteresis_m", "head_down_m", "lying_axis_deg", "impact_speed_mps",
                    "impact_window_s", "confirm_s", "long_lie_s", "still_speed_mps", "head_floor_m",
-                   "head_impact_speed_mps")
+                   "head_impact_speed_mps", "slump_trunk_m", "slump_head_m", "tilt_impact_deg",
+                   "tilt_impact_speed_mps", "tilt_trunk_speed_mps")
 
 
 _ESTIMATION_INDEX = frozenset(i for i, f in enumerate(_FIELDS) if f not in DECISION_FIELDS)
@@ -125,6 +153,20 @@ def _stream(sim, seed: int) -> Stream:
     return Stream(np.ascontiguousarray(seq.positions, dtype=np.float64),
                   np.ascontiguousarray(seq.confidence, dtype=np.float64), float(seq.fps), tuple(falls), int(seed),
                   tuple(str(s.get("activity")) for s in segs))
+
+
+def fall_episodes(split: str, n: int, *, duration_s: float = 60.0, offset: int = EPISODE_OFFSET,
+                  noise: float = 1.0, workers: int | None = None, progress: bool = True) -> list[Stream]:
+    """``n`` fall episodes as `harsim stream-eval` draws them (``episode_plans``: every fall type in turn,
+    ``duration_s`` long), seeds ``offset`` .. into ``split``."""
+    from .pool import simulated_scenarios
+    from .stream_eval import episode_plans
+
+    seeds = split_seeds(split, n, offset)
+    check_split(seeds, split)
+    plans = episode_plans(seeds[0], n, duration_s)
+    sims = simulated_scenarios(plans, noise=noise, workers=workers, progress=progress)
+    return [_stream(s, seed) for s, seed in zip(sims, seeds)]
 
 
 def fall_free_transitions() -> "_scenario.Transitions":
@@ -278,7 +320,12 @@ def loosen(p: FallParams) -> FallParams:
                      head_down_m=min(p.head_down_m + 0.05, 2.0),
                      still_speed_mps=p.still_speed_mps * 1.2,
                      head_floor_m=min(p.head_floor_m + 0.05, 2.0),
-                     head_impact_speed_mps=p.head_impact_speed_mps * 0.8)
+                     head_impact_speed_mps=p.head_impact_speed_mps * 0.8,
+                     slump_trunk_m=min(p.slump_trunk_m + 0.05, 1.5) if p.slump_trunk_m > 0 else 0.0,
+                     slump_head_m=min(p.slump_head_m + 0.05, 2.0) if p.slump_trunk_m > 0 else p.slump_head_m,
+                     tilt_impact_deg=max(p.tilt_impact_deg - 10.0, 15.0),
+                     tilt_impact_speed_mps=p.tilt_impact_speed_mps * 0.8,
+                     tilt_trunk_speed_mps=p.tilt_trunk_speed_mps * 0.8)
 
 
 def tighten(p: FallParams) -> FallParams:
@@ -291,7 +338,12 @@ def tighten(p: FallParams) -> FallParams:
                      head_down_m=max(p.head_down_m - 0.05, 0.0),
                      still_speed_mps=p.still_speed_mps * 0.8,
                      head_floor_m=max(p.head_floor_m - 0.05, 0.0),
-                     head_impact_speed_mps=p.head_impact_speed_mps * 1.25)
+                     head_impact_speed_mps=p.head_impact_speed_mps * 1.25,
+                     slump_trunk_m=max(p.slump_trunk_m - 0.05, 0.0),
+                     slump_head_m=max(p.slump_head_m - 0.05, 0.0),
+                     tilt_impact_deg=min(p.tilt_impact_deg + 10.0, 180.0),
+                     tilt_impact_speed_mps=p.tilt_impact_speed_mps * 1.25,
+                     tilt_trunk_speed_mps=p.tilt_trunk_speed_mps * 1.25)
 
 
 def fit(falls: SequenceABC[Stream], free: SequenceABC[Stream], *, base: FallParams | None = None,
@@ -331,10 +383,16 @@ def fit(falls: SequenceABC[Stream], free: SequenceABC[Stream], *, base: FallPara
     if within:
         best = within[0]
     else:
-        p, r = min(scored, key=lambda pr: (pr[1]["missed"] + 10 * (pr[1]["false_alarms"]
-                                                                     + pr[1]["episode_false_alarms"]),
-                                           pr[1]["fall_delay_p90_s"] or 1e9))
-        best = (p, r, score(loosen(p), falls, free))
+        # the fewest misses + 10 x false alarms; among those, the widest false-alarm margin (the loosened
+        # copy's alarms), then the smallest p90 delay
+        cost = [pr[1]["missed"] + 10 * (pr[1]["false_alarms"] + pr[1]["episode_false_alarms"]) for pr in scored]
+        low = [pr for pr, c in zip(scored, cost) if c == min(cost)]
+        ranked = []
+        for p, r in low:
+            rl = score(loosen(p), falls, free)
+            ranked.append(((rl["false_alarms"] + rl["episode_false_alarms"], r["fall_delay_p90_s"] or 1e9), p, r, rl))
+        ranked.sort(key=lambda x: x[0])
+        best = ranked[0][1:]
     safe_sorted = within
     top = [{"params": {k: getattr(x[0], k) for k in names}, "delay_median_s": x[1]["fall_delay_median_s"],
             "delay_p90_s": x[1]["fall_delay_p90_s"], "tightened_recall": tight[id(x[0])],
@@ -355,9 +413,13 @@ def main(argv: SequenceABC[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m harsim.fall_fit", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, required=True, help="report (fitted params under 'params')")
     ap.add_argument("--params-out", type=Path, help="also write the fitted FallParams as JSON here")
-    ap.add_argument("--train-falls", type=int, default=120)
-    ap.add_argument("--train-fall-free-hours", type=float, default=1.5)
-    ap.add_argument("--val-falls", type=int, default=200)
+    ap.add_argument("--train-falls", type=int, default=120, help="random-type training fall streams")
+    ap.add_argument("--train-episodes", type=int, default=400,
+                    help="balanced 60 s training fall episodes drawn as stream-eval draws them")
+    ap.add_argument("--train-fall-free-hours", type=float, default=3.0)
+    ap.add_argument("--val-falls", type=int, default=200, help="random-type validation fall streams")
+    ap.add_argument("--val-episodes", type=int, default=200,
+                    help="balanced 60 s validation fall episodes (stream-eval's draw), scored apart")
     ap.add_argument("--val-fall-free-hours", type=float, default=2.0)
     ap.add_argument("--fall-stream-s", type=float, default=30.0)
     ap.add_argument("--stream-s", type=float, default=300.0, help="length of one fall-free stream")
@@ -386,6 +448,8 @@ def main(argv: SequenceABC[str] | None = None) -> int:
     t0 = time.perf_counter()
     kw = dict(noise=a.noise, workers=a.workers)
     tr_falls = fall_streams("train", a.train_falls, duration_s=a.fall_stream_s, **kw)
+    if a.train_episodes:
+        tr_falls += fall_episodes("train", a.train_episodes, **kw)
     tr_free, tr_skip = fall_free_streams("train", a.train_fall_free_hours, stream_s=a.stream_s, **kw)
     t_sim = time.perf_counter() - t0
     if a.no_fit:
@@ -396,17 +460,21 @@ def main(argv: SequenceABC[str] | None = None) -> int:
     va_free, va_skip = fall_free_streams("validation", a.val_fall_free_hours, stream_s=a.stream_s, **kw)
     val = score(params, va_falls, va_free, detail=True)
     val_default = score(FallParams(), va_falls, va_free) if not a.no_fit else None
+    va_eps = fall_episodes("validation", a.val_episodes, offset=0, **kw) if a.val_episodes else []
+    val_eps = score(params, va_eps, va_free, detail=True) if va_eps else None
     report: dict[str, Any] = {
         "command": "python -m harsim.fall_fit " + " ".join(sys.argv[1:] if argv is None else argv),
         "params": params.to_dict(),
         "look_alikes": list(look_alikes()),
         "fall_clips": list(_scenario.catalogue().fall),
-        "train": {"seeds": "train split: falls from offset 0, fall-free from offset %d" % FALL_FREE_OFFSET,
+        "train": {"seeds": ("train split: fall streams from offset 0, balanced episodes from offset %d, "
+                            "fall-free from offset %d" % (EPISODE_OFFSET, FALL_FREE_OFFSET)),
                   "fall_streams": len(tr_falls), "fall_free_streams": len(tr_free), "skipped_plans": tr_skip,
                   **search},
         "validation": {"fall_streams": len(va_falls), "fall_free_streams": len(va_free),
                        "skipped_plans": va_skip, **val},
         "validation_with_code_defaults": val_default,
+        "validation_episodes": val_eps,
         "simulate_train_s": t_sim,
     }
     root = a.real_data
@@ -433,6 +501,9 @@ def main(argv: SequenceABC[str] | None = None) -> int:
           f"{v['fall_delay_median_s']} s, p90 {v['fall_delay_p90_s']} s; {v['false_alarms']} false alarms in "
           f"{v['fall_free_hours']:.2f} h ({v['false_fall_alarms_per_hour']:.3f}/h); "
           f"episode false alarms {v['episode_false_alarms']}; armed {v['armed_share']:.3f}")
+    if val_eps:
+        print(f"validation episodes: {val_eps['falls']} falls, recall {val_eps['fall_recall']:.3f}, delay median "
+              f"{val_eps['fall_delay_median_s']} s, p90 {val_eps['fall_delay_p90_s']} s")
     if "real" in report:
         r = report["real"]
         print(f"CAD-60: {r['real_false_fall_alarms']} alarms in {r['real_minutes']:.1f} min, "

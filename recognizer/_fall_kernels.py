@@ -42,7 +42,12 @@ P_GATE = 12          # deg: standing-straight gate for the up / floor estimates
 P_UPTAU = 13         # s: time constant of the up estimate
 P_FLOORTAU = 14      # s: time constant of the floor estimate
 P_CALIB = 15         # floor samples needed before the detector is armed
-N_PARAMS = 16
+P_SLUMPTRUNK = 16    # trunk height (m) under which a body is slumped (after a tilted impact: down)
+P_SLUMPHEAD = 17     # head height (m) under which a body is slumped
+P_TILTDEG = 18       # deg: body axis over which a fast head descent is a tilted impact
+P_TILTSPEED = 19     # downward head speed (m/s) of a tilted impact
+P_TILTTRUNK = 20     # downward trunk speed (m/s) of a tilted impact
+N_PARAMS = 21
 
 # --- layout of S -------------------------------------------------------------------
 N = 0                # frames processed
@@ -67,7 +72,9 @@ ARMED = 24           # 1.0 when the last frame was processed armed
 FP = 25              # a point of the floor (3): the feet's running mean, steps clipped along up
 VH = 28              # smoothed vertical speed of the head (m/s)
 HHS = 29             # head height of the previous frame (nan: none)
-SIZE = 30
+LASTTILT = 30        # time of the last tilted impact (fast head descent with the body tilted)
+SLUMPED = 31         # 1.0 while the current down episode holds by the slumped rule
+SIZE = 32
 
 # signals written per frame into ``sig``
 SIG_HEAD = 0         # head height above the floor (m)
@@ -95,6 +102,7 @@ def reset_state(S: np.ndarray) -> None:
     S[HHS] = np.nan
     S[TPREV] = np.nan
     S[LASTFAST] = -np.inf
+    S[LASTTILT] = -np.inf
     S[DOWNSINCE] = np.inf
 
 
@@ -276,6 +284,12 @@ def _down(P, hh, hc, axis, m, tilt):
 
 
 @njit(cache=True, nogil=True)
+def _slumped(P, hh, hc, m):
+    """Slumped with margin ``m``: trunk and head both low (half reclined on the floor, against furniture)."""
+    return hc < P[P_SLUMPTRUNK] + m and hh < P[P_SLUMPHEAD] + m
+
+
+@njit(cache=True, nogil=True)
 def decide(S, P, hh, hc, vs, vh, axis, speed, armed, t):
     """The decision part of `step`: from one frame's signals (and ``S``'s decision block) to 0 / 1 / 2."""
     S[ARMED] = 1.0 if armed else 0.0
@@ -284,21 +298,36 @@ def decide(S, P, hh, hc, vs, vh, axis, speed, armed, t):
         S[CONFIRMED] = 0.0
         S[DOWNSINCE] = np.inf
         S[LASTFAST] = -np.inf
+        S[LASTTILT] = -np.inf
+        S[SLUMPED] = 0.0
         return 0
 
     # impact: a fast descent of the trunk or of the head
     if vs < -P[P_IMPACT] or vh < -P[P_HEADIMPACT]:
         S[LASTFAST] = t
+    # tilted impact: head and trunk come down fast while the body axis is already tilted (a sit keeps it
+    # upright, a bend to pick something up or a kneel to tie a shoe lowers the trunk slowly)
+    if vh < -P[P_TILTSPEED] and vs < -P[P_TILTTRUNK] and axis > P[P_TILTDEG]:
+        S[LASTTILT] = t
+        S[LASTFAST] = t
 
-    # down: entered without margins, left only beyond the hysteresis (and 15 deg of axis)
+    # down: entered without margins, left only beyond the hysteresis (and 15 deg of axis); also
+    # slumped (trunk and head low) within the impact window of a tilted impact
     if S[DOWN] == 0.0:
         if _down(P, hh, hc, axis, 0.0, 0.0):
             S[DOWN] = 1.0
             S[DOWNSINCE] = t
-    elif not _down(P, hh, hc, axis, P[P_HYST], 15.0):
+            S[SLUMPED] = 0.0
+        elif _slumped(P, hh, hc, 0.0) and t - S[LASTTILT] <= P[P_WINDOW]:
+            S[DOWN] = 1.0
+            S[DOWNSINCE] = t
+            S[SLUMPED] = 1.0
+    elif not (_down(P, hh, hc, axis, P[P_HYST], 15.0)
+              or (S[SLUMPED] == 1.0 and _slumped(P, hh, hc, P[P_HYST]))):
         S[DOWN] = 0.0
         S[DOWNSINCE] = np.inf
         S[CONFIRMED] = 0.0
+        S[SLUMPED] = 0.0
     if S[DOWN] == 0.0:
         return 0
     since = t - S[DOWNSINCE]

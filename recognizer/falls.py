@@ -33,8 +33,15 @@ step and no camera pose:
 * **Decision.** *Down*: trunk centre under ``down_height_m`` and either the
   body axis over ``lying_axis_deg`` or the head under ``head_down_m``; or
   the head under ``head_floor_m`` with the axis over ``lying_axis_deg`` (head
-  on the floor, hips still on a seat). It is left only beyond the margins
-  (``hysteresis_m`` on every height, 15 degrees on the axis). *Impact*: the
+  on the floor, hips still on a seat); or *slumped*: trunk centre under
+  ``slump_trunk_m`` and head under ``slump_head_m`` (half reclined on the
+  floor or against furniture after falling backward), entered only within
+  ``impact_window_s`` of a *tilted impact* (head coming down faster than
+  ``tilt_impact_speed_mps`` and trunk faster than ``tilt_trunk_speed_mps``
+  while the body axis is over ``tilt_impact_deg``: sitting down keeps the
+  trunk upright, bending or kneeling lowers it slowly). It is left only
+  beyond the margins (``hysteresis_m`` on every height, 15 degrees on the
+  axis). *Impact*: the
   trunk's vertical speed under ``-impact_speed_mps`` or the head's under
   ``-head_impact_speed_mps``, at most ``impact_window_s`` before going down,
   or while down. State 1 while down after an impact; state 2 (confirmed) once down for ``confirm_s`` after an
@@ -91,6 +98,7 @@ _RANGES: dict[str, tuple[float, float, bool]] = {
     "slump_head_m": (0.0, 2.0, False),
     "tilt_impact_deg": (15.0, 180.0, False),
     "tilt_impact_speed_mps": (0.0, 10.0, True),
+    "tilt_trunk_speed_mps": (0.0, 10.0, True),
 }
 
 
@@ -98,14 +106,21 @@ _RANGES: dict[str, tuple[float, float, bool]] = {
 class FallParams:
     """The detector's thresholds (see the module docstring for what each does).
 
-    The decision thresholds (down_height_m .. head_impact_speed_mps) are the
-    ones fitted on simulated TRAINING people (120 fall streams, 1.5 h of
-    fall-free streams with look-alikes; SIM_VERSION 2) by
-    ``python -m harsim.fall_fit --json out/fall-fit.json --workers 2``
-    (grid search, `harsim.fall_fit.GRID`); on 200 VALIDATION falls and 2 h
-    of fall-free validation streams they gave recall 0.985, delay median
-    1.13 s / p90 1.47 s, 0 false alarms. hysteresis_m, impact_window_s and
-    the estimation settings (smooth_s .. calibration_frames) were set by hand.
+    The decision thresholds were fitted on simulated TRAINING people
+    (SIM_VERSION 2) in two stages of ``python -m harsim.fall_fit``: the
+    lying rule (down_height_m .. head_impact_speed_mps) on 120 fall streams
+    and 1.5 h of fall-free streams with look-alikes (`harsim.fall_fit.GRID_STAGE1`),
+    then the slumped rule (slump_trunk_m .. tilt_trunk_speed_mps, and
+    confirm_s again) by ``python -m harsim.fall_fit --json out/fall-fit.json
+    --workers 2`` on those 120 plus 400 balanced 60 s fall episodes and 3 h
+    of fall-free streams (`harsim.fall_fit.GRID`; no candidate reached the
+    0.99 training recall, so the fallback rule chose: 9 misses of 520, no
+    false alarm). On VALIDATION people (200 balanced episodes as
+    ``harsim stream-eval`` draws them, 200 random-type streams, 2 h
+    fall-free) they give recall 0.980 / 0.990 (the lying rule alone: 0.970 /
+    0.985), delay median 1.13 s / p90 1.55 s, 0 false alarms, and 0 alarms
+    on the real CAD-60 recordings. hysteresis_m, impact_window_s and the
+    estimation settings (smooth_s .. calibration_frames) were set by hand.
     """
 
     down_height_m: float = 0.30
@@ -124,10 +139,11 @@ class FallParams:
     up_time_s: float = 5.0
     floor_time_s: float = 3.0
     calibration_frames: int = 15
-    slump_trunk_m: float = 0.0
-    slump_head_m: float = 0.0
-    tilt_impact_deg: float = 45.0
+    slump_trunk_m: float = 0.6
+    slump_head_m: float = 1.0
+    tilt_impact_deg: float = 55.0
     tilt_impact_speed_mps: float = 1.5
+    tilt_trunk_speed_mps: float = 1.3
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -450,3 +450,50 @@ def test_fall_fit_grid_search_keeps_a_margin():
     assert summary["train"]["fall_recall"] == 1.0 and summary["train_loosened"]["false_alarms"] == 0
     with pytest.raises(ValueError, match="smooth_s"):
         fall_fit.fit(falls, free, grid={"smooth_s": (0.1,)}, progress=False)
+
+
+def _reclined(hip_height: float = 0.45, lean_deg: float = 70.0) -> np.ndarray:
+    """Sitting with the hips ``hip_height`` above the floor and the upper body leaning back ``lean_deg``
+    (half reclined against a couch or a wall after falling backward)."""
+    low = SIT.copy()
+    low[:, 2] -= SIT[JOINTS.index("L_HIP"), 2] - hip_height
+    low[:, 2] = np.maximum(low[:, 2], 0.08)
+    return _upper_body_tilt(low, math.radians(-lean_deg))
+
+
+def _accelerating(a: np.ndarray, b: np.ndarray, seconds: float) -> np.ndarray:
+    """From ``a`` to ``b`` with the share growing as the square of time (a fall: fastest at the end)."""
+    n = int(round(seconds * FPS))
+    u = ((np.arange(1, n + 1) / n) ** 2)[:, None, None]
+    return a[None] * (1 - u) + b[None] * u
+
+
+def test_a_fast_backward_fall_into_a_half_reclined_pose_is_confirmed_by_the_slumped_rule():
+    end = _reclined()
+    world = np.concatenate([hold(STAND, 5), _accelerating(STAND, end, 0.4), hold(end, 6)])
+    pos, conf = observe(world, seed=11)
+    p = FallParams()
+    tr = FallDetector(p).run(pos, conf, FPS)
+    onset = int(5 * FPS)
+    tail = slice(-60, None)
+    # neither lying rule holds: the trunk is above down_height_m and the head far above head_floor_m ...
+    assert np.median(tr.torso_height[tail]) > p.down_height_m + p.hysteresis_m
+    assert np.median(tr.head_height[tail]) > p.head_down_m + p.hysteresis_m
+    # ... but trunk and head are under the slumped heights, after a tilted impact
+    assert np.median(tr.torso_height[tail]) < p.slump_trunk_m
+    assert np.median(tr.head_height[tail]) < p.slump_head_m
+    assert (tr.state[:onset] == 0).all()
+    on = np.flatnonzero(tr.state == 2)
+    assert len(on) and 0 <= (on[0] - onset) / FPS <= 2.0
+    # the rule switched off: the same stream raises nothing
+    assert (FallDetector(p.replace(slump_trunk_m=0.0)).run(pos, conf, FPS).state == 0).all()
+
+
+def test_sitting_down_into_the_same_pose_slowly_is_not_a_fall():
+    """Kneeling to tie a shoe or settling back on the floor: the same end pose, no tilted impact."""
+    end = _reclined()
+    world = np.concatenate([hold(STAND, 5), move(STAND, SIT, 1.2), move(SIT, end, 2.0), hold(end, 8),
+                            move(end, STAND, 2.0), hold(STAND, 2)])
+    pos, conf = observe(world, seed=12)
+    tr = FallDetector().run(pos, conf, FPS)
+    assert (tr.state == 0).all()
