@@ -410,6 +410,15 @@ def fit(falls: SequenceABC[Stream], free: SequenceABC[Stream], *, base: FallPara
 
 # --------------------------------------------------------------------------- command
 def main(argv: SequenceABC[str] | None = None) -> int:
+    """``python -m harsim.fall_fit --json FILE ...``: 0 on success, 2 with one line for bad input."""
+    try:
+        return _main(argv)
+    except (ValueError, OSError) as exc:
+        print(f"python -m harsim.fall_fit: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(argv: SequenceABC[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m harsim.fall_fit", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, required=True, help="report (fitted params under 'params')")
     ap.add_argument("--params-out", type=Path, help="also write the fitted FallParams as JSON here")
