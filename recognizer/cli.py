@@ -260,6 +260,11 @@ def main(argv=None) -> int:
     try:
         with one_line_warnings(prog):
             return args.func(args)
+    except BrokenPipeError:  # `recognizer predict ... | head`: stop quietly
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except (ValueError, OSError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 1
