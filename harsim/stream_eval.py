@@ -550,14 +550,16 @@ def stream_eval(model=None, *, episodes: int = 200, seed: int | None = None, fal
     from .pool import iter_simulated
     from .seeds import SPLITS
 
-    if isinstance(episodes, bool) or int(episodes) < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes!r}")
-    if not (math.isfinite(fall_free_hours) and fall_free_hours >= 0):
-        raise ValueError(f"fall_free_hours must be >= 0, got {fall_free_hours!r}")
-    if not (math.isfinite(noise) and noise >= 0):
-        raise ValueError(f"noise must be >= 0, got {noise!r}")
-    if not (episode_s > 0 and stream_s > 0):
-        raise ValueError("episode_s and stream_s must be > 0")
+    from .env import MAX_NOISE, check_duration
+
+    if isinstance(episodes, bool) or not 1 <= int(episodes) <= MAX_EPISODES:
+        raise ValueError(f"episodes must be in 1..{MAX_EPISODES:,}, got {episodes!r}")
+    if not (math.isfinite(fall_free_hours) and 0 <= fall_free_hours <= MAX_FALL_FREE_HOURS):
+        raise ValueError(f"fall_free_hours must be in [0, {MAX_FALL_FREE_HOURS:g}], got {fall_free_hours!r}")
+    if not (math.isfinite(noise) and 0 <= noise <= MAX_NOISE):
+        raise ValueError(f"noise must be in [0, {MAX_NOISE:g}], got {noise!r}")
+    episode_s = check_duration(episode_s, "episode_s")      # >= 2 frames, <= 1 h: before any planning
+    stream_s = check_duration(stream_s, "stream_s")
     if split is not None and split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; known: {', '.join(SPLITS)}")
     seed = SPLITS[split or "test"].start if seed is None else int(seed)
@@ -736,6 +738,8 @@ def plot_timeline(labels, track, fps: float, path, *, falls: SequenceABC[FallEve
 
 
 
+MAX_FALL_FREE_HOURS = 1000.0   # fall-free hours one run may ask for (planned before any work)
+MAX_EPISODES = 100_000         # fall episodes one run may ask for (idem)
 WRITTEN_BY = "harsim stream-eval"  # the marker of its JSON and PNG (recognizer.outputs)
 # keys only this command's JSON has (reports written before the marker)
 STREAM_EVAL_KEYS = ("settings", "fall_types_missing", "look_alike_segments", "fall_free_plans_skipped")
