@@ -553,7 +553,7 @@ def stream_eval(model=None, *, episodes: int = 200, seed: int | None = None, fal
     from .env import MAX_NOISE, check_duration
 
     if isinstance(episodes, bool) or not 1 <= int(episodes) <= MAX_EPISODES:
-        raise ValueError(f"episodes must be in 1..{MAX_EPISODES:,}, got {episodes!r}")
+        raise ValueError(f"episodes must be >= 1 and at most {MAX_EPISODES:,}, got {episodes!r}")
     if not (math.isfinite(fall_free_hours) and 0 <= fall_free_hours <= MAX_FALL_FREE_HOURS):
         raise ValueError(f"fall_free_hours must be in [0, {MAX_FALL_FREE_HOURS:g}], got {fall_free_hours!r}")
     if not (math.isfinite(noise) and 0 <= noise <= MAX_NOISE):
