@@ -322,3 +322,39 @@ def test_demo_rewrites_its_own_outputs_and_nothing_else(tmp_path):
     foreign(t["dataset"] / "notes.txt")
     with pytest.raises(OutputExistsError, match="smoke"):
         check_targets(out, "smoke")
+
+
+# --------------------------------------------------------------------------- bad sizes refused before any work
+@pytest.mark.parametrize("argv, words", [
+    (["--episode-s", "1e9"], "episode_s"),                 # hung before: a 31-year episode was planned
+    (["--stream-s", "inf"], "stream_s"),
+    (["--episodes", "100000000"], "episodes"),
+    (["--fall-free-hours", "1e9"], "fall_free_hours"),
+    (["--noise", "nan"], "noise"),
+])
+def test_stream_eval_refuses_sizes_before_planning(tmp_path, capsys, monkeypatch, argv, words):
+    from harsim.stream_eval import main_stream_eval
+
+    monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
+    assert main_stream_eval(argv + ["--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
+    assert not (tmp_path / "cache").exists()
+
+
+def test_agent_commands_and_fall_fit_refuse_bad_arguments_in_one_line(tmp_path, capsys, monkeypatch):
+    from harsim.agents import main_evaluate_agent, main_train_agent
+    from harsim.fall_fit import main as fall_fit_main
+
+    monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
+    for main, argv in ((main_train_agent, ["--episodes", "1", "--duration", "nan", "--out", str(tmp_path / "a.npz")]),
+                       (main_evaluate_agent, ["--agent", "oracle", "--episodes", "1", "--duration", "1e8"])):
+        with pytest.raises(SystemExit) as info:
+            main(argv + ["--quiet"])
+        assert info.value.code == 2
+        err = [line for line in capsys.readouterr().err.splitlines() if ": error:" in line]
+        assert len(err) == 1 and "--duration" in err[0], err
+    assert fall_fit_main(["--json", str(tmp_path / "f.json"), "--train-falls", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "-1 seeds" in err[0], err
+    assert not (tmp_path / "f.json").exists()
