@@ -15,7 +15,8 @@ costs -1 per step, so a good agent answers a new recognition once, then waits.
 `ReactiveAgent` (``--agent reactive``)
     A rule: when a new answer names an activity with a winning share of at
     least ``threshold`` it gives that activity's response (`harsim.env.RESPONSES`),
-    once; it alerts when the fall detector confirms a fall (once per fall) or
+    once; it alerts when the fall detector confirms a fall (once per fall: not
+    again within the observation's ``max_time_s``, 10 s, of its last alert) or
     when the recognizer itself names ``falling`` with a share of at least
     ``alert_threshold``.
 `TabularAgent` (``--agent learned``)
@@ -193,6 +194,10 @@ class ReactiveAgent:
         if fall >= self.alert_state and not self._alerted:
             self._alerted = True
             v.decision(obs)
+            # one alert per fall: a confirmation that comes back while the person gets up (the alarm
+            # cleared and returned within the observation's max_time_s of the last alert) is the same fall
+            if v.last_action(obs) == ALERT:
+                return WAIT
             return ALERT
         if fall == 0:
             self._alerted = False

@@ -43,6 +43,9 @@ def test_reactive_answers_a_new_answer_once_and_alerts_on_a_confirmed_fall():
     assert agent.act(obs([1, 0, 0], new=True, fall=2)) == ALERT         # confirmed: alert once
     assert agent.act(obs([1, 0, 0], fall=2, last=ALERT, since_action=0.01)) == WAIT
     assert agent.act(obs([0, 0, 1], new=True)) == WAIT                  # up again
+    # the alarm returns 5 s after the alert (getting up through the low zone): the same fall
+    assert agent.act(obs([1, 0, 0], new=True, fall=2, last=ALERT, since_action=0.5)) == WAIT
+    assert agent.act(obs([0, 0, 1], new=True, last=ALERT, since_action=0.6)) == WAIT
     assert agent.act(obs([1, 0, 0], new=True, fall=2, last=ALERT, since_action=1.0)) == ALERT  # a new fall
     with pytest.raises(ValueError, match="threshold"):
         ReactiveAgent(CLASSES, threshold=1.5)
