@@ -651,6 +651,10 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     detector = None if args.no_fall_detector else "default"
     try:
         check_agent_target(out, args.algo, force=args.force)
+        if args.recognizer is not None:     # a bad model file is refused before any scenario is simulated
+            from .wrappers import resolve_model
+
+            resolve_model(args.recognizer)
         sims = episode_pool(range(args.seed, args.seed + n_pool), duration_s=args.duration,
                             progress=not args.quiet)
         if args.algo == "tabular":
@@ -745,11 +749,12 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
 
             check_output(args.json, force=args.force, ours=json_ours(EVAL_WRITTEN_BY, EVAL_KEYS),
                          what=EVAL_WRITTEN_BY)
-        sims = episode_pool(range(args.seed, args.seed + args.episodes), duration_s=args.duration,
-                            progress=not args.quiet)
+        # the model files first: a bad one is refused before any scenario is simulated
         env = make_env(args.recognizer, duration_s=args.duration,
                        fall_detector=None if args.no_fall_detector else "default")
         agent = load_agent(args.agent, args.model, env.classes)
+        sims = episode_pool(range(args.seed, args.seed + args.episodes), duration_s=args.duration,
+                            progress=not args.quiet)
         metrics = evaluate_agent(env, agent, args.episodes, seed=args.seed, sims=sims, progress=not args.quiet)
     except (ValueError, OSError, ImportError) as exc:
         print(f"harsim evaluate-agent: error: {exc}", file=sys.stderr)

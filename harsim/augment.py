@@ -26,7 +26,7 @@ from recognizer.outputs import marked
 from recognizer.selection import SelectionConfig
 
 from .dataset import read_dataset as read_synthetic
-from .generate import generate
+from .generate import GenerateError, generate
 from .recipe import load_recipe, parse_recipe
 
 SYNTHESIZER = "harsim.synth:synthesize_clip"
@@ -118,7 +118,7 @@ def _main_evaluate(argv: list[str] | None = None) -> int:
                                  cache=args.cache, progress=not args.quiet)
         without = evaluate_cad60(sequences, config)
         with_aug = evaluate_cad60(sequences, config, augment=synth)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, GenerateError) as exc:
         print(f"harsim evaluate: error: {exc}", file=sys.stderr)
         return 1
     print(format_report(with_aug))
