@@ -217,7 +217,8 @@ class TabularAgent:
 
     State: (leading class or none, share bin of `SHARE_BINS`, fall detector
     state 0/1/2, answered: the recent last non-wait action equals the
-    leading class's response). The agent decides at decision points (the
+    leading class's response, or is an alert while the detector reports a
+    fall). The agent decides at decision points (the
     first frame, a new answer, a change of the fall state) and waits in
     between; the reward of a decision is everything the environment pays
     until the next one. ``Q`` has shape (n_states, 5) and starts with an
@@ -268,7 +269,9 @@ class TabularAgent:
         c = len(self.classes) if label < 0 else label
         b = int(np.searchsorted(SHARE_BINS, share, side="right"))
         resp = ALERT if fall == 2 else (int(self._reactive.actions[label]) if label >= 0 else WAIT)
-        answered = int(resp != WAIT and v.last_action(obs) == resp)
+        last = v.last_action(obs)
+        # a recent alert answers any fall state: the alarm that returns while the person gets up is the same fall
+        answered = int((resp != WAIT and last == resp) or (fall >= 1 and last == ALERT))
         unknown = int(obs[v.L.unknown] >= 0.5)
         return int(np.ravel_multi_index((c, b, unknown, fall, answered), self.shape))
 
