@@ -322,13 +322,15 @@ def decide(S, P, hh, hc, vs, vh, axis, speed, armed, t):
             S[DOWN] = 1.0
             S[DOWNSINCE] = t
             S[SLUMPED] = 1.0
-    elif _down(P, hh, hc, axis, P[P_HYST], 15.0):
-        S[SLUMPED] = 0.0            # lying: from now on the lying rule's margins decide when it is up again
-    elif not (S[SLUMPED] == 1.0 and _slumped(P, hh, hc, P[P_HYST])):
-        S[DOWN] = 0.0
-        S[DOWNSINCE] = np.inf
-        S[CONFIRMED] = 0.0
-        S[SLUMPED] = 0.0
+    else:
+        if S[SLUMPED] == 1.0 and _down(P, hh, hc, axis, 0.0, 0.0):
+            S[SLUMPED] = 0.0        # lying now: from here on the lying rule's margins decide when it is up again
+        if not (_down(P, hh, hc, axis, P[P_HYST], 15.0)
+                or (S[SLUMPED] == 1.0 and _slumped(P, hh, hc, P[P_HYST]))):
+            S[DOWN] = 0.0
+            S[DOWNSINCE] = np.inf
+            S[CONFIRMED] = 0.0
+            S[SLUMPED] = 0.0
     if S[DOWN] == 0.0:
         return 0
     since = t - S[DOWNSINCE]
