@@ -17,6 +17,7 @@ COMMANDS = {
     "demo": "generate the default dataset, train the recognizer on it and report (what `make run` does)",
     "robustness": "precision / recall of recognizers against a level of noise, occlusion, drops or viewpoint",
     "stream-eval": "the stream benchmark: per-frame answers, falls and false fall alarms over seeded scenarios",
+    "sim2real": "synthetic-only vs real-trained recognizer on CAD-60 subjects 3-4, and a real-vs-synthetic discriminator",
 }
 
 
@@ -82,6 +83,10 @@ def _dispatch(argv=None) -> int:
         from .stream_eval import main_stream_eval
 
         return main_stream_eval(rest)
+    if command == "sim2real":
+        from .sim2real import main_sim2real
+
+        return main_sim2real(rest)
     print(f"harsim: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
     return 2
 
