@@ -329,6 +329,7 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
                     "window_recall_per_activity": per_activity_recall(yt, pred, test_acts),
                     "sequence_hits_per_activity": {a: int(hits[seq_true == a].sum()) for a in test_acts},
                     "sequence_predictions": [str(p) for p in seq_pred],
+                    "window_predictions": pred,
                 }
             row["sequence_ratio"] = ratio(row["sim"]["sequence_accuracy"], row["real"]["sequence_accuracy"])
             row["window_ratio"] = ratio(row["sim"]["window_recall"], row["real"]["window_recall"])
@@ -357,6 +358,15 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
     win_sim = mean([r["sim"]["window_recall"] for r in per_seed])
     win_real = mean([r["real"]["window_recall"] for r in per_seed])
     n_seq = {a: int(np.sum(seq_true == a)) for a in test_acts}
+    def taken_for(side, a):
+        """The wrong answers to ``a``'s test windows, as shares of its windows, pooled over seeds (top 3)."""
+        wrong = np.concatenate([r[side]["window_predictions"][(yt == a)] for r in per_seed])
+        wrong = wrong[wrong != a]
+        names, counts = np.unique(wrong.astype(str), return_counts=True)
+        top = np.argsort(-counts, kind="stable")[:3]
+        total = len(seeds) * int(np.sum(yt == a))
+        return {str(names[i]): float(counts[i] / total) for i in top}
+
     per_activity = {}
     for a in test_acts:
         per_activity[a] = {
@@ -367,6 +377,8 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
             "sequence_hits_sim": mean([r["sim"]["sequence_hits_per_activity"][a] for r in per_seed]),
             "sequence_hits_real": mean([r["real"]["sequence_hits_per_activity"][a] for r in per_seed]),
             "discriminator_auc": mean([d["per_activity"].get(a) for d in discs]),
+            "windows_taken_for_sim": taken_for("sim", a),
+            "windows_taken_for_real": taken_for("real", a),
         }
     importances = np.mean([d["importances"] for d in discs], axis=0)
     names = feature_names(config)
@@ -446,6 +458,10 @@ def format_table(result: dict) -> str:
     def r(v):
         return "-" if v is None else f"{v:.3f}"
 
+    lines += ["-" * 74, "the synthetic model's commonest wrong answers (share of the activity's test windows):"]
+    for a, m in result["per_activity"].items():
+        wrong = ", ".join(f"{SHORT_NAMES.get(k, k)} {100 * v:.0f}%" for k, v in m["windows_taken_for_sim"].items())
+        lines.append(f"  {SHORT_NAMES.get(a, a):<20} -> {wrong or '-'}")
     lines += ["-" * 74,
               f"sequence accuracy  sim {_pct(result['sequence_accuracy_sim'])}%  real "
               f"{_pct(result['sequence_accuracy_real'])}%  ratio {r(result['sequence_ratio'])}",

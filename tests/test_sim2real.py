@@ -127,6 +127,7 @@ def test_protocol_on_one_distribution_keeps_the_ratio_near_one():
     assert set(res["per_activity"]) == set(NAMES.values())
     m = res["per_activity"]["brushing teeth"]
     assert m["test_sequences"] == 2 and m["sequence_hits_sim"] == 2
+    assert isinstance(m["windows_taken_for_sim"], dict) and "windows_taken_for_real" in m
     assert len(res["per_seed"]) == 2 and res["settings"]["counts"]["real_test_sequences"] == 6
     assert res["top_features"][0]["name"]  # named by recognizer.selection.feature_names
     with pytest.raises(ValueError, match="CAD-60 does not have"):
