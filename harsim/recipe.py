@@ -388,7 +388,7 @@ def _check_sensor_config(ctx: "_Context", recipe: Recipe) -> None:
     """Build the job's KinectConfig once here: its range checks, named with the recipe's keys."""
     if not recipe.sensor.options:
         return
-    from harsim.sensor import KinectConfig  # noqa: PLC0415 (importable: _kinect_config_fields checked it)
+    from harsim.sensor import KinectConfig  # noqa: PLC0415 (lazy: MuJoCo loads only when a recipe has [sensor] keys)
 
     kwargs = recipe.sensor.config_kwargs()
     for key, value in [("noise", kwargs["noise"]), *recipe.sensor.options]:

@@ -63,3 +63,19 @@ def make_dataset(subjects=("s1", "s2", "s3", "s4"), activities=tuple(ACTIVITIES)
             for k in range(per_activity):
                 out.append(make_sequence(activity, subject, seed=1000 * si + 10 * ai + k, n_frames=n_frames))
     return out
+
+
+CAD60_LIKE_NAMES = {"wave": "brushing teeth", "stir": "rinsing mouth with water", "drink": "wearing contact lenses"}
+
+
+def write_cad60_like(root, n_frames: int):
+    """A small CAD-60-layout folder at ``root``: the three bathroom activities (CAD-60 names) of data1 and data2."""
+    from recognizer.cad60 import write_dataset
+
+    seqs = make_dataset(subjects=("data1", "data2"), activities=tuple(CAD60_LIKE_NAMES), n_frames=n_frames)
+    for i, s in enumerate(seqs):
+        s.activity = CAD60_LIKE_NAMES[s.activity]
+        s.labels[:] = s.activity
+        s.meta["id"] = f"{1000000000 + i:010d}"
+    write_dataset(seqs, root)
+    return root

@@ -6,21 +6,13 @@ import pytest
 
 from recognizer.cad60 import write_dataset
 from recognizer.cli import main
-from synthetic import make_dataset
+from synthetic import make_dataset, write_cad60_like
 
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cad60like")
     # CAD-60 activity names, so the folder reads like the real dataset
-    names = {"wave": "brushing teeth", "stir": "rinsing mouth with water", "drink": "wearing contact lenses"}
-    seqs = [s for s in make_dataset(subjects=("data1", "data2"), activities=tuple(names), n_frames=240)]
-    for i, s in enumerate(seqs):
-        s.activity = names[s.activity]
-        s.labels[:] = s.activity
-        s.meta["id"] = f"{1000000000 + i:010d}"
-    write_dataset(seqs, root)
-    return root
+    return write_cad60_like(tmp_path_factory.mktemp("cad60like"), n_frames=240)
 
 
 def test_train_then_predict(folder, tmp_path, capsys):

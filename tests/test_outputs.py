@@ -12,9 +12,9 @@ import pytest
 
 from recognizer import outputs
 from recognizer._io import OutputExistsError, check_output
-from recognizer.cad60 import LOCATIONS, write_dataset
+from recognizer.cad60 import LOCATIONS
 from recognizer.cli import main as recognizer_main
-from synthetic import make_dataset
+from synthetic import write_cad60_like
 
 FOREIGN = b"my own notes, not written by harsim\n"
 SMOKE = "datasets/smoke.toml"
@@ -23,15 +23,7 @@ SMOKE = "datasets/smoke.toml"
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
     """A small CAD-60-layout folder: the three bathroom activities of two subjects."""
-    root = tmp_path_factory.mktemp("cad60like")
-    names = {"wave": "brushing teeth", "stir": "rinsing mouth with water", "drink": "wearing contact lenses"}
-    seqs = make_dataset(subjects=("data1", "data2"), activities=tuple(names), n_frames=150)
-    for i, s in enumerate(seqs):
-        s.activity = names[s.activity]
-        s.labels[:] = s.activity
-        s.meta["id"] = f"{1000000000 + i:010d}"
-    write_dataset(seqs, root)
-    return root
+    return write_cad60_like(tmp_path_factory.mktemp("cad60like"), n_frames=150)
 
 
 def foreign(path):
