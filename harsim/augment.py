@@ -20,14 +20,15 @@ from pathlib import Path
 
 from recognizer._io import atomic_write_json
 from recognizer.cad60 import default_data_dir, read_dataset
-from recognizer.cli import EVALUATE_KEYS, check_json_target, check_plot_targets, one_line_warnings
+from recognizer.cli import (EVALUATE_KEYS, UNKNOWN_HELP, check_json_target, check_plot_targets, one_line_warnings,
+                            unknown_threshold_arg)
 from recognizer.evaluate import EvalConfig, confusion_paths, evaluate_cad60, format_report, plot_confusions
 from recognizer.outputs import marked
 from recognizer.selection import SelectionConfig
 
 from .dataset import read_dataset as read_synthetic
 from .generate import GenerateError, generate
-from .recipe import load_recipe, parse_recipe
+from .recipe import load_recipe
 
 SYNTHESIZER = "harsim.synth:synthesize_clip"
 WRITTEN_BY = "harsim evaluate"  # the marker of its JSON and PNGs (recognizer.outputs)
@@ -42,10 +43,7 @@ def variants(recipe_path: str | os.PathLike, data: Path, *, seed: int | None = N
     if recipe.sources.builtin or recipe.sources.cad60 is None:
         raise ValueError(f"{recipe_path}: --augment needs a recipe whose only source is CAD-60 "
                          "(sources.builtin = false, sources.cad60 set), like datasets/cad60-augmented.toml")
-    # the variants must come from the recordings being evaluated
-    d = recipe.to_dict()
-    d["sources"]["cad60"] = str(Path(data).resolve())
-    recipe = parse_recipe(d, source=str(recipe_path))
+    recipe = recipe.with_cad60(data)    # the variants must come from the recordings being evaluated
     root = Path(cache) if cache else Path(".cache") / "augment"
     out = root / f"{recipe.name}-seed{recipe.seed}-{recipe.fingerprint()[:12]}"
     manifest = generate(recipe, out, SYNTHESIZER, workers=workers, progress=progress)
@@ -92,7 +90,7 @@ def _main_evaluate(argv: list[str] | None = None) -> int:
     ap.add_argument("--augment", required=True, help="recipe of the variants, e.g. datasets/cad60-augmented.toml")
     ap.add_argument("--seed", type=int, default=0, help="seed of the classifiers (the recipe has its own)")
     ap.add_argument("--recipe-seed", type=int, default=None, help="override the recipe's seed")
-    ap.add_argument("--unknown-threshold", type=float, default=0.45)
+    ap.add_argument("--unknown-threshold", type=unknown_threshold_arg, default="auto", help=UNKNOWN_HELP)
     ap.add_argument("--workers", type=int, default=1, help="processes generating the variants")
     ap.add_argument("--cache", default=None, help="where variants are kept (default .cache/augment)")
     ap.add_argument("--json", help="write the augmented result (recognizer evaluate's keys) plus "

@@ -91,7 +91,8 @@ def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | 
     test = [s for s in seqs if s.meta["subject"] in test_subj]
 
     config = SelectionConfig(approach=2)
-    model = ActivityModel(config, DEForestClassifier(unknown_threshold=0.25, random_state=recipe.seed % 2**32))
+    # the unknown rule scaled to the recipe's classes (min(0.45, 2 / n): 0.25 for its 8)
+    model = ActivityModel(config, DEForestClassifier(random_state=recipe.seed % 2**32), unknown_threshold="auto")
     t0 = time.perf_counter()
     X, y = windows_dataset(train, config, mirror=True)
     model.fit_windows(X, y)
@@ -114,7 +115,7 @@ def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | 
         "failures": manifest["counts"]["failures"], "generate_seconds": t_gen,
         "train_subjects": train_subj, "test_subjects": test_subj,
         "train_windows": int(len(X)), "test_windows": int(len(X_te)), "fit_seconds": t_fit,
-        "unknown_threshold": 0.25,
+        "unknown_threshold": float(model.forest.unknown_threshold),
         "precision": prec, "recall": rec,
         "activities": {a: {"precision": metrics[a][0], "recall": metrics[a][1]} for a in activities},
         "unknown_share": float(np.mean(y_pred == UNKNOWN)),

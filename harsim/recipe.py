@@ -251,6 +251,14 @@ class Recipe:
             raise RecipeError(f"{self.path or self.name}: seed: expected an int >= 0, got {seed!r}")
         return dataclasses.replace(self, seed=int(seed))
 
+    def with_cad60(self, folder: str | os.PathLike) -> "Recipe":
+        """The same recipe reading its recordings from the CAD-60 ``folder`` (``sources.cad60``),
+        validated like the key (a folder without CAD-60 subject folders is a `RecipeError`)."""
+        d = self.to_dict()
+        d["sources"]["cad60"] = str(Path(folder).resolve())
+        d["limits"] = {f.name: getattr(self.limits, f.name) for f in dataclasses.fields(Limits)}
+        return dataclasses.replace(parse_recipe(d, source=str(self.path or self.name)), path=self.path)
+
     def with_limits(self, **limits: Any) -> "Recipe":
         """The same recipe with other `Limits` (keys as in ``[limits]``; None keeps a value), validated."""
         data = {**{f.name: getattr(self.limits, f.name) for f in dataclasses.fields(Limits)},

@@ -69,8 +69,28 @@ without pickle), on the level-1 dataset (the recipe's own setting) of the
 Every recognizer, saved ones included, is tested on the *held-out* subjects at
 every level, so no test subject is ever seen in training (provided a saved
 model was trained with the same split, as ``harsim demo`` does). Default: the
-four specs. DE forests answer ``unknown`` below a vote share of 0.25 (as
-``harsim demo``; ``--unknown-threshold``); scikit-learn's RF never does.
+four specs. DE forests answer ``unknown`` below a vote share of
+``min(0.45, 2 / classes)`` (``--unknown-threshold auto``, the default: 0.25
+for the 8 activities of ``daily-living``, as ``harsim demo``, 1/6 for
+CAD-60's 12; a number sets it); scikit-learn's RF never does.
+
+Real motion (``--data CAD60_DIR``)
+----------------------------------
+The recipe's recordings come from the CAD-60 folder ``CAD60_DIR``
+(``sources.cad60``; default recipe ``datasets/cad60-robustness.toml``: every
+recording replayed once on the humanoid, as recorded: no change of speed,
+amplitude or style, placed in front of the Kinect as in CAD-60's rooms). Each
+level re-observes the same replays with only the factor changed, so a
+recognizer is measured on real movement under simulated degradation, next to
+the synthetic sweep of ``daily-living``::
+
+    harsim robustness --data ../shared/data/cad60 --factor noise --workers 2
+    # -> out/robustness-cad60-noise/robustness.csv, .png, .json
+
+The subjects split as above (CAD-60's data1-data3 train the specs, data4 is
+held out). A saved model trained on CAD-60 itself must not have seen the
+held-out subject. A recording the retargeting cannot replay is listed under
+``failures`` in robustness.json (and on stderr), never dropped silently.
 
 Metrics
 -------
@@ -107,6 +127,7 @@ from typing import Any, Callable, Iterable, Sequence as Seq
 import numpy as np
 
 from recognizer._io import atomic_write, check_output
+from recognizer.cli import UNKNOWN_HELP, unknown_threshold_arg
 from recognizer.outputs import json_ours, marked, png_metadata, png_ours
 
 from .recipe import Range, Recipe, RecipeError, load_recipe
@@ -115,13 +136,16 @@ __all__ = [
     "DEFAULT_LEVELS", "DEFAULT_MODELS", "FACTORS", "Recognizer", "apply_drop", "apply_factor",
     "apply_noise", "apply_occlusion", "apply_viewpoint", "canonical", "dataset_for", "level_recipe",
     "main_robustness", "parse_levels", "parse_model", "plot_results", "run_robustness", "write_csv",
+    "recipe_for", "failed_jobs", "REAL_MOTION_RECIPE",
 ]
 
 DEFAULT_LEVELS = (0.0, 0.5, 1.0, 2.0, 4.0)
 DEFAULT_MODELS = ("approach1:de-forest", "approach1:random-forest",
                   "approach2:de-forest", "approach2:random-forest")
 DEFAULT_CACHE = Path(".cache") / "robustness"
-DEFAULT_UNKNOWN_THRESHOLD = 0.25  # as harsim demo
+#: The recipe of ``--data CAD60_DIR``: each real recording replayed once, as recorded.
+REAL_MOTION_RECIPE = Path(__file__).resolve().parent.parent / "datasets" / "cad60-robustness.toml"
+DEFAULT_UNKNOWN_THRESHOLD = "auto"  # min(0.45, 2 / classes): 0.25 for the 8 of the default recipe, as harsim demo
 TRAIN_LEVEL = 1.0
 CSV_COLUMNS = ("recognizer", "factor", "level", "precision", "recall", "n_windows", "n_sequences",
                "unknown_share")
@@ -293,6 +317,13 @@ def _complete(folder: Path, recipe: Recipe) -> bool:
             and manifest.get("counts", {}).get("sequences") == run.get("jobs"))
 
 
+def failed_jobs(folder: str | os.PathLike) -> list[dict[str, Any]]:
+    """The failed jobs listed in a generated dataset's manifest (``[]`` when none)."""
+    manifest = json.loads((Path(folder) / "manifest.json").read_text(encoding="utf-8"))
+    failed = manifest.get("failures") or []
+    return [f for f in failed if isinstance(f, dict)] if isinstance(failed, list) else []
+
+
 def dataset_for(recipe: Recipe, cache_dir: str | os.PathLike = DEFAULT_CACHE, *, workers: int = 1,
                 progress: bool = True) -> Path:
     """Generate (or reuse) the dataset of `recipe` in the cache; returns its folder."""
@@ -363,16 +394,21 @@ class _Fitted:
     def classes(self) -> list[str]:
         return [str(c) for c in self.model.classes_]
 
+    @property
+    def unknown_threshold(self) -> float | None:
+        """The vote share under which it answers ``unknown`` (None: scikit-learn's RF never does)."""
+        forest = getattr(self.model, "forest", None)
+        return None if forest is None else float(forest.unknown_threshold)
+
 
 def _train(rec: Recognizer, selection, X: np.ndarray, y: np.ndarray, *, n_estimators: int,
-           unknown_threshold: float, seed: int, n_jobs: int) -> _Fitted:
+           unknown_threshold: float | str, seed: int, n_jobs: int) -> _Fitted:
     from recognizer.forest import DEForestClassifier, seed_random_forest  # noqa: PLC0415
     from recognizer.model import ActivityModel  # noqa: PLC0415
 
     if rec.classifier == "de-forest":
-        forest = DEForestClassifier(n_estimators=n_estimators, unknown_threshold=unknown_threshold,
-                                    random_state=seed, n_jobs=n_jobs)
-        model = ActivityModel(selection, forest).fit_windows(X, y)
+        forest = DEForestClassifier(n_estimators=n_estimators, random_state=seed, n_jobs=n_jobs)
+        model = ActivityModel(selection, forest, unknown_threshold=unknown_threshold).fit_windows(X, y)
     else:
         model = seed_random_forest(X.shape[1], random_state=seed, n_jobs=n_jobs)
         model.set_params(n_estimators=n_estimators).fit(X, y)
@@ -415,7 +451,7 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
                    models: Iterable[str | Recognizer] | None = None, *,
                    out_dir: str | os.PathLike | None = None,
                    cache_dir: str | os.PathLike = DEFAULT_CACHE, workers: int = 1,
-                   n_estimators: int = 100, unknown_threshold: float = DEFAULT_UNKNOWN_THRESHOLD,
+                   n_estimators: int = 100, unknown_threshold: float | str = DEFAULT_UNKNOWN_THRESHOLD,
                    progress: bool = True, plot: bool = True, force: bool = False) -> dict[str, Any]:
     """Evaluate recognizers on the recipe's datasets at each level of one factor.
 
@@ -436,8 +472,9 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
         Generation processes; also the threads of each forest.
     n_estimators : int
         Trees of the forests trained here.
-    unknown_threshold : float
-        Vote share under which a DE forest trained here answers ``unknown``.
+    unknown_threshold : float or "auto"
+        Vote share under which a DE forest trained here answers ``unknown``; "auto":
+        min(0.45, 2 / n_classes) (`recognizer.forest.unknown_threshold_for`).
     progress : bool
         tqdm bars on stderr.
     plot : bool
@@ -485,6 +522,13 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
             print(f"harsim robustness: {factor} level {lv:g}: dataset {cache_folder(level_recipes[lv], cache_dir)}",
                   file=sys.stderr)
         folders[lv] = dataset_for(level_recipes[lv], cache_dir, workers=workers, progress=progress)
+    failures = {lv: failed_jobs(folders[lv]) for lv in gen_levels}
+    for lv, failed in failures.items():
+        if failed:      # nothing is dropped silently: the run goes on with the others and says so
+            print(f"harsim robustness: {factor} level {lv:g}: {len(failed)} job(s) failed, evaluating without "
+                  f"them (listed in {folders[lv] / 'manifest.json'} and robustness.json 'failures'): "
+                  + ", ".join(f["sequence_id"] for f in failed[:5]) + (" ..." if len(failed) > 5 else ""),
+                  file=sys.stderr)
     timings["datasets_s"] = time.perf_counter() - t0
 
     # 2. subjects: the same split at every level (the job lists are identical)
@@ -554,7 +598,7 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
                        "unknown_share": s["unknown_share"]}
                 rows.append(row)
                 details.append({**row, "train_windows": n_train, "activities": s["activities"],
-                                "dataset": str(folders[lv])})
+                                "dataset": str(folders[lv]), "unknown_threshold": fitted.unknown_threshold})
                 bar.update(1)
     timings.update(features_s=t_feat, fit_s=t_fit, predict_s=t_pred)
 
@@ -575,6 +619,9 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
         "level_recipes": {f"{lv:g}": level_recipes[lv].to_dict() for lv in gen_levels},
         "datasets": {f"{lv:g}": str(folders[lv]) for lv in gen_levels},
         "rows": rows, "details": details, "timings": timings,
+        "failures": {f"{lv:g}": [{"sequence_id": f.get("sequence_id"), "subject": f.get("subject"),
+                                  "activity": f.get("activity"), "error": f.get("error")} for f in failed]
+                     for lv, failed in failures.items()},
         "csv": str(csv_path), "png": None if png_path is None else str(png_path),
         "monotone": monotonicity(rows),
     }
@@ -733,9 +780,24 @@ def format_table(rows: Seq[dict[str, Any]]) -> str:
 
 
 # --- Command line ---------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
+def recipe_for(recipe_path: str | os.PathLike | None, data: str | os.PathLike | None) -> Recipe:
+    """The recipe of a run: ``recipe_path`` (default `harsim.demo.DEFAULT_RECIPE`), or with ``data``
+    (a CAD-60 folder) ``recipe_path`` or `REAL_MOTION_RECIPE` reading its recordings from ``data``."""
     from .demo import DEFAULT_RECIPE  # noqa: PLC0415
 
+    if data is None:
+        return load_recipe(recipe_path if recipe_path is not None else DEFAULT_RECIPE)
+    path = recipe_path if recipe_path is not None else REAL_MOTION_RECIPE
+    recipe = load_recipe(path)
+    if recipe.sources.builtin or recipe.sources.cad60 is None:
+        raise ValueError(f"{path}: --data needs a recipe whose only source is CAD-60 (sources.builtin = false, "
+                         "sources.cad60 set), like datasets/cad60-robustness.toml")
+    if not Path(data).is_dir():
+        raise ValueError(f"--data {data}: not a folder")
+    return recipe.with_cad60(data)
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="harsim robustness",
         description="Precision and recall of recognizers as one simulated effect grows: the recipe's "
@@ -744,8 +806,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "the held-out ones; writes robustness.csv / .png / .json.",
         epilog="Levels are multiples of the recipe's setting (1 = the recipe, 0 = off); see "
                "harsim/robustness.py for each factor's mapping.")
-    p.add_argument("--recipe", default=str(DEFAULT_RECIPE), metavar="R",
-                   help="recipe file (default datasets/daily-living.toml)")
+    p.add_argument("--recipe", default=None, metavar="R",
+                   help="recipe file (default datasets/daily-living.toml; with --data "
+                        "datasets/cad60-robustness.toml)")
+    p.add_argument("--data", default=None, metavar="CAD60_DIR",
+                   help="real motion: replay the CAD-60 recordings of this folder on the humanoid and "
+                        "re-observe them at each level (the recipe's sources.cad60; its only source must "
+                        "be CAD-60); default output out/robustness-cad60-<factor>")
     p.add_argument("--model", action="append", default=None, metavar="M",
                    help="a saved model (.npz, recognizer train / harsim demo) or a spec "
                         "approach{1,2}:{de-forest,random-forest}; repeatable; default: all four specs")
@@ -758,8 +825,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="generation processes and forest threads (default 1)")
     p.add_argument("--trees", type=int, default=100, metavar="N", help="trees per forest trained here (default 100)")
-    p.add_argument("--unknown-threshold", type=float, default=DEFAULT_UNKNOWN_THRESHOLD, metavar="S",
-                   help=f"DE forest vote share below which a window is unknown (default {DEFAULT_UNKNOWN_THRESHOLD})")
+    p.add_argument("--unknown-threshold", type=unknown_threshold_arg, default=DEFAULT_UNKNOWN_THRESHOLD, metavar="S",
+                   help=UNKNOWN_HELP)
     p.add_argument("--seed", type=int, default=None, metavar="N", help="override the recipe's seed")
     p.add_argument("--no-plot", action="store_true", help="no PNG")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -783,15 +850,14 @@ def main_robustness(argv: list[str] | None = None) -> int:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
         if args.trees < 1:
             raise ValueError(f"--trees must be >= 1, got {args.trees}")
-        if not 0.0 <= args.unknown_threshold < 1.0:
-            raise ValueError(f"--unknown-threshold must be in [0, 1), got {args.unknown_threshold}")
         levels = parse_levels(args.levels)
         models = [parse_model(m) for m in (args.model or DEFAULT_MODELS)]
-        recipe = load_recipe(args.recipe)
+        recipe = recipe_for(args.recipe, args.data)
         if args.seed is not None:
             recipe = recipe.with_seed(args.seed)
-        check_targets(args.out if args.out is not None else Path("out") / f"robustness-{args.factor}",
-                      plot=not args.no_plot, force=args.force)
+        if args.out is None:
+            args.out = Path("out") / (f"robustness-cad60-{args.factor}" if args.data else f"robustness-{args.factor}")
+        check_targets(args.out, plot=not args.no_plot, force=args.force)
     except (ValueError, RecipeError) as exc:
         print(f"harsim robustness: error: {exc}", file=sys.stderr)
         return 2

@@ -55,6 +55,7 @@ from typing import Any, Callable, Sequence as Seq
 
 import numpy as np
 
+from recognizer.forest import SEED_UNKNOWN_THRESHOLD, unknown_threshold_for
 from recognizer.cad60 import ACTIVITIES, SHORT_NAMES
 from recognizer.selection import SelectionConfig, feature_names, n_features, sequence_windows
 from recognizer.skeleton import Sequence
@@ -311,6 +312,7 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
     seq_true = np.array([s.activity for s in test], dtype=object)
 
     per_seed = []
+    auto_threshold = unknown_threshold_for(len(labels))
     t0 = time.perf_counter()
     b, up = bar(len(seeds), "forests")
     with b:
@@ -330,6 +332,9 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
                     "sequence_hits_per_activity": {a: int(hits[seq_true == a].sum()) for a in test_acts},
                     "sequence_predictions": [str(p) for p in seq_pred],
                     "window_predictions": pred,
+                    # what the unknown rule would reject (the figures above are argmax)
+                    "unknown_share_seed_rule": float(np.mean(proba.max(axis=1) < SEED_UNKNOWN_THRESHOLD)),
+                    "unknown_share_auto": float(np.mean(proba.max(axis=1) < auto_threshold)),
                 }
             row["sequence_ratio"] = ratio(row["sim"]["sequence_accuracy"], row["real"]["sequence_accuracy"])
             row["window_ratio"] = ratio(row["sim"]["window_recall"], row["real"]["window_recall"])
@@ -392,6 +397,13 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
         "window_recall_real": win_real,
         "window_ratio": ratio(win_sim, win_real),
         "discriminator_auc": mean([d["auc"] for d in discs]),
+        # share of the test windows the unknown rule would reject: the seed's 0.45 and the scaled
+        # min(0.45, 2 / classes) (issue 9 item 3); the accuracies above use argmax
+        "unknown_share_seed_rule_sim": mean([r["sim"]["unknown_share_seed_rule"] for r in per_seed]),
+        "unknown_share_seed_rule_real": mean([r["real"]["unknown_share_seed_rule"] for r in per_seed]),
+        "unknown_share_auto_sim": mean([r["sim"]["unknown_share_auto"] for r in per_seed]),
+        "unknown_share_auto_real": mean([r["real"]["unknown_share_auto"] for r in per_seed]),
+        "unknown_threshold_auto": auto_threshold,
         "per_activity": per_activity,
         "top_features": top,
         "feature_layout": feature_layout(approach),
@@ -469,6 +481,10 @@ def format_table(result: dict) -> str:
               f"{_pct(result['window_recall_real'])}%  ratio {r(result['window_ratio'])}  (macro over activities)",
               f"discriminator AUC  {r(result['discriminator_auc'])}  (real {'+'.join(s['real_train_subjects'])} vs "
               "synthetic, per activity, 0.5 = indistinguishable)",
+              f"unknown rule (not applied above): rejects sim {_pct(result['unknown_share_seed_rule_sim'])}% / real "
+              f"{_pct(result['unknown_share_seed_rule_real'])}% of the test windows at 0.45, sim "
+              f"{_pct(result['unknown_share_auto_sim'])}% / real {_pct(result['unknown_share_auto_real'])}% at "
+              f"auto = {result['unknown_threshold_auto']:.3g}",
               "features that separate real from synthetic most (discriminator impurity importance):"]
     for t in result["top_features"]:
         lines.append(f"  {t['index']:4d}  {t['name']:<34} {t['importance']:.4f}")

@@ -21,6 +21,26 @@ def _e_min(text: str):
     return value
 
 
+def unknown_threshold_arg(text: str):
+    """argparse type of ``--unknown-threshold``: ``auto`` (`recognizer.forest.unknown_threshold_for`:
+    min(0.45, 2 / n_classes)) or a share in [0, 1)."""
+    from .forest import AUTO
+
+    if text.strip().lower() == AUTO:
+        return AUTO
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {AUTO!r} or a share in [0, 1), got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected {AUTO!r} or a share in [0, 1), got {text!r}")
+    return value
+
+
+UNKNOWN_HELP = ("DE forest: answer 'unknown' under this vote share; 'auto' (default) = min(0.45, 2 / classes): "
+                "the seed's 0.45 for CAD-60's 3-4 activities per location, 0.25 for 8, 1/6 for 12")
+
+
 def _add_selection_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--approach", type=int, choices=(1, 2), default=2,
                    help="1: fixed 120-frame windows (566 features); 2: key-pose windows (264 features)")
@@ -140,12 +160,14 @@ def cmd_train(args) -> int:
         if missing:
             raise ValueError(f"--activities: not in {args.data}: {sorted(missing)}")
         sequences = [s for s in sequences if s.activity in wanted]
-    forest = DEForestClassifier(unknown_threshold=args.unknown_threshold, random_state=args.seed)
-    model = ActivityModel(_selection(args), forest, normalize=args.normalize)
+    model = ActivityModel(_selection(args), DEForestClassifier(random_state=args.seed), normalize=args.normalize,
+                          unknown_threshold=args.unknown_threshold)
     model.fit(sequences)
     model.save(args.out)
+    forest = model.forest
     print(f"trained on {len(sequences)} sequences, {sum(forest.n_nodes_)} nodes in "
-          f"{forest.n_estimators} trees, classes {list(model.classes_)}; wrote {args.out}")
+          f"{forest.n_estimators} trees, classes {list(model.classes_)}, unknown threshold "
+          f"{forest.unknown_threshold:.3g}{' (auto)' if args.unknown_threshold == 'auto' else ''}; wrote {args.out}")
     return 0
 
 
@@ -199,8 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_selection_args(p)
     p.add_argument("--classifier", choices=("de-forest", "random-forest"), default="de-forest")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--unknown-threshold", type=float, default=0.45,
-                   help="DE forest: answer 'unknown' under this vote share (seed: 0.45)")
+    p.add_argument("--unknown-threshold", type=unknown_threshold_arg, default="auto", help=UNKNOWN_HELP)
     p.add_argument("--normalize", action="store_true", help="min-max normalise features (Eq. 3.14)")
     p.add_argument("--json", help="write the full result here")
     p.add_argument("--plots", help="write row-normalised confusion matrices (PNG) to this folder")
@@ -215,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_selection_args(p)
     p.add_argument("--activities", nargs="+", help="train on these activities only")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--unknown-threshold", type=float, default=0.45)
+    p.add_argument("--unknown-threshold", type=unknown_threshold_arg, default="auto", help=UNKNOWN_HELP)
     p.add_argument("--normalize", action="store_true")
     p.add_argument("--force", action="store_true", help="overwrite --out even if it is not a model file")
     p.set_defaults(func=cmd_train)

@@ -25,7 +25,7 @@ import numpy as np
 
 from .cad60 import LOCATIONS, SHORT_NAMES
 from .features import MinMaxNormalizer
-from .forest import DEForestClassifier, seed_random_forest
+from .forest import AUTO, DEForestClassifier, resolve_unknown_threshold, seed_random_forest
 from .seed_results import SEED_N_FEATURES, SEED_TRAIN_EXAMPLES, seed_average, seed_table
 from .selection import SelectionConfig, Windows, n_features, sequence_windows
 from .skeleton import UNKNOWN, Sequence
@@ -40,7 +40,9 @@ class EvalConfig:
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     classifier: str = "de-forest"
     seed: int = 0
-    unknown_threshold: float = 0.45  # DE forest only, as the seed (5.1.2)
+    # DE forest only: "auto" = min(0.45, 2 / classes of the problem), the seed's 0.45 for every
+    # CAD-60 location (3-4 activities, 5.1.2), or a share in [0, 1)
+    unknown_threshold: float | str = AUTO
     normalize: bool = False
     n_estimators: int = 100
     n_jobs: int = -1
@@ -49,14 +51,17 @@ class EvalConfig:
     def __post_init__(self):
         if self.classifier not in CLASSIFIERS:
             raise ValueError(f"classifier: expected one of {CLASSIFIERS}, got {self.classifier!r}")
-        if not 0.0 <= self.unknown_threshold < 1.0:
-            raise ValueError(f"unknown_threshold: expected a share in [0, 1), got {self.unknown_threshold}")
+        if self.unknown_threshold != AUTO and not (
+                isinstance(self.unknown_threshold, (int, float)) and 0.0 <= self.unknown_threshold < 1.0):
+            raise ValueError(f"unknown_threshold: expected {AUTO!r} or a share in [0, 1), "
+                             f"got {self.unknown_threshold!r}")
 
 
-def make_classifier(config: EvalConfig, n_feat: int, seed: int):
-    """A fresh classifier for one fold."""
+def make_classifier(config: EvalConfig, n_feat: int, seed: int, n_classes: int):
+    """A fresh classifier for one fold of a problem of ``n_classes`` classes."""
     if config.classifier == "de-forest":
-        return DEForestClassifier(n_estimators=config.n_estimators, unknown_threshold=config.unknown_threshold,
+        threshold = resolve_unknown_threshold(config.unknown_threshold, n_classes)
+        return DEForestClassifier(n_estimators=config.n_estimators, unknown_threshold=threshold,
                                   random_state=seed, n_jobs=config.n_jobs, **config.forest_params)
     rf = seed_random_forest(n_feat, random_state=seed, n_jobs=config.n_jobs)
     return rf.set_params(n_estimators=config.n_estimators)
@@ -211,7 +216,7 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
                 norm = MinMaxNormalizer().fit(X_tr)
                 X_tr, X_te = norm.transform(X_tr), norm.transform(X_te)
             fold_seed = int(np.random.SeedSequence([config.seed, li, si]).generate_state(1)[0])
-            clf = make_classifier(config, n_feat, fold_seed)
+            clf = make_classifier(config, n_feat, fold_seed, len(activities))
             t0 = time.perf_counter()
             clf.fit(X_tr, y_tr)
             fit_times.append(time.perf_counter() - t0)
@@ -251,6 +256,10 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
         "seed": config.seed,
         "selection": {k: getattr(config.selection, k) for k in config.selection.__dataclass_fields__},
         "unknown_threshold": config.unknown_threshold if config.classifier == "de-forest" else None,
+        # the share each location's forests used ("auto": min(0.45, 2 / its activities))
+        "unknown_threshold_used": ({loc: resolve_unknown_threshold(config.unknown_threshold, len(acts))
+                                    for loc, acts in locations_def.items()}
+                                   if config.classifier == "de-forest" else None),
         "normalize": config.normalize,
         "metric_unit": "window",
         "overall": {
@@ -322,6 +331,12 @@ def format_report(result: dict) -> str:
         lines.append(f"key poses per sequence: mean {k['mean']:.1f}, min {k['min']}, max {k['max']} | "
                      f"windows per sequence {result['windows_per_sequence_mean']:.1f} | "
                      f"sequences with < 2 key poses (one whole-sequence window): {len(result['fallback_sequences'])}")
+    used = result.get("unknown_threshold_used")
+    if used:
+        vals = sorted(set(used.values()))
+        shown = ", ".join(f"{v:.3g}" for v in vals) if len(vals) > 1 else f"{vals[0]:.3g}"
+        lines.append(f"unknown threshold {result['unknown_threshold']}: {shown}"
+                     + (" (min(0.45, 2 / activities of the location))" if result["unknown_threshold"] == AUTO else ""))
     return "\n".join(lines)
 
 

@@ -22,12 +22,18 @@ from . import _forest_kernels as _k
 from ._io import atomic_write
 from .validate import FOREST_KEYS, FOREST_SCALARS, ModelFileError, check_forest_arrays, read_npz
 
-__all__ = ["DEForestClassifier", "NotFittedError", "ModelFileError", "seed_random_forest", "UNKNOWN", "FORMAT_VERSION"]
+__all__ = ["DEForestClassifier", "NotFittedError", "ModelFileError", "seed_random_forest", "UNKNOWN", "FORMAT_VERSION",
+           "AUTO", "SEED_UNKNOWN_THRESHOLD", "unknown_threshold_for", "resolve_unknown_threshold"]
 
 #: Version of the .npz layout written by `DEForestClassifier.save`.
 FORMAT_VERSION = 1
 #: Label `predict` gives when the winning share is below ``unknown_threshold``.
 UNKNOWN = "unknown"
+#: The seed's unknown threshold (Sect. 5.1.2: 3-4 activities per CAD-60 location).
+SEED_UNKNOWN_THRESHOLD = 0.45
+#: The value of ``unknown_threshold`` settings (model, CLI, protocol) that scales the rule to the
+#: number of classes (`unknown_threshold_for`).
+AUTO = "auto"
 # Fitting grows trees into arenas of 2n-1 nodes each; trees are grown in
 # batches so that the arenas stay under this many bytes.
 _ARENA_BYTES = 256 * 2**20
@@ -661,6 +667,28 @@ def _check_real(name, value, low, high):
 
 def _check_unknown_threshold(value):
     return _check_real("unknown_threshold", value, 0.0, 1.0)
+
+
+def unknown_threshold_for(n_classes: int) -> float:
+    """The unknown rule scaled to the problem: ``min(0.45, 2 / n_classes)``.
+
+    The seed answers ``unknown`` under a vote share of 0.45 with the 3-4 activities of a
+    CAD-60 location and 0.25 with 8 (its own dataset); ``2 / n`` gives both, so a 12- or
+    20-class model (1/6, 1/10) does not reject almost every window. With one class the
+    share is always 1 and the rule never fires."""
+    if isinstance(n_classes, bool) or not isinstance(n_classes, numbers.Integral) or n_classes < 1:
+        raise ValueError(f"n_classes must be an integer >= 1, got {n_classes!r}")
+    return min(SEED_UNKNOWN_THRESHOLD, 2.0 / int(n_classes))
+
+
+def resolve_unknown_threshold(value, n_classes: int) -> float:
+    """``value`` as a share: `AUTO` -> `unknown_threshold_for` (``n_classes``), a number in [0, 1] as is."""
+    if isinstance(value, str):
+        if value != AUTO:
+            raise ValueError(f"unknown_threshold must be a share in [0, 1] or {AUTO!r}, got {value!r}")
+        return unknown_threshold_for(n_classes)
+    return _check_unknown_threshold(value)
+
 
 
 def _resolve_n_jobs(n_jobs):

@@ -19,7 +19,7 @@ import numpy as np
 
 from ._io import atomic_savez
 from .features import MinMaxNormalizer
-from .forest import DEForestClassifier
+from .forest import AUTO, DEForestClassifier, resolve_unknown_threshold
 from .selection import (SelectionConfig, StreamConfig, Windows, n_features, sequence_sliding_windows,
                         sequence_windows)
 from .skeleton import Sequence
@@ -128,7 +128,13 @@ class ActivityModel:
     config : SelectionConfig, default=SelectionConfig()
         Window selection settings (approach, key-pose thresholds, ...).
     forest : DEForestClassifier, optional
-        The classifier; defaults to the seed's settings with ``unknown_threshold=0.45``.
+        The classifier; defaults to the seed's settings.
+    unknown_threshold : float or "auto", optional
+        Set the forest's ``unknown_threshold`` at `fit`: ``"auto"``
+        (`recognizer.forest.unknown_threshold_for`: min(0.45, 2 / n_classes), the
+        seed's 0.45 for 3-4 classes and 0.25 for 8) or a share in [0, 1]. None
+        keeps the forest's own. Default: ``"auto"`` without a ``forest``, None
+        with one.
     normalize : bool, default=False
         Apply Eq. 3.14 with the training set's column minima and maxima.
     stream : StreamConfig, optional
@@ -143,7 +149,8 @@ class ActivityModel:
     """
 
     def __init__(self, config: SelectionConfig | None = None, forest: DEForestClassifier | None = None,
-                 normalize: bool = False, stream: StreamConfig | None = None):
+                 normalize: bool = False, stream: StreamConfig | None = None, *,
+                 unknown_threshold: float | str | None = None):
         self.config = config or SelectionConfig()
         if stream is not None:
             if not isinstance(stream, StreamConfig):
@@ -151,7 +158,12 @@ class ActivityModel:
             if self.config.approach != 2:
                 raise ValueError("a stream config needs an Approach II model (its windows use those features)")
         self.stream_config = stream
-        self.forest = forest or DEForestClassifier(unknown_threshold=0.45)
+        if unknown_threshold is None and forest is None:
+            unknown_threshold = AUTO
+        if unknown_threshold is not None:
+            resolve_unknown_threshold(unknown_threshold, 1)      # a bad value fails here, not at fit
+        self.unknown_threshold = unknown_threshold
+        self.forest = forest or DEForestClassifier()
         self.normalize = normalize
         self.normalizer: MinMaxNormalizer | None = None
 
@@ -161,6 +173,9 @@ class ActivityModel:
         return self.fit_windows(X, y)
 
     def fit_windows(self, X: np.ndarray, y: np.ndarray) -> "ActivityModel":
+        if self.unknown_threshold is not None:
+            n_classes = len({str(v) for v in np.asarray(y, dtype=object).ravel()})
+            self.forest.unknown_threshold = resolve_unknown_threshold(self.unknown_threshold, n_classes)
         if self.normalize:
             self.normalizer = MinMaxNormalizer().fit(X)
             X = self.normalizer.transform(X)

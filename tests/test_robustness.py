@@ -191,3 +191,52 @@ def test_saved_model_and_random_forest(smoke_run, smoke):
     assert all(r["unknown_share"] == 0.0 for r in rf)                    # scikit-learn's RF never abstains
     assert (root / "out2" / "robustness.csv").is_file() and not (root / "out2" / "robustness.png").exists()
     assert set(result["monotone"]) == set(names)
+
+
+# --- real motion: --data CAD60_DIR (issue 9 item 4) -------------------------------------
+@pytest.fixture(scope="module")
+def real_motion_run(tmp_path_factory):
+    """`harsim robustness --data` on a small CAD-60-layout folder (two subjects, three bathroom activities)."""
+    from synthetic import write_cad60_like
+
+    root = tmp_path_factory.mktemp("robustness-real")
+    folder = write_cad60_like(root / "cad60", n_frames=240)
+    argv = ["--data", str(folder), "--levels", "0,2", "--model", "approach2:de-forest", "--trees", "5",
+            "--out", str(root / "out"), "--cache", str(root / "cache"), "--no-progress"]
+    assert R.main_robustness(argv) == 0
+    return root, folder
+
+
+def test_real_motion_replays_every_recording_once(real_motion_run):
+    from harsim.dataset import read_dataset
+    from recognizer.cad60 import read_dataset as read_cad60
+
+    root, folder = real_motion_run
+    report = json.loads((root / "out" / "robustness.json").read_text())
+    assert report["recipe_name"] == "cad60-robustness"
+    assert report["train_subjects"] == ["data1"] and report["test_subjects"] == ["data2"]
+    recorded = {s.meta["id"]: s for s in read_cad60(folder)}
+    for lv in ("0", "1", "2"):
+        rec = report["level_recipes"][lv]
+        assert rec["sources"]["cad60"] == str(folder.resolve()) and rec["sources"]["builtin"] is False
+        replays = read_dataset(report["datasets"][lv])
+        failed = report["failures"][lv]
+        # every recording is either replayed once, as long as recorded, or listed as failed: nothing dropped
+        assert len(replays) + len(failed) == len(recorded)
+        for s in replays:
+            source = recorded[s.meta["source"].rsplit("/", 1)[-1]]
+            assert s.activity == source.activity and len(s.positions) == len(source.positions)
+        assert all(f["sequence_id"] and f["error"] for f in failed)
+    # three activities: the scaled unknown rule is the seed's 0.45
+    assert report["unknown_threshold"] == "auto"
+    assert {d["unknown_threshold"] for d in report["details"]} == {0.45}
+    assert [r["level"] for r in report["rows"]] == [0, 2]
+
+
+def test_real_motion_arguments_fail_cleanly(tmp_path, capsys):
+    assert R.main_robustness(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert R.main_robustness(["--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2   # no data1..
+    assert "CAD-60" in capsys.readouterr().err
+    assert R.main_robustness(["--data", str(tmp_path), "--recipe", str(DAILY), "--out", str(tmp_path / "o")]) == 2
+    assert "only source is CAD-60" in capsys.readouterr().err
