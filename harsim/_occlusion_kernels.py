@@ -184,12 +184,16 @@ def _prepare(gpos, gmat, cx, cy, cz, w, w2, lp):
 
 
 @njit(cache=True, inline="always")
-def _segment_hits(ux, uy, uz, d, limit, gmat, w, w2, lp, geom_type, geom_size, geom_rbound, contain_tol):
+def _segment_hits(ux, uy, uz, d, limit, gmat, w, w2, lp, geom_type, geom_size, geom_rbound, contain_tol, skip):
     """Whether the unit ray (ux, uy, uz) from the camera crosses a geom's surface before ``limit``.
 
-    ``d`` is the joint's distance; a geom that contains the joint is ignored (auto_self).
+    ``d`` is the joint's distance; a geom that contains the joint is ignored (auto_self), and so is
+    every geom g with ``skip[g]`` (the joint's own limbs; ``skip`` may be empty: none).
     """
+    has_skip = skip.shape[0] > 0
     for g in range(geom_type.shape[0]):
+        if has_skip and skip[g]:
+            continue
         # cull: the segment [0, limit) must reach the geom's bounding sphere
         rb = geom_rbound[g]
         tp = w[g, 0] * ux + w[g, 1] * uy + w[g, 2] * uz
@@ -226,7 +230,7 @@ def _segment_hits(ux, uy, uz, d, limit, gmat, w, w2, lp, geom_type, geom_size, g
 def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
                  jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
                  geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
-                 contain_tol, out, out_joints):
+                 contain_tol, own, out, out_joints):
     """Frames t0 .. t1 - 1 (at most CHUNK) of `occlusion_mask`."""
     nb = parent.shape[0]
     ns = site_body.shape[0]
@@ -243,6 +247,7 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
     sw2 = np.empty(nst)
     slp = np.empty((nst, 3))
     J = np.empty((ns, 3))
+    no_skip = np.zeros(0, dtype=np.bool_)
     fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
               jnt_qadr, qpos0, xpos, xmat)
     write_joints = out_joints.shape[0] == qpos.shape[0]
@@ -278,10 +283,10 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
                 uy = vy / d
                 uz = vz / d
                 hit = _segment_hits(ux, uy, uz, d, limit, gmat, w, w2, lp, geom_type, geom_size, geom_rbound,
-                                    contain_tol)
+                                    contain_tol, own[j] if own.shape[0] > 0 else no_skip)
                 if not hit and nst > 0:
                     hit = _segment_hits(ux, uy, uz, d, limit, st_mat, sw, sw2, slp, st_type, st_size,
-                                        st_rbound, contain_tol)
+                                        st_rbound, contain_tol, no_skip)
             out[t, j] = hit
 
 
@@ -289,7 +294,7 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
 def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
                    jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
                    geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
-                   contain_tol, out, out_joints):
+                   contain_tol, own, out, out_joints):
     """Self-occlusion mask of every frame of `qpos`, in place.
 
     qpos (T, nq) and the tree arrays as in `harsim._fk_kernels.fk_sites`;
@@ -301,6 +306,7 @@ def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_t
     positions; joints (T, ns, 3) the ray targets when ``have_joints`` (else the
     sites from this kernel's forward kinematics, also written to out_joints
     when it has T rows); margin >= 0; contain_tol >= 0 (see `contains`);
+    own (ns, G) bool: joint j never hidden by geom g (its own limbs), or (0, G): no such rule;
     out (T, ns) bool.
     Frames run in chunks of CHUNK, in parallel over the numba threads.
     """
@@ -312,7 +318,7 @@ def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_t
         _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
                      jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
                      geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
-                     contain_tol, out, out_joints)
+                     contain_tol, own, out, out_joints)
 
 
 @njit(cache=True)

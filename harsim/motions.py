@@ -258,6 +258,25 @@ def furniture_anchor_at(furniture: str, pose) -> tuple[np.ndarray, float, float 
     return np.array([x + c * rx - s * ry, y + s * rx + c * ry]), yaw + turn, seat
 
 
+#: How far in front of its chair a desk (the table) stands, body to body, as in models/scene.xml.
+DESK_OFFSET_M = 0.7
+
+
+def desk_pose(chair_pose, offset_m: float = DESK_OFFSET_M) -> tuple[float, float, float]:
+    """The layout entry (x, y, yaw_deg) of a table standing as a desk in front of a chair at
+    ``chair_pose`` (x, y, yaw_deg of the chair's body), turned with it as in models/scene.xml
+    (the sitter's hands on its top)."""
+    (cx, cy), cyaw = furniture_body("chair")
+    (tx, ty), tyaw = furniture_body("table")
+    x, y, yaw_deg = (float(v) for v in chair_pose)
+    turn = math.radians(yaw_deg) - cyaw
+    c, s = math.cos(turn), math.sin(turn)
+    rx, ry = tx - cx, ty - cy
+    scale = offset_m / math.hypot(rx, ry)
+    rx, ry = rx * scale, ry * scale
+    return x + c * rx - s * ry, y + s * rx + c * ry, math.degrees(tyaw + turn)
+
+
 def table_height() -> float:
     """Height of the scene's table top (m)."""
     return float(_scene_sites()["table_top"][0][2])

@@ -301,7 +301,31 @@ class BodyOcclusion:
             raise ValueError("BodyOcclusion: camera_pos_world must be finite")
         return np.ascontiguousarray(c)
 
-    def _run(self, qpos, camera_pos_world, joints_world, margin, contain_tol, want_joints: bool, static=None):
+    def own_limbs(self) -> np.ndarray:
+        """(15, G) bool: the geoms each joint sits on, which ``own_limbs=True`` never lets hide it.
+
+        A joint's own limbs are the geoms of the body its site is on and, for the distal
+        joints (elbows, knees, hands, feet: a site whose parent body is a limb), of that
+        parent limb too: a knee is not hidden by its own shin or thigh, a hand by its own
+        forearm, the head by the head. The trunk (the torso site's body and its parent) is
+        nobody's limb here: the far shoulder or hip stays hidden by the chest or the pelvis.
+        """
+        t = self._tree
+        parent = np.asarray(t.parent)
+        site_body = np.asarray(t.site_body)
+        torso_body = int(site_body[SITE_NAMES.index("torso")])
+        trunk = {torso_body, int(parent[torso_body])}
+        own = np.zeros((len(site_body), len(self.geom_ids)), dtype=np.bool_)
+        for j, b in enumerate(site_body):
+            bodies = {int(b)}
+            pb = int(parent[b])
+            if pb >= 0 and pb not in trunk:
+                bodies.add(pb)
+            own[j] = np.isin(self._geom_body, list(bodies))
+        return own
+
+    def _run(self, qpos, camera_pos_world, joints_world, margin, contain_tol, want_joints: bool, static=None,
+             own_limbs: bool = False):
         if static is None:
             static = _NO_STATIC
         elif not isinstance(static, StaticGeoms):
@@ -329,10 +353,11 @@ class BodyOcclusion:
         out = np.zeros((T, ns), dtype=np.bool_)
         out_joints = np.empty((T, ns, 3)) if want_joints else np.empty((0, ns, 3))
         t = self._tree
+        own = self.own_limbs() if own_limbs else np.zeros((0, len(self.geom_ids)), dtype=np.bool_)
         _k.occlusion_mask(q, *self._tree_args(), t.site_body, t.site_pos, self._geom_body, self.geom_types,
                           self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound, static.types,
                           static.pos, static.mat, static.sizes, static.rbound, cams, joints, have,
-                          margin, contain_tol, out, out_joints)
+                          margin, contain_tol, own, out, out_joints)
         if want_joints and have:
             out_joints[:] = joints
         if single:
@@ -341,7 +366,8 @@ class BodyOcclusion:
 
     # ----- API
     def mask(self, qpos, camera_pos_world, joints_world=None, *, margin: float = 0.03,
-             contain_tol: float = CONTAIN_TOL, static: StaticGeoms | None = None) -> np.ndarray:
+             contain_tol: float = CONTAIN_TOL, static: StaticGeoms | None = None,
+             own_limbs: bool = False) -> np.ndarray:
         """Which joints the body (and ``static`` geoms) hide from the camera: (T, 15) bool ((15,) for one qpos).
 
         Parameters
@@ -365,8 +391,14 @@ class BodyOcclusion:
             World-fixed geoms (furniture, `StaticGeoms.from_layout`) cast
             against as well, by the same rule (``ray_occlusion`` with
             ``flg_static=True`` on a model holding that furniture).
+        own_limbs : bool, default False
+            Never let a joint be hidden by the geoms it sits on (`own_limbs`;
+            ``ray_occlusion(body_exclude=...)`` with those bodies): a bent knee
+            whose centre lies just outside its shin's capsule is seen, as the
+            Kinect sees the knee's surface. False: only containing geoms are
+            ignored (``ray_occlusion``'s rule).
         """
-        return self._run(qpos, camera_pos_world, joints_world, margin, contain_tol, False, static)[0]
+        return self._run(qpos, camera_pos_world, joints_world, margin, contain_tol, False, static, own_limbs)[0]
 
     def joints_and_mask(self, qpos, camera_pos_world, *, margin: float = 0.03,
                         contain_tol: float = CONTAIN_TOL, static: StaticGeoms | None = None

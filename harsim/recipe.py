@@ -36,6 +36,10 @@ two-number list ``[lo, hi]`` with ``lo <= hi``, sampled uniformly per clip;
     duration_s = [4.0, 8.0]          # range > 0, length of a builtin clip (CAD-60
                                      # variants keep the recording's length); at
                                      # least 2 frames (duration_s lo * fps >= 2)
+    furniture = false                # bool: builtin clips get their furniture in the scene
+                                     # (seat under a seated clip, a desk in front of computer
+                                     # work, the table in front of a table clip), occluding
+                                     # joints as in a scenario; falls from a seat always do
 
     [perturb]
     speed = [1.0, 1.0]               # range > 0, playback speed factor
@@ -61,6 +65,13 @@ two-number list ``[lo, hi]`` with ``lo <= hi``, sampled uniformly per clip;
     # fields, of its type and in its range (checked here, named sensor.<key>), e.g.
     # p_drop and drop_burst in [0, 1), jitter_rho in [0, 1), latency_frames an int
     # >= 0, untracked "estimate" or "hold", the switches (drops, bias, ...) true/false
+
+    [views."working on computer"]   # optional, per activity: replaces the ranges above for
+    heading_deg = [-78.0, -58.0]     # that activity's clips (heading_deg, distance_m, lateral_m,
+    camera_height_m = [0.8, 1.0]     # camera_height_m, camera_tilt_deg); a fixed Kinect sees
+                                     # a desk or a counter from its own side. Datasets only
+                                     # (a scenario has one camera for the whole stream); the
+                                     # robustness viewpoint factor scales the global ranges only
 
     [limits]                         # the size of the whole run, checked before any work
     max_jobs = 100000                # int >= 1, sequences (jobs) in the run
@@ -163,6 +174,9 @@ class Subjects:
 class Clips:
     per_activity: int = _spec(1, "int", lo=1)
     duration_s: Range = _spec(Range(4.0, 8.0), "range", lo=0.0, lo_open=True)
+    furniture: bool = _spec(False, "bool", doc="put each built-in clip's furniture in the scene (the seat under "
+                                               "a seated clip, a desk in front of computer work, the table in "
+                                               "front of a table clip): it occludes joints in the ray casts")
 
 
 @dataclass(frozen=True)
@@ -185,6 +199,20 @@ class Camera:
     height_m: Range = _spec(Range(1.0, 1.0), "range", lo=0.0, lo_open=True)
     tilt_deg: Range = _spec(Range(0.0, 0.0), "range", lo=-90.0, hi=90.0)
     distance_jitter_m: float = _spec(0.0, "float", lo=0.0)
+
+
+@dataclass(frozen=True)
+class View:
+    """Where one activity is seen from (``[views."<activity>"]``): ranges that replace the
+    recipe's ``perturb`` / ``camera`` ones for that activity's clips (unset keys keep the
+    recipe's). A fixed Kinect sees the kitchen counter, the desk or the whiteboard from its
+    own side; `datasets/sim2real.toml` holds the views measured on CAD-60 subjects 1-2."""
+
+    heading_deg: Range | None = _spec(None, "range", lo=-180.0, hi=180.0)
+    distance_m: Range | None = _spec(None, "range", lo=0.0, lo_open=True)
+    lateral_m: Range | None = _spec(None, "range")
+    camera_height_m: Range | None = _spec(None, "range", lo=0.0, lo_open=True)
+    camera_tilt_deg: Range | None = _spec(None, "range", lo=-90.0, hi=90.0)
 
 
 @dataclass(frozen=True)
@@ -225,6 +253,8 @@ class Recipe:
     perturb: Perturb = field(default_factory=Perturb)
     camera: Camera = field(default_factory=Camera)
     sensor: Sensor = field(default_factory=Sensor)
+    # per-activity views: sorted (activity, View) pairs
+    views: tuple[tuple[str, View], ...] = ()
     # How big a run may get: checked before any work, not part of the dataset (to_dict, fingerprint).
     limits: Limits = field(default_factory=Limits, compare=False)
     # Where it was read from (for messages and relative paths); not part of the recipe.
@@ -239,11 +269,37 @@ class Recipe:
             value = getattr(self, f.name)
             if f.name == "sensor":
                 out["sensor"] = value.as_dict()
+            elif f.name == "views":
+                if value:       # an empty table is left out: recipes without views keep their fingerprint
+                    out["views"] = {a: {g.name: _plain(getattr(v, g.name)) for g in dataclasses.fields(v)
+                                        if getattr(v, g.name) is not None} for a, v in value}
             elif dataclasses.is_dataclass(value) and not isinstance(value, Range):
-                out[f.name] = {g.name: _plain(getattr(value, g.name)) for g in dataclasses.fields(value)}
+                out[f.name] = {g.name: _plain(getattr(value, g.name)) for g in dataclasses.fields(value)
+                               if not (f.name == "clips" and g.name == "furniture" and not value.furniture)}
+                # (clips.furniture = false, the default, is left out: older recipes keep their fingerprint)
             else:
                 out[f.name] = _plain(value)
         return out
+
+    def view(self, activity: str) -> View | None:
+        """The `View` of ``activity`` (None: the recipe's own perturb / camera ranges)."""
+        return next((v for a, v in self.views if a == activity), None)
+
+    def perturb_for(self, activity: str) -> "Perturb":
+        """``perturb`` with ``activity``'s view ranges (heading, distance, lateral) put in."""
+        v = self.view(activity)
+        if v is None:
+            return self.perturb
+        keys = {k: getattr(v, k) for k in ("heading_deg", "distance_m", "lateral_m") if getattr(v, k) is not None}
+        return dataclasses.replace(self.perturb, **keys) if keys else self.perturb
+
+    def camera_for(self, activity: str) -> "Camera":
+        """``camera`` with ``activity``'s view ranges (height, tilt) put in."""
+        v = self.view(activity)
+        if v is None:
+            return self.camera
+        keys = {k: getattr(v, f"camera_{k}") for k in ("height_m", "tilt_deg") if getattr(v, f"camera_{k}") is not None}
+        return dataclasses.replace(self.camera, **keys) if keys else self.camera
 
     def with_seed(self, seed: int) -> "Recipe":
         """The same recipe with another seed (validated like the ``seed`` key)."""
@@ -365,7 +421,9 @@ def parse_recipe(data: Mapping[str, Any], source: str = "<recipe>", *,
     ctx.check_keys(data, top, "")
     values: dict[str, Any] = {}
     for name, f in top.items():
-        if name in _SECTIONS:
+        if name == "views":
+            values[name] = _parse_views(ctx, data.get("views", {}))
+        elif name in _SECTIONS:
             section = data.get(name, {})
             if not isinstance(section, Mapping):
                 raise ctx.error(name, f"expected a table [{name}], got {_describe(section)}")
@@ -385,6 +443,10 @@ def parse_recipe(data: Mapping[str, Any], source: str = "<recipe>", *,
     if sources.builtin and clips.duration_s.lo * values.get("fps", 30.0) < 2.0:
         raise ctx.error("clips.duration_s", f"clips from {clips.duration_s.lo:g} s at fps "
                                             f"{values.get('fps', 30.0):g} have fewer than 2 frames")
+    wanted = set(sources.activities)
+    for activity, _ in values["views"]:
+        if wanted and activity not in wanted:
+            raise ctx.error(f"views.{activity}", f"not one of sources.activities ({', '.join(sources.activities)})")
     recipe = Recipe(**values, path=source)
     _check_sensor_config(ctx, recipe)
     # the size of the run, as far as it is known without the sources (harsim generate checks it all)
@@ -523,6 +585,23 @@ def check_size(recipe: Recipe, est: SizeEstimate) -> None:
                           f"{est.frames_per_job:,} frames; about {est.dataset_memory_bytes / 2**30:.3g} GiB "
                           f"to read back) is over limits.max_frames = {lim.max_frames:,}; lower the counts "
                           f"or durations, or raise [limits] max_frames (harsim generate --max-frames)")
+
+
+def _parse_views(ctx: "_Context", data: Any) -> tuple[tuple[str, View], ...]:
+    """``[views."<activity>"]`` tables -> sorted (activity, View) pairs."""
+    if not isinstance(data, Mapping):
+        raise ctx.error("views", f"expected a table of activities, got {_describe(data)}")
+    out = []
+    for activity, table in data.items():
+        if not str(activity).strip():
+            raise ctx.error("views", "an activity name must not be empty")
+        if not isinstance(table, Mapping):
+            raise ctx.error(f"views.{activity}", f"expected a table, got {_describe(table)}")
+        if not table:
+            raise ctx.error(f"views.{activity}", "an empty view: set at least one of "
+                                                 + ", ".join(f.name for f in dataclasses.fields(View)))
+        out.append((str(activity), _parse_section(ctx, f"views.{activity}", View, table)))
+    return tuple(sorted(out, key=lambda av: av[0]))
 
 
 def _parse_section(ctx: "_Context", name: str, cls: type, data: Mapping[str, Any]) -> Any:

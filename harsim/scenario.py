@@ -166,7 +166,7 @@ WALK_CLIP = "walking"
 #: Furniture a person sits on (`Furniture.kind`); the table is the third piece.
 SEATS = ("chair", "couch")
 #: Seated activities done at a table in front of the chair (a desk).
-DESK_ACTIVITIES = ("working on computer",)
+DESK_ACTIVITIES = synth.DESK_ACTIVITIES
 
 _PLACE_DISTANCE_M = (1.8, 3.4)       # from the camera, inside the Kinect's 0.8-4 m
 _PLACE_MARGIN_M = 0.5                # body half-width + slack inside the field of view
@@ -180,7 +180,7 @@ _REST_STOP_S = 0.5                   # physics stops once the fallen person has 
 _SEAT_HEADING_DEG = 35.0             # a seat faces the camera within +- this
 _TABLE_HEADING_DEG = 30.0            # the person at the (kitchen) table faces the camera within +- this
 _SEAT_FRONT_M = 0.33                 # the seat place: this far in front of the sitting spot (sitting-down's start)
-_DESK_OFFSET_M = 0.7                 # a desk stands this far in front of its chair (as in models/scene.xml)
+_DESK_OFFSET_M = motions.DESK_OFFSET_M   # a desk stands this far in front of its chair (as in models/scene.xml)
 _FOOTPRINT_MARGIN_M = 0.35           # a place keeps this far from furniture it does not serve
 
 
@@ -545,15 +545,8 @@ def _piece_at_anchor(kind: str, origin, yaw: float, place: int) -> Furniture:
 
 def _desk_for(chair: Furniture) -> Furniture:
     """A table in front of the chair, as models/scene.xml has them (the sitter's hands on its top)."""
-    (cx, cy), cyaw = motions.furniture_body("chair")
-    (tx, ty), tyaw = motions.furniture_body("table")
-    turn = math.radians(chair.yaw_deg) - cyaw
-    c, s = math.cos(turn), math.sin(turn)
-    rx, ry = tx - cx, ty - cy
-    scale = _DESK_OFFSET_M / math.hypot(rx, ry)
-    rx, ry = rx * scale, ry * scale
-    return Furniture("table", chair.x + c * rx - s * ry, chair.y + s * rx + c * ry,
-                     math.degrees(tyaw + turn), chair.place)
+    x, y, yaw = motions.desk_pose(chair.pose, _DESK_OFFSET_M)
+    return Furniture("table", x, y, yaw, chair.place)
 
 
 @functools.lru_cache(maxsize=None)

@@ -383,6 +383,9 @@ class KinectConfig:
         axis, in [0, 1); 0 = white. The marginal sd stays sigma(z).
     bias, bias_sd : per-subject constant offset per joint and axis (sd, m).
     occlusion : joints in the ``occluded`` mask become inferred (confidence 0.5).
+    own_limbs : the occlusion mask (`harsim.synth.observe`) never lets a joint be hidden
+        by the limb it sits on (`harsim.occlusion.BodyOcclusion.own_limbs`: a bent knee
+        by its shin, the head bent forward by itself); off by default (SIM_VERSION 2).
     inferred_noise_factor : noise sd multiplier for inferred and untracked joints.
     outlier_prob, outlier_sd : per-frame probability of a jump of an inferred or
         untracked joint, and the jump's sd per axis (m).
@@ -410,6 +413,7 @@ class KinectConfig:
     bias: bool = True
     bias_sd: float = 0.015
     occlusion: bool = True
+    own_limbs: bool = False
     inferred_noise_factor: float = 3.0
     outlier_prob: float = 0.02
     outlier_sd: float = 0.10
@@ -429,7 +433,7 @@ class KinectConfig:
     holt_max_deviation_radius: float = 0.04
     fps: float = 30.0
 
-    _SWITCHES = ("depth_noise", "bias", "occlusion", "fov_range", "drops", "quantize", "holt_filter")
+    _SWITCHES = ("depth_noise", "bias", "occlusion", "own_limbs", "fov_range", "drops", "quantize", "holt_filter")
 
     def __post_init__(self) -> None:
         c = "KinectConfig"

@@ -17,10 +17,14 @@ also returns the motion, the body and the camera (what `harsim render` draws):
 
 Every draw comes from generators spawned from ``job.seed``; the body comes from
 ``job.subject_seed``, so a simulated person keeps one body for all its clips.
-Furniture is not placed where the person is put, so only the body itself
-occludes joints (documented limitation), except for falls from a seat (sliding
-off a chair): that chair is put under the person, in physics and in the ray
-casts (`seat_under`).
+With ``clips.furniture = true`` in the recipe each built-in clip gets the
+furniture it is performed at, put where the person was placed
+(`clip_furniture`: the seat under a seated clip, a desk in front of computer
+work, the table in front of a cooking clip), so it occludes joints in the ray
+casts as in a scenario; the clips stay kinematic (no collision). Otherwise only
+the body itself occludes joints, except for falls from a seat (sliding off a
+chair): that chair is put under the person, in physics and in the ray casts
+(`seat_under`).
 """
 
 from __future__ import annotations
@@ -60,7 +64,8 @@ def observe(body: Body, qpos: np.ndarray, camera: CameraPose, config: KinectConf
     (furniture: `harsim.occlusion.StaticGeoms.from_layout`).
     """
     world = body.joints_batch(qpos)
-    occluded = _occlusion(body).mask(qpos, camera.position, world, static=static) if config.occlusion else None
+    occluded = (_occlusion(body).mask(qpos, camera.position, world, static=static, own_limbs=config.own_limbs)
+                if config.occlusion else None)
     return KinectSensor(config, camera).observe(world, rng, labels=labels, occluded=occluded, fps=fps, meta=meta)
 
 
@@ -97,6 +102,24 @@ def seat_under(motion: Motion, furniture: str) -> dict[str, tuple[float, float, 
     x = float(q0[0] + c * rel[0] - s * rel[1])
     y = float(q0[1] + s * rel[0] + c * rel[1])
     return {furniture: (x, y, float(np.degrees(body_yaw + turn)))}
+
+
+#: Seated activities done at a desk: a table stands in front of the chair (as `harsim.scenario` plans it).
+DESK_ACTIVITIES = ("working on computer",)
+
+
+def clip_furniture(motion: Motion) -> dict[str, tuple[float, float, float]]:
+    """The furniture a placed built-in clip is performed at (``recipe.clips.furniture``): its seat
+    under a seated clip (`seat_under`), plus a desk in front of the chair for `DESK_ACTIVITIES`
+    (`harsim.motions.desk_pose`), or the table in front of a clip made for the table (cooking); {} for
+    a clip without furniture. The layout only occludes (kinematic clips do not collide)."""
+    kind = motion.meta.get("furniture", "none")
+    if kind not in motions.FURNITURE or kind == "none":
+        return {}
+    layout = seat_under(motion, kind)
+    if kind == "chair" and motion.activity in DESK_ACTIVITIES:
+        layout["table"] = motions.desk_pose(layout["chair"])
+    return layout
 
 
 def _fall(motion: Motion, p: perturb.Perturbation, rng: np.random.Generator) -> Motion:
@@ -144,7 +167,9 @@ def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPos
 
     base_shape = perturb.draw_shape(recipe.subjects, seed=job.subject_seed)
     motion = source_motion(job, recipe, g_motion, base_shape)
-    p = perturb.draw(recipe.perturb, recipe.subjects, recipe.camera, g_perturb, shape=base_shape)
+    # the activity's view (recipe [views]) replaces the recipe's heading / distance / camera ranges
+    p = perturb.draw(recipe.perturb_for(job.activity), recipe.subjects, recipe.camera_for(job.activity), g_perturb,
+                     shape=base_shape)
     if (motion.meta.get("physics") or {}).get("mode") == "fall":
         p = p.replace(start_phase=0.0)    # a fall clip starts standing (or seated): its push time must hold
     body = body_for(perturb.body_shape(p))
@@ -161,6 +186,10 @@ def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPos
     meta = {"perturbation": p.to_dict(), "clip": motion.meta.get("clip"),
             "simulation": motion.meta.get("simulation")}
     layout = (motion.meta.get("simulation") or {}).get("furniture")
+    if not (isinstance(layout, dict) and layout) and recipe.clips.furniture and job.kind == "builtin":
+        layout = clip_furniture(motion)
+        if layout:
+            meta["furniture"] = {k: list(v) for k, v in layout.items()}
     static = StaticGeoms.from_layout(layout) if isinstance(layout, dict) and layout else None
     seq = observe(body, motion.qpos, camera, config, g_sensor, labels=motion.labels, fps=motion.fps,
                   meta={k: v for k, v in meta.items() if v is not None}, static=static)

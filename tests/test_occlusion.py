@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from harsim import _fk_kernels
-from harsim.body import Body, BodyShape
+from harsim.body import SITE_NAMES, Body, BodyShape
 from harsim.occlusion import CONTAIN_TOL, BodyOcclusion, body_geomgroups
 from harsim.sensor import ray_occlusion
 from recognizer.skeleton import JOINTS, J, N_JOINTS
@@ -283,3 +283,47 @@ def test_a_couch_in_front_hides_the_legs_not_the_head_and_a_table_hides_little(b
     assert not caster.mask(q, cam, static=table)[[J["HEAD"], J["L_KNEE"], J["R_KNEE"]]].any()
     with pytest.raises(TypeError, match="StaticGeoms"):
         caster.mask(q, FRONT_CAMERA, static={"table": (2.0, 0.0, 0.0)})
+
+
+# --------------------------------------------------------------------------- own limbs (sensor.own_limbs)
+def _own_bodies(model) -> list[set[int]]:
+    """Per joint, the MuJoCo bodies it sits on: its site's body, plus that body's parent when the
+    parent is a limb (not the torso site's body or the pelvis): the documented rule, written out."""
+    torso = int(model.site_bodyid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "torso")])
+    trunk = {torso, int(model.body_parentid[torso])}
+    out = []
+    for name in SITE_NAMES:
+        b = int(model.site_bodyid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)])
+        p = int(model.body_parentid[b])
+        out.append({b} | ({p} if p not in trunk else set()))
+    return out
+
+
+def test_own_limbs_agree_with_mujoco_rays_excluding_those_bodies(body, caster):
+    rng = np.random.default_rng(11)
+    q = random_poses(body, rng, 120)
+    cams = random_cameras(rng, 120)
+    joints = body.joints_batch(q)
+    own = caster.mask(q, cams, joints, own_limbs=True)
+    plain = caster.mask(q, cams, joints)
+    assert not (own & ~plain).any()                  # ignoring more geoms never hides more
+    assert (plain & ~own).any()                      # and it does un-hide some joints
+    excl = _own_bodies(body.model)
+    ref = np.array([ray_occlusion(body.model, body.data, cams[t], joints[t:t + 1], qpos=q[t:t + 1],
+                                  geomgroup=body_geomgroups(body.model), flg_static=False,
+                                  contain_tol=CONTAIN_TOL, body_exclude=excl)[0] for t in range(len(q))])
+    assert (own == ref).mean() >= 0.995
+
+
+def test_own_limbs_see_a_seated_knee_but_keep_the_far_arm_hidden(body, caster):
+    q = body.qpos0.copy()
+    for side in ("l", "r"):
+        q[body.qpos_index(f"{side}_hip_swing")] = np.radians(88)      # seated: thighs forward
+        q[body.qpos_index(f"{side}_knee")] = np.radians(95)           # shins down
+    q = body.set_root(q, (0.0, 0.0), 0.0)
+    cam = np.array([2.5, 0.0, 1.4])                                    # a Kinect above, in front
+    own = caster.mask(q, cam, own_limbs=True)
+    assert not own[J["L_KNEE"]] and not own[J["R_KNEE"]]
+    assert caster.mask(q, cam).sum() >= own.sum()
+    side = body.set_root(body.qpos0, (0.0, 0.0), np.pi / 2)            # turned: the left side away
+    assert caster.mask(side, FRONT_CAMERA, own_limbs=True)[[J["L_HAND"], J["L_ELBOW"], J["L_SHOULDER"]]].all()

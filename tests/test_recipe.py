@@ -303,3 +303,47 @@ def test_pathological_toml_is_a_clean_error(tmp_path):
     (tmp_path / "folder.toml").mkdir()
     with pytest.raises(RecipeError, match=r"folder\.toml: cannot read the recipe"):
         load_recipe(tmp_path / "folder.toml")
+
+
+# --- per-activity views and clip furniture (issue 9) -------------------------------------
+def test_views_replace_the_ranges_of_their_activity_only():
+    r = parse_recipe(minimal(perturb={"heading_deg": [-30, 30], "distance_m": [2.0, 3.0]},
+                             camera={"height_m": [0.9, 1.1]},
+                             views={"working on computer": {"heading_deg": [-80, -60], "camera_height_m": [0.8, 0.8]},
+                                    "cooking (chopping)": {"distance_m": [2.5, 2.6]}}))
+    assert [a for a, _ in r.views] == ["cooking (chopping)", "working on computer"]      # sorted
+    assert r.perturb_for("working on computer").heading_deg == Range(-80, -60)
+    assert r.perturb_for("working on computer").distance_m == Range(2.0, 3.0)          # unset: the recipe's
+    assert r.camera_for("working on computer").height_m == Range(0.8, 0.8)
+    assert r.perturb_for("cooking (chopping)").distance_m == Range(2.5, 2.6)
+    assert r.perturb_for("brushing teeth") is r.perturb and r.camera_for("brushing teeth") is r.camera
+    # part of the dataset: in to_dict, the fingerprint, and read back
+    assert r.to_dict()["views"]["working on computer"] == {"heading_deg": [-80.0, -60.0], "camera_height_m": [0.8, 0.8]}
+    assert parse_recipe(r.to_dict()).fingerprint() == r.fingerprint()
+    assert "views" not in parse_recipe(minimal()).to_dict()                 # none: the old fingerprint
+
+
+@pytest.mark.parametrize("views, words", [
+    ({"working on computer": {"heading": [0, 1]}}, "views.working on computer.heading: unknown key"),
+    ({"working on computer": {"heading_deg": [10, -10]}}, "views.working on computer.heading_deg"),
+    ({"working on computer": {"heading_deg": [0, 200]}}, "views.working on computer.heading_deg"),
+    ({"working on computer": {}}, "an empty view"),
+    ({"working on computer": 3}, "expected a table"),
+    ([1, 2], "views: expected a table"),
+])
+def test_bad_views_name_their_key(views, words):
+    with pytest.raises(RecipeError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        parse_recipe(minimal(views=views))
+
+
+def test_views_must_name_a_listed_activity():
+    with pytest.raises(RecipeError, match="views.jogging: not one of sources.activities"):
+        parse_recipe(minimal(sources={"activities": ["walking"]}, views={"jogging": {"heading_deg": [0, 10]}}))
+
+
+def test_clip_furniture_switch():
+    assert parse_recipe(minimal()).clips.furniture is False
+    assert parse_recipe(minimal(clips={"furniture": True})).clips.furniture is True
+    with pytest.raises(RecipeError, match="clips.furniture: expected true or false"):
+        parse_recipe(minimal(clips={"furniture": "yes"}))
+    assert load_recipe(DATASETS / "sim2real.toml").clips.furniture is True

@@ -112,3 +112,31 @@ def _toml(d, prefix=""):
         if isinstance(v, dict):
             lines += ["", f"[{k}]"] + [f"{kk} = {val(vv)}" for kk, vv in v.items() if vv is not None]
     return "\n".join(lines) + "\n"
+
+
+def test_clip_furniture_is_placed_where_the_person_is_and_occludes():
+    """``clips.furniture``: the seat under a seated clip, a desk in front of computer work; they
+    hide joints in the ray casts (the hips behind the desk), and the motion itself is unchanged."""
+    import dataclasses
+
+    from harsim.synth import simulate_clip
+
+    base = load_recipe(ROOT / "datasets" / "sim2real.toml")
+    off = dataclasses.replace(base, clips=dataclasses.replace(base.clips, furniture=False))
+    on = dataclasses.replace(base, clips=dataclasses.replace(base.clips, furniture=True))
+    jobs = plan_jobs(off, discover_sources(off))
+    job = next(j for j in jobs if j.activity == "working on computer")
+    m0, b0, cam0, s0 = simulate_clip(job, off)
+    m1, b1, cam1, s1 = simulate_clip(job, on)
+    assert np.array_equal(m0.qpos, m1.qpos) and "furniture" not in s0.meta
+    layout = s1.meta["furniture"]
+    assert set(layout) == {"chair", "table"}
+    pelvis = m1.qpos[0, :2]
+    assert np.hypot(*(np.array(layout["chair"][:2]) - pelvis)) < 0.5         # the seat is under the sitter
+    desk = np.array(layout["table"][:2])
+    assert np.hypot(*(desk - np.array(layout["chair"][:2]))) == pytest.approx(0.7, abs=1e-6)
+    hips = [J["L_HIP"], J["R_HIP"]]
+    assert (s1.confidence[:, hips] < 1).mean() > (s0.confidence[:, hips] < 1).mean()
+    # a clip without furniture is untouched, bit for bit
+    plain = next(j for j in jobs if j.activity == "brushing teeth")
+    assert np.array_equal(simulate_clip(plain, off)[3].positions, simulate_clip(plain, on)[3].positions)
