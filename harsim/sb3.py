@@ -164,9 +164,14 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
                   learning_rate=3e-4, ent_coef=0.01, gae_lambda=0.9)
         cls = sb3.PPO
     else:
-        kw = dict(learning_rate=5e-4, buffer_size=100_000, learning_starts=500, batch_size=64,
-                  gamma=0.9 if decision_points else 0.99, train_freq=1, target_update_interval=500,
-                  exploration_fraction=0.5, exploration_final_eps=0.05)
+        # chosen on 100 VALIDATION episodes (seeds 1,000,000-1,000,099, 278 training scenarios, 500k
+        # frames): mean return 1.894 / 2.047 (training seeds 0 / 1) against 1.325 for the earlier
+        # lr 5e-4, gamma 0.9, 100k buffer, 500 warm-up steps, target every 500, eps 0.5 -> 0.05, one
+        # gradient step; lr 1e-3 + [128, 128] 0.702, gamma 0.9 + 4 gradient steps 1.185, lr 1e-4 +
+        # [256, 256] 1.662 (reactive 2.208, oracle 2.960 on the same episodes)
+        kw = dict(learning_rate=2e-4, buffer_size=200_000, learning_starts=2000, batch_size=64,
+                  gamma=0.7 if decision_points else 0.99, train_freq=1, gradient_steps=2,
+                  target_update_interval=250, exploration_fraction=0.3, exploration_final_eps=0.01)
         cls = sb3.DQN
     kw.update(hyper or {})
     model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **kw)
