@@ -22,7 +22,8 @@ from recognizer._io import atomic_write_json
 from recognizer.cad60 import default_data_dir, read_dataset
 from recognizer.cli import (EVALUATE_KEYS, UNKNOWN_HELP, check_json_target, check_plot_targets, one_line_warnings,
                             unknown_threshold_arg)
-from recognizer.evaluate import EvalConfig, confusion_paths, evaluate_cad60, format_report, plot_confusions
+from recognizer.evaluate import (AUGMENT_POLICIES, EvalConfig, confusion_paths, evaluate_cad60, format_report,
+                                 plot_confusions)
 from recognizer.outputs import marked
 from recognizer.selection import SelectionConfig
 
@@ -57,9 +58,13 @@ def change(with_aug: dict, without: dict) -> dict:
     """Per location and overall differences (with minus without), percentage points."""
     out = {"overall": {k: with_aug["overall"][k] - without["overall"][k] for k in ("precision", "recall")},
            "locations": {}}
+    out["per_subject"] = {}
     for loc, lr in with_aug["locations"].items():
         base = without["locations"][loc]
         out["locations"][loc] = {k: lr[k] - base[k] for k in ("precision", "recall")}
+        subj = lr.get("per_subject") or {}
+        out["per_subject"][loc] = {s: {k: v[k] - base["per_subject"][s][k] for k in ("precision", "recall")}
+                                   for s, v in subj.items() if s in (base.get("per_subject") or {})}
     return out
 
 
@@ -73,6 +78,13 @@ def format_change(with_aug: dict, without: dict) -> str:
     o, b = with_aug["overall"], without["overall"]
     lines += ["-" * 66, f"{'overall':<14} {b['precision']:7.2f} /{b['recall']:6.2f} {o['precision']:7.2f} /"
               f"{o['recall']:6.2f} {d['overall']['precision']:+7.2f} /{d['overall']['recall']:+6.2f}"]
+    subjects = sorted({s for v in d["per_subject"].values() for s in v})
+    if subjects:
+        lines += ["", "change P / R per fold (its held-out subject):",
+                  f"{'Location':<14} " + " ".join(f"{s:>15}" for s in subjects)]
+        for loc, v in d["per_subject"].items():
+            lines.append(f"{loc:<14} " + " ".join(
+                f"{v[s]['precision']:+7.2f} /{v[s]['recall']:+6.2f}" if s in v else f"{'-':>15}" for s in subjects))
     return "\n".join(lines)
 
 
@@ -91,6 +103,9 @@ def _main_evaluate(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the classifiers (the recipe has its own)")
     ap.add_argument("--recipe-seed", type=int, default=None, help="override the recipe's seed")
     ap.add_argument("--unknown-threshold", type=unknown_threshold_arg, default="auto", help=UNKNOWN_HELP)
+    ap.add_argument("--augment-policy", choices=AUGMENT_POLICIES, default="validated",
+                    help="validated (default): a fold adds the variants only when leave-one-subject-out among "
+                         "its training subjects scores (precision + recall) at least as well with them; always: every fold adds them")
     ap.add_argument("--workers", type=int, default=1, help="processes generating the variants")
     ap.add_argument("--cache", default=None, help="where variants are kept (default .cache/augment)")
     ap.add_argument("--json", help="write the augmented result (recognizer evaluate's keys) plus "
@@ -115,13 +130,15 @@ def _main_evaluate(argv: list[str] | None = None) -> int:
         synth, folder = variants(args.augment, Path(data), seed=args.recipe_seed, workers=args.workers,
                                  cache=args.cache, progress=not args.quiet)
         without = evaluate_cad60(sequences, config)
-        with_aug = evaluate_cad60(sequences, config, augment=synth)
+        with_aug = evaluate_cad60(sequences, config, augment=synth, augment_policy=args.augment_policy)
     except (ValueError, OSError, GenerateError) as exc:
         print(f"harsim evaluate: error: {exc}", file=sys.stderr)
         return 1
     print(format_report(with_aug))
     print(f"\nvariants: {len(synth)} sequences from {folder}; "
-          f"{with_aug['augment']['train_examples_added_mean']:.1f} training windows added per fold")
+          f"{with_aug['augment']['train_examples_added_mean']:.1f} training windows added per fold; policy "
+          f"{args.augment_policy}: {with_aug['augment']['folds_augmented']} of {len(with_aug['augment']['folds'])} "
+          "folds augmented")
     print(format_change(with_aug, without))
     if args.json:
         result = dict(with_aug, baseline=without, change=change(with_aug, without), variants_folder=str(folder))

@@ -83,9 +83,51 @@ def test_augment_uses_training_subjects_only():
     for s in extra:
         s.meta["id"] += "-variant"
     cfg = EvalConfig(n_estimators=5, n_jobs=1)
-    res = evaluate_cad60(seqs, cfg, locations={"room": ("wave", "still")}, augment=extra)
+    res = evaluate_cad60(seqs, cfg, locations={"room": ("wave", "still")}, augment=extra, augment_policy="always")
     added = res["augment"]["train_examples_added"]
     assert res["subjects"][0] == "s1" and added[0] == 0 and all(a > 0 for a in added[1:])
     with pytest.raises(ValueError, match="not among"):
         bad = make_dataset(subjects=("s9",), n_frames=120)
         evaluate_cad60(seqs, cfg, locations={"room": ("wave",)}, augment=bad)
+
+
+def _poison(subjects=("s1", "s2", "s3", "s4")):
+    """Variants whose labels lie: 'stir' motions labelled 'wave' and 'wave' motions labelled 'stir'."""
+    out = []
+    for s in make_dataset(subjects=subjects, activities=("wave", "stir"), n_frames=240):
+        s.activity = {"wave": "stir", "stir": "wave"}[s.activity]
+        s.labels[:] = s.activity
+        s.meta["id"] += "-variant"
+        out.append(s)
+    return out
+
+
+def test_validated_augmentation_refuses_variants_that_hurt_the_training_subjects():
+    seqs = make_dataset(n_frames=240)
+    cfg = EvalConfig(n_estimators=8, n_jobs=1)
+    room = {"room": ("wave", "stir")}
+    without = evaluate_cad60(seqs, cfg, locations=room)
+    always = evaluate_cad60(seqs, cfg, locations=room, augment=_poison(), augment_policy="always")
+    validated = evaluate_cad60(seqs, cfg, locations=room, augment=_poison())
+    assert always["augment"]["folds_augmented"] == 4
+    assert always["overall"]["recall"] < without["overall"]["recall"] - 10          # the lies cost
+    folds = validated["augment"]["folds"]
+    assert validated["augment"]["policy"] == "validated" and len(folds) == 4
+    assert validated["augment"]["folds_augmented"] == 0
+    for f in folds:       # inner (precision, recall): worse with the variants, decided from training subjects
+        assert sum(f["inner_with"]) < sum(f["inner_without"])
+    assert validated["locations"] == without["locations"]                           # nothing added, same forests
+    assert set(validated["locations"]["room"]["per_subject"]) == {"s1", "s2", "s3", "s4"}
+
+
+def test_validated_augmentation_keeps_variants_that_help():
+    seqs = make_dataset(n_frames=240)
+    honest = [s for s in make_dataset(subjects=("s1", "s2", "s3", "s4"), n_frames=240)]
+    for s in honest:
+        s.meta["id"] += "-variant"
+    res = evaluate_cad60(seqs, EvalConfig(n_estimators=8, n_jobs=1), locations={"room": ("wave", "stir")},
+                         augment=honest)
+    assert res["augment"]["folds_augmented"] >= 1
+    with pytest.raises(ValueError, match="augment_policy"):
+        evaluate_cad60(seqs, EvalConfig(n_estimators=2), locations={"room": ("wave", "stir")}, augment=honest,
+                       augment_policy="sometimes")
