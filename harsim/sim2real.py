@@ -58,7 +58,7 @@ import numpy as np
 from recognizer.forest import SEED_UNKNOWN_THRESHOLD, unknown_threshold_for
 from recognizer.cad60 import ACTIVITIES, SHORT_NAMES
 from recognizer.selection import SelectionConfig, feature_names, n_features, sequence_windows
-from recognizer.skeleton import Sequence
+from recognizer.skeleton import J, Sequence
 
 from .paths import ROOT, cache_dir
 from .recipe import Recipe, load_recipe
@@ -66,6 +66,7 @@ from .recipe import Recipe, load_recipe
 __all__ = [
     "CLASSIFIERS", "DEFAULT_RECIPE", "REAL_TEST", "REAL_TRAIN", "WRITTEN_BY", "check_recipe", "discriminator",
     "format_table", "macro_recall", "main_sim2real", "make_classifier", "ratio", "run_sim2real",
+    "body_frame", "motion_gap",
     "sequence_labels", "split_real", "stack_windows", "synthetic_sequences",
 ]
 
@@ -270,6 +271,39 @@ def feature_layout(approach: int) -> str:
             "omega_min (36), theta_last (36), normal_last (24)")
 
 
+# --- motion gap ------------------------------------------------------------------------
+def body_frame(positions: np.ndarray) -> np.ndarray:
+    """(T, 15, 3) joints relative to TORSO in the person's own frame, metres: x from the left to
+    the right shoulder, y up the trunk (TORSO -> NECK), z = x cross y (negative in front of the
+    body). Where the person stands and faces, and the camera, drop out."""
+    P = np.asarray(positions, dtype=np.float64)
+    o = P[:, J["TORSO"]]
+    y = P[:, J["NECK"]] - o
+    y = y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-9)
+    x = P[:, J["R_SHOULDER"]] - P[:, J["L_SHOULDER"]]
+    x = x - (x * y).sum(axis=1, keepdims=True) * y
+    x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-9)
+    R = np.stack([x, y, np.cross(x, y)], axis=1)
+    return np.einsum("tij,tkj->tki", R, P - o[:, None])
+
+
+def motion_gap(real: Seq[Sequence], synthetic: Seq[Sequence], *, top: int = 3) -> dict[str, Any]:
+    """Per activity: where each joint sits on average in the person's frame (`body_frame`), real
+    against synthetic, and the joints that differ most (the motion realism of issue 9: what a
+    clip should change, measured on the real people given, e.g. CAD-60 subjects 1-2)."""
+    out: dict[str, Any] = {}
+    names = list(J)
+    for act in sorted({s.activity for s in real} & {s.activity for s in synthetic}):
+        r = np.concatenate([body_frame(s.positions) for s in real if s.activity == act]).mean(axis=0)
+        m = np.concatenate([body_frame(s.positions) for s in synthetic if s.activity == act]).mean(axis=0)
+        dist = np.linalg.norm(r - m, axis=1)
+        order = np.argsort(-dist, kind="stable")[:top]
+        out[act] = {"mean_distance_m": float(dist.mean()),
+                    "worst": [{"joint": names[j], "distance_m": float(dist[j]), "real": r[j].round(3).tolist(),
+                               "synthetic": m[j].round(3).tolist()} for j in order]}
+    return out
+
+
 # --- the protocol ---------------------------------------------------------------------
 def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int = 2,
                  seeds: Seq[int] = (0, 1, 2, 3, 4), classifier: str = "de-forest", n_jobs: int | None = None,
@@ -397,6 +431,8 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
         "window_recall_real": win_real,
         "window_ratio": ratio(win_sim, win_real),
         "discriminator_auc": mean([d["auc"] for d in discs]),
+        # body-frame joint positions, real training subjects vs synthetic (what the clips miss)
+        "motion_gap": motion_gap(train, synthetic),
         # share of the test windows the unknown rule would reject: the seed's 0.45 and the scaled
         # min(0.45, 2 / classes) (issue 9 item 3); the accuracies above use argmax
         "unknown_share_seed_rule_sim": mean([r["sim"]["unknown_share_seed_rule"] for r in per_seed]),
@@ -486,10 +522,20 @@ def format_table(result: dict) -> str:
               f"{_pct(result['unknown_share_auto_sim'])}% / real {_pct(result['unknown_share_auto_real'])}% at "
               f"auto = {result['unknown_threshold_auto']:.3g}",
               "features that separate real from synthetic most (discriminator impurity importance):"]
+    tail = ["", f"motion gap, {'+'.join(s['real_train_subjects'])} vs synthetic: mean joint position in the person's "
+                "frame (x right, y up the trunk, z < 0 in front; m), the joints that differ most:"]
     for t in result["top_features"]:
         lines.append(f"  {t['index']:4d}  {t['name']:<34} {t['importance']:.4f}")
     lines.append(f"  ({result['feature_layout']})")
-    return "\n".join(lines)
+    for a, g in (result.get("motion_gap") or {}).items():
+        worst = "; ".join(f"{w['joint']} {w['distance_m']:.2f} (real {_xyz(w['real'])} / sim {_xyz(w['synthetic'])})"
+                          for w in g["worst"])
+        tail.append(f"  {SHORT_NAMES.get(a, a):<20} mean {g['mean_distance_m']:.2f} | {worst}")
+    return "\n".join(lines + (tail if result.get("motion_gap") else []))
+
+
+def _xyz(v) -> str:
+    return "(" + ", ".join(f"{x:+.2f}" for x in v) + ")"
 
 
 # --- command line ---------------------------------------------------------------------

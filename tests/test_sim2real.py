@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from harsim.recipe import load_recipe, parse_recipe
-from harsim.sim2real import (check_recipe, discriminator, macro_recall, main_sim2real, ratio, run_sim2real,
-                             sequence_labels, split_real)
+from harsim.sim2real import (body_frame, check_recipe, discriminator, macro_recall, main_sim2real, motion_gap,
+                             ratio, run_sim2real, sequence_labels, split_real)
 from recognizer.cad60 import ACTIVITIES, write_dataset
 from synthetic import make_dataset
 
@@ -130,6 +130,9 @@ def test_protocol_on_one_distribution_keeps_the_ratio_near_one():
     assert isinstance(m["windows_taken_for_sim"], dict) and "windows_taken_for_real" in m
     assert len(res["per_seed"]) == 2 and res["settings"]["counts"]["real_test_sequences"] == 6
     assert res["top_features"][0]["name"]  # named by recognizer.selection.feature_names
+    gap = res["motion_gap"]                  # real training subjects vs synthetic, per activity
+    assert set(gap) == set(NAMES.values())
+    assert all(0.0 <= w["distance_m"] < 0.2 for g in gap.values() for w in g["worst"])   # one generator
     with pytest.raises(ValueError, match="CAD-60 does not have"):
         run_sim2real(real, make_dataset(subjects=("s1",), activities=("wave",)), seeds=(0,))
 
@@ -195,3 +198,30 @@ def test_cad60_split_is_30_and_30(cad60_dir):
     train, test = split_real(read_dataset(cad60_dir))
     assert len(train) == 30 and len(test) == 30
     assert {s.activity for s in test} == set(ACTIVITIES)
+
+
+def test_body_frame_drops_placement_and_heading():
+    from recognizer.skeleton import J
+
+    seq = make_dataset(subjects=("s1",), activities=("wave",), n_frames=60)[0]
+    B = body_frame(seq.positions)
+    assert np.allclose(B[:, J["TORSO"]], 0.0)
+    assert np.allclose(B[:, J["NECK"], [0, 2]], 0.0, atol=1e-9) and (B[:, J["NECK"], 1] > 0).all()
+    assert (B[:, J["R_SHOULDER"], 0] > B[:, J["L_SHOULDER"], 0]).all()
+    # turned by 60 degrees about the vertical and moved: the same body-frame positions
+    c, s = np.cos(np.radians(60)), np.sin(np.radians(60))
+    R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    moved = seq.positions @ R.T + np.array([0.4, -0.1, 0.7])
+    assert np.allclose(body_frame(moved), B, atol=1e-9)
+
+
+def test_motion_gap_names_the_joint_that_moved():
+    from recognizer.skeleton import J
+
+    real = make_dataset(subjects=("s1", "s2"), activities=("wave",), n_frames=60)
+    synthetic = make_dataset(subjects=("s3",), activities=("wave",), n_frames=60)
+    for q in synthetic:
+        q.positions = q.positions.copy()
+        q.positions[:, J["L_HAND"], 1] -= 0.3          # the synthetic left hand 30 cm lower
+    g = motion_gap(real, synthetic)["wave"]
+    assert g["worst"][0]["joint"] == "L_HAND" and g["worst"][0]["distance_m"] > 0.25
