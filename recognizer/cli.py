@@ -160,13 +160,48 @@ def cmd_train(args) -> int:
         if missing:
             raise ValueError(f"--activities: not in {args.data}: {sorted(missing)}")
         sequences = [s for s in sequences if s.activity in wanted]
-    model = ActivityModel(_selection(args), DEForestClassifier(random_state=args.seed), normalize=args.normalize,
+    import time
+
+    import numpy as np
+
+    from .evaluate import EvalConfig, warm_up
+    from .selection import sequence_windows
+
+    config = _selection(args)
+    model = ActivityModel(config, DEForestClassifier(random_state=args.seed), normalize=args.normalize,
                           unknown_threshold=args.unknown_threshold)
-    model.fit(sequences)
+    quiet = getattr(args, "quiet", False)
+    if not quiet:
+        print("recognizer train: preparing the numba kernels (compiled on the first run only, about 25 s "
+              "on 2 cores; read from the cache afterwards)...", file=sys.stderr, flush=True)
+    t_kernels = warm_up(EvalConfig())
+    if not quiet:
+        print(f"recognizer train: kernels ready in {t_kernels:.1f} s", file=sys.stderr, flush=True)
+    progress = _Progress(not quiet)
+    X, y = [], []
+    try:
+        for k, seq in enumerate(sequences):
+            for mirror in (False, True):             # each sequence and its mirrored copy (seed 3.1)
+                w = sequence_windows(seq, config, mirror=mirror)
+                X.append(w.X)
+                y.extend([seq.activity] * len(w.X))
+            progress("windows", k + 1, len(sequences))
+    finally:
+        progress.close()
+    if not X:
+        raise ValueError("no sequences to train on")
+    X = np.concatenate(X)
+    y = np.asarray(y, dtype=object)
+    if not quiet:
+        print(f"recognizer train: fitting {model.forest.n_estimators} trees on {len(X)} windows of "
+              f"{X.shape[1]} features...", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    model.fit_windows(X, y)
+    fit_s = time.perf_counter() - t0
     model.save(args.out)
     forest = model.forest
-    print(f"trained on {len(sequences)} sequences, {sum(forest.n_nodes_)} nodes in "
-          f"{forest.n_estimators} trees, classes {list(model.classes_)}, unknown threshold "
+    print(f"trained on {len(sequences)} sequences ({len(X)} windows, fit {fit_s:.1f} s), {sum(forest.n_nodes_)} "
+          f"nodes in {forest.n_estimators} trees, classes {list(model.classes_)}, unknown threshold "
           f"{forest.unknown_threshold:.3g}{' (auto)' if args.unknown_threshold == 'auto' else ''}; wrote {args.out}")
     return 0
 
@@ -238,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--unknown-threshold", type=unknown_threshold_arg, default="auto", help=UNKNOWN_HELP)
     p.add_argument("--normalize", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--force", action="store_true", help="overwrite --out even if it is not a model file")
     p.set_defaults(func=cmd_train)
 

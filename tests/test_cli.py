@@ -62,3 +62,13 @@ def test_warnings_are_one_line(folder, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"recognizer predict: warning: {copy / 'data1'}: 1 sequence file not listed in "
                    "activityLabel.txt, skipped: 0000000042.txt"], err
+
+
+def test_train_reports_kernels_windows_and_fit(folder, tmp_path, capsys):
+    out = tmp_path / "m.npz"
+    assert main(["train", "--data", str(folder), "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "preparing the numba kernels" in cap.err and "kernels ready in" in cap.err
+    assert "fitting 100 trees on" in cap.err and "windows" in cap.out
+    assert main(["train", "--data", str(folder), "--out", str(out), "--force", "--quiet"]) == 0
+    assert "kernels" not in capsys.readouterr().err
