@@ -796,6 +796,7 @@ def _remove_cad60_export(folder: Path) -> None:
         (folder / subject / cad60.LABEL_FILE).unlink(missing_ok=True)
         with contextlib.suppress(OSError):
             (folder / subject).rmdir()  # only when empty
+    (folder / cad60.ACTIVITY_SET_FILE).unlink(missing_ok=True)
     (folder / ID_MAP_FILE).unlink(missing_ok=True)
 
 
@@ -828,8 +829,9 @@ def export_cad60(data: Iterable[Sequence] | str | os.PathLike, out_dir: str | os
         The sequence files written.
 
     Activities that are not CAD-60's (``falling``, ``waving with arm``, ...)
-    are written as named; `recognizer.cad60.read_dataset` reads them with
-    ``strict=False`` (``recognizer train`` does so).
+    are written as named, and ``activities.txt`` at the root declares the
+    export's activity set, so `recognizer.cad60.read_dataset` reads it back
+    strictly (checking every label against that set).
 
     Raises
     ------
@@ -860,8 +862,8 @@ def export_cad60(data: Iterable[Sequence] | str | os.PathLike, out_dir: str | os
     w.writerows(rows)
     # the id map first: a killed export leaves a folder recognised (and cleaned) as ours
     _atomic_write_bytes(out_dir / ID_MAP_FILE, buf.getvalue().encode("utf-8"))
-    # activities outside CAD-60's twelve (falling, waving with arm, ...) are written
-    # as they are: read them back with recognizer.cad60.read_dataset(..., strict=False)
+    # activities outside CAD-60's twelve (falling, waving with arm, ...) are written as they
+    # are, and activities.txt declares the set (strict reading checks the labels against it)
     return cad60.write_dataset(renamed, out_dir, strict=False)
 
 

@@ -48,7 +48,8 @@ from .skeleton import JOINTS, N_JOINTS, Sequence
 __all__ = [
     "ACTIVITIES", "COLUMN_NAMES", "EXTRA_ACTIVITIES", "FPS", "LABEL_FILE", "LOCATIONS", "MIN_FRAMES", "N_COLUMNS",
     "SHORT_NAMES", "Cad60FormatError", "Cad60Warning", "default_data_dir", "read_dataset", "read_labels",
-    "read_sequence", "write_dataset", "write_sequence",
+    "read_sequence", "write_dataset", "write_sequence", "ACTIVITY_SET_FILE", "read_activity_set",
+    "write_activity_set",
 ]
 
 FPS = 30.0
@@ -277,7 +278,57 @@ def _is_number(field: str) -> bool:
     return True
 
 
-def read_labels(folder: str | os.PathLike, *, strict: bool = True) -> dict[str, str]:
+#: A dataset's own activity set, one name per line at the root of a CAD-60-layout folder
+#: (``#`` starts a comment): strict reading checks labels against it instead of CAD-60's names.
+ACTIVITY_SET_FILE = "activities.txt"
+_MAX_ACTIVITIES = 10_000
+
+
+def read_activity_set(root: str | os.PathLike) -> tuple[str, ...] | None:
+    """The activity names ``root/activities.txt`` declares, in file order (None: no such file).
+
+    Raises `Cad60FormatError` (file and line) for text that is not UTF-8, a name with a comma, a
+    repeated name, an empty file or more than 10,000 names.
+    """
+    path = Path(root) / ACTIVITY_SET_FILE
+    if not path.is_file():
+        return None
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise Cad60FormatError(path, raw[:exc.start].count(b"\n") + 1, "not UTF-8 text") from None
+    names: list[str] = []
+    for n, line in enumerate(text.split("\n"), start=1):
+        name = line.split("#", 1)[0].strip()
+        if not name:
+            continue
+        if "," in name or "\0" in name:
+            raise Cad60FormatError(path, n, f"an activity name may not hold a comma or a NUL byte: {name!r}")
+        if name in names:
+            raise Cad60FormatError(path, n, f"activity {name!r} is declared twice")
+        names.append(name)
+        if len(names) > _MAX_ACTIVITIES:
+            raise Cad60FormatError(path, n, f"more than {_MAX_ACTIVITIES:,} activities")
+    if not names:
+        raise Cad60FormatError(path, 1, "declares no activity")
+    return tuple(names)
+
+
+def write_activity_set(root: str | os.PathLike, names: Iterable[str]) -> Path:
+    """Write ``root/activities.txt`` (atomically): the dataset declares its own activity set."""
+    names = list(dict.fromkeys(str(n) for n in names))
+    for n in names:
+        if not n.strip() or "," in n or "\n" in n or "#" in n:
+            raise ValueError(f"activity name {n!r}: must be non-empty, without commas, '#' or line breaks")
+    path = Path(root) / ACTIVITY_SET_FILE
+    text = "# the activities of this dataset (recognizer.cad60.read_activity_set), one per line\n"
+    _atomic_write(path, (text + "".join(f"{n}\n" for n in names)).encode("utf-8"))
+    return path
+
+
+def read_labels(folder: str | os.PathLike, *, strict: bool = True,
+                known: Iterable[str] | None = None) -> dict[str, str]:
     """Read a subject folder's ``activityLabel.txt``.
 
     Parameters
@@ -285,9 +336,12 @@ def read_labels(folder: str | os.PathLike, *, strict: bool = True) -> dict[str, 
     folder : path-like
         The subject folder (or the label file itself).
     strict : bool, default=True
-        Only CAD-60's activity names (plus ``still`` and ``random``) are valid.
-        ``False`` accepts any name (UTF-8 text without commas), for your own
-        recordings in the CAD-60 layout.
+        Only CAD-60's activity names (plus ``still`` and ``random``) are valid,
+        or the names of ``known``. ``False`` accepts any name (UTF-8 text
+        without commas), for your own recordings in the CAD-60 layout.
+    known : iterable of str, optional
+        The activity set the dataset declares (`read_activity_set`), checked
+        instead of CAD-60's names when ``strict``.
 
     Returns
     -------
@@ -309,6 +363,7 @@ def read_labels(folder: str | os.PathLike, *, strict: bool = True) -> dict[str, 
     if not label_path.is_file():
         raise FileNotFoundError(f"{folder}: no {LABEL_FILE}")
     labels: dict[str, str] = {}
+    valid = set(known) if known is not None else _KNOWN
     raw = label_path.read_bytes()
     try:
         text = raw.decode("utf-8-sig")
@@ -330,9 +385,10 @@ def read_labels(folder: str | os.PathLike, *, strict: bool = True) -> dict[str, 
         seq_id, activity = parts
         if seq_id in labels:
             raise Cad60FormatError(label_path, n, f"sequence {seq_id} is labelled twice")
-        if strict and activity not in _KNOWN:
-            raise Cad60FormatError(label_path, n, f"unknown activity {activity!r}; "
-                                                  f"known: {sorted(_KNOWN)}")
+        if strict and activity not in valid:
+            where = f"declared in {ACTIVITY_SET_FILE}" if known is not None else "CAD-60's"
+            raise Cad60FormatError(label_path, n, f"unknown activity {activity!r}; known ({where}): "
+                                                  f"{sorted(valid)}")
         if len(seq_id) > _MAX_ID:
             raise Cad60FormatError(label_path, n, f"sequence id of {len(seq_id)} characters (at most {_MAX_ID}): "
                                                   f"{seq_id[:20]!r}...")
@@ -361,7 +417,9 @@ def read_dataset(root: str | os.PathLike, *, subjects: Iterable[str | int] | Non
     progress : bool, default=False
         Print one line per subject to stderr.
     strict : bool, default=True
-        Only CAD-60 activity names are valid (see `read_labels`).
+        Only CAD-60 activity names are valid (see `read_labels`), or, when
+        ``root`` holds an ``activities.txt`` (`read_activity_set`), the names
+        it declares.
 
     Returns
     -------
@@ -392,9 +450,10 @@ def read_dataset(root: str | os.PathLike, *, subjects: Iterable[str | int] | Non
             raise ValueError(f"{root}: no subject folder {missing}; found {names}")
         folders = [d for d in folders if d.name in wanted]
 
+    declared = read_activity_set(root) if strict else None
     sequences = []
     for folder in folders:
-        labels = read_labels(folder, strict=strict)
+        labels = read_labels(folder, strict=strict, known=declared)
         unlisted = [f.name for f in sorted(folder.glob("*.txt")) if f.name != LABEL_FILE and f.stem not in labels]
         if unlisted:
             warnings.warn(f"{folder}: {len(unlisted)} sequence file{'s' * (len(unlisted) > 1)} not listed in "
@@ -518,8 +577,9 @@ def write_dataset(sequences: Iterable[Sequence], root: str | os.PathLike, *,
         written after the sequences it lists.
     strict : bool, default=True
         Refuse activity names that are not CAD-60's. With ``False`` any name
-        without a comma or line break is written (read it back with
-        ``read_dataset(..., strict=False)``).
+        without a comma or line break is written, and ``root/activities.txt``
+        declares them (`write_activity_set`, adding to a set already there), so
+        ``read_dataset`` reads the folder back strictly.
 
     Returns
     -------
@@ -555,6 +615,10 @@ def write_dataset(sequences: Iterable[Sequence], root: str | os.PathLike, *,
             written.append(write_sequence(by_subject[subject][seq_id], folder / f"{seq_id}.txt"))
         labels = "".join(f"{i},{by_subject[subject][i].activity},\n" for i in ids)
         _atomic_write(folder / LABEL_FILE, labels.encode("utf-8"))
+    if not strict:      # names beyond CAD-60's: the folder declares its set, so strict reading still checks them
+        names = sorted({q.activity for subj in by_subject.values() for q in subj.values()})
+        before = read_activity_set(root) or ()
+        write_activity_set(root, list(before) + [n for n in names if n not in before])
     return written
 
 

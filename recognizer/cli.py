@@ -118,7 +118,8 @@ def check_plot_targets(folder, files, what: str, force: bool) -> None:
 
 def cmd_evaluate(args) -> int:
     from .cad60 import read_dataset
-    from .evaluate import EvalConfig, confusion_paths, evaluate_cad60, format_report, plot_confusions
+    from .evaluate import (ALL_ACTIVITIES, EvalConfig, choose_protocol, confusion_paths, evaluate_cad60,
+                           format_report, plot_confusions)
 
     what = "recognizer evaluate"
     if args.json:
@@ -126,14 +127,21 @@ def cmd_evaluate(args) -> int:
     if args.plots:
         check_plot_targets(args.plots, confusion_paths(args.plots, args.approach, args.classifier).values(),
                            what, args.force)
-    sequences = read_dataset(args.data)
+    sequences = read_dataset(args.data, strict=not args.no_strict)
+    protocol, problems = choose_protocol(sequences, args.protocol)
+    if not args.quiet:
+        print(f"recognizer evaluate: protocol {protocol}"
+              + (" (CAD-60's five locations, each its own problem)" if protocol == "locations" else
+                 f" (one problem over {len(problems[ALL_ACTIVITIES])} activities, leave one subject out)")
+              + (" chosen from the activities" if args.protocol == "auto" else ""), file=sys.stderr)
     config = EvalConfig(selection=_selection(args), classifier=args.classifier, seed=args.seed,
                         unknown_threshold=args.unknown_threshold, normalize=args.normalize)
     progress = _Progress(not args.quiet)
     try:
-        result = evaluate_cad60(sequences, config, progress=progress)
+        result = evaluate_cad60(sequences, config, progress=progress, locations=problems)
     finally:
         progress.close()
+    result["protocol"] = protocol
     print(format_report(result))
     if args.json:
         _write_json(result, args.json, what)
@@ -251,8 +259,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"recognizer {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("evaluate", help="the seed's CAD-60 protocol (per location, leave one subject out)")
-    p.add_argument("--data", required=True, help="CAD-60 folder holding data1..data4")
+    p = sub.add_parser("evaluate", help="the seed's CAD-60 protocol (per location, leave one subject out), or "
+                                        "leave one subject out on any dataset in the CAD-60 layout")
+    p.add_argument("--data", required=True, help="CAD-60-layout folder of subject folders (data1..data4, ...)")
+    p.add_argument("--protocol", choices=("auto", "locations", "loso"), default="auto",
+                   help="locations: CAD-60's five locations, each its own problem; loso: one problem over every "
+                        "activity, leave one subject out; auto (default): locations when every activity is one "
+                        "of CAD-60's twelve, else loso")
+    p.add_argument("--no-strict", action="store_true",
+                   help="accept any activity name (default: CAD-60's names, or those the folder's activities.txt "
+                        "declares)")
     _add_selection_args(p)
     p.add_argument("--classifier", choices=("de-forest", "random-forest"), default="de-forest")
     p.add_argument("--seed", type=int, default=0)

@@ -118,6 +118,36 @@ def confusion(y_true: np.ndarray, y_pred: np.ndarray, activities: Seq[str]) -> n
     return cm
 
 
+#: `choose_protocol`'s names: CAD-60's per-location protocol, or leave one subject out over all activities.
+PROTOCOLS = ("locations", "loso")
+#: The one "location" of the loso protocol.
+ALL_ACTIVITIES = "all activities"
+
+
+def choose_protocol(sequences: Seq[Sequence], protocol: str = "auto") -> tuple[str, dict[str, tuple[str, ...]]]:
+    """(protocol, its problems: location -> activities) for ``sequences``.
+
+    ``"locations"``: CAD-60's five locations (`recognizer.cad60.LOCATIONS`), each its own
+    problem; every activity must be one of CAD-60's twelve. ``"loso"``: one problem over
+    every activity present, leave one subject out. ``"auto"``: locations when every
+    activity is one of CAD-60's twelve, else loso.
+    """
+    present = sorted({s.activity for s in sequences})
+    foreign = [a for a in present if not any(a in acts for acts in LOCATIONS.values())]
+    if protocol == "auto":
+        protocol = "loso" if foreign else "locations"
+    if protocol == "locations":
+        if foreign:
+            raise ValueError(f"--protocol locations needs CAD-60's activities; not in its locations: {foreign} "
+                             "(use --protocol loso)")
+        return "locations", dict(LOCATIONS)
+    if protocol == "loso":
+        if len(present) < 2:
+            raise ValueError(f"--protocol loso needs at least 2 activities, got {present}")
+        return "loso", {ALL_ACTIVITIES: tuple(present)}
+    raise ValueError(f"protocol must be auto or one of {PROTOCOLS}, got {protocol!r}")
+
+
 def check_locations(sequences: Seq[Sequence], locations: dict[str, tuple[str, ...]]) -> None:
     """Refuse data on which a location's figures would be undefined (NaN), before any work.
 
@@ -359,7 +389,13 @@ def format_report(result: dict) -> str:
     table = seed_table(result["approach"], result["classifier"])
     name = {"de-forest": "DE forest", "random-forest": "scikit-learn RF"}[result["classifier"]]
     seed_name = {"de-forest": "seed DRF", "random-forest": "seed Weka RF"}[result["classifier"]]
-    lines = [f"Approach {result['approach']} + {name} on CAD-60 (per window, leave one subject out)",
+    if result.get("protocol") == "loso":
+        n_act = len(next(iter(result["locations"].values()))["activities"])
+        title = f"Approach {result['approach']} + {name}, {n_act} activities in one problem (per window, leave one " \
+                f"subject out over {len(result['subjects'])} subjects)"
+    else:
+        title = f"Approach {result['approach']} + {name} on CAD-60 (per window, leave one subject out)"
+    lines = [title,
              f"{'Location':<12} {'Activity':<22} {'Prec':>7} {'Rec':>7}   {seed_name + ' Prec':>16} {'Rec':>7}",
              "-" * 78]
 
@@ -383,10 +419,12 @@ def format_report(result: dict) -> str:
         lines.append(f"{'':<12} {'average':<22} {lr['precision']:7.2f} {lr['recall']:7.2f}   "
                      f"{fmt(sp[0] if sp else None):>16} {fmt(sp[1] if sp else None)}")
     o = result["overall"]
-    so = result["seed_figures"]["overall"]
+    loso = result.get("protocol") == "loso"
+    so = None if loso else result["seed_figures"]["overall"]      # the seed's figures are per location
     lines += ["-" * 78,
               f"{'Overall average':<35} {o['precision']:7.2f} {o['recall']:7.2f}   "
               f"{fmt(so['precision'] if so else None):>16} {fmt(so['recall'] if so else None)}",
+              "(no seed figures: the seed reports CAD-60's location protocol only)" if loso else
               "(seed figures without its random+still rows, absent from this CAD-60 copy)",
               f"features {result['n_features']} | training examples per fold {result['train_examples_mean']:.1f} "
               f"(seed {result['seed_figures']['train_examples_mean']}) | fit {result['fit_seconds_mean']:.3f} s/fold "

@@ -437,3 +437,31 @@ def test_unlisted_files_are_counted_once_per_folder(tmp_path, synthetic_sequence
         read_dataset(tmp_path)
     mine = [str(w.message) for w in caught if issubclass(w.category, Cad60Warning)]
     assert len(mine) == 1 and "2 sequence files not listed" in mine[0], mine
+
+
+@pytest.mark.parametrize("text, words", [
+    ("wave\nwave\n", "line 2: activity 'wave' is declared twice"),
+    ("wave,stir\n", "line 1: an activity name may not hold a comma"),
+    ("# only a comment\n\n", "declares no activity"),
+    (b"\xff\xfe", "not UTF-8"),
+])
+def test_bad_activity_sets_name_the_file_and_line(tmp_path, text, words):
+    from recognizer.cad60 import ACTIVITY_SET_FILE, Cad60FormatError, read_activity_set
+
+    path = tmp_path / ACTIVITY_SET_FILE
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(Cad60FormatError, match=words) as e:
+        read_activity_set(tmp_path)
+    assert ACTIVITY_SET_FILE in str(e.value)
+
+
+def test_activity_set_comments_and_round_trip(tmp_path):
+    from recognizer.cad60 import read_activity_set, write_activity_set
+
+    assert read_activity_set(tmp_path) is None
+    write_activity_set(tmp_path, ["wave", "stir", "wave"])
+    assert read_activity_set(tmp_path) == ("wave", "stir")
+    (tmp_path / "activities.txt").write_text("wave  # hands up\n\nstir\n")
+    assert read_activity_set(tmp_path) == ("wave", "stir")
+    with pytest.raises(ValueError, match="without commas"):
+        write_activity_set(tmp_path, ["a,b"])

@@ -72,3 +72,36 @@ def test_train_reports_kernels_windows_and_fit(folder, tmp_path, capsys):
     assert "fitting 100 trees on" in cap.err and "windows" in cap.out
     assert main(["train", "--data", str(folder), "--out", str(out), "--force", "--quiet"]) == 0
     assert "kernels" not in capsys.readouterr().err
+
+
+def test_evaluate_any_dataset_with_its_declared_activities(tmp_path, capsys):
+    """Own activity names: write_dataset(strict=False) declares them in activities.txt, the strict
+    reader checks labels against that set, and evaluate picks leave-one-subject-out by itself."""
+    from recognizer.cad60 import ACTIVITY_SET_FILE, read_activity_set, read_dataset
+
+    seqs = make_dataset(subjects=("data1", "data2", "data3"), activities=("wave", "stir", "still"), n_frames=200)
+    for i, s in enumerate(seqs):
+        s.meta["id"] = f"{4000000000 + i:010d}"
+    write_dataset(seqs, tmp_path / "own", strict=False)
+    assert read_activity_set(tmp_path / "own") == ("still", "stir", "wave")
+    assert {s.activity for s in read_dataset(tmp_path / "own")} == {"wave", "stir", "still"}      # strict
+    assert main(["evaluate", "--data", str(tmp_path / "own"), "--approach", "2", "--json",
+                 str(tmp_path / "r.json")]) == 0
+    cap = capsys.readouterr()
+    assert "protocol loso" in cap.err and "3 activities in one problem" in cap.out
+    assert "no seed figures" in cap.out
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["protocol"] == "loso" and list(report["locations"]) == ["all activities"]
+    assert main(["evaluate", "--data", str(tmp_path / "own"), "--protocol", "locations"]) == 1
+    assert "use --protocol loso" in capsys.readouterr().err
+    # a label outside the declared set is refused, naming the file and the set
+    (tmp_path / "own" / ACTIVITY_SET_FILE).write_text("wave\nstir\n")
+    assert main(["evaluate", "--data", str(tmp_path / "own")]) == 1
+    err = capsys.readouterr().err
+    assert "unknown activity 'still'" in err and "declared in activities.txt" in err
+    assert main(["evaluate", "--data", str(tmp_path / "own"), "--no-strict", "--approach", "2"]) == 0
+
+
+def test_cad60_folder_keeps_the_location_protocol(folder, capsys):
+    assert main(["evaluate", "--data", str(folder), "--approach", "2", "--protocol", "loso", "--quiet"]) == 0
+    assert "3 activities in one problem" in capsys.readouterr().out

@@ -201,10 +201,18 @@ def test_export_cad60_reads_back(tmp_path):
 
 def test_export_cad60_keeps_other_activity_names(tmp_path):
     D.export_cad60([make_seq(0), make_seq(1, "waving with arm")], tmp_path / "cad")
+    names = sorted([make_seq(0).activity, "waving with arm"])
+    # the export declares its activity set: the strict reader checks the labels against it
+    assert sorted(cad60.read_activity_set(tmp_path / "cad")) == names
+    assert sorted(s.activity for s in cad60.read_dataset(tmp_path / "cad")) == names
+    (tmp_path / "cad" / cad60.ACTIVITY_SET_FILE).unlink()
     with pytest.raises(cad60.Cad60FormatError, match="unknown activity 'waving with arm'"):
-        cad60.read_dataset(tmp_path / "cad")           # CAD-60's own names only, by default
+        cad60.read_dataset(tmp_path / "cad")           # without the declaration: CAD-60's own names only
     back = cad60.read_dataset(tmp_path / "cad", strict=False)
-    assert sorted(s.activity for s in back) == sorted([make_seq(0).activity, "waving with arm"])
+    assert sorted(s.activity for s in back) == names
+    # a new export into the folder replaces the declaration, it does not add to a stale one
+    D.export_cad60([make_seq(0)], tmp_path / "cad")
+    assert cad60.read_activity_set(tmp_path / "cad") == (make_seq(0).activity,)
 
 
 def test_export_cli(tmp_path, capsys):
