@@ -91,7 +91,7 @@ def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | 
     test = [s for s in seqs if s.meta["subject"] in test_subj]
 
     config = SelectionConfig(approach=2)
-    # the unknown rule scaled to the recipe's classes (min(0.45, 2 / n): 0.25 for its 8)
+    # the unknown rule scaled to the recipe's classes (min(0.45, 2 / n): 1/12 for daily-living's 24)
     model = ActivityModel(config, DEForestClassifier(random_state=recipe.seed % 2**32), unknown_threshold="auto")
     t0 = time.perf_counter()
     X, y = windows_dataset(train, config, mirror=True)
@@ -135,7 +135,7 @@ def format_report(r: dict) -> str:
         lines.append(f"{a:<28} {m['precision']:7.2f} {m['recall']:7.2f}")
     lines += ["-" * 44, f"{'average':<28} {r['precision']:7.2f} {r['recall']:7.2f}",
               f"(per window; {100 * r['unknown_share']:.1f}% of windows answered unknown, vote share < "
-              f"{r['unknown_threshold']})",
+              f"{r['unknown_threshold']:.3g}: min(0.45, 2 / {len(r['activities'])} activities))",
               f"model {r['model']}; confusion matrix {r['confusion_png']}"]
     return "\n".join(lines)
 

@@ -70,9 +70,10 @@ Every recognizer, saved ones included, is tested on the *held-out* subjects at
 every level, so no test subject is ever seen in training (provided a saved
 model was trained with the same split, as ``harsim demo`` does). Default: the
 four specs. DE forests answer ``unknown`` below a vote share of
-``min(0.45, 2 / classes)`` (``--unknown-threshold auto``, the default: 0.25
-for the 8 activities of ``daily-living``, as ``harsim demo``, 1/6 for
-CAD-60's 12; a number sets it); scikit-learn's RF never does.
+``min(0.45, 2 / classes)`` (``--unknown-threshold auto``, the default, as
+``harsim demo``: 1/12 for the 24 activities of ``daily-living``, 1/6 for
+CAD-60's 12; a number sets it, e.g. 0.25, the fixed value before issue 9);
+scikit-learn's RF never does.
 
 Real motion (``--data CAD60_DIR``)
 ----------------------------------
@@ -145,7 +146,7 @@ DEFAULT_MODELS = ("approach1:de-forest", "approach1:random-forest",
 DEFAULT_CACHE = Path(".cache") / "robustness"
 #: The recipe of ``--data CAD60_DIR``: each real recording replayed once, as recorded.
 REAL_MOTION_RECIPE = Path(__file__).resolve().parent.parent / "datasets" / "cad60-robustness.toml"
-DEFAULT_UNKNOWN_THRESHOLD = "auto"  # min(0.45, 2 / classes): 0.25 for the 8 of the default recipe, as harsim demo
+DEFAULT_UNKNOWN_THRESHOLD = "auto"  # min(0.45, 2 / classes): 1/12 for the 24 of the default recipe, as harsim demo
 TRAIN_LEVEL = 1.0
 CSV_COLUMNS = ("recognizer", "factor", "level", "precision", "recall", "n_windows", "n_sequences",
                "unknown_share")
