@@ -49,7 +49,7 @@ __all__ = [
     "ACTIVITIES", "COLUMN_NAMES", "EXTRA_ACTIVITIES", "FPS", "LABEL_FILE", "LOCATIONS", "MIN_FRAMES", "N_COLUMNS",
     "SHORT_NAMES", "Cad60FormatError", "Cad60Warning", "default_data_dir", "read_dataset", "read_labels",
     "read_sequence", "write_dataset", "write_sequence", "ACTIVITY_SET_FILE", "read_activity_set",
-    "write_activity_set",
+    "write_activity_set", "with_dropped_frames", "MAX_GAP_GROWTH",
 ]
 
 FPS = 30.0
@@ -620,6 +620,46 @@ def write_dataset(sequences: Iterable[Sequence], root: str | os.PathLike, *,
         before = read_activity_set(root) or ()
         write_activity_set(root, list(before) + [n for n in names if n not in before])
     return written
+
+
+# --- Frame rate and dropped frames ------------------------------------------------
+#: `with_dropped_frames` refuses to grow a sequence more than this many times (a corrupt frame number).
+MAX_GAP_GROWTH = 10
+
+
+def with_dropped_frames(seq: Sequence, fps: float = FPS) -> Sequence:
+    """The sequence on its nominal frame grid: ``fps`` as its rate and every gap in its frame
+    numbers (``meta["frame_numbers"]``) read as dropped frames, each repeating the last frame
+    delivered (as a Kinect driver that skips a frame). ``meta["dropped_frames"]`` counts them.
+
+    A sequence without frame numbers or without gaps keeps its frames (new fps only). Refuses
+    (ValueError naming the file) a sequence the gaps would make more than `MAX_GAP_GROWTH`
+    times longer: a corrupt frame number, not dropped frames.
+    """
+    if not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive number, got {fps!r}")
+    numbers = seq.meta.get("frame_numbers")
+    meta = dict(seq.meta)
+    if numbers is None or len(numbers) < 2:
+        meta["dropped_frames"] = 0
+        return Sequence(seq.positions, seq.confidence, float(fps), seq.labels, seq.activity, meta)
+    f = np.asarray(numbers, dtype=np.int64)
+    where = meta.get("path") or meta.get("id", "sequence")
+    span = int(f[-1] - f[0]) + 1
+    if np.any(np.diff(f) < 1):
+        raise ValueError(f"{where}: frame numbers do not increase")
+    if span > MAX_GAP_GROWTH * len(f):
+        raise ValueError(f"{where}: frame numbers {int(f[0])}..{int(f[-1])} over {len(f)} frames would make "
+                         f"{span} frames (more than {MAX_GAP_GROWTH}x): a corrupt frame number, not dropped frames")
+    idx = np.searchsorted(f, f[0] + np.arange(span), side="right") - 1     # the last delivered frame
+    for key, value in seq.meta.items():          # per-frame arrays (orientations, ...) follow the frames
+        if isinstance(value, np.ndarray) and value.ndim >= 1 and len(value) == len(f):
+            meta[key] = value[idx]
+    meta["dropped_frames"] = span - len(f)
+    meta["frame_numbers"] = f[0] + np.arange(span)
+    labels = None if seq.labels is None else np.asarray(seq.labels)[idx]
+    return Sequence(np.asarray(seq.positions)[idx], np.asarray(seq.confidence)[idx], float(fps), labels,
+                    seq.activity, meta)
 
 
 # --- Locations ---------------------------------------------------------------

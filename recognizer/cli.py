@@ -21,6 +21,16 @@ def _e_min(text: str):
     return value
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
 def unknown_threshold_arg(text: str):
     """argparse type of ``--unknown-threshold``: ``auto`` (`recognizer.forest.unknown_threshold_for`:
     min(0.45, 2 / n_classes)) or a share in [0, 1)."""
@@ -117,7 +127,7 @@ def check_plot_targets(folder, files, what: str, force: bool) -> None:
 
 
 def cmd_evaluate(args) -> int:
-    from .cad60 import read_dataset
+    from .cad60 import read_dataset, with_dropped_frames
     from .evaluate import (ALL_ACTIVITIES, EvalConfig, choose_protocol, confusion_paths, evaluate_cad60,
                            format_report, plot_confusions)
 
@@ -127,7 +137,8 @@ def cmd_evaluate(args) -> int:
     if args.plots:
         check_plot_targets(args.plots, confusion_paths(args.plots, args.approach, args.classifier).values(),
                            what, args.force)
-    sequences = read_dataset(args.data, strict=not args.no_strict)
+    sequences = [with_dropped_frames(q, args.fps) for q in read_dataset(args.data, strict=not args.no_strict)]
+    dropped = sum(q.meta["dropped_frames"] for q in sequences)
     protocol, problems = choose_protocol(sequences, args.protocol)
     if not args.quiet:
         print(f"recognizer evaluate: protocol {protocol}"
@@ -138,10 +149,16 @@ def cmd_evaluate(args) -> int:
                         unknown_threshold=args.unknown_threshold, normalize=args.normalize)
     progress = _Progress(not args.quiet)
     try:
-        result = evaluate_cad60(sequences, config, progress=progress, locations=problems)
+        result = evaluate_cad60(sequences, config, progress=progress, locations=problems, short_policy=args.short)
     finally:
         progress.close()
     result["protocol"] = protocol
+    result["fps"] = args.fps
+    result["dropped_frames"] = {"total": int(dropped), "sequences": sum(q.meta["dropped_frames"] > 0 for q in sequences)}
+    if dropped and not args.quiet:
+        print(f"recognizer evaluate: {dropped} dropped frames in {result['dropped_frames']['sequences']} sequences "
+              f"(gaps in the frame numbers at {args.fps:g} Hz), each filled with the last frame delivered",
+              file=sys.stderr)
     print(format_report(result))
     if args.json:
         _write_json(result, args.json, what)
@@ -266,6 +283,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="locations: CAD-60's five locations, each its own problem; loso: one problem over every "
                         "activity, leave one subject out; auto (default): locations when every activity is one "
                         "of CAD-60's twelve, else loso")
+    p.add_argument("--fps", type=_positive_float, default=30.0,
+                   help="nominal frame rate of the recordings (default 30, CAD-60's); gaps in a file's frame "
+                        "numbers are read as dropped frames (each repeats the last frame delivered)")
+    p.add_argument("--short", choices=("keep", "drop"), default="keep",
+                   help="a sequence with fewer than 2 key poses: keep it as one whole-sequence window (default, "
+                        "as the seed) or drop it from every fold; listed in the JSON either way")
     p.add_argument("--no-strict", action="store_true",
                    help="accept any activity name (default: CAD-60's names, or those the folder's activities.txt "
                         "declares)")

@@ -59,6 +59,8 @@ class EvalConfig:
 
 #: How `evaluate_cad60` adds synthetic variants to a fold (see its ``augment_policy``).
 AUGMENT_POLICIES = ("validated", "always")
+#: What `evaluate_cad60` does with sequences too short for their own windows (``short_policy``).
+SHORT_POLICIES = ("keep", "drop")
 
 
 def make_classifier(config: EvalConfig, n_feat: int, seed: int, n_classes: int):
@@ -180,7 +182,8 @@ def check_locations(sequences: Seq[Sequence], locations: dict[str, tuple[str, ..
 def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
                    progress: Callable[[str, int, int], None] | None = None,
                    locations: dict[str, tuple[str, ...]] | None = None,
-                   augment: Seq[Sequence] | None = None, augment_policy: str = "validated") -> dict:
+                   augment: Seq[Sequence] | None = None, augment_policy: str = "validated",
+                   short_policy: str = "keep") -> dict:
     """Run the protocol; returns the result as a JSON-ready dict.
 
     Parameters
@@ -196,6 +199,12 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
         Extra training-only sequences (e.g. synthetic variants of the recordings),
         each with ``meta["subject"]`` naming the subject it was made from: a fold
         adds those of its training subjects only, never the test subject's.
+    short_policy : "keep" (default) or "drop"
+        A sequence with fewer than two key poses (Approach II) has one
+        whole-sequence window, as the seed's pipeline gives it (Approach I
+        always cuts round(T / 120) >= 1 windows). "keep" trains and tests on that window; "drop"
+        leaves such sequences out of every fold. Either way
+        ``short_sequences`` lists them and ``short_policy`` names the choice.
     augment_policy : "validated" (default) or "always"
         "always" adds the variants to every fold. "validated" decides fold by
         fold from the training subjects alone: leave one training subject out
@@ -210,6 +219,8 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
     """
     if augment_policy not in AUGMENT_POLICIES:
         raise ValueError(f"augment_policy must be one of {AUGMENT_POLICIES}, got {augment_policy!r}")
+    if short_policy not in SHORT_POLICIES:
+        raise ValueError(f"short_policy must be one of {SHORT_POLICIES}, got {short_policy!r}")
     locations_def = LOCATIONS if locations is None else locations
     if not sequences:
         raise ValueError("no sequences to evaluate")
@@ -228,6 +239,13 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
             progress("windows", done[0], n_seq)
 
     windows = sequence_windows_all(sequences, config.selection, seq_progress)
+    short = [i for i, (w, _) in windows.items() if w.fallback]
+    if short_policy == "drop" and short:
+        kept = [i for i in range(len(sequences)) if i not in set(short)]
+        check_locations([sequences[i] for i in kept], locations_def)    # still defined without them
+        dropped = set(short)
+    else:
+        dropped = set()
     augment = list(augment or [])
     unknown_subjects = sorted({str(a.meta.get("subject")) for a in augment} - set(subjects))
     if unknown_subjects:
@@ -289,7 +307,7 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
         per_fold = []
         cm_total = np.zeros((len(activities), len(activities) + 1), dtype=np.int64)
         for si, test_subject in enumerate(subjects):
-            in_loc = [i for i, s in enumerate(sequences) if s.activity in activities]
+            in_loc = [i for i, s in enumerate(sequences) if s.activity in activities and i not in dropped]
             train_idx = [i for i in in_loc if sequences[i].meta["subject"] != test_subject]
             test_idx = [i for i in in_loc if sequences[i].meta["subject"] == test_subject]
             if not train_idx or not test_idx:
@@ -375,6 +393,8 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
         "key_poses_per_sequence": ({"mean": float(kp.mean()), "min": int(kp.min()), "max": int(kp.max())}
                                    if approach == 2 else None),
         "fallback_sequences": [sequences[i].meta.get("id", str(i)) for i, (w, _) in windows.items() if w.fallback],
+        "short_policy": short_policy,
+        "short_sequences": [sequences[i].meta.get("id", str(i)) for i in short],
         "seed_figures": {
             "overall": ({"precision": seed_avg[0], "recall": seed_avg[1]} if seed_avg else None),
             "train_examples_mean": SEED_TRAIN_EXAMPLES.get(approach),
@@ -433,7 +453,9 @@ def format_report(result: dict) -> str:
         k = result["key_poses_per_sequence"]
         lines.append(f"key poses per sequence: mean {k['mean']:.1f}, min {k['min']}, max {k['max']} | "
                      f"windows per sequence {result['windows_per_sequence_mean']:.1f} | "
-                     f"sequences with < 2 key poses (one whole-sequence window): {len(result['fallback_sequences'])}")
+                     f"sequences with < 2 key poses (one whole-sequence window): {len(result['fallback_sequences'])}"
+                     + (f", {'dropped' if result.get('short_policy') == 'drop' else 'kept'} (--short)"
+                        if result.get("short_policy") else ""))
     used = result.get("unknown_threshold_used")
     if used:
         vals = sorted(set(used.values()))

@@ -465,3 +465,27 @@ def test_activity_set_comments_and_round_trip(tmp_path):
     assert read_activity_set(tmp_path) == ("wave", "stir")
     with pytest.raises(ValueError, match="without commas"):
         write_activity_set(tmp_path, ["a,b"])
+
+
+def test_gaps_in_frame_numbers_are_dropped_frames():
+    from recognizer.cad60 import with_dropped_frames
+    from recognizer.skeleton import Sequence
+
+    T = 5
+    pos = np.arange(T * 15 * 3, dtype=float).reshape(T, 15, 3)
+    seq = Sequence(pos, np.ones((T, 15)), activity="wave",
+                   meta={"id": "x", "frame_numbers": np.array([1, 2, 5, 6, 8]), "orientation": np.arange(T)})
+    out = with_dropped_frames(seq, fps=15.0)
+    assert out.fps == 15.0 and out.meta["dropped_frames"] == 3 and len(out.positions) == 8
+    # frames 3, 4 repeat frame 2; frame 7 repeats frame 6
+    assert [int(np.argwhere(np.all(pos == p, axis=(1, 2)))[0][0]) for p in out.positions] == [0, 1, 1, 1, 2, 3, 3, 4]
+    assert out.meta["orientation"].tolist() == [0, 1, 1, 1, 2, 3, 3, 4]
+    assert out.meta["frame_numbers"].tolist() == list(range(1, 9))
+    same = with_dropped_frames(Sequence(pos, np.ones((T, 15)), activity="wave",
+                                        meta={"frame_numbers": np.arange(10, 15)}))
+    assert same.meta["dropped_frames"] == 0 and np.array_equal(same.positions, pos)
+    with pytest.raises(ValueError, match="corrupt frame number"):
+        with_dropped_frames(Sequence(pos, np.ones((T, 15)), activity="wave",
+                                     meta={"id": "y", "frame_numbers": np.array([1, 2, 3, 4, 10**9])}))
+    with pytest.raises(ValueError, match="fps"):
+        with_dropped_frames(seq, fps=0)

@@ -105,3 +105,23 @@ def test_evaluate_any_dataset_with_its_declared_activities(tmp_path, capsys):
 def test_cad60_folder_keeps_the_location_protocol(folder, capsys):
     assert main(["evaluate", "--data", str(folder), "--approach", "2", "--protocol", "loso", "--quiet"]) == 0
     assert "3 activities in one problem" in capsys.readouterr().out
+
+
+def test_evaluate_fps_and_short_policy(tmp_path, capsys):
+    seqs = make_dataset(subjects=("data1", "data2", "data3"), activities=("wave", "stir", "still"), n_frames=200)
+    for i, s in enumerate(seqs):
+        s.meta["id"] = f"{5000000000 + i:010d}"
+    write_dataset(seqs, tmp_path / "own", strict=False)
+    # drop frames 50-59 of one file: its frame numbers now jump (a tracker that skipped 10 frames)
+    f = tmp_path / "own" / "data1" / f"{seqs[0].meta['id']}.txt"
+    lines = f.read_text().splitlines()
+    f.write_text("\n".join(lines[:50] + lines[60:]) + "\n")
+    out = tmp_path / "r.json"
+    assert main(["evaluate", "--data", str(tmp_path / "own"), "--approach", "2", "--fps", "15",
+                 "--short", "drop", "--json", str(out)]) == 0
+    assert "10 dropped frames in 1 sequences" in capsys.readouterr().err
+    r = json.loads(out.read_text())
+    assert r["fps"] == 15.0 and r["dropped_frames"] == {"total": 10, "sequences": 1}
+    assert r["short_policy"] == "drop" and isinstance(r["short_sequences"], list)
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--data", str(tmp_path / "own"), "--fps", "-3"])

@@ -131,3 +131,22 @@ def test_validated_augmentation_keeps_variants_that_help():
     with pytest.raises(ValueError, match="augment_policy"):
         evaluate_cad60(seqs, EvalConfig(n_estimators=2), locations={"room": ("wave", "stir")}, augment=honest,
                        augment_policy="sometimes")
+
+
+def test_short_policy_keeps_or_drops_one_window_sequences():
+    from synthetic import make_sequence
+
+    seqs = make_dataset(n_frames=240)
+    short = make_sequence("wave", "s1", seed=99, n_frames=25)        # one key pose only: one whole window
+    short.meta["id"] = "short-wave"
+    seqs.append(short)
+    cfg = EvalConfig(n_estimators=5, n_jobs=1)
+    room = {"room": ("wave", "still")}
+    keep = evaluate_cad60(seqs, cfg, locations=room)
+    drop = evaluate_cad60(seqs, cfg, locations=room, short_policy="drop")
+    assert "short-wave" in keep["short_sequences"] and keep["short_policy"] == "keep"
+    assert drop["short_sequences"] == keep["short_sequences"] and drop["short_policy"] == "drop"
+    assert drop["train_examples_mean"] < keep["train_examples_mean"]
+    assert "dropped (--short)" in format_report(drop)
+    with pytest.raises(ValueError, match="short_policy"):
+        evaluate_cad60(seqs, cfg, locations=room, short_policy="pad")
