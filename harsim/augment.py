@@ -38,13 +38,13 @@ WRITTEN_BY = "harsim evaluate"  # the marker of its JSON and PNGs (recognizer.ou
 def variants(recipe_path: str | os.PathLike, data: Path, *, seed: int | None = None, workers: int = 1,
              cache: str | os.PathLike | None = None, progress: bool = True):
     """Generate (or reuse) the recipe's variants of the recordings in ``data``."""
-    recipe = load_recipe(recipe_path)
+    # the variants must come from the recordings being evaluated (the recipe's own folder need not exist)
+    recipe = load_recipe(recipe_path, cad60=data)
     if seed is not None:
         recipe = recipe.with_seed(seed)
-    if recipe.sources.builtin or recipe.sources.cad60 is None:
+    if recipe.sources.builtin:
         raise ValueError(f"{recipe_path}: --augment needs a recipe whose only source is CAD-60 "
                          "(sources.builtin = false, sources.cad60 set), like datasets/cad60-augmented.toml")
-    recipe = recipe.with_cad60(data)    # the variants must come from the recordings being evaluated
     root = Path(cache) if cache else Path(".cache") / "augment"
     out = root / f"{recipe.name}-seed{recipe.seed}-{recipe.fingerprint()[:12]}"
     manifest = generate(recipe, out, SYNTHESIZER, workers=workers, progress=progress)

@@ -307,14 +307,6 @@ class Recipe:
             raise RecipeError(f"{self.path or self.name}: seed: expected an int >= 0, got {seed!r}")
         return dataclasses.replace(self, seed=int(seed))
 
-    def with_cad60(self, folder: str | os.PathLike) -> "Recipe":
-        """The same recipe reading its recordings from the CAD-60 ``folder`` (``sources.cad60``),
-        validated like the key (a folder without CAD-60 subject folders is a `RecipeError`)."""
-        d = self.to_dict()
-        d["sources"]["cad60"] = str(Path(folder).resolve())
-        d["limits"] = {f.name: getattr(self.limits, f.name) for f in dataclasses.fields(Limits)}
-        return dataclasses.replace(parse_recipe(d, source=str(self.path or self.name)), path=self.path)
-
     def with_limits(self, **limits: Any) -> "Recipe":
         """The same recipe with other `Limits` (keys as in ``[limits]``; None keeps a value), validated."""
         data = {**{f.name: getattr(self.limits, f.name) for f in dataclasses.fields(Limits)},
@@ -350,7 +342,7 @@ def _plain(value: Any) -> Any:
 
 
 # --- Loading ------------------------------------------------------------------------
-def load_recipe(path: str | os.PathLike) -> Recipe:
+def load_recipe(path: str | os.PathLike, *, cad60: str | os.PathLike | None = None) -> Recipe:
     """Read and validate a TOML recipe.
 
     Parameters
@@ -358,6 +350,9 @@ def load_recipe(path: str | os.PathLike) -> Recipe:
     path : path-like
         The ``.toml`` file. Relative paths inside it (``sources.cad60``) are
         resolved against its folder.
+    cad60 : path-like, optional
+        Read the recordings from this CAD-60 folder instead (``sources.cad60``
+        replaced before validation, so the file's own folder need not exist).
 
     Returns
     -------
@@ -385,6 +380,10 @@ def load_recipe(path: str | os.PathLike) -> Recipe:
         raise RecipeError(f"{path}: not valid TOML: {exc}") from None
     except RecursionError:
         raise RecipeError(f"{path}: not a usable TOML file: nested too deeply") from None
+    if cad60 is not None:
+        sources = data.get("sources")
+        data = {**data, "sources": {**(sources if isinstance(sources, dict) else {}),
+                                    "cad60": str(Path(cad60).resolve())}}
     return parse_recipe(data, source=str(path), base_dir=path.resolve().parent)
 
 

@@ -789,13 +789,13 @@ def recipe_for(recipe_path: str | os.PathLike | None, data: str | os.PathLike | 
     if data is None:
         return load_recipe(recipe_path if recipe_path is not None else DEFAULT_RECIPE)
     path = recipe_path if recipe_path is not None else REAL_MOTION_RECIPE
-    recipe = load_recipe(path)
-    if recipe.sources.builtin or recipe.sources.cad60 is None:
-        raise ValueError(f"{path}: --data needs a recipe whose only source is CAD-60 (sources.builtin = false, "
-                         "sources.cad60 set), like datasets/cad60-robustness.toml")
     if not Path(data).is_dir():
         raise ValueError(f"--data {data}: not a folder")
-    return recipe.with_cad60(data)
+    recipe = load_recipe(path, cad60=data)       # the recipe's own sources.cad60 need not exist
+    if recipe.sources.builtin:
+        raise ValueError(f"{path}: --data needs a recipe whose only source is CAD-60 (sources.builtin = false, "
+                         "sources.cad60 set), like datasets/cad60-robustness.toml")
+    return recipe
 
 
 def build_parser() -> argparse.ArgumentParser:

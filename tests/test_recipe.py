@@ -347,3 +347,16 @@ def test_clip_furniture_switch():
     with pytest.raises(RecipeError, match="clips.furniture: expected true or false"):
         parse_recipe(minimal(clips={"furniture": "yes"}))
     assert load_recipe(DATASETS / "sim2real.toml").clips.furniture is True
+
+
+def test_load_recipe_with_another_cad60_folder(tmp_path, monkeypatch):
+    """``load_recipe(path, cad60=DIR)``: the recipe's own folder need not exist (harsim robustness --data,
+    harsim evaluate --augment on a machine without ../shared/data/cad60)."""
+    folder = fake_cad60(tmp_path / "mine")
+    monkeypatch.setenv("CAD60_DIR", str(tmp_path / "no-such-folder"))
+    with pytest.raises(RecipeError, match="sources.cad60: folder not found"):
+        load_recipe(DATASETS / "cad60-robustness.toml")
+    r = load_recipe(DATASETS / "cad60-robustness.toml", cad60=folder)
+    assert r.sources.cad60 == Path(folder).resolve() and not r.sources.builtin
+    with pytest.raises(RecipeError, match="no CAD-60 subject folder"):
+        load_recipe(DATASETS / "cad60-augmented.toml", cad60=tmp_path)

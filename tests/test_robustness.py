@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -203,7 +204,16 @@ def real_motion_run(tmp_path_factory):
     folder = write_cad60_like(root / "cad60", n_frames=240)
     argv = ["--data", str(folder), "--levels", "0,2", "--model", "approach2:de-forest", "--trees", "5",
             "--out", str(root / "out"), "--cache", str(root / "cache"), "--no-progress"]
-    assert R.main_robustness(argv) == 0
+    # the recipe's own folder ($CAD60_DIR, else ../shared/data/cad60) may not exist: --data replaces it
+    old = os.environ.get("CAD60_DIR")
+    os.environ["CAD60_DIR"] = str(root / "no-such-folder")
+    try:
+        assert R.main_robustness(argv) == 0
+    finally:
+        if old is None:
+            os.environ.pop("CAD60_DIR")
+        else:
+            os.environ["CAD60_DIR"] = old
     return root, folder
 
 
@@ -238,5 +248,8 @@ def test_real_motion_arguments_fail_cleanly(tmp_path, capsys):
     assert "missing" in capsys.readouterr().err
     assert R.main_robustness(["--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2   # no data1..
     assert "CAD-60" in capsys.readouterr().err
-    assert R.main_robustness(["--data", str(tmp_path), "--recipe", str(DAILY), "--out", str(tmp_path / "o")]) == 2
+    from synthetic import write_cad60_like
+
+    cad = write_cad60_like(tmp_path / "cad", n_frames=60)
+    assert R.main_robustness(["--data", str(cad), "--recipe", str(DAILY), "--out", str(tmp_path / "o")]) == 2
     assert "only source is CAD-60" in capsys.readouterr().err
