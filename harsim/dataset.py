@@ -88,11 +88,11 @@ import pyarrow.parquet as pq
 
 from recognizer import cad60
 from recognizer._io import OutputExistsError, check_output
-from recognizer.skeleton import JOINTS, N_JOINTS, Sequence
+from recognizer.skeleton import JOINTS, N_JOINTS, J, Sequence
 
 __all__ = [
     "FORMAT_VERSION", "FRAMES_FILE", "FRAME_COLUMNS", "FRAME_SCHEMA", "MANIFEST_FILE", "PARTS_DIR",
-    "DatasetError", "checksum_path", "export_cad60", "export_pyskl", "finalize", "frames_to_sequences",
+    "DatasetError", "checksum_path", "export_cad60", "export_pyskl", "OPENNI15_GRAPH", "finalize", "frames_to_sequences",
     "is_dataset_folder", "part_bytes", "part_path", "read_dataset", "read_manifest", "read_part_info",
     "sequence_to_frame_table", "verify_part", "write_part",
 ]
@@ -896,10 +896,25 @@ def _is_pyskl_export(path: Path) -> bool:
     return tuple(strings) == PYSKL_MARK
 
 
+def _openni15_graph() -> dict[str, Any]:
+    """The 15 OpenNI joints as a skeleton graph, in the form MMAction2's ``Graph(layout=dict(...))``
+    takes: ``num_node``, ``inward`` (child -> parent edges, toward the centre) and ``center`` (TORSO)."""
+    edges = [("HEAD", "NECK"), ("NECK", "TORSO"), ("L_SHOULDER", "NECK"), ("L_ELBOW", "L_SHOULDER"),
+             ("L_HAND", "L_ELBOW"), ("R_SHOULDER", "NECK"), ("R_ELBOW", "R_SHOULDER"), ("R_HAND", "R_ELBOW"),
+             ("L_HIP", "TORSO"), ("L_KNEE", "L_HIP"), ("L_FOOT", "L_KNEE"), ("R_HIP", "TORSO"),
+             ("R_KNEE", "R_HIP"), ("R_FOOT", "R_KNEE")]
+    return {"num_node": len(JOINTS), "inward": [(J[a], J[b]) for a, b in edges], "center": J["TORSO"]}
+
+
+#: The OpenNI-15 skeleton graph of the exports (`JOINTS` order), as MMAction2's ``Graph`` takes a layout:
+#: ``model=dict(backbone=dict(type='STGCN', graph_cfg=dict(layout=OPENNI15_GRAPH, mode='spatial')))``.
+OPENNI15_GRAPH: dict[str, Any] = _openni15_graph()
+
+
 def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | os.PathLike,
                  splits: Mapping[str, Iterable[str]] | None = None, *,
                  label_names: Iterable[str] | None = None, force: bool = False,
-                 verify: bool = True) -> dict[str, Any]:
+                 verify: bool = True, scores: bool = False) -> dict[str, Any]:
     """Export sequences as a PySKL annotation pickle (PySKL's own format, for its 3D skeleton models).
 
     The pickle holds ``{"harsim": "pyskl-export", "split": {name: [frame_dir,
@@ -908,8 +923,13 @@ def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | o
     export's, so a rerun may replace it); each annotation has ``frame_dir`` (the sequence id),
     ``label`` (int index into ``label_names``), ``img_shape`` and
     ``original_shape`` ((480, 640), the Kinect v1 depth image), ``total_frames``
-    T, ``keypoint`` float32 [1, T, 15, 3] (metres, sensor frame, `JOINTS` order)
-    and ``keypoint_score`` float32 [1, T, 15] (the confidences).
+    T and ``keypoint`` float32 [1, T, 15, 3] (metres, sensor frame, `JOINTS` order).
+    ``graph`` holds `OPENNI15_GRAPH`, the skeleton's layout for their GCNs.
+
+    The confidences are left out by default: PySKL's and MMAction2's
+    ``GenSkeFeat`` assert that only 2D keypoints carry ``keypoint_score``, so a
+    3D export with them fails their skeleton pipelines. ``scores=True`` adds
+    ``keypoint_score`` float32 [1, T, 15] for pipelines of your own.
 
     Parameters
     ----------
@@ -927,6 +947,8 @@ def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | o
         Replace an existing file that is not an export of this function.
     verify : bool, default=True
         When `data` is a folder: check its checksums (see `read_dataset`).
+    scores : bool, default=False
+        Add ``keypoint_score`` (the confidences) to every annotation.
 
     Returns
     -------
@@ -976,9 +998,11 @@ def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | o
             "original_shape": PYSKL_IMG_SHAPE,
             "total_frames": seq.n_frames,
             "keypoint": seq.positions.astype(np.float32)[None],
-            "keypoint_score": seq.confidence.astype(np.float32)[None],
         })
-    out = {PYSKL_MARK[0]: PYSKL_MARK[1], "split": split, "annotations": annotations, "label_names": names}
+        if scores:
+            annotations[-1]["keypoint_score"] = seq.confidence.astype(np.float32)[None]
+    out = {PYSKL_MARK[0]: PYSKL_MARK[1], "split": split, "annotations": annotations, "label_names": names,
+           "graph": {k: (list(v) if isinstance(v, list) else v) for k, v in OPENNI15_GRAPH.items()}}
     _atomic_write_bytes(Path(out_path), pickle.dumps(out, protocol=4))
     return out
 
@@ -1043,13 +1067,17 @@ def main_export(argv: list[str] | None = None) -> int:
                     help="write over a target that is not a previous harsim export")
     ap.add_argument("--no-verify", action="store_true",
                     help="skip the checksums of the dataset (faster; the structure is still checked)")
+    ap.add_argument("--scores", action="store_true",
+                    help="PySKL: add keypoint_score (the confidences); PySKL's and MMAction2's 3D pipelines "
+                         "refuse it, so it is off by default")
     args = ap.parse_args(argv)
     try:
         if args.to == "cad60":
             written = export_cad60(args.dataset, args.out, force=args.force, verify=not args.no_verify)
             print(f"wrote {len(written)} CAD-60 sequence files to {args.out} (ids mapped in {ID_MAP_FILE})")
         else:
-            ann = export_pyskl(args.dataset, args.out, force=args.force, verify=not args.no_verify)
+            ann = export_pyskl(args.dataset, args.out, force=args.force, verify=not args.no_verify,
+                               scores=args.scores)
             print(f"wrote {len(ann['annotations'])} annotations, splits {sorted(ann['split'])}, to {args.out}")
     except (DatasetError, OutputExistsError, OSError, ValueError) as exc:
         print(f"harsim export: error: {exc}", file=sys.stderr)

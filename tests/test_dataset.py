@@ -254,8 +254,22 @@ def test_export_pyskl_layout_and_splits(tmp_path):
         assert ann["label"] == data["label_names"].index(seq.activity)
         assert ann["img_shape"] == ann["original_shape"] == (480, 640)
         assert ann["keypoint"].shape == (1, T, 15, 3) and ann["keypoint"].dtype == np.float32
-        assert ann["keypoint_score"].shape == (1, T, 15) and ann["keypoint_score"].dtype == np.float32
+        # 3D: no keypoint_score by default (PySKL / MMAction2's GenSkeFeat assert 2D-only scores)
+        assert "keypoint_score" not in ann
         np.testing.assert_array_equal(ann["keypoint"][0], seq.positions.astype(np.float32))
+    g = data["graph"]           # the OpenNI-15 layout, as MMAction2's Graph(layout=dict(...)) takes it
+    assert g["num_node"] == 15 and g["center"] == 2 and len(g["inward"]) == 14
+    children = [c for c, _ in g["inward"]]
+    assert sorted(children + [g["center"]]) == list(range(15))          # a tree: every joint but the centre once
+    parent = dict(g["inward"])
+    for j in range(15):                                                   # every joint reaches the centre
+        k, hops = j, 0
+        while k != g["center"]:
+            k, hops = parent[k], hops + 1
+            assert hops < 15
+    with_scores = D.export_pyskl(seqs, out, scores=True)
+    for ann, seq in zip(with_scores["annotations"], seqs):
+        assert ann["keypoint_score"].shape == (1, seq.n_frames, 15) and ann["keypoint_score"].dtype == np.float32
     custom = D.export_pyskl(seqs, out, {"a": ["seq-01"], "b": ["seq-00", "seq-02"]},
                             label_names=["waving", "drinking water", "other"])
     assert custom["split"] == {"a": ["seq-01"], "b": ["seq-00", "seq-02"]}
