@@ -57,8 +57,7 @@ def variants(recipe_path: str | os.PathLike, data: Path, *, seed: int | None = N
 def change(with_aug: dict, without: dict) -> dict:
     """Per location and overall differences (with minus without), percentage points."""
     out = {"overall": {k: with_aug["overall"][k] - without["overall"][k] for k in ("precision", "recall")},
-           "locations": {}}
-    out["per_subject"] = {}
+           "locations": {}, "per_subject": {}}
     for loc, lr in with_aug["locations"].items():
         base = without["locations"][loc]
         out["locations"][loc] = {k: lr[k] - base[k] for k in ("precision", "recall")}

@@ -267,6 +267,8 @@ class BodyOcclusion:
             self._geom_mat[k] = mat.reshape(3, 3)
         self._geom_size = np.ascontiguousarray(model.geom_size[ids].reshape(-1, 3), dtype=np.float64)
         self._geom_rbound = np.array([_rbound(int(t), s) for t, s in zip(self.geom_types, self._geom_size)])
+        self._own = self._own_limbs_mask()      # fixed by the tree: computed once, not per clip
+        self._no_own = np.zeros((0, len(ids)), dtype=np.bool_)
 
     def __repr__(self) -> str:
         return f"BodyOcclusion({len(self.geom_ids)} geoms, nq={self.nq})"
@@ -303,6 +305,12 @@ class BodyOcclusion:
 
     def own_limbs(self) -> np.ndarray:
         """(15, G) bool: the geoms each joint sits on, which ``own_limbs=True`` never lets hide it.
+
+        See `_own_limbs_mask` for the rule."""
+        return self._own.copy()
+
+    def _own_limbs_mask(self) -> np.ndarray:
+        """The `own_limbs` mask.
 
         A joint's own limbs are the geoms of the body its site is on and, for the distal
         joints (elbows, knees, hands, feet: a site whose parent body is a limb), of that
@@ -353,7 +361,7 @@ class BodyOcclusion:
         out = np.zeros((T, ns), dtype=np.bool_)
         out_joints = np.empty((T, ns, 3)) if want_joints else np.empty((0, ns, 3))
         t = self._tree
-        own = self.own_limbs() if own_limbs else np.zeros((0, len(self.geom_ids)), dtype=np.bool_)
+        own = self._own if own_limbs else self._no_own
         _k.occlusion_mask(q, *self._tree_args(), t.site_body, t.site_pos, self._geom_body, self.geom_types,
                           self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound, static.types,
                           static.pos, static.mat, static.sizes, static.rbound, cams, joints, have,

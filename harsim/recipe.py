@@ -145,8 +145,10 @@ MAX_FPS = 1000.0  # the top-level fps key's bound (a Kinect v1 streams at 30 Hz)
 
 
 def _spec(default: Any, kind: str, *, lo: float | None = None, hi: float | None = None,
-          lo_open: bool = False, doc: str = "") -> Any:
-    meta = {"kind": kind, "lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc}
+          lo_open: bool = False, doc: str = "", omit_default: bool = False) -> Any:
+    # omit_default: a key added after datasets were made; `Recipe.to_dict` leaves it out while it
+    # holds its default, so the fingerprints (and caches) of recipes without it do not change
+    meta = {"kind": kind, "lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc, "omit_default": omit_default}
     if default is _REQUIRED:
         return field(metadata=meta)
     if isinstance(default, (list, dict)):
@@ -174,9 +176,10 @@ class Subjects:
 class Clips:
     per_activity: int = _spec(1, "int", lo=1)
     duration_s: Range = _spec(Range(4.0, 8.0), "range", lo=0.0, lo_open=True)
-    furniture: bool = _spec(False, "bool", doc="put each built-in clip's furniture in the scene (the seat under "
-                                               "a seated clip, a desk in front of computer work, the table in "
-                                               "front of a table clip): it occludes joints in the ray casts")
+    furniture: bool = _spec(False, "bool", omit_default=True,
+                            doc="put each built-in clip's furniture in the scene (the seat under a seated clip, a "
+                                "desk in front of computer work, the table in front of a table clip): it occludes "
+                                "joints in the ray casts")
 
 
 @dataclass(frozen=True)
@@ -206,7 +209,8 @@ class View:
     """Where one activity is seen from (``[views."<activity>"]``): ranges that replace the
     recipe's ``perturb`` / ``camera`` ones for that activity's clips (unset keys keep the
     recipe's). A fixed Kinect sees the kitchen counter, the desk or the whiteboard from its
-    own side; `datasets/sim2real.toml` holds the views measured on CAD-60 subjects 1-2."""
+    own side (the README's sim-to-real ablation measured views on CAD-60 subjects 1-2; the
+    shipped recipes set none)."""
 
     heading_deg: Range | None = _spec(None, "range", lo=-180.0, hi=180.0)
     distance_m: Range | None = _spec(None, "range", lo=0.0, lo_open=True)
@@ -275,8 +279,7 @@ class Recipe:
                                         if getattr(v, g.name) is not None} for a, v in value}
             elif dataclasses.is_dataclass(value) and not isinstance(value, Range):
                 out[f.name] = {g.name: _plain(getattr(value, g.name)) for g in dataclasses.fields(value)
-                               if not (f.name == "clips" and g.name == "furniture" and not value.furniture)}
-                # (clips.furniture = false, the default, is left out: older recipes keep their fingerprint)
+                               if not (g.metadata.get("omit_default") and getattr(value, g.name) == g.default)}
             else:
                 out[f.name] = _plain(value)
         return out
@@ -287,19 +290,17 @@ class Recipe:
 
     def perturb_for(self, activity: str) -> "Perturb":
         """``perturb`` with ``activity``'s view ranges (heading, distance, lateral) put in."""
-        v = self.view(activity)
-        if v is None:
-            return self.perturb
-        keys = {k: getattr(v, k) for k in ("heading_deg", "distance_m", "lateral_m") if getattr(v, k) is not None}
-        return dataclasses.replace(self.perturb, **keys) if keys else self.perturb
+        return self._viewed(self.perturb, activity, {k: k for k in ("heading_deg", "distance_m", "lateral_m")})
 
     def camera_for(self, activity: str) -> "Camera":
         """``camera`` with ``activity``'s view ranges (height, tilt) put in."""
+        return self._viewed(self.camera, activity, {k: f"camera_{k}" for k in ("height_m", "tilt_deg")})
+
+    def _viewed(self, section, activity: str, keys: dict[str, str]):
+        """``section`` with its fields ``keys`` (section field -> `View` field) taken from the view, where set."""
         v = self.view(activity)
-        if v is None:
-            return self.camera
-        keys = {k: getattr(v, f"camera_{k}") for k in ("height_m", "tilt_deg") if getattr(v, f"camera_{k}") is not None}
-        return dataclasses.replace(self.camera, **keys) if keys else self.camera
+        new = {} if v is None else {k: getattr(v, vk) for k, vk in keys.items() if getattr(v, vk) is not None}
+        return dataclasses.replace(section, **new) if new else section
 
     def with_seed(self, seed: int) -> "Recipe":
         """The same recipe with another seed (validated like the ``seed`` key)."""

@@ -180,7 +180,6 @@ _REST_STOP_S = 0.5                   # physics stops once the fallen person has 
 _SEAT_HEADING_DEG = 35.0             # a seat faces the camera within +- this
 _TABLE_HEADING_DEG = 30.0            # the person at the (kitchen) table faces the camera within +- this
 _SEAT_FRONT_M = 0.33                 # the seat place: this far in front of the sitting spot (sitting-down's start)
-_DESK_OFFSET_M = motions.DESK_OFFSET_M   # a desk stands this far in front of its chair (as in models/scene.xml)
 _FOOTPRINT_MARGIN_M = 0.35           # a place keeps this far from furniture it does not serve
 
 
@@ -545,7 +544,7 @@ def _piece_at_anchor(kind: str, origin, yaw: float, place: int) -> Furniture:
 
 def _desk_for(chair: Furniture) -> Furniture:
     """A table in front of the chair, as models/scene.xml has them (the sitter's hands on its top)."""
-    x, y, yaw = motions.desk_pose(chair.pose, _DESK_OFFSET_M)
+    x, y, yaw = motions.desk_pose(chair.pose)
     return Furniture("table", x, y, yaw, chair.place)
 
 

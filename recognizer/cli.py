@@ -187,15 +187,13 @@ def cmd_train(args) -> int:
         sequences = [s for s in sequences if s.activity in wanted]
     import time
 
-    import numpy as np
-
     from .evaluate import EvalConfig, warm_up
-    from .selection import sequence_windows
+    from .model import windows_dataset
 
     config = _selection(args)
     model = ActivityModel(config, DEForestClassifier(random_state=args.seed), normalize=args.normalize,
                           unknown_threshold=args.unknown_threshold)
-    quiet = getattr(args, "quiet", False)
+    quiet = args.quiet
     if not quiet:
         print("recognizer train: preparing the numba kernels (compiled on the first run only, about 25 s "
               "on 2 cores; read from the cache afterwards)...", file=sys.stderr, flush=True)
@@ -203,20 +201,11 @@ def cmd_train(args) -> int:
     if not quiet:
         print(f"recognizer train: kernels ready in {t_kernels:.1f} s", file=sys.stderr, flush=True)
     progress = _Progress(not quiet)
-    X, y = [], []
-    try:
-        for k, seq in enumerate(sequences):
-            for mirror in (False, True):             # each sequence and its mirrored copy (seed 3.1)
-                w = sequence_windows(seq, config, mirror=mirror)
-                X.append(w.X)
-                y.extend([seq.activity] * len(w.X))
-            progress("windows", k + 1, len(sequences))
+    try:       # each sequence and its mirrored copy (seed 3.1), as ActivityModel.fit
+        X, y = windows_dataset(sequences, config, mirror=True,
+                               progress=lambda k: progress("windows", k, len(sequences)))
     finally:
         progress.close()
-    if not X:
-        raise ValueError("no sequences to train on")
-    X = np.concatenate(X)
-    y = np.asarray(y, dtype=object)
     if not quiet:
         print(f"recognizer train: fitting {model.forest.n_estimators} trees on {len(X)} windows of "
               f"{X.shape[1]} features...", file=sys.stderr, flush=True)

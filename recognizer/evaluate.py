@@ -239,13 +239,10 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
             progress("windows", done[0], n_seq)
 
     windows = sequence_windows_all(sequences, config.selection, seq_progress)
-    short = [i for i, (w, _) in windows.items() if w.fallback]
-    if short_policy == "drop" and short:
-        kept = [i for i in range(len(sequences)) if i not in set(short)]
-        check_locations([sequences[i] for i in kept], locations_def)    # still defined without them
-        dropped = set(short)
-    else:
-        dropped = set()
+    short = [i for i, (w, _) in windows.items() if w.fallback]      # one whole-sequence window each
+    dropped = set(short) if short_policy == "drop" else set()
+    if dropped:
+        check_locations([s for i, s in enumerate(sequences) if i not in dropped], locations_def)
     augment = list(augment or [])
     unknown_subjects = sorted({str(a.meta.get("subject")) for a in augment} - set(subjects))
     if unknown_subjects:
@@ -357,6 +354,7 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
                             for subj, f in zip(subjects, per_fold)},
         }
 
+    short_ids = [sequences[i].meta.get("id", str(i)) for i in short]
     all_w = [w for pair in windows.values() for w in pair[:1]]
     kp = np.array([len(w.key_poses) for w in all_w])
     approach = config.selection.approach
@@ -392,9 +390,9 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
         "windows_per_sequence_mean": float(np.mean([len(w.X) for w in all_w])),
         "key_poses_per_sequence": ({"mean": float(kp.mean()), "min": int(kp.min()), "max": int(kp.max())}
                                    if approach == 2 else None),
-        "fallback_sequences": [sequences[i].meta.get("id", str(i)) for i, (w, _) in windows.items() if w.fallback],
+        "fallback_sequences": short_ids,
         "short_policy": short_policy,
-        "short_sequences": [sequences[i].meta.get("id", str(i)) for i in short],
+        "short_sequences": short_ids,
         "seed_figures": {
             "overall": ({"precision": seed_avg[0], "recall": seed_avg[1]} if seed_avg else None),
             "train_examples_mean": SEED_TRAIN_EXAMPLES.get(approach),
@@ -458,8 +456,7 @@ def format_report(result: dict) -> str:
                         if result.get("short_policy") else ""))
     used = result.get("unknown_threshold_used")
     if used:
-        vals = sorted(set(used.values()))
-        shown = ", ".join(f"{v:.3g}" for v in vals) if len(vals) > 1 else f"{vals[0]:.3g}"
+        shown = ", ".join(f"{v:.3g}" for v in sorted(set(used.values())))
         lines.append(f"unknown threshold {result['unknown_threshold']}: {shown}"
                      + (" (min(0.45, 2 / activities of the location))" if result["unknown_threshold"] == AUTO else ""))
     return "\n".join(lines)

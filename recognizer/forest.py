@@ -690,7 +690,6 @@ def resolve_unknown_threshold(value, n_classes: int) -> float:
     return _check_unknown_threshold(value)
 
 
-
 def _resolve_n_jobs(n_jobs):
     """numba thread count for n_jobs (None: leave numba's setting alone)."""
     if n_jobs is None:

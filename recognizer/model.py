@@ -46,18 +46,22 @@ class WindowPrediction:
         return str(self.classes[int(np.argmax(self.proba.sum(axis=0)))])
 
 
-def windows_dataset(sequences: Iterable[Sequence], config: SelectionConfig, *, mirror: bool = True):
+def windows_dataset(sequences: Iterable[Sequence], config: SelectionConfig, *, mirror: bool = True,
+                    progress=None):
     """Stack the windows of labelled sequences into (X, y).
 
     With ``mirror=True`` each sequence also contributes its symmetrised copy
     (seed 3.1: the mirrored skeleton is a duplicate training sample).
+    ``progress(k)``, when given, is called after the k-th sequence (1, 2, ...).
     """
     xs, ys = [], []
-    for seq in sequences:
+    for k, seq in enumerate(sequences, start=1):
         for m in (False, True) if mirror else (False,):
             w = sequence_windows(seq, config, mirror=m)
             xs.append(w.X)
             ys.extend([seq.activity] * len(w.X))
+        if progress is not None:
+            progress(k)
     if not xs:
         raise ValueError("no sequences to train on")
     return np.concatenate(xs), np.asarray(ys, dtype=object)
