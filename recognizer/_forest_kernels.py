@@ -7,10 +7,18 @@ flat: all trees concatenated node by node, each tree's root at
 Randomness comes only from an explicit xoshiro256** state (``uint64[4]``) that
 each tree owns and passes down, so a fitted forest depends on its seeds and
 never on the number of threads or their scheduling.
+
+Sample weights: ``draw_w`` (cumulative row weights, or None) makes the
+bootstrap draw rows with probability proportional to their weight;
+``stat_w`` (row weights, or None) makes the node statistics (class counts
+of the entropy, the chi-squared and the leaf fractions) weight sums. Both
+None is the unweighted forest, compiled as its own specialisation (integer
+counts, a log table), so it is unchanged by the weighted paths.
 """
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.extending import overload
 
 _U5 = np.uint64(5)
 _U7 = np.uint64(7)
@@ -80,6 +88,118 @@ def rng_normal_pair(state):
     return r * np.cos(_TWO_PI * u2), r * np.sin(_TWO_PI * u2)
 
 
+@njit(cache=True, nogil=True)
+def weighted_below(state, cumw):
+    """A row index drawn with probability w[i] / sum(w), ``cumw`` the cumulative
+    weights (non-decreasing, last > 0): the first i with ``cumw[i] > u * cumw[-1]``.
+    Rows of zero weight are never drawn; with unit weights this is `rng_below`'s
+    ``floor(u * n)`` exactly."""
+    n = cumw.shape[0]
+    u = rng_uniform(state) * cumw[n - 1]
+    lo = 0
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if cumw[mid] > u:
+            hi = mid
+        else:
+            lo = mid + 1
+    if lo == n:  # u rounded up to the total: the last row of positive weight
+        lo = n - 1
+        while lo > 0 and cumw[lo] == cumw[lo - 1]:
+            lo -= 1
+    return lo
+
+
+# --- weighted or counted: helpers chosen by argument type (None or an array) ----
+
+
+def _xlx(v, table):  # pragma: no cover - replaced by the overload in kernels
+    raise NotImplementedError
+
+
+@overload(_xlx, jit_options={"cache": True})
+def _ol_xlx(v, table):
+    """v * log2(v): a table lookup for integer counts, computed for weight sums."""
+    if isinstance(v, types.Integer):
+        return lambda v, table: table[v]
+    return lambda v, table: v * np.log2(v) if v > 0.0 else 0.0
+
+
+def _stat_buffer(n, stat_w):  # pragma: no cover
+    raise NotImplementedError
+
+
+@overload(_stat_buffer, jit_options={"cache": True})
+def _ol_stat_buffer(n, stat_w):
+    """Per-class statistics: int64 counts, or float64 weight sums."""
+    if isinstance(stat_w, types.NoneType):
+        return lambda n, stat_w: np.zeros(n, np.int64)
+    return lambda n, stat_w: np.zeros(n, np.float64)
+
+
+def _row_weight(stat_w, row):  # pragma: no cover
+    raise NotImplementedError
+
+
+@overload(_row_weight, jit_options={"cache": True})
+def _ol_row_weight(stat_w, row):
+    if isinstance(stat_w, types.NoneType):
+        return lambda stat_w, row: 1
+    return lambda stat_w, row: stat_w[row]
+
+
+def _node_weights(stat_w, n):  # pragma: no cover
+    raise NotImplementedError
+
+
+@overload(_node_weights, jit_options={"cache": True})
+def _ol_node_weights(stat_w, n):
+    """The buffer of one node's weights in sample order (None when unweighted)."""
+    if isinstance(stat_w, types.NoneType):
+        return lambda stat_w, n: None
+    return lambda stat_w, n: np.empty(n, np.float64)
+
+
+def _fill_weights(wz, stat_w, idx, start, m):  # pragma: no cover
+    raise NotImplementedError
+
+
+@overload(_fill_weights, jit_options={"cache": True})
+def _ol_fill_weights(wz, stat_w, idx, start, m):
+    if isinstance(wz, types.NoneType):
+        return lambda wz, stat_w, idx, start, m: None
+
+    def impl(wz, stat_w, idx, start, m):
+        for i in range(m):
+            wz[i] = stat_w[idx[start + i]]
+    return impl
+
+
+def _left_stats(proj, seg, wz, n_classes, cl):  # pragma: no cover
+    raise NotImplementedError
+
+
+@overload(_left_stats, jit_options={"cache": True})
+def _ol_left_stats(proj, seg, wz, n_classes, cl):
+    """`left_counts` without weights, `left_weights` with them."""
+    if isinstance(wz, types.NoneType):
+        return lambda proj, seg, wz, n_classes, cl: left_counts(proj, seg, n_classes, cl)
+    return lambda proj, seg, wz, n_classes, cl: left_weights(proj, seg, wz, n_classes, cl)
+
+
+def _draw_row(state, n, draw_w):  # pragma: no cover
+    raise NotImplementedError
+
+
+@overload(_draw_row, jit_options={"cache": True})
+def _ol_draw_row(state, n, draw_w):
+    """A bootstrap row: uniform, or with probability proportional to its weight."""
+    if isinstance(draw_w, types.NoneType):
+        return lambda state, n, draw_w: rng_below(state, n)
+    return lambda state, n, draw_w: weighted_below(state, draw_w)
+
+
 # --- split statistics ----------------------------------------------------------
 
 
@@ -147,19 +267,35 @@ def left_counts(proj, seg, n_classes, cl):
 
 
 @njit(cache=True, nogil=True)
+def left_weights(proj, seg, wz, n_classes, cl):
+    """`left_counts` with weights: per-class weight sums of proj < 1 (wz: the
+    node's weights in the same order as proj); return the left weight."""
+    w_left = 0.0
+    for c in range(n_classes):
+        acc = 0.0
+        for i in range(seg[c], seg[c + 1]):
+            if proj[i] < 1.0:
+                acc += wz[i]
+        cl[c] = acc
+        w_left += acc
+    return w_left
+
+
+@njit(cache=True, nogil=True)
 def entropy_drop(cl, ct, n_classes, n_left, m, parent_term, xlogx):
     """Drop in entropy (Eq 2.4, log2) of a binary split of an m-sample node.
 
     cl: left class counts, ct: node class counts; ``xlogx[c] = c*log2(c)``;
     ``parent_term = xlogx[m] - sum_c xlogx[ct[c]]`` (= m * parent entropy).
-    A split that sends every sample to one side has no gain (0.0).
+    A split that sends every sample to one side has no gain (0.0). With
+    float weight sums for counts (and m the node's weight) x log2 x is computed.
     """
     n_right = m - n_left
     if n_left == 0 or n_right == 0:
         return 0.0
-    s = xlogx[n_left] + xlogx[n_right]
+    s = _xlx(n_left, xlogx) + _xlx(n_right, xlogx)
     for c in range(n_classes):
-        s -= xlogx[cl[c]] + xlogx[ct[c] - cl[c]]
+        s -= _xlx(cl[c], xlogx) + _xlx(ct[c] - cl[c], xlogx)
     return (parent_term - s) / m
 
 
@@ -184,11 +320,14 @@ def chi2_left(cl, ct, n_classes, n_left, m):
 
 
 @njit(cache=True, nogil=True)
-def split_drop(Z, m, k, a, seg, ct, n_classes, parent_term, xlogx, proj, cl):
-    """Entropy drop of the split a.x < 1 of the node held in Z (fills proj, cl)."""
+def split_drop(Z, m, k, a, seg, wz, ct, total, n_classes, parent_term, xlogx, proj, cl):
+    """Entropy drop of the split a.x < 1 of the node held in Z (fills proj, cl).
+
+    m samples; ct the node's class counts (or weight sums, with wz the samples'
+    weights) and total their sum."""
     project(Z, m, k, a, proj)
-    n_left = left_counts(proj, seg, n_classes, cl)
-    return entropy_drop(cl, ct, n_classes, n_left, m, parent_term, xlogx)
+    n_left = _left_stats(proj, seg, wz, n_classes, cl)
+    return entropy_drop(cl, ct, n_classes, n_left, total, parent_term, xlogx)
 
 
 # --- differential evolution ----------------------------------------------------
@@ -251,7 +390,7 @@ def init_univariate(Z, m, k, std, state, out):
 
 
 @njit(cache=True, nogil=True)
-def de_split(Z, m, k, seg, ct, n_classes, parent_term, xlogx, std,
+def de_split(Z, m, k, seg, wz, ct, total, n_classes, parent_term, xlogx, std,
              n_pop, n_iter, mutation, crossover, state,
              pop, new_pop, fit, new_fit, trial, proj, cl, best_a):
     """DE rand/1/bin (Eqs 2.10-2.12) for the split a.x < 1 of one node.
@@ -267,7 +406,7 @@ def de_split(Z, m, k, seg, ct, n_classes, parent_term, xlogx, std,
             init_univariate(Z, m, k, std, state, pop[p])
         else:
             init_individual(Z, m, k, std, state, pop[p])
-        fit[p] = -split_drop(Z, m, k, pop[p], seg, ct, n_classes,
+        fit[p] = -split_drop(Z, m, k, pop[p], seg, wz, ct, total, n_classes,
                              parent_term, xlogx, proj, cl)
     for _ in range(n_iter):
         for i in range(n_pop):
@@ -286,7 +425,7 @@ def de_split(Z, m, k, seg, ct, n_classes, parent_term, xlogx, std,
                     trial[j] = pop[r1, j] + mutation * (pop[r2, j] - pop[r3, j])
                 else:
                     trial[j] = pop[i, j]
-            f = -split_drop(Z, m, k, trial, seg, ct, n_classes,
+            f = -split_drop(Z, m, k, trial, seg, wz, ct, total, n_classes,
                             parent_term, xlogx, proj, cl)
             if f < fit[i]:  # the incumbent stays unless strictly beaten
                 for j in range(k):
@@ -311,16 +450,17 @@ def de_split(Z, m, k, seg, ct, n_classes, parent_term, xlogx, std,
 
 
 @njit(cache=True, nogil=True)
-def draw_sample(y, n_classes, n_draw, bootstrap, state, idx):
+def draw_sample(y, n_classes, n_draw, bootstrap, draw_w, state, idx):
     """Fill idx[:n_draw] with the tree's sample, grouped by class (stable).
 
-    With bootstrap, n_draw rows drawn with replacement; without, rows 0..n-1.
+    With bootstrap, n_draw rows drawn with replacement (uniformly, or by weight
+    with ``draw_w`` the cumulative weights); without, rows 0..n-1.
     """
     n = y.shape[0]
     raw = np.empty(n_draw, np.int64)
     if bootstrap:
         for i in range(n_draw):
-            raw[i] = rng_below(state, n)
+            raw[i] = _draw_row(state, n, draw_w)
     else:
         for i in range(n_draw):
             raw[i] = i
@@ -351,19 +491,20 @@ def draw_features(n_features, k, state, perm):
 @njit(cache=True, nogil=True)
 def grow_tree(X, y, n_classes, n_draw, bootstrap, k, n_pop, n_iter, mutation,
               crossover, chi2_threshold, xlogx, state,
-              left, right, feat, coef, value):
+              left, right, feat, coef, value, draw_w=None, stat_w=None):
     """Grow one tree depth first (explicit stack) into preallocated arrays.
 
     X (n, d) float64, y (n,) int64 class indices. Output arrays have room for
     2 * n_draw - 1 nodes: left/right (cap,) int32 child indices local to the
     tree (-1: leaf), feat (cap, k) int32 (-1 at leaves), coef (cap, k)
     float64 (0 at leaves), value (cap, n_classes) class fractions of the
-    node's sample. Returns the number of nodes.
+    node's sample. Returns the number of nodes. ``draw_w`` / ``stat_w``: the
+    sample weights (module docstring); None for the unweighted forest.
     """
     n_features = X.shape[1]
     idx = np.empty(n_draw, np.int64)
     tmp = np.empty(n_draw, np.int64)
-    draw_sample(y, n_classes, n_draw, bootstrap, state, idx)
+    draw_sample(y, n_classes, n_draw, bootstrap, draw_w, state, idx)
     perm = np.arange(n_features).astype(np.int32)
 
     Z = np.empty((k, n_draw), np.float64)
@@ -375,10 +516,12 @@ def grow_tree(X, y, n_classes, n_draw, bootstrap, k, n_pop, n_iter, mutation,
     new_fit = np.empty(n_pop, np.float64)
     trial = np.empty(k, np.float64)
     best_a = np.empty(k, np.float64)
-    ct = np.empty(n_classes, np.int64)
-    cl = np.empty(n_classes, np.int64)
-    pct = np.empty(n_classes, np.int64)
+    ct = _stat_buffer(n_classes, stat_w)
+    cl = np.empty_like(ct)
+    pct = np.empty_like(ct)
+    nct = np.empty(n_classes, np.int64)
     pseg = np.empty(n_classes + 1, np.int64)
+    wz = _node_weights(stat_w, n_draw)
 
     st_node = np.empty(n_draw + 1, np.int64)
     st_start = np.empty(n_draw + 1, np.int64)
@@ -398,22 +541,27 @@ def grow_tree(X, y, n_classes, n_draw, bootstrap, k, n_pop, n_iter, mutation,
 
         for c in range(n_classes):
             ct[c] = 0
+            nct[c] = 0
         for i in range(start, end):
-            ct[y[idx[i]]] += 1
+            ct[y[idx[i]]] += _row_weight(stat_w, idx[i])
+            nct[y[idx[i]]] += 1
+        total = ct.sum()
         # The search sees only the classes present (pct, their segments pseg
         # in the class-sorted sample), which keeps deep nodes cheap.
         n_present = 0
         pseg[0] = 0
         for c in range(n_classes):
-            value[node, c] = ct[c] / m
-            if ct[c] > 0:
+            value[node, c] = ct[c] / total
+            if nct[c] > 0:
                 pct[n_present] = ct[c]
-                pseg[n_present + 1] = pseg[n_present] + ct[c]
+                pseg[n_present + 1] = pseg[n_present] + nct[c]
                 n_present += 1
 
         # Leaf unless a split can pass: the left-only chi-squared is at most
-        # N_R <= m - 1, so smaller nodes are leaves without a search.
-        is_leaf = m < 2 or n_present < 2 or m - 1 < chi2_threshold
+        # N_R <= m - 1 (with weights: the right weight < the node's weight),
+        # so smaller nodes are leaves without a search.
+        bound = total - 1 if stat_w is None else total
+        is_leaf = m < 2 or n_present < 2 or bound < chi2_threshold
         if not is_leaf:
             draw_features(n_features, k, state, perm)
             any_var = False
@@ -440,18 +588,19 @@ def grow_tree(X, y, n_classes, n_draw, bootstrap, k, n_pop, n_iter, mutation,
             if not any_var:
                 is_leaf = True
         if not is_leaf:
-            parent_term = xlogx[m]
+            _fill_weights(wz, stat_w, idx, start, m)
+            parent_term = _xlx(total, xlogx)
             for c in range(n_present):
-                parent_term -= xlogx[pct[c]]
-            drop = de_split(Z, m, k, pseg, pct, n_present, parent_term, xlogx,
+                parent_term -= _xlx(pct[c], xlogx)
+            drop = de_split(Z, m, k, pseg, wz, pct, total, n_present, parent_term, xlogx,
                             std, n_pop, n_iter, mutation, crossover, state,
                             pop, new_pop, fit, new_fit, trial, proj, cl, best_a)
             if drop <= 0.0:
                 is_leaf = True
             else:
                 project(Z, m, k, best_a, proj)
-                n_left = left_counts(proj, pseg, n_present, cl)
-                if chi2_left(cl, pct, n_present, n_left, m) < chi2_threshold:
+                n_left = _left_stats(proj, pseg, wz, n_present, cl)
+                if chi2_left(cl, pct, n_present, n_left, total) < chi2_threshold:
                     is_leaf = True
         if is_leaf:
             left[node] = -1
@@ -494,7 +643,7 @@ def grow_tree(X, y, n_classes, n_draw, bootstrap, k, n_pop, n_iter, mutation,
 @njit(cache=True, nogil=True, parallel=True)
 def fit_trees(X, y, n_classes, seeds, n_draw, bootstrap, k, n_pop, n_iter,
               mutation, crossover, chi2_threshold, xlogx,
-              left, right, feat, coef, value, n_nodes):
+              left, right, feat, coef, value, n_nodes, draw_w=None, stat_w=None):
     """Grow len(seeds) trees in parallel, tree t from seeds[t] (uint64[4]).
 
     Outputs are (n_trees, cap, ...) arenas, cap = 2 * n_draw - 1; n_nodes[t]
@@ -506,7 +655,7 @@ def fit_trees(X, y, n_classes, seeds, n_draw, bootstrap, k, n_pop, n_iter,
         n_nodes[t] = grow_tree(X, y, n_classes, n_draw, bootstrap, k, n_pop,
                                n_iter, mutation, crossover, chi2_threshold,
                                xlogx, state, left[t], right[t], feat[t],
-                               coef[t], value[t])
+                               coef[t], value[t], draw_w, stat_w)
 
 
 # --- prediction ----------------------------------------------------------------

@@ -1,8 +1,9 @@
 """The seed's "Developed Random Forest": oblique trees split by differential evolution.
 
-`DEForestClassifier` is a thin scikit-learn-style class around the numba
-kernels of `recognizer._forest_kernels`; `seed_random_forest` builds the
-scikit-learn baseline that matches the seed's Weka random forest.
+`DEForestClassifier` is a scikit-learn classifier (``ClassifierMixin,
+BaseEstimator``, scikit-learn's input validation, ``sample_weight``) around
+the numba kernels of `recognizer._forest_kernels`; `seed_random_forest`
+builds the scikit-learn baseline that matches the seed's Weka random forest.
 """
 
 from __future__ import annotations
@@ -17,18 +18,23 @@ from typing import Mapping
 
 import numba
 import numpy as np
+from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.exceptions import NotFittedError
+from sklearn.utils.multiclass import check_classification_targets
+from sklearn.utils.validation import check_is_fitted, validate_data
 
 from . import _forest_kernels as _k
 from ._io import atomic_write
-from .validate import FOREST_KEYS, FOREST_SCALARS, ModelFileError, check_forest_arrays, read_npz
+from .skeleton import UNKNOWN
+from .validate import FOREST_KEYS, FOREST_OPTIONAL_KEYS, FOREST_SCALARS, ModelFileError, check_forest_arrays, read_npz
 
 __all__ = ["DEForestClassifier", "NotFittedError", "ModelFileError", "seed_random_forest", "UNKNOWN", "FORMAT_VERSION",
            "AUTO", "SEED_UNKNOWN_THRESHOLD", "unknown_threshold_for", "resolve_unknown_threshold"]
 
 #: Version of the .npz layout written by `DEForestClassifier.save`.
 FORMAT_VERSION = 1
-#: Label `predict` gives when the winning share is below ``unknown_threshold``.
-UNKNOWN = "unknown"
+#: (`UNKNOWN`, from `recognizer.skeleton`, is the label `predict` gives string labels when the
+#: winning share is below ``unknown_threshold``; see ``unknown_label``.)
 #: The seed's unknown threshold (Sect. 5.1.2: 3-4 activities per CAD-60 location).
 SEED_UNKNOWN_THRESHOLD = 0.45
 #: The value of ``unknown_threshold`` settings (model, CLI, protocol) that scales the rule to the
@@ -40,15 +46,11 @@ _ARENA_BYTES = 256 * 2**20
 
 _PARAM_NAMES = (
     "n_estimators", "max_features", "n_pop", "n_iter", "mutation", "crossover",
-    "chi2_threshold", "unknown_threshold", "bootstrap", "n_jobs", "random_state",
+    "chi2_threshold", "unknown_threshold", "unknown_label", "bootstrap", "n_jobs", "random_state",
 )
 
 
-class NotFittedError(ValueError, AttributeError):
-    """Raised when a method that needs a fitted forest is called before `fit`."""
-
-
-class DEForestClassifier:
+class DEForestClassifier(ClassifierMixin, BaseEstimator):
     """Random forest of oblique trees whose splits ``a . x < 1`` are found by DE.
 
     The classifier of the seed thesis (Sect. 2.2 and ch. 4): each tree is grown
@@ -80,9 +82,16 @@ class DEForestClassifier:
         A node whose best split has a chi-squared statistic below this is a
         leaf (2.71: 90% confidence, 1 degree of freedom, as in the seed).
     unknown_threshold : float, default=0.0
-        When > 0, `predict` answers ``"unknown"`` for rows whose winning share
+        When > 0, `predict` answers ``unknown_label`` for rows whose winning share
         (summed leaf fraction / n_estimators) is below it; the seed uses 0.45
         on CAD-60.
+    unknown_label : label or None, default=None
+        The answer for such rows, of the same kind as the training labels so
+        that `predict` returns one plain dtype. None picks ``"unknown"``
+        (`UNKNOWN`) for string or object labels, -1 for signed integer labels
+        and NaN for float labels; other label kinds (bool, unsigned) need it
+        given. It must not be one of the classes (checked when
+        ``unknown_threshold > 0``).
     bootstrap : bool, default=True
         Grow each tree on a bootstrap sample (n draws with replacement);
         otherwise on the whole training set.
@@ -101,6 +110,10 @@ class DEForestClassifier:
         Sorted unique training labels.
     n_features_in_ : int
         Number of features seen in `fit`.
+    feature_names_in_ : ndarray of shape (n_features_in_,), str
+        Column names of a DataFrame ``X`` in `fit` (only then); prediction on
+        a DataFrame checks them, so reordered columns raise instead of being
+        read in the wrong order.
     max_features_ : int
         Features drawn per node (``max_features`` resolved).
     n_nodes_ : ndarray of shape (n_estimators,), int64
@@ -153,6 +166,14 @@ class DEForestClassifier:
       index on ties. Per-slot selection is elitist, so it is the best split seen.
     - **Objective**: minus the entropy drop (Eq 2.4, log2), from integer class
       counts; bootstrap duplicates count as separate samples everywhere.
+    - **Sample weights** (``fit(sample_weight=)``, normalised to mean 1 over
+      the rows of positive weight; equal weights are no weights): with
+      ``bootstrap`` the n' draws (n' rows of positive weight) pick row i with
+      probability ``w_i / sum(w)`` and the node statistics count the draws as
+      above; without it every row of positive weight enters once and the node
+      statistics are weight sums (entropy, chi-squared, leaf fractions). A row
+      of weight 0 is as if absent (classes seen only with weight 0 stay in
+      ``classes_`` with share 0).
     - **One-sided splits**: a split sending every sample to one side has no
       gain (drop 0); a node whose best split has drop <= 0 is a leaf.
     - **Chi-squared**: Eq 2.6 as printed, left branch only: ``sum_i (N_L,i -
@@ -209,6 +230,7 @@ class DEForestClassifier:
         crossover=0.6,
         chi2_threshold=2.71,
         unknown_threshold=0.0,
+        unknown_label=None,
         bootstrap=True,
         n_jobs=None,
         random_state=None,
@@ -221,36 +243,18 @@ class DEForestClassifier:
         self.crossover = crossover
         self.chi2_threshold = chi2_threshold
         self.unknown_threshold = unknown_threshold
+        self.unknown_label = unknown_label
         self.bootstrap = bootstrap
         self.n_jobs = n_jobs
         self.random_state = random_state
 
-    # --- parameters (scikit-learn contract) ----------------------------------
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.input_tags.allow_nan = False
+        tags.input_tags.sparse = False
+        return tags
 
-    def get_params(self, deep=True):
-        """Constructor parameters as a dict (``deep`` is accepted and unused)."""
-        return {name: getattr(self, name) for name in _PARAM_NAMES}
-
-    def set_params(self, **params):
-        """Set constructor parameters; returns self. Validated at the next `fit`."""
-        for name, value in params.items():
-            if name not in _PARAM_NAMES:
-                raise ValueError(
-                    f"Invalid parameter {name!r} for DEForestClassifier; "
-                    f"valid parameters are {sorted(_PARAM_NAMES)}."
-                )
-            setattr(self, name, value)
-        return self
-
-    def __repr__(self):
-        defaults = DEForestClassifier().get_params()
-        changed = [
-            f"{k}={v!r}" for k, v in self.get_params().items()
-            if not _same_param(v, defaults[k])
-        ]
-        return f"DEForestClassifier({', '.join(changed)})"
-
-    def _validate_params(self, n_features):
+    def _resolved_params(self, n_features):
         """Check every parameter; return them resolved for the kernels."""
         p = {}
         p["n_estimators"] = _check_int("n_estimators", self.n_estimators, 1)
@@ -281,46 +285,61 @@ class DEForestClassifier:
 
     # --- fitting ---------------------------------------------------------------
 
-    def fit(self, X, y):
+    def fit(self, X, y, sample_weight=None):
         """Grow the forest.
 
         Parameters
         ----------
         X : array-like of shape (n_samples, n_features)
-            Training rows, finite numbers (converted to float64).
+            Training rows, finite numbers (converted to float64, so float32 and
+            float64 input give the same forest). A DataFrame's column names are
+            kept as ``feature_names_in_``.
         y : array-like of shape (n_samples,)
-            Labels of any sortable kind (ints, strings, ...).
+            Class labels of any sortable kind (ints, strings, ...); continuous
+            targets are refused.
+        sample_weight : array-like of shape (n_samples,), default=None
+            Non-negative finite row weights, not all zero (see Notes). None
+            weighs every row 1.
 
         Returns
         -------
         self : DEForestClassifier
         """
         t0 = time.perf_counter()
-        X = _check_X(X)
+        X, y = validate_data(self, X, y, dtype=np.float64, order="C", ensure_all_finite=True,
+                             accept_sparse=False)
+        check_classification_targets(y)
         n, d = X.shape
-        y = np.asarray(y)
-        if y.ndim != 1:
-            raise ValueError(f"y must be 1-D, got shape {y.shape}.")
-        if y.shape[0] != n:
-            raise ValueError(f"X has {n} rows but y has {y.shape[0]} labels.")
-        if n < 2:
-            raise ValueError(f"Need at least 2 samples to fit, got {n}.")
-        if y.dtype.kind == "f" and not np.all(np.isfinite(y)):
-            raise ValueError("y contains NaN or infinity.")
         try:
             classes, y_enc = np.unique(y, return_inverse=True)
         except TypeError as e:
             raise ValueError(f"Labels in y cannot be sorted: {e}") from e
-        p = self._validate_params(d)
+        p = self._resolved_params(d)
+        if float(self.unknown_threshold) > 0.0:
+            _unknown_label_for(classes, self.unknown_label)
+        weights = _check_sample_weight(sample_weight, n)
+        y_enc = np.ascontiguousarray(y_enc.reshape(-1), dtype=np.int64)
+        draw_w = stat_w = None
+        n_draw = n
+        if weights is not None:
+            keep = weights > 0
+            if p["bootstrap"]:
+                draw_w = np.cumsum(weights)
+                n_draw = int(np.count_nonzero(keep))
+            else:
+                X, y_enc, weights = np.ascontiguousarray(X[keep]), y_enc[keep], weights[keep]
+                n = n_draw = len(y_enc)
+                weights = weights / weights.mean()
+                if not np.all(weights == 1.0):
+                    stat_w = np.ascontiguousarray(weights)
 
         n_trees, k, n_classes = p["n_estimators"], p["k"], len(classes)
-        y_enc = np.ascontiguousarray(y_enc.reshape(-1), dtype=np.int64)
         seeds = _tree_seeds(p["seed_sequence"], n_trees)
-        counts = np.arange(n + 1, dtype=np.float64)
-        xlogx = np.zeros(n + 1)
+        counts = np.arange(n_draw + 1, dtype=np.float64)
+        xlogx = np.zeros(n_draw + 1)
         xlogx[1:] = counts[1:] * np.log2(counts[1:])
 
-        cap = 2 * n - 1
+        cap = 2 * n_draw - 1
         tree_bytes = cap * (8 + 12 * k + 8 * n_classes)
         batch = int(max(1, min(n_trees, _ARENA_BYTES // tree_bytes)))
         parts = {"left": [], "right": [], "feat": [], "coef": [], "value": []}
@@ -336,9 +355,10 @@ class DEForestClassifier:
                 value = np.empty((nb, cap, n_classes), np.float64)
                 nn = np.empty(nb, np.int64)
                 _k.fit_trees(
-                    X, y_enc, n_classes, seeds[b0:b0 + nb], n, p["bootstrap"], k,
+                    X, y_enc, n_classes, seeds[b0:b0 + nb], n_draw, p["bootstrap"], k,
                     p["n_pop"], p["n_iter"], p["mutation"], p["crossover"],
                     p["chi2_threshold"], xlogx, left, right, feat, coef, value, nn,
+                    draw_w, stat_w,
                 )
                 for t in range(nb):
                     m = int(nn[t])
@@ -352,7 +372,6 @@ class DEForestClassifier:
                 n_nodes[b0:b0 + nb] = nn
 
         self.classes_ = classes
-        self.n_features_in_ = d
         self.max_features_ = k
         self.n_nodes_ = n_nodes
         self.tree_offsets_ = np.concatenate([[0], np.cumsum(n_nodes)]).astype(np.int64)
@@ -377,10 +396,12 @@ class DEForestClassifier:
     # --- prediction ------------------------------------------------------------
 
     def _check_fitted(self):
-        if not hasattr(self, "_model"):
-            raise NotFittedError(
-                "This DEForestClassifier is not fitted yet; call fit(X, y) first."
-            )
+        check_is_fitted(self, "_model")
+
+    def _check_predict_X(self, X):
+        self._check_fitted()
+        return validate_data(self, X, reset=False, dtype=np.float64, order="C", ensure_all_finite=True,
+                             accept_sparse=False)
 
     def predict_proba(self, X):
         """Class shares: summed leaf fractions over trees / n_estimators.
@@ -394,8 +415,7 @@ class DEForestClassifier:
         proba : ndarray of shape (n_samples, n_classes)
             Rows sum to 1; columns follow `classes_`.
         """
-        self._check_fitted()
-        X = _check_X(X, self.n_features_in_)
+        X = self._check_predict_X(X)
         out = np.empty((X.shape[0], len(self.classes_)), np.float64)
         with _numba_threads(_resolve_n_jobs(self.n_jobs)):
             _k.predict_proba_batch(X, *self._model, out)
@@ -411,9 +431,10 @@ class DEForestClassifier:
         Returns
         -------
         labels : ndarray of shape (n_samples,)
-            Elements of `classes_`. When ``unknown_threshold > 0`` the array has
-            dtype object and holds ``"unknown"`` where the winning share is
-            below the threshold.
+            Elements of `classes_`, and with ``unknown_threshold > 0`` the
+            ``unknown_label`` (``"unknown"``, -1 or NaN by default) where the
+            winning share is below the threshold, in one dtype (that of
+            `classes_`, widened for a longer string).
         """
         return self.labels_from_proba(self.predict_proba(X))
 
@@ -424,12 +445,9 @@ class DEForestClassifier:
         best = np.argmax(proba, axis=1)
         labels = self.classes_[best]
         if threshold > 0.0:
-            if np.any(self.classes_ == UNKNOWN):
-                raise ValueError(
-                    f"A class is named {UNKNOWN!r}: unknown_threshold > 0 would be ambiguous."
-                )
-            labels = labels.astype(object)
-            labels[proba[np.arange(len(best)), best] < threshold] = UNKNOWN
+            label = _unknown_label_for(self.classes_, self.unknown_label)
+            labels = labels.astype(np.result_type(labels.dtype, np.asarray(label).dtype))
+            labels[proba[np.arange(len(best)), best] < threshold] = label
         return labels
 
     def predict_proba_one(self, x):
@@ -469,8 +487,7 @@ class DEForestClassifier:
         leaves : ndarray of shape (n_samples, n_estimators), int64
             Absolute node indices (into `values_` etc.).
         """
-        self._check_fitted()
-        X = _check_X(X, self.n_features_in_)
+        X = self._check_predict_X(X)
         out = np.empty((X.shape[0], len(self._model[0])), np.int64)
         with _numba_threads(_resolve_n_jobs(self.n_jobs)):
             _k.apply_batch(
@@ -479,13 +496,10 @@ class DEForestClassifier:
             )
         return out
 
-    def score(self, X, y):
-        """Accuracy of `predict` on (X, y) ("unknown" counts as wrong)."""
-        y = np.asarray(y)
-        pred = self.predict(X)
-        if pred.shape != y.shape:
-            raise ValueError(f"X has {pred.shape[0]} rows but y has shape {y.shape}.")
-        return float(np.mean(pred == y))
+    def score(self, X, y, sample_weight=None):
+        """Accuracy of `predict` on (X, y), the unknown answer counting as wrong
+        (scikit-learn's ``accuracy_score``, optionally weighted)."""
+        return super().score(X, y, sample_weight=sample_weight)
 
     # --- persistence -----------------------------------------------------------
 
@@ -494,6 +508,9 @@ class DEForestClassifier:
         self._check_fitted()
         params = {k: _jsonable(v) for k, v in self.get_params().items()}
         classes, classes_object = _plain_classes(self.classes_)
+        names = {}
+        if hasattr(self, "feature_names_in_"):
+            names["feature_names_in"] = np.asarray(self.feature_names_in_.tolist(), dtype=str)
         return dict(
             format_version=np.array(FORMAT_VERSION, np.int64),
             params=np.array(json.dumps(params)),
@@ -509,6 +526,7 @@ class DEForestClassifier:
             coefficients=self.coefficients_,
             values=self.values_,
             fit_seconds=np.array(self.fit_seconds_, np.float64),
+            **names,
         )
 
     def save(self, path):
@@ -544,7 +562,7 @@ class DEForestClassifier:
             for any other file: not such a .npz, damaged, another ``format_version``
             than `FORMAT_VERSION`, or arrays that fail `from_arrays`' checks.
         """
-        arrays = read_npz(path, what="saved DEForestClassifier", known=FOREST_KEYS, scalars=FOREST_SCALARS)
+        arrays = read_npz(path, what="saved DEForestClassifier", known=FOREST_KEYS + FOREST_OPTIONAL_KEYS, scalars=FOREST_SCALARS)
         return cls.from_arrays(arrays, where=str(path))
 
     @classmethod
@@ -569,7 +587,7 @@ class DEForestClassifier:
                                 param_names=_PARAM_NAMES)
         try:
             est = cls(**a["params"])
-            p = est._validate_params(a["n_features_in"])
+            p = est._resolved_params(a["n_features_in"])
         except (TypeError, ValueError) as e:
             raise ModelFileError(where, f"{prefix}params: {e}") from None
         n_trees = len(a["n_nodes"])
@@ -580,11 +598,15 @@ class DEForestClassifier:
             raise ModelFileError(where, f"{prefix}max_features_ is {a['max_features_']} but params "
                                         f"(max_features={est.max_features!r}, {a['n_features_in']} features) "
                                         f"give {p['k']}")
-        classes = a["classes"]
-        if est.unknown_threshold > 0 and np.any(classes.astype(str) == UNKNOWN):
-            raise ModelFileError(where, f"{prefix}classes: a class is named {UNKNOWN!r} while "
-                                        f"unknown_threshold > 0 (ambiguous answers)")
-        est.classes_ = classes.astype(object) if a["classes_object"] else classes
+        classes = a["classes"].astype(object) if a["classes_object"] else a["classes"]
+        if est.unknown_threshold > 0:
+            try:
+                _unknown_label_for(classes, est.unknown_label)
+            except ValueError as e:
+                raise ModelFileError(where, f"{prefix}params: {e}") from None
+        est.classes_ = classes
+        if "feature_names_in" in a:
+            est.feature_names_in_ = a["feature_names_in"].astype(object)
         est.n_features_in_ = a["n_features_in"]
         est.max_features_ = a["max_features_"]
         est.n_nodes_ = a["n_nodes"]
@@ -631,21 +653,55 @@ def seed_random_forest(n_features, random_state=None, n_jobs=1):
 # --- helpers ---------------------------------------------------------------------
 
 
-def _check_X(X, n_features=None):
+def _check_sample_weight(sample_weight, n):
+    """``sample_weight`` as float64 (n,), or None when absent or all equal (no weighting)."""
+    if sample_weight is None:
+        return None
     try:
-        X = np.asarray(X, dtype=np.float64)
+        w = np.asarray(sample_weight, dtype=np.float64)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"X must be numeric: {e}") from e
-    if X.ndim != 2:
-        raise ValueError(
-            f"X must be 2-D (n_samples, n_features), got shape {X.shape}; "
-            "use predict_proba_one for a single row."
-        )
-    if n_features is not None and X.shape[1] != n_features:
-        raise ValueError(f"X has {X.shape[1]} features, the forest was fitted with {n_features}.")
-    if not np.all(np.isfinite(X)):
-        raise ValueError("X contains NaN or infinity.")
-    return np.ascontiguousarray(X)
+        raise ValueError(f"sample_weight must be numeric: {e}") from e
+    if w.shape != (n,):
+        raise ValueError(f"sample_weight must have shape ({n},) like y, got {w.shape}.")
+    if not np.all(np.isfinite(w)):
+        raise ValueError("sample_weight contains NaN or infinity.")
+    if np.any(w < 0):
+        raise ValueError("sample_weight must be non-negative.")
+    if not np.any(w > 0):
+        raise ValueError("sample_weight must contain at least one non-zero weight (all weights are zero).")
+    return None if np.all(w == w[0]) else w
+
+
+def _unknown_label_for(classes, unknown_label):
+    """The label `predict` answers under the unknown threshold, checked against ``classes``."""
+    kind = classes.dtype.kind
+    if unknown_label is None:
+        if kind in "OUS":
+            label = UNKNOWN
+        elif kind == "i":
+            label = -1
+        elif kind == "f":
+            label = np.nan
+        else:
+            raise ValueError(f"unknown_label: no default for labels of dtype {classes.dtype}; "
+                             "give unknown_label (a label of the same kind, not a class).")
+    else:
+        label = unknown_label
+        given = np.asarray(label)
+        if given.ndim != 0:
+            raise ValueError(f"unknown_label must be a single label, got {unknown_label!r}.")
+        same_kind = (kind == "O" or (kind in "US" and given.dtype.kind in "US")
+                     or (kind in "iu" and given.dtype.kind in "iu")
+                     or (kind == "f" and given.dtype.kind in "iuf") or (kind == "b" and given.dtype.kind == "b"))
+        if not same_kind:
+            raise ValueError(f"unknown_label {unknown_label!r} is not of the kind of the labels "
+                             f"(dtype {classes.dtype}); give one that is, so predict returns one dtype.")
+        if kind in "iu" and not np.can_cast(np.min_scalar_type(label), classes.dtype):
+            raise ValueError(f"unknown_label {unknown_label!r} does not fit the labels' dtype {classes.dtype}.")
+    if not (isinstance(label, float) and np.isnan(label)) and np.any(classes == label):
+        raise ValueError(f"A class is named {label!r}, the unknown label: unknown_threshold > 0 would be "
+                         "ambiguous; give another unknown_label.")
+    return label
 
 
 def _check_int(name, value, low):
@@ -742,16 +798,11 @@ def _tree_seeds(seed_sequence, n_trees):
     return np.ascontiguousarray(seeds)
 
 
-def _same_param(a, b):
-    try:
-        return bool(a == b) and type(a) is type(b)
-    except (TypeError, ValueError):
-        return a is b
-
-
 def _jsonable(value):
     if value is None or isinstance(value, (bool, str)):
         return value
+    if isinstance(value, np.str_):
+        return str(value)
     if isinstance(value, np.bool_):
         return bool(value)
     if isinstance(value, numbers.Integral):

@@ -23,7 +23,7 @@ from .forest import AUTO, DEForestClassifier, resolve_unknown_threshold
 from .selection import (SelectionConfig, StreamConfig, Windows, n_features, sequence_sliding_windows,
                         sequence_windows)
 from .skeleton import Sequence
-from .validate import (FOREST_KEYS, FOREST_SCALARS, ModelFileError, bool_scalar, config_from_json, int_scalar,
+from .validate import (FOREST_KEYS, FOREST_OPTIONAL_KEYS, FOREST_SCALARS, ModelFileError, bool_scalar, config_from_json, int_scalar,
                        json_scalar, read_npz, real_array)
 
 MODEL_FORMAT_VERSION = 2
@@ -298,7 +298,7 @@ class ActivityModel:
 
 
 _MODEL_KEYS = frozenset({"model_format_version", "selection_config", "normalize", "normalizer.min", "normalizer.max",
-                         "stream_config", *(f"forest.{k}" for k in FOREST_KEYS)})
+                         "stream_config", *(f"forest.{k}" for k in FOREST_KEYS + FOREST_OPTIONAL_KEYS)})
 _MODEL_SCALARS = frozenset({"model_format_version", "selection_config", "normalize", "stream_config",
                             *(f"forest.{k}" for k in FOREST_SCALARS)})
 

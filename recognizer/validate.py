@@ -401,6 +401,9 @@ FOREST_KEYS = (
 )
 
 
+#: Keys a saved forest may hold besides `FOREST_KEYS`: the column names of a DataFrame it was fitted on.
+FOREST_OPTIONAL_KEYS = ("feature_names_in",)
+
 #: The 0-d keys of a saved forest.
 FOREST_SCALARS = ("format_version", "params", "classes_object", "n_features_in", "max_features_", "fit_seconds")
 
@@ -428,7 +431,7 @@ def check_forest_arrays(arrays: Mapping[str, Any], where: Any, *, prefix: str = 
     missing = [name(k) for k in FOREST_KEYS if k not in arrays]
     if missing:
         raise ModelFileError(where, f"lacks {missing}: not a complete saved DEForestClassifier")
-    extra = sorted(name(k) for k in arrays if k not in FOREST_KEYS)
+    extra = sorted(name(k) for k in arrays if k not in FOREST_KEYS and k not in FOREST_OPTIONAL_KEYS)
     if extra:
         raise ModelFileError(where, f"unknown key(s) {extra} in a saved DEForestClassifier")
 
@@ -455,6 +458,14 @@ def check_forest_arrays(arrays: Mapping[str, Any], where: Any, *, prefix: str = 
 
     d = out["n_features_in"] = int_scalar(arrays, "n_features_in", where, shown=name("n_features_in"),
                                           lo=1, hi=_INT32_MAX)
+    if "feature_names_in" in arrays:
+        names = _get(arrays, "feature_names_in", where, name("feature_names_in"))
+        if names.shape != (d,) or names.dtype.kind != "U":
+            raise ModelFileError(where, f"{name('feature_names_in')}: expected {d} strings (one per feature), "
+                                        f"got {_describe(names)}")
+        if len(np.unique(names)) != d:
+            raise ModelFileError(where, f"{name('feature_names_in')} holds duplicate names")
+        out["feature_names_in"] = names
     k = out["max_features_"] = int_scalar(arrays, "max_features_", where, shown=name("max_features_"),
                                           lo=1, hi=d)
     out["fit_seconds"] = real_scalar(arrays, "fit_seconds", where, shown=name("fit_seconds"))

@@ -265,22 +265,52 @@ def test_load_rejects_wrong_version_and_other_files(fitted, tmp_path):
 
 
 def test_unknown_threshold(fitted):
+    # Integer labels answer -1 (one int dtype, which f1_score reads), or the given unknown_label.
     clf, X, _ = fitted
     proba = clf.predict_proba(X)
     plain = clf.predict(X)
-    assert plain.dtype != object and UNKNOWN not in plain.tolist()
+    assert plain.dtype.kind == "i" and -1 not in plain.tolist()
     threshold = float(np.median(proba.max(axis=1)))
     clf.set_params(unknown_threshold=threshold)
     try:
         labels = clf.predict(X)
         unknown = proba.max(axis=1) < threshold
-        assert labels.dtype == object
+        assert labels.dtype == plain.dtype
         assert 0 < unknown.sum() < len(X)
-        assert (labels[unknown] == UNKNOWN).all()
+        assert (labels[unknown] == -1).all()
         assert np.array_equal(labels[~unknown], plain[~unknown])
-        assert clf.predict_one(X[np.argmax(unknown)]) == UNKNOWN
+        assert clf.predict_one(X[np.argmax(unknown)]) == -1
+        from sklearn.metrics import f1_score
+
+        assert 0 < f1_score(plain, labels, average="macro") < 1
+        clf.set_params(unknown_label=99)
+        assert (clf.predict(X)[unknown] == 99).all()
+        for bad in ("unknown", 1, 1.5):  # another kind, a class, a float for int labels
+            clf.set_params(unknown_label=bad)
+            with pytest.raises(ValueError, match="unknown_label|class is named"):
+                clf.predict(X)
     finally:
-        clf.set_params(unknown_threshold=0.0)
+        clf.set_params(unknown_threshold=0.0, unknown_label=None)
+
+
+@pytest.mark.parametrize("y_kind, expected", [("str", UNKNOWN), ("float", "nan"), ("object", UNKNOWN)])
+def test_unknown_label_defaults_keep_one_dtype(y_kind, expected):
+    X, y = blobs(n_per_class=20, n_classes=3, n_features=5, seed=2)
+    y = {"str": np.array(["ab", "cd", "ef"])[y], "float": y.astype(float),
+         "object": np.array(["ab", "cd", "ef"], dtype=object)[y]}[y_kind]
+    clf = DEForestClassifier(n_estimators=5, unknown_threshold=0.99, random_state=0).fit(X, y)
+    labels = clf.predict(X)
+    assert labels.dtype.kind == np.asarray(y).dtype.kind
+    rejected = labels[clf.predict_proba(X).max(axis=1) < 0.99]
+    assert len(rejected) > 0
+    if expected == "nan":
+        assert np.isnan(rejected).all()
+    else:
+        assert (rejected == expected).all()
+    with pytest.raises(ValueError, match="class is named"):
+        DEForestClassifier(n_estimators=2, unknown_threshold=0.5, unknown_label=y[0]).fit(X, y)
+    with pytest.raises(ValueError, match="no default"):
+        DEForestClassifier(n_estimators=2, unknown_threshold=0.5).fit(X, np.arange(len(X)) % 2 == 0)
 
 
 def test_get_params_set_params_round_trip():
@@ -288,7 +318,7 @@ def test_get_params_set_params_round_trip():
     params = clf.get_params()
     assert set(params) == {
         "n_estimators", "max_features", "n_pop", "n_iter", "mutation", "crossover",
-        "chi2_threshold", "unknown_threshold", "bootstrap", "n_jobs", "random_state",
+        "chi2_threshold", "unknown_threshold", "unknown_label", "bootstrap", "n_jobs", "random_state",
     }
     assert DEForestClassifier(**params).get_params() == params
     assert DEForestClassifier().set_params(**params).get_params() == params
@@ -303,13 +333,15 @@ def test_get_params_set_params_round_trip():
 
 
 @pytest.mark.parametrize("X_bad, y_bad, match", [
-    ([[0.0, np.nan], [1.0, 2.0], [3.0, 4.0]], [0, 1, 0], "NaN or infinity"),
-    ([[0.0, np.inf], [1.0, 2.0], [3.0, 4.0]], [0, 1, 0], "NaN or infinity"),
-    ([0.0, 1.0, 2.0], [0, 1, 0], "2-D"),
-    ([[0.0, 1.0], [1.0, 2.0], [3.0, 4.0]], [0, 1], "labels"),
-    ([[0.0, 1.0]], [0], "at least 2 samples"),
-    ([["a", "b"], ["c", "d"]], [0, 1], "numeric"),
-    ([[0.0, 1.0], [1.0, 2.0]], [[0], [1]], "1-D"),
+    ([[0.0, np.nan], [1.0, 2.0], [3.0, 4.0]], [0, 1, 0], "NaN"),
+    ([[0.0, np.inf], [1.0, 2.0], [3.0, 4.0]], [0, 1, 0], "infinity"),
+    ([0.0, 1.0, 2.0], [0, 1, 0], "2D"),
+    ([[0.0, 1.0], [1.0, 2.0], [3.0, 4.0]], [0, 1], "inconsistent numbers of samples"),
+    ([["a", "b"], ["c", "d"]], [0, 1], "could not convert|numeric"),
+    ([[0.0, 1.0], [1.0, 2.0]], [[0, 1], [1, 0]], "1d|1-D"),
+    ([[0.0, 1.0], [1.0, 2.0]], [0.1, 0.2], "continuous"),
+    (np.zeros((2, 0)), [0, 1], "0 feature"),
+    (np.array([[1j, 0.0], [1.0, 2.0]]), [0, 1], "Complex"),
 ])
 def test_bad_fit_input(X_bad, y_bad, match):
     with pytest.raises(ValueError, match=match):
