@@ -128,8 +128,8 @@ def check_plot_targets(folder, files, what: str, force: bool) -> None:
 
 def cmd_evaluate(args) -> int:
     from .cad60 import read_dataset, with_dropped_frames
-    from .evaluate import (ALL_ACTIVITIES, EvalConfig, choose_protocol, confusion_paths, evaluate_cad60,
-                           format_report, plot_confusions)
+    from .evaluate import (ALL_ACTIVITIES, SPLIT_FILE, EvalConfig, choose_protocol, confusion_paths,
+                           evaluate_cad60, format_report, plot_confusions, read_split, split_folds)
 
     what = "recognizer evaluate"
     if args.json:
@@ -139,17 +139,28 @@ def cmd_evaluate(args) -> int:
                            what, args.force)
     sequences = [with_dropped_frames(q, args.fps) for q in read_dataset(args.data, strict=not args.no_strict)]
     dropped = sum(q.meta["dropped_frames"] for q in sequences)
-    protocol, problems = choose_protocol(sequences, args.protocol)
+    train_subjects = read_split(args.data)
+    protocol, problems = choose_protocol(sequences, args.protocol, has_split=train_subjects is not None)
+    folds = None
+    if protocol == "split":
+        if train_subjects is None:
+            raise ValueError(f"--protocol split: {Path(args.data) / SPLIT_FILE} does not exist (one training "
+                             "subject per line; recognizer import-ntu --split writes it)")
+        folds = split_folds(sequences, train_subjects, where=str(Path(args.data) / SPLIT_FILE))
     if not args.quiet:
-        print(f"recognizer evaluate: protocol {protocol}"
-              + (" (CAD-60's five locations, each its own problem)" if protocol == "locations" else
-                 f" (one problem over {len(problems[ALL_ACTIVITIES])} activities, leave one subject out)")
-              + (" chosen from the activities" if args.protocol == "auto" else ""), file=sys.stderr)
+        how = {"locations": " (CAD-60's five locations, each its own problem)",
+               "loso": f" (one problem over {len(problems[ALL_ACTIVITIES])} activities, leave one subject out)",
+               "split": f" (one problem over {len(problems[ALL_ACTIVITIES])} activities, the {SPLIT_FILE} split: "
+                        f"{len(train_subjects or ())} training subjects, {len((folds or {}).get('test', ()))} test)"}
+        print(f"recognizer evaluate: protocol {protocol}{how[protocol]}"
+              + ((" chosen from " + (SPLIT_FILE if protocol == "split" else "the activities"))
+                 if args.protocol == "auto" else ""), file=sys.stderr)
     config = EvalConfig(selection=_selection(args), classifier=args.classifier, seed=args.seed,
                         unknown_threshold=args.unknown_threshold, normalize=args.normalize)
     progress = _Progress(not args.quiet)
     try:
-        result = evaluate_cad60(sequences, config, progress=progress, locations=problems, short_policy=args.short)
+        result = evaluate_cad60(sequences, config, progress=progress, locations=problems, short_policy=args.short,
+                                folds=folds)
     finally:
         progress.close()
     result["protocol"] = protocol
@@ -260,6 +271,69 @@ def cmd_predict(args) -> int:
     return 0
 
 
+def _action_list(text: str) -> list[int]:
+    """``1-60`` / ``1,8,9`` / ``8-10,43``: NTU action numbers."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip().upper().replace("A", "")
+        try:
+            lo, _, hi = part.partition("-")
+            lo_i = int(lo)
+            hi_i = int(hi) if hi else lo_i
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected action numbers like 1-60 or 8,9,43, got {text!r}") from None
+        if not 1 <= lo_i <= hi_i <= 120:
+            raise argparse.ArgumentTypeError(f"action numbers lie in 1-120, got {part!r}")
+        out.extend(range(lo_i, hi_i + 1))
+    return sorted(set(out))
+
+
+def cmd_import_ntu(args) -> int:
+    from ._io import check_output
+    from .cad60 import write_dataset
+    from .evaluate import write_split
+    from .ntu import SPLITS, XSUB_TRAIN_SUBJECTS_60, XSUB_TRAIN_SUBJECTS_120, XVIEW_TRAIN_CAMERAS, read_folder
+
+    check_output(args.out, force=args.force, ours=lambda p: (Path(p) / "activities.txt").is_file(), kind="dir",
+                 what="recognizer import-ntu")
+    progress = _Progress(not args.quiet)
+    try:
+        sequences, empty = read_folder(args.src, actions=args.actions,
+                                       progress=lambda k, n: progress("files", k, n))
+    finally:
+        progress.close()
+    if not sequences:
+        raise ValueError(f"{args.src}: no sequence of the chosen actions with a tracked body")
+    if args.split in ("xview", "xset"):
+        # the unit of a fold is the subject folder: one per camera (xview) or per setup (xset)
+        for q in sequences:
+            q.meta["subject"] = (f"C{q.meta['camera']:03d}" if args.split == "xview" else f"S{q.meta['setup']:03d}")
+    write_dataset(sequences, args.out, strict=False)
+    if args.split:
+        subjects = sorted({q.meta["subject"] for q in sequences})
+        if args.split == "xsub60":
+            train = [s for s in subjects if int(s[1:]) in XSUB_TRAIN_SUBJECTS_60]
+        elif args.split == "xsub120":
+            train = [s for s in subjects if int(s[1:]) in XSUB_TRAIN_SUBJECTS_120]
+        elif args.split == "xview":
+            train = [s for s in subjects if int(s[1:]) in XVIEW_TRAIN_CAMERAS]
+        else:
+            train = [s for s in subjects if int(s[1:]) % 2 == 0]
+        assert args.split in SPLITS
+        write_split(args.out, train)
+    missing = sum(q.meta["missing_frames"] for q in sequences)
+    multi = sum(q.meta["bodies"] > 1 for q in sequences)
+    print(f"recognizer import-ntu: {len(sequences)} sequences of {len({q.activity for q in sequences})} actions, "
+          f"{len({q.meta['subject'] for q in sequences})} subject folders -> {args.out}"
+          + (f" (+ split.txt: {args.split})" if args.split else "")
+          + f"; {multi} files with several bodies (the main one kept), {missing} frames without it "
+            "(last pose, confidence 0)")
+    if empty:
+        print(f"recognizer import-ntu: {len(empty)} files with no tracked body skipped: "
+              + ", ".join(empty[:10]) + (" ..." if len(empty) > 10 else ""), file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="recognizer", description=__doc__)
     parser.add_argument("--version", action="version", version=f"recognizer {__version__}")
@@ -268,10 +342,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="the seed's CAD-60 protocol (per location, leave one subject out), or "
                                         "leave one subject out on any dataset in the CAD-60 layout")
     p.add_argument("--data", required=True, help="CAD-60-layout folder of subject folders (data1..data4, ...)")
-    p.add_argument("--protocol", choices=("auto", "locations", "loso"), default="auto",
+    p.add_argument("--protocol", choices=("auto", "locations", "loso", "split"), default="auto",
                    help="locations: CAD-60's five locations, each its own problem; loso: one problem over every "
-                        "activity, leave one subject out; auto (default): locations when every activity is one "
-                        "of CAD-60's twelve, else loso")
+                        "activity, leave one subject out; split: one problem, trained on the subjects the "
+                        "folder's split.txt names, tested on the others; auto (default): split when split.txt "
+                        "exists, else locations when every activity is one of CAD-60's twelve, else loso")
     p.add_argument("--fps", type=_positive_float, default=30.0,
                    help="nominal frame rate of the recordings (default 30, CAD-60's); gaps in a file's frame "
                         "numbers are read as dropped frames (each repeats the last frame delivered)")
@@ -304,6 +379,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--force", action="store_true", help="overwrite --out even if it is not a model file")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("import-ntu", help="convert NTU RGB+D .skeleton files to the CAD-60 layout (15 joints)")
+    p.add_argument("src", help="folder of NTU RGB+D / NTU RGB+D 120 .skeleton files")
+    p.add_argument("--out", required=True, help="CAD-60-layout folder to write (subject folders P001, ...)")
+    p.add_argument("--actions", type=_action_list, help="action numbers to keep, e.g. 1-60 or 8,9,43 (default all)")
+    p.add_argument("--split", choices=("xsub60", "xsub120", "xview", "xset"),
+                   help="write split.txt for the standard benchmark, so recognizer evaluate runs it (xview / xset "
+                        "group the sequences by camera / setup instead of performer)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true", help="write into --out even if import-ntu did not make it")
+    p.set_defaults(func=cmd_import_ntu)
 
     p = sub.add_parser("predict", help="classify sequences with a saved model")
     p.add_argument("--model", required=True)

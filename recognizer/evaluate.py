@@ -120,34 +120,96 @@ def confusion(y_true: np.ndarray, y_pred: np.ndarray, activities: Seq[str]) -> n
     return cm
 
 
-#: `choose_protocol`'s names: CAD-60's per-location protocol, or leave one subject out over all activities.
-PROTOCOLS = ("locations", "loso")
+#: `choose_protocol`'s names: CAD-60's per-location protocol, leave one subject out over all activities,
+#: or one fixed split of the subjects (a dataset's standard benchmark, declared in its `SPLIT_FILE`).
+PROTOCOLS = ("locations", "loso", "split")
+#: The file of a dataset folder naming its training subjects, one per line (`read_split`).
+SPLIT_FILE = "split.txt"
 #: The one "location" of the loso protocol.
 ALL_ACTIVITIES = "all activities"
 
 
-def choose_protocol(sequences: Seq[Sequence], protocol: str = "auto") -> tuple[str, dict[str, tuple[str, ...]]]:
+def choose_protocol(sequences: Seq[Sequence], protocol: str = "auto",
+                    has_split: bool = False) -> tuple[str, dict[str, tuple[str, ...]]]:
     """(protocol, its problems: location -> activities) for ``sequences``.
 
     ``"locations"``: CAD-60's five locations (`recognizer.cad60.LOCATIONS`), each its own
     problem; every activity must be one of CAD-60's twelve. ``"loso"``: one problem over
-    every activity present, leave one subject out. ``"auto"``: locations when every
-    activity is one of CAD-60's twelve, else loso.
+    every activity present, leave one subject out. ``"split"``: one problem over every
+    activity, one fold: the training subjects a `SPLIT_FILE` declares against the others.
+    ``"auto"``: split when the folder declares one (``has_split``), else locations when
+    every activity is one of CAD-60's twelve, else loso.
     """
     present = sorted({s.activity for s in sequences})
     foreign = [a for a in present if not any(a in acts for acts in LOCATIONS.values())]
     if protocol == "auto":
-        protocol = "loso" if foreign else "locations"
+        protocol = "split" if has_split else "loso" if foreign else "locations"
     if protocol == "locations":
         if foreign:
             raise ValueError(f"--protocol locations needs CAD-60's activities; not in its locations: {foreign} "
                              "(use --protocol loso)")
         return "locations", dict(LOCATIONS)
-    if protocol == "loso":
+    if protocol in ("loso", "split"):
         if len(present) < 2:
-            raise ValueError(f"--protocol loso needs at least 2 activities, got {present}")
-        return "loso", {ALL_ACTIVITIES: tuple(present)}
+            raise ValueError(f"--protocol {protocol} needs at least 2 activities, got {present}")
+        return protocol, {ALL_ACTIVITIES: tuple(present)}
     raise ValueError(f"protocol must be auto or one of {PROTOCOLS}, got {protocol!r}")
+
+
+def read_split(root) -> tuple[str, ...] | None:
+    """The training subjects ``root/split.txt`` declares (one folder name per line, ``#`` comments),
+    or None when the folder has no such file."""
+    from pathlib import Path
+
+    path = Path(root) / SPLIT_FILE
+    if not path.is_file():
+        return None
+    names = []
+    for no, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        name = line.split("#", 1)[0].strip()
+        if not name:
+            continue
+        if any(c.isspace() for c in name) or "/" in name:
+            raise ValueError(f"{path}, line {no}: expected one subject folder name, got {line!r}")
+        if name in names:
+            raise ValueError(f"{path}, line {no}: subject {name!r} listed twice")
+        names.append(name)
+    if not names:
+        raise ValueError(f"{path}: names no training subject")
+    return tuple(names)
+
+
+def write_split(root, train_subjects) -> "Path":
+    """Write ``root/split.txt`` naming the training subjects (`read_split` reads it)."""
+    from pathlib import Path
+
+    from ._io import atomic_write
+
+    names = list(dict.fromkeys(str(s) for s in train_subjects))
+    text = "# training subjects of the standard split; every other subject is tested\n" + "".join(
+        f"{n}\n" for n in names)
+    return atomic_write(Path(root) / SPLIT_FILE, text.encode("utf-8"))
+
+
+def split_folds(sequences: Seq[Sequence], train_subjects, where: str = SPLIT_FILE) -> dict[str, tuple[str, ...]]:
+    """The one fold of a fixed split, ``{"test": test subjects}``, checked against the data: every
+    declared training subject present, at least one subject on each side, and every activity on
+    both sides (else its recall would be undefined)."""
+    subjects = sorted({s.meta["subject"] for s in sequences})
+    train = set(train_subjects)
+    absent = sorted(train - set(subjects))
+    if absent:
+        raise ValueError(f"{where}: training subjects {absent[:5]}{' ...' if len(absent) > 5 else ''} have no "
+                         "sequence in the data")
+    test = tuple(s for s in subjects if s not in train)
+    if not test:
+        raise ValueError(f"{where}: every subject is a training subject; the split has no test set")
+    for side, group in (("training", train), ("test", set(test))):
+        have = {s.activity for s in sequences if s.meta["subject"] in group}
+        missing = sorted({s.activity for s in sequences} - have)
+        if missing:
+            raise ValueError(f"{where}: no {side} sequence of {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    return {"test": test}
 
 
 def check_locations(sequences: Seq[Sequence], locations: dict[str, tuple[str, ...]]) -> None:
@@ -183,7 +245,7 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
                    progress: Callable[[str, int, int], None] | None = None,
                    locations: dict[str, tuple[str, ...]] | None = None,
                    augment: Seq[Sequence] | None = None, augment_policy: str = "validated",
-                   short_policy: str = "keep") -> dict:
+                   short_policy: str = "keep", folds: dict[str, Seq[str]] | None = None) -> dict:
     """Run the protocol; returns the result as a JSON-ready dict.
 
     Parameters
@@ -205,6 +267,9 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
         always cuts round(T / 120) >= 1 windows). "keep" trains and tests on that window; "drop"
         leaves such sequences out of every fold. Either way
         ``short_sequences`` lists them and ``short_policy`` names the choice.
+    folds : dict, optional
+        Fold name -> the subjects it tests (trained on all others), e.g. `split_folds`'
+        ``{"test": (...)}``; default: leave one subject out (each subject its own fold).
     augment_policy : "validated" (default) or "always"
         "always" adds the variants to every fold. "validated" decides fold by
         fold from the training subjects alone: leave one training subject out
@@ -227,7 +292,14 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
     subjects = sorted({s.meta["subject"] for s in sequences})
     if len(subjects) < 2:
         raise ValueError(f"leave-one-subject-out needs at least 2 subjects, got {subjects}")
-    check_locations(sequences, locations_def)
+    if folds is None:
+        check_locations(sequences, locations_def)
+        fold_tests = {str(subj): (subj,) for subj in subjects}
+    else:
+        fold_tests = {str(k): tuple(v) for k, v in folds.items()}
+        unknown = sorted({t for v in fold_tests.values() for t in v} - set(subjects))
+        if unknown or not fold_tests:
+            raise ValueError(f"folds: test subjects {unknown} are not in the data" if unknown else "folds is empty")
     compile_seconds = warm_up(config)
 
     n_seq = len(sequences)
@@ -241,7 +313,7 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
     windows = sequence_windows_all(sequences, config.selection, seq_progress)
     short = [i for i, (w, _) in windows.items() if w.fallback]      # one whole-sequence window each
     dropped = set(short) if short_policy == "drop" else set()
-    if dropped:
+    if dropped and folds is None:
         check_locations([s for i, s in enumerate(sequences) if i not in dropped], locations_def)
     augment = list(augment or [])
     unknown_subjects = sorted({str(a.meta.get("subject")) for a in augment} - set(subjects))
@@ -254,7 +326,7 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
     locations = {}
     train_sizes, added_sizes, fit_times, predict_us = [], [], [], []
     augment_folds: list[dict] = []
-    n_folds_total = len(locations_def) * len(subjects)
+    n_folds_total = len(locations_def) * len(fold_tests)
     fold_no = 0
 
     def run_fold(train_idx, test_idx, aug_idx, activities, fold_seed):
@@ -303,14 +375,14 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
     for li, (loc, activities) in enumerate(locations_def.items()):
         per_fold = []
         cm_total = np.zeros((len(activities), len(activities) + 1), dtype=np.int64)
-        for si, test_subject in enumerate(subjects):
+        for si, (test_subject, tested) in enumerate(fold_tests.items()):
             in_loc = [i for i, s in enumerate(sequences) if s.activity in activities and i not in dropped]
-            train_idx = [i for i in in_loc if sequences[i].meta["subject"] != test_subject]
-            test_idx = [i for i in in_loc if sequences[i].meta["subject"] == test_subject]
+            train_idx = [i for i in in_loc if sequences[i].meta["subject"] not in tested]
+            test_idx = [i for i in in_loc if sequences[i].meta["subject"] in tested]
             if not train_idx or not test_idx:
                 raise ValueError(f"{loc}: subject {test_subject} leaves an empty train or test set")
             aug_idx = [k for k, a in enumerate(augment)
-                       if a.activity in activities and a.meta["subject"] != test_subject]
+                       if a.activity in activities and a.meta["subject"] not in tested]
             fold_seed = int(np.random.SeedSequence([config.seed, li, si]).generate_state(1)[0])
             decision = None
             if aug_idx and augment_policy == "validated" and \
@@ -351,7 +423,7 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
             # each fold (its held-out subject): mean precision / recall over the activities
             "per_subject": {str(subj): {"precision": float(np.mean([f[a][0] for a in activities])),
                                         "recall": float(np.nanmean([f[a][1] for a in activities]))}
-                            for subj, f in zip(subjects, per_fold)},
+                            for subj, f in zip(fold_tests, per_fold)},
         }
 
     short_ids = [sequences[i].meta.get("id", str(i)) for i in short]
@@ -378,6 +450,7 @@ def evaluate_cad60(sequences: Seq[Sequence], config: EvalConfig = EvalConfig(),
         "locations": locations,
         "n_sequences": n_seq,
         "subjects": subjects,
+        "folds": {k: list(v) for k, v in fold_tests.items()},
         "n_features": n_feat,
         "train_examples_mean": float(np.mean(train_sizes)),
         "augment": ({"n_sequences": len(augment), "train_examples_added_mean": float(np.mean(added_sizes)),
@@ -411,6 +484,11 @@ def format_report(result: dict) -> str:
         n_act = len(next(iter(result["locations"].values()))["activities"])
         title = f"Approach {result['approach']} + {name}, {n_act} activities in one problem (per window, leave one " \
                 f"subject out over {len(result['subjects'])} subjects)"
+    elif result.get("protocol") == "split":
+        n_act = len(next(iter(result["locations"].values()))["activities"])
+        n_test = len(result["folds"]["test"])
+        title = f"Approach {result['approach']} + {name}, {n_act} activities in one problem (per window, the " \
+                f"standard split: {len(result['subjects']) - n_test} training, {n_test} test subjects)"
     else:
         title = f"Approach {result['approach']} + {name} on CAD-60 (per window, leave one subject out)"
     lines = [title,
@@ -437,7 +515,7 @@ def format_report(result: dict) -> str:
         lines.append(f"{'':<12} {'average':<22} {lr['precision']:7.2f} {lr['recall']:7.2f}   "
                      f"{fmt(sp[0] if sp else None):>16} {fmt(sp[1] if sp else None)}")
     o = result["overall"]
-    loso = result.get("protocol") == "loso"
+    loso = result.get("protocol") in ("loso", "split")
     so = None if loso else result["seed_figures"]["overall"]      # the seed's figures are per location
     lines += ["-" * 78,
               f"{'Overall average':<35} {o['precision']:7.2f} {o['recall']:7.2f}   "
