@@ -18,6 +18,7 @@ COMMANDS = {
     "robustness": "precision / recall of recognizers against a level of noise, occlusion, drops or viewpoint",
     "stream-eval": "the stream benchmark: per-frame answers, falls and false fall alarms over seeded scenarios",
     "sim2real": "synthetic-only vs real-trained recognizer on CAD-60 subjects 3-4, and a real-vs-synthetic discriminator",
+    "view": "a sequence or a scenario as a Rerun recording (.rrd: 3D skeleton, true / recognised activity, shares, alarms)",
 }
 
 
@@ -87,6 +88,10 @@ def _dispatch(argv=None) -> int:
         from .sim2real import main_sim2real
 
         return main_sim2real(rest)
+    if command == "view":
+        from .view import main_view
+
+        return main_view(rest)
     print(f"harsim: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
     return 2
 
