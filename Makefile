@@ -9,7 +9,7 @@ export NUMBA_CACHE_DIR ?= $(abspath .cache/numba)
 export MPLBACKEND ?= Agg
 export MUJOCO_GL ?= egl
 
-.PHONY: venv run test bench clean
+.PHONY: venv run test bench results clean
 
 venv: $(STAMP)
 
@@ -31,6 +31,10 @@ run: venv
 
 test: venv
 	$(BIN)/python -m pytest -q
+
+# rerun the README's CAD-60 figures and write its table (docs/results.md, docs/results.json)
+results: venv
+	$(BIN)/python -m recognizer.results --data "$(CAD60_DIR)"
 
 bench: venv
 	mkdir -p out

@@ -43,12 +43,17 @@ changed between some of these runs, so only rows of one run compare exactly):
   frames 0.770 / 0.730 (the 144 dynamic context features cost accuracy near
   activity changes, which are 44% of the frames); global context over 150
   frames 0.796 / 0.754; global context 90 + balanced 0.786 / 0.750.
-  Chosen: 160 scenarios, ``context=90``, ``context_mode="global"`` (training
+  Chosen then: 160 scenarios, ``context=90``, ``context_mode="global"`` (training
   53 s from the cached pool, 2 workers); ``train_hop`` 5 on top of it gives
   0.804 / 0.764 but trains in 121 s, so 10 is kept. `frame_scores` of the
   default model on the same 20 scenarios: 0.799 / 0.760 (the offline figure);
   ``harsim stream-eval --split validation --episodes 30 --fall-free-hours 1``:
   frame accuracy 0.792, macro-F1 0.741.
+
+* run F (more training scenarios, everything else as chosen in run E): 160
+  scenarios 0.799 / 0.760, 320 0.814 / 0.781, 640 0.827 / 0.793 (about +1.4
+  points of accuracy per doubling). Chosen: 640 (230,000 windows with their
+  mirrored copies).
 
 `frame_scores` is the small per-frame scoring used to choose the settings on
 VALIDATION seeds (share of frames whose current answer is the true label,
@@ -82,7 +87,7 @@ __all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_
 #: How `default_stream_model` trains (chosen on validation seeds; see the README).
 TRAINING_SETTINGS: dict[str, Any] = {
     "split": "train",
-    "n_scenarios": 160,
+    "n_scenarios": 640,
     "seed_offset": 0,
     "duration_s": 60.0,
     "noise": 1.0,

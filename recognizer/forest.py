@@ -41,8 +41,12 @@ SEED_UNKNOWN_THRESHOLD = 0.45
 #: number of classes (`unknown_threshold_for`).
 AUTO = "auto"
 # Fitting grows trees into arenas of 2n-1 nodes each; trees are grown in
-# batches so that the arenas stay under this many bytes.
-_ARENA_BYTES = 256 * 2**20
+# batches so that the arenas stay under this many bytes (reserved, not touched:
+# a tree writes only the nodes it grows). 1 GiB keeps 7 trees of 230,000
+# windows in flight, so both threads stay busy on the stream model; 256 MiB
+# left one tree per batch there. Trees depend on their seeds only, never on
+# the batch.
+_ARENA_BYTES = 2**30
 
 _PARAM_NAMES = (
     "n_estimators", "max_features", "n_pop", "n_iter", "mutation", "crossover",
