@@ -5,9 +5,10 @@
 Runs `recognizer.evaluate.evaluate_cad60` for every row of the README's CAD-60
 table (seed 0) and the seed sweep (seeds 0..N-1 of three Approach II rows),
 writes every figure to ``docs/results.json``, the tables to ``docs/results.md``,
-and replaces the README's table between the markers ``<!-- results:cad60:begin -->``
-and ``<!-- results:cad60:end -->``, so the README says what this code prints on
-the machine it ran on. ``--check`` writes nothing and exits 1 when the README's
+and replaces the README's tables between the markers ``<!-- results:cad60:begin -->``
+/ ``<!-- results:cad60:end -->`` (seed 0) and ``<!-- results:sweep:begin -->`` /
+``<!-- results:sweep:end -->`` (the seeds), so the README says what this code
+prints on the machine it ran on. ``--check`` writes nothing and exits 1 when the README's
 table differs from a fresh run (its figures drifted from the code).
 """
 
@@ -27,6 +28,7 @@ __all__ = ["ROWS", "SWEEP", "run_rows", "table_markdown", "replace_block", "main
 
 ROOT = Path(__file__).resolve().parent.parent
 BEGIN, END = "<!-- results:cad60:begin -->", "<!-- results:cad60:end -->"
+SWEEP_BEGIN, SWEEP_END = "<!-- results:sweep:begin -->", "<!-- results:sweep:end -->"
 
 
 @dataclass(frozen=True)
@@ -122,13 +124,13 @@ def sweep_markdown(figures: dict) -> str:
     return "\n".join(lines)
 
 
-def replace_block(text: str, block: str, where: str = "README.md") -> str:
-    """``text`` with the part between `BEGIN` and `END` replaced by ``block``."""
-    if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
-        raise ValueError(f"{where}: needs exactly one {BEGIN} ... {END} block")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    return f"{head}{BEGIN}\n{block}\n{END}{tail}"
+def replace_block(text: str, block: str, where: str = "README.md", begin: str = BEGIN, end: str = END) -> str:
+    """``text`` with the part between ``begin`` and ``end`` replaced by ``block``."""
+    if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
+        raise ValueError(f"{where}: needs exactly one {begin} ... {end} block")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}\n{block}\n{end}{tail}"
 
 
 def main(argv=None) -> int:
@@ -147,7 +149,7 @@ def main(argv=None) -> int:
             raise ValueError("--seeds must be >= 1")
         readme = Path(args.readme)
         text = readme.read_text(encoding="utf-8")
-        replace_block(text, "", str(readme))           # the markers are there before any work
+        replace_block(replace_block(text, "", str(readme)), "", str(readme), SWEEP_BEGIN, SWEEP_END)  # markers first
         sequences = read_dataset(args.data)
         t0 = time.perf_counter()
         figures = run_rows(sequences, progress=lambda m: print(m, file=sys.stderr, flush=True))
@@ -156,7 +158,8 @@ def main(argv=None) -> int:
         for key, runs in sweep.items():
             figures[key].update(runs)
         table = table_markdown(figures)
-        new_text = replace_block(text, table, str(readme))
+        new_text = replace_block(replace_block(text, table, str(readme)), sweep_markdown(figures), str(readme),
+                                 SWEEP_BEGIN, SWEEP_END)
         print(table)
         print()
         print(sweep_markdown(figures))

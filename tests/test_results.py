@@ -42,3 +42,6 @@ def test_readme_table_is_the_one_written_from_results_json():
     readme = (ROOT / "README.md").read_text()
     block = readme.split(results.BEGIN, 1)[1].split(results.END, 1)[0].strip()
     assert block == results.table_markdown(figures)
+    sweep = readme.split(results.SWEEP_BEGIN, 1)[1].split(results.SWEEP_END, 1)[0].strip()
+    assert sweep == results.sweep_markdown(figures)
+    assert all(len(figures[k]) >= 2 for k in results.SWEEP)
