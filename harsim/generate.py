@@ -218,9 +218,13 @@ def discover_sources(recipe: Recipe) -> dict[str, list[str]]:
         folders = sorted((d for d in root.iterdir() if d.is_dir() and (
             re.fullmatch(r"data\d+", d.name) or (d / cad60.LABEL_FILE).is_file())),
             key=lambda d: cad60._natural_key(d.name))
+        try:
+            declared = cad60.read_activity_set(root)    # a folder's own activity set (activities.txt)
+        except (OSError, ValueError) as exc:
+            raise GenerateError(f"sources.cad60: {exc}") from None
         for folder in folders:
             try:
-                labels = cad60.read_labels(folder)
+                labels = cad60.read_labels(folder, known=declared)
             except (OSError, ValueError) as exc:
                 raise GenerateError(f"sources.cad60: {exc}") from None
             for seq_id in sorted(labels):

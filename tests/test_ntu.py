@@ -223,3 +223,18 @@ def test_import_ntu_actions_and_split_errors(tmp_path, capsys):
     with pytest.raises(SystemExit):
         recognizer_main(["import-ntu", str(src), "--out", str(tmp_path / "x"), "--actions", "0-3"])
     assert "action numbers lie in 1-120" in capsys.readouterr().err
+
+
+def test_an_ntu_import_is_a_source_of_real_motion_for_harsim(tmp_path):
+    # harsim robustness --data / recipes' sources.cad60 read the folder's own activity set (activities.txt)
+    from harsim.generate import discover_sources
+    from harsim.recipe import load_recipe
+
+    src = _ntu_folder(tmp_path / "ntu", subjects=(1, 2))
+    out = tmp_path / "cad60"
+    assert recognizer_main(["import-ntu", str(src), "--out", str(out), "--quiet"]) == 0
+    root = Path(__file__).resolve().parent.parent
+    recipe = load_recipe(root / "datasets" / "cad60-robustness.toml", cad60=out)
+    found = discover_sources(recipe)
+    assert sorted(found) == ["falling", "hand waving"]
+    assert len(found["hand waving"]) == 4 and found["hand waving"][0].startswith("cad60:P001/")
