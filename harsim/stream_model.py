@@ -52,8 +52,11 @@ changed between some of these runs, so only rows of one run compare exactly):
 
 * run F (more training scenarios, everything else as chosen in run E): 160
   scenarios 0.799 / 0.760, 320 0.814 / 0.781, 640 0.827 / 0.793 (about +1.4
-  points of accuracy per doubling). Chosen: 640 (230,000 windows with their
-  mirrored copies).
+  points of accuracy per doubling). 640 scenarios give 230,000 windows with
+  their mirrored copies, and 100 trees on them a 1.13 GB model file (1.2 GB in
+  memory, over `recognizer.validate.MAX_NPZ_BYTES`), in every process that
+  loads it; 50 trees: 0.822 / 0.787 at half the size. Chosen: 640 scenarios,
+  50 trees.
 
 `frame_scores` is the small per-frame scoring used to choose the settings on
 VALIDATION seeds (share of frames whose current answer is the true label,
@@ -107,7 +110,7 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "context_mode": "global",
     "class_weight": "none",
     "normalize": True,
-    "n_estimators": 100,
+    "n_estimators": 50,
     "unknown_threshold": 0.0,
     "random_state": 20261216,
     "version": 1,
@@ -234,6 +237,11 @@ def default_stream_model(*, directory: str | os.PathLike | None = None, verbose:
                 t0 = time.perf_counter()
                 model = train_stream_model(workers=workers, progress=verbose)
                 model.save(path)
+                from recognizer.validate import MAX_NPZ_BYTES
+
+                if path.stat().st_size > MAX_NPZ_BYTES:     # it could never be read back: retrained every time
+                    raise ValueError(f"{path}: the stream model is {path.stat().st_size} bytes, over the "
+                                     f"{MAX_NPZ_BYTES} bytes a model file may have; use fewer trees or scenarios")
                 if verbose:
                     print(f"harsim: trained the stream recognizer in {time.perf_counter() - t0:.1f} s -> {path}")
         _MEMO[key] = model
