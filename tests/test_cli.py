@@ -125,3 +125,14 @@ def test_evaluate_fps_and_short_policy(tmp_path, capsys):
     assert r["short_policy"] == "drop" and isinstance(r["short_sequences"], list)
     with pytest.raises(SystemExit):
         main(["evaluate", "--data", str(tmp_path / "own"), "--fps", "-3"])
+
+
+def test_python_dash_m_runs_both_command_lines():
+    import subprocess
+    import sys
+
+    for package in ("recognizer", "harsim"):
+        out = subprocess.run([sys.executable, "-m", package, "--version"], capture_output=True, text=True,
+                             timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.startswith(package)

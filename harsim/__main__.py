@@ -1,0 +1,7 @@
+"""``python -m harsim``: the ``harsim`` command line."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
