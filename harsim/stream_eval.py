@@ -97,7 +97,7 @@ import numpy as np
 __all__ = [
     "FallEvent", "StreamScore", "score_stream", "summarize", "alarm_mask", "alarm_events", "answer_names",
     "segments_of", "falls_of", "look_alikes", "fall_types", "fall_free_plans", "episode_plans", "stream_eval",
-    "make_stream_recognizer", "real_data_scores", "plot_timeline", "format_table", "main_stream_eval",
+    "make_stream_recognizer", "default_recognizer", "real_data_scores", "plot_timeline", "format_table", "main_stream_eval",
     "MERGE_S", "FALL_FREE_OFFSET", "LOOK_ALIKE_WEIGHT", "FALLING", "GETTING_UP",
 ]
 
@@ -486,7 +486,7 @@ def _load_fall_detector(kind: str, params: str | None):
     return FallDetector(params)
 
 
-def _default_model():
+def default_recognizer():
     """The default stream recognizer (`harsim.stream_model.default_stream_model` when there),
     else the built-in key-pose one (`harsim.wrappers.default_model`)."""
     try:
@@ -572,7 +572,7 @@ def stream_eval(model=None, *, episodes: int = 200, seed: int | None = None, fal
     used = [p.seed for p in ep_plans] + [p.seed for p in ff_plans]
     split = _check_seeds(used, split)
     if model is None:
-        model, model_name = _default_model()
+        model, model_name = default_recognizer()
     elif isinstance(model, (str, Path)):
         model_name = str(model)
         model = ActivityModel.load(model)

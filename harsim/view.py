@@ -58,6 +58,12 @@ def _rerun():
     return rr
 
 
+def _is_recording(path: Path) -> bool:
+    """Whether ``path`` starts like a Rerun recording (the first bytes only)."""
+    with open(path, "rb") as fh:
+        return fh.read(3) == b"RRF"
+
+
 def _change_events(names: np.ndarray) -> tuple[np.ndarray, list[str]]:
     """Frames where the label changes (the first included) and the new labels."""
     names = np.asarray(names, dtype=object)
@@ -125,10 +131,9 @@ def record(seq: Sequence, out: str | Path, *, track=None, key_poses: np.ndarray 
         for f in falls:
             _text_events(rec, rr, "events/falls", np.array([f.onset]), [f"fall onset ({f.type})"], fps, "WARN")
         if track is not None:
-            from recognizer.stream import code_name
+            from .stream_eval import answer_names
 
-            answers = np.array([code_name(c, track.classes) for c in track.label], dtype=object)
-            idx, names = _change_events(answers)
+            idx, names = _change_events(answer_names(track))
             _text_events(rec, rr, "activity/recognized", idx, [f"recognized: {n}" for n in names], fps)
             shares = np.asarray(track.shares, np.float64)
             for c, name in enumerate(track.classes):
@@ -188,10 +193,9 @@ def main_view(argv=None) -> int:
         if args.dataset is not None and not args.sequence:
             raise ValueError("DATASET needs --sequence ID")
         out = Path(args.out)
-        if out.exists() and not args.force and out.read_bytes()[:3] != b"RRF":
+        if out.exists() and not args.force and not _is_recording(out):
             raise ValueError(f"{out} exists and is not a Rerun recording; --force to overwrite it")
-        rr_check = _rerun()  # fail before any simulation when the SDK is missing
-        del rr_check
+        _rerun()  # fail before any simulation when the SDK is missing
         falls = ()
         if args.scenario is not None:
             from .pool import scenario_pool
@@ -208,10 +212,10 @@ def main_view(argv=None) -> int:
         key_poses = sequence_windows(seq, SelectionConfig(approach=2)).key_poses
         track = None
         if args.recognizer:
-            from .stream_eval import _default_model, make_stream_recognizer
+            from .stream_eval import default_recognizer, make_stream_recognizer
 
             if args.recognizer == "default":
-                model, _ = _default_model()
+                model, _ = default_recognizer()
             else:
                 from recognizer.model import ActivityModel
 

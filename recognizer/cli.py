@@ -292,13 +292,13 @@ def cmd_import_ntu(args) -> int:
     from ._io import check_output
     from .cad60 import write_dataset
     from .evaluate import write_split
-    from .ntu import SPLITS, XSUB_TRAIN_SUBJECTS_60, XSUB_TRAIN_SUBJECTS_120, XVIEW_TRAIN_CAMERAS, read_folder
+    from .ntu import read_folder
 
     check_output(args.out, force=args.force, ours=lambda p: (Path(p) / "activities.txt").is_file(), kind="dir",
                  what="recognizer import-ntu")
     progress = _Progress(not args.quiet)
     try:
-        sequences, empty = read_folder(args.src, actions=args.actions,
+        sequences, empty = read_folder(args.src, actions=args.actions, split=args.split,
                                        progress=lambda k, n: progress("files", k, n))
     finally:
         progress.close()
@@ -309,18 +309,8 @@ def cmd_import_ntu(args) -> int:
         for q in sequences:
             q.meta["subject"] = (f"C{q.meta['camera']:03d}" if args.split == "xview" else f"S{q.meta['setup']:03d}")
     write_dataset(sequences, args.out, strict=False)
-    if args.split:
-        subjects = sorted({q.meta["subject"] for q in sequences})
-        if args.split == "xsub60":
-            train = [s for s in subjects if int(s[1:]) in XSUB_TRAIN_SUBJECTS_60]
-        elif args.split == "xsub120":
-            train = [s for s in subjects if int(s[1:]) in XSUB_TRAIN_SUBJECTS_120]
-        elif args.split == "xview":
-            train = [s for s in subjects if int(s[1:]) in XVIEW_TRAIN_CAMERAS]
-        else:
-            train = [s for s in subjects if int(s[1:]) % 2 == 0]
-        assert args.split in SPLITS
-        write_split(args.out, train)
+    if args.split:      # each subject folder lies on one side of the benchmark (recognizer.ntu.split_of)
+        write_split(args.out, sorted({q.meta["subject"] for q in sequences if q.meta["split"] == "train"}))
     missing = sum(q.meta["missing_frames"] for q in sequences)
     multi = sum(q.meta["bodies"] > 1 for q in sequences)
     print(f"recognizer import-ntu: {len(sequences)} sequences of {len({q.activity for q in sequences})} actions, "
@@ -384,7 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("src", help="folder of NTU RGB+D / NTU RGB+D 120 .skeleton files")
     p.add_argument("--out", required=True, help="CAD-60-layout folder to write (subject folders P001, ...)")
     p.add_argument("--actions", type=_action_list, help="action numbers to keep, e.g. 1-60 or 8,9,43 (default all)")
-    p.add_argument("--split", choices=("xsub60", "xsub120", "xview", "xset"),
+    from .ntu import SPLITS
+
+    p.add_argument("--split", choices=SPLITS,
                    help="write split.txt for the standard benchmark, so recognizer evaluate runs it (xview / xset "
                         "group the sequences by camera / setup instead of performer)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

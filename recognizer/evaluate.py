@@ -159,8 +159,6 @@ def choose_protocol(sequences: Seq[Sequence], protocol: str = "auto",
 def read_split(root) -> tuple[str, ...] | None:
     """The training subjects ``root/split.txt`` declares (one folder name per line, ``#`` comments),
     or None when the folder has no such file."""
-    from pathlib import Path
-
     path = Path(root) / SPLIT_FILE
     if not path.is_file():
         return None
@@ -179,10 +177,8 @@ def read_split(root) -> tuple[str, ...] | None:
     return tuple(names)
 
 
-def write_split(root, train_subjects) -> "Path":
+def write_split(root, train_subjects) -> Path:
     """Write ``root/split.txt`` naming the training subjects (`read_split` reads it)."""
-    from pathlib import Path
-
     from ._io import atomic_write
 
     names = list(dict.fromkeys(str(s) for s in train_subjects))

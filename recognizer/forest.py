@@ -500,11 +500,6 @@ class DEForestClassifier(ClassifierMixin, BaseEstimator):
             )
         return out
 
-    def score(self, X, y, sample_weight=None):
-        """Accuracy of `predict` on (X, y), the unknown answer counting as wrong
-        (scikit-learn's ``accuracy_score``, optionally weighted)."""
-        return super().score(X, y, sample_weight=sample_weight)
-
     # --- persistence -----------------------------------------------------------
 
     def to_arrays(self) -> dict:

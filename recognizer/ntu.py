@@ -255,8 +255,6 @@ def read_skeleton_file(path: str | os.PathLike) -> NtuSkeleton:
     path = Path(path)
     try:
         text = path.read_bytes().decode("ascii")
-    except FileNotFoundError:
-        raise
     except UnicodeDecodeError as e:
         raise NtuFormatError(path, None, f"not a text .skeleton file (byte {e.start} is not ASCII)") from None
     tok = _Tokens(path, text)
