@@ -5,6 +5,8 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CAD60_DIR ?= $(abspath ../shared/data/cad60)
 export CAD60_DIR
+# caches of a checkout stay in it (installed elsewhere: HARSIM_CACHE or the user cache folder)
+export HARSIM_CACHE ?= $(abspath .cache)
 export NUMBA_CACHE_DIR ?= $(abspath .cache/numba)
 export MPLBACKEND ?= Agg
 export MUJOCO_GL ?= egl

@@ -5,7 +5,7 @@ frames: the one tree walk, which `fk_sites` (site positions, for
 `Body.joints_batch`) and `harsim._occlusion_kernels` (geom poses) build on.
 
 The kinematic tree is passed as flat arrays extracted from a compiled
-`mujoco.MjModel` (see `harsim.body._KinematicTree`); the arithmetic follows
+`mujoco.MjModel` (see `harsim.body.KinematicTree`); the arithmetic follows
 MuJoCo's `mj_kinematics` step by step (free joint: position and normalised
 quaternion straight from qpos; otherwise parent frame * body offset, then each
 joint of the body in order, rotating about its anchor), with rotation matrices

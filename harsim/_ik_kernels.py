@@ -1,6 +1,6 @@
 """Numba kernels for inverse kinematics (used by `harsim.retarget`).
 
-The kinematic tree is the flat-array form of `harsim.body._KinematicTree`
+The kinematic tree is the flat-array form of `harsim.body.KinematicTree`
 (see `harsim._fk_kernels.fk_sites`, whose rotation helpers these kernels
 reuse), plus per joint its first velocity index (``jnt_dadr``) and body, per
 site the joints on its path to the root (``chain_start``, ``chain_len``,

@@ -53,68 +53,14 @@ from typing import Any
 
 import numpy as np
 
-from recognizer._io import atomic_savez, atomic_write_json, json_safe
+from recognizer.files import atomic_savez, atomic_write_json, json_safe
 from recognizer.validate import ModelFileError, int_scalar, json_scalar, read_npz, real_array
 
-from .env import ACTIONS, ALERT, RESPONSE_ACTIONS, WAIT, V1Layout, response_for
+from .env import ACTIONS, ALERT, WAIT, ObservationView, response_for
 
 AGENT_FORMAT_VERSION = 2
 SHARE_BINS = (0.15, 0.3, 0.5)  # share bin edges of the tabular state (0.15: the reactive threshold)
 FALLING = "falling"
-
-
-class _View:
-    """Reads a v1 observation: the current answer, decision points, what was answered."""
-
-    def __init__(self, n_classes: int):
-        self.n = int(n_classes)
-        self.L = V1Layout(self.n)
-        self.prev_fall = None
-
-    def reset(self) -> None:
-        self.prev_fall = None
-
-    def check(self, obs: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs)
-        if obs.shape != (self.L.size,):
-            raise ValueError(f"expected an AssistiveRobot-v1 observation of {self.L.size} values for "
-                             f"{self.n} classes, got shape {obs.shape}")
-        return obs
-
-    @staticmethod
-    def fall_state(obs: np.ndarray, L: V1Layout) -> int:
-        return 2 if obs[L.confirmed] >= 0.5 else (1 if obs[L.suspected] >= 0.5 else 0)
-
-    def decision(self, obs: np.ndarray) -> bool:
-        """A decision point: the first frame, a new answer or a change of the fall detector's state."""
-        fall = self.fall_state(obs, self.L)
-        point = self.prev_fall is None or obs[self.L.new] >= 0.5 or fall != self.prev_fall
-        self.prev_fall = fall
-        return bool(point)
-
-    def leading(self, obs: np.ndarray) -> tuple[int, float]:
-        """(class with the largest share or -1 before any answer, its share)."""
-        shares = obs[self.L.shares]
-        if shares.sum() <= 0:
-            return -1, 0.0
-        c = int(np.argmax(shares))
-        return c, float(shares[c])
-
-    #: "recent": any non-wait action of the last ``max_time_s`` counts as answered;
-    #: "answer": only one given since the current answer began. On 30 validation episodes
-    #: the reactive rule returned 2.152 with "recent" and 2.126 with "answer".
-    scope = "recent"
-
-    def last_action(self, obs: np.ndarray) -> int:
-        """The last non-wait action if it counts as answered (see `scope`), else -1: given
-        within ``max_time_s`` (and, for ``scope = "answer"``, since the current answer began)."""
-        one = obs[self.L.last_action]
-        since_action = obs[self.L.since_action]
-        if one.max() < 0.5 or since_action >= 1.0:
-            return -1
-        if self.scope == "answer" and since_action > obs[self.L.since] + 1e-6:
-            return -1
-        return int(RESPONSE_ACTIONS[int(np.argmax(one))])
 
 
 class OracleAgent:
@@ -168,7 +114,7 @@ class ReactiveAgent:
         self.classes = [str(c) for c in classes]
         self.threshold, self.alert_threshold = float(threshold), float(alert_threshold)
         self.actions = np.array([ACTIONS.index(response_for(c)) for c in self.classes], dtype=np.int64)
-        self._view = _View(len(self.classes))
+        self._view = ObservationView(len(self.classes))
         self._alerted = False
 
     def reset(self) -> None:
@@ -241,7 +187,7 @@ class TabularAgent:
         self.N = np.full_like(self.Q, float(prior_count))
         self.prior, self.prior_count, self.min_visits = float(prior), float(prior_count), int(min_visits)
         self.rng = np.random.default_rng(seed)
-        self._view = _View(n)
+        self._view = ObservationView(n)
         self._reactive = ReactiveAgent(self.classes)
         self._set_prior(self.prior)
 
@@ -479,7 +425,6 @@ def evaluate_agent(env, agent, episodes: int, *, seed: int | None = None, sims=N
     for ep in tqdm(range(episodes), desc=f"evaluate {agent.name}", unit="ep", disable=not progress,
                    file=sys.stderr):
         obs, info = _reset(env, seed, sims, ep)
-        fps = float(env.unwrapped.fps)
         agent.reset()
         total, done = 0.0, False
         segment, seg_activity, seg_actions = info["segment"], info["activity"], set()
@@ -586,14 +531,14 @@ def check_agent_target(out, algo: str, *, force: bool = False) -> None:
     meta), an SB3 .zip by the ``<file>.json`` description beside it (its
     ``format``); that description is a target too.
     """
-    from recognizer._io import check_output
+    from recognizer.files import check_output
     from recognizer.outputs import npz_ours
 
     what = "harsim train-agent"
     if algo == "tabular":
         check_output(out, force=force, ours=npz_ours(["format_version", "Q", "N", "meta"]), what=what)
         return
-    from .sb3 import META_FORMAT, _meta_path, _zip_path
+    from .sb3 import META_FORMAT, sb3_meta_path, sb3_zip_path
 
     def described(meta_path) -> bool:
         try:
@@ -602,9 +547,9 @@ def check_agent_target(out, algo: str, *, force: bool = False) -> None:
             return False
         return isinstance(meta, dict) and meta.get("format") == META_FORMAT
 
-    path = _zip_path(out)
-    check_output(path, force=force, ours=lambda p: described(_meta_path(p)), what=what)
-    check_output(_meta_path(path), force=force, ours=described, what=what)
+    path = sb3_zip_path(out)
+    check_output(path, force=force, ours=lambda p: described(sb3_meta_path(p)), what=what)
+    check_output(sb3_meta_path(path), force=force, ours=described, what=what)
 
 
 EVAL_WRITTEN_BY = "harsim evaluate-agent"  # the marker of its --json report
@@ -747,7 +692,7 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
         return 1
     try:
         if args.json:
-            from recognizer._io import check_output
+            from recognizer.files import check_output
             from recognizer.outputs import json_ours
 
             check_output(args.json, force=args.force, ours=json_ours(EVAL_WRITTEN_BY, EVAL_KEYS),

@@ -18,7 +18,7 @@ import os
 import sys
 from pathlib import Path
 
-from recognizer._io import atomic_write_json
+from recognizer.files import atomic_write_json
 from recognizer.cad60 import default_data_dir, read_dataset
 from recognizer.cli import (EVALUATE_KEYS, UNKNOWN_HELP, check_json_target, check_plot_targets, one_line_warnings,
                             unknown_threshold_arg)
@@ -29,6 +29,7 @@ from recognizer.selection import SelectionConfig
 
 from .dataset import read_dataset as read_synthetic
 from .generate import GenerateError, generate
+from .paths import cache_dir
 from .recipe import load_recipe
 
 SYNTHESIZER = "harsim.synth:synthesize_clip"
@@ -45,7 +46,7 @@ def variants(recipe_path: str | os.PathLike, data: Path, *, seed: int | None = N
     if recipe.sources.builtin:
         raise ValueError(f"{recipe_path}: --augment needs a recipe whose only source is CAD-60 "
                          "(sources.builtin = false, sources.cad60 set), like datasets/cad60-augmented.toml")
-    root = Path(cache) if cache else Path(".cache") / "augment"
+    root = Path(cache) if cache else cache_dir("augment")
     out = root / f"{recipe.name}-seed{recipe.seed}-{recipe.fingerprint()[:12]}"
     manifest = generate(recipe, out, SYNTHESIZER, workers=workers, progress=progress)
     if manifest["failures"]:
@@ -106,7 +107,7 @@ def _main_evaluate(argv: list[str] | None = None) -> int:
                     help="validated (default): a fold adds the variants only when leave-one-subject-out among "
                          "its training subjects scores (precision + recall) at least as well with them; always: every fold adds them")
     ap.add_argument("--workers", type=int, default=1, help="processes generating the variants")
-    ap.add_argument("--cache", default=None, help="where variants are kept (default .cache/augment)")
+    ap.add_argument("--cache", default=None, help="where variants are kept (default $HARSIM_CACHE/augment or the user cache folder)")
     ap.add_argument("--json", help="write the augmented result (recognizer evaluate's keys) plus "
                                    "'baseline' and 'change'")
     ap.add_argument("--plots", help="confusion matrices of the augmented run")

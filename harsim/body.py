@@ -38,7 +38,6 @@ import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -46,13 +45,13 @@ import numpy as np
 from recognizer.skeleton import BONES, JOINTS, MIRROR, N_JOINTS
 
 from . import _fk_kernels
+from .paths import MODELS_DIR
 
 __all__ = [
     "BodyShape", "Body", "build_model", "MODELS_DIR", "HUMANOID_XML", "SCENE_XML",
-    "SITE_NAMES", "REF_HEIGHT", "FACTORS", "ROOT_BODY", "BODY_AXES", "mirror_points",
+    "SITE_NAMES", "REF_HEIGHT", "FACTORS", "ROOT_BODY", "BODY_AXES", "mirror_points", "KinematicTree",
 ]
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 HUMANOID_XML = MODELS_DIR / "humanoid.xml"
 SCENE_XML = MODELS_DIR / "scene.xml"
 
@@ -472,7 +471,7 @@ def build_model(shape: BodyShape | None = None, *, scene: bool = False) -> mujoc
 
 
 # --------------------------------------------------------------------------- kinematics
-class _KinematicTree:
+class KinematicTree:
     """Flat arrays of the bodies that carry the 15 sites and their ancestors, for `_fk_kernels`."""
 
     def __init__(self, model: mujoco.MjModel, site_ids: np.ndarray) -> None:
@@ -576,7 +575,7 @@ class Body:
         self.qpos_upper = np.full(self.nq, np.inf)
         self.qpos_lower[self.joint_qpos_adr] = self.joint_ranges[:, 0]
         self.qpos_upper[self.joint_qpos_adr] = self.joint_ranges[:, 1]
-        self._tree = _KinematicTree(m, self.site_ids)
+        self._tree = KinematicTree(m, self.site_ids)
         self._mirror_perm, self._mirror_sign = self._mirror_map()
 
     def __repr__(self) -> str:

@@ -2,29 +2,41 @@
 
 from __future__ import annotations
 
-import argparse
+import importlib
 import sys
+
+from recognizer.cache import first_compile_notice
 
 from . import __version__
 
-COMMANDS = {
-    "generate": "synthesise a dataset from a recipe (datasets/*.toml)",
-    "export": "export a generated dataset to CAD-60 text files or the PySKL pickle layout",
-    "render": "write a preview (MP4 or PNG frames) of a sequence seen from the Kinect camera",
-    "evaluate": "the recognizer's CAD-60 protocol with synthetic variants added to each training fold",
-    "train-agent": "train an agent on harsim/AssistiveRobot-v1: tabular Q-learning, or PPO / DQN (stable-baselines3, extra rl)",
-    "evaluate-agent": "oracle, reactive, learned or SB3 agent: return, fall detection and delay, false alarms over test episodes",
-    "demo": "generate the default dataset, train the recognizer on it and report (what `make run` does)",
-    "robustness": "precision / recall of recognizers against a level of noise, occlusion, drops or viewpoint",
-    "stream-eval": "the stream benchmark: per-frame answers, falls and false fall alarms over seeded scenarios",
-    "sim2real": "synthetic-only vs real-trained recognizer on CAD-60 subjects 3-4, and a real-vs-synthetic discriminator",
-    "view": "a sequence or a scenario as a Rerun recording (.rrd: 3D skeleton, true / recognised activity, shares, alarms)",
+#: name -> (module, entry function, one-line help): the one table the usage text and the dispatch read.
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "generate": ("generate", "main_generate",
+                 "synthesise a dataset from a recipe (a file, or a built-in one by name: smoke, daily-living, ...)"),
+    "export": ("dataset", "main_export", "export a generated dataset to CAD-60 text files or the PySKL pickle layout"),
+    "render": ("render", "main_render", "write a preview (MP4 or PNG frames) of a sequence seen from the Kinect camera"),
+    "evaluate": ("augment", "main_evaluate",
+                 "the recognizer's CAD-60 protocol with synthetic variants added to each training fold"),
+    "train-agent": ("agents", "main_train_agent", "train an agent on harsim/AssistiveRobot-v1: tabular Q-learning, "
+                    "or PPO / DQN (stable-baselines3, extra rl)"),
+    "evaluate-agent": ("agents", "main_evaluate_agent", "oracle, reactive, learned or SB3 agent: return, fall "
+                       "detection and delay, false alarms over test episodes"),
+    "demo": ("demo", "main_demo",
+             "generate the default dataset, train the recognizer on it and report (what `make run` does)"),
+    "robustness": ("robustness", "main_robustness",
+                   "precision / recall of recognizers against a level of noise, occlusion, drops or viewpoint"),
+    "stream-eval": ("stream_eval", "main_stream_eval",
+                    "the stream benchmark: per-frame answers, falls and false fall alarms over seeded scenarios"),
+    "sim2real": ("sim2real", "main_sim2real", "synthetic-only vs real-trained recognizer on CAD-60 subjects 3-4, "
+                 "and a real-vs-synthetic discriminator"),
+    "view": ("view", "main_view", "a sequence or a scenario as a Rerun recording (.rrd: 3D skeleton, true / "
+             "recognised activity, shares, alarms)"),
 }
 
 
 def _usage() -> str:
     lines = [f"usage: harsim <command> [options]   (harsim {__version__})", "", "commands:"]
-    lines += [f"  {name:<15} {text}" for name, text in COMMANDS.items()]
+    lines += [f"  {name:<15} {text}" for name, (_, _, text) in COMMANDS.items()]
     lines += ["", "harsim <command> --help shows a command's options."]
     return "\n".join(lines)
 
@@ -48,50 +60,14 @@ def _dispatch(argv=None) -> int:
         print(f"harsim {__version__}")
         return 0
     command, rest = argv[0], argv[1:]
-    if command == "generate":
-        from .generate import main_generate
-
-        return main_generate(rest)
-    if command == "export":
-        from .dataset import main_export
-
-        return main_export(rest)
-    if command == "render":
-        from .render import main_render
-
-        return main_render(rest)
-    if command == "evaluate":
-        from .augment import main_evaluate
-
-        return main_evaluate(rest)
-    if command == "train-agent":
-        from .agents import main_train_agent
-
-        return main_train_agent(rest)
-    if command == "evaluate-agent":
-        from .agents import main_evaluate_agent
-
-        return main_evaluate_agent(rest)
-    if command == "demo":
-        from .demo import main_demo
-
-        return main_demo(rest)
-    if command == "robustness":
-        from .robustness import main_robustness
-
-        return main_robustness(rest)
-    if command == "stream-eval":
-        from .stream_eval import main_stream_eval
-
-        return main_stream_eval(rest)
-    if command == "sim2real":
-        from .sim2real import main_sim2real
-
-        return main_sim2real(rest)
-    if command == "view":
-        from .view import main_view
-
-        return main_view(rest)
+    if command in COMMANDS:
+        module, function, _ = COMMANDS[command]
+        entry = getattr(importlib.import_module(f"{__package__}.{module}"), function)
+        if not set(rest) & {"-h", "--help"}:
+            notice = first_compile_notice(f"harsim {command}")
+            if notice:
+                print(notice, file=sys.stderr)
+        return entry(rest)
     print(f"harsim: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
     return 2
 

@@ -76,8 +76,7 @@ import os
 import pickle
 import pickletools
 import re
-import tempfile
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -87,7 +86,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from recognizer import cad60
-from recognizer._io import OutputExistsError, check_output
+from recognizer.files import OutputExistsError, atomic_path, atomic_write, check_output
 from recognizer.skeleton import JOINTS, N_JOINTS, J, Sequence
 
 __all__ = [
@@ -350,8 +349,8 @@ def write_part_bytes(folder: str | os.PathLike, sequence_id: str, data: bytes) -
     """
     path = part_path(folder, sequence_id)
     digest = hashlib.sha256(data).hexdigest()
-    _atomic_write_bytes(checksum_path(path), f"{digest}  {path.name}\n".encode("ascii"))
-    _atomic_write_bytes(path, data)
+    atomic_write(checksum_path(path), f"{digest}  {path.name}\n".encode("ascii"))
+    atomic_write(path, data)
     return path
 
 
@@ -522,7 +521,7 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
     entries = []
     part_digests: dict[str, str] = {}
     frames_path = folder / FRAMES_FILE
-    with _atomic_path(frames_path) as tmp:
+    with atomic_path(frames_path) as tmp:
         writer = pq.ParquetWriter(tmp, FRAME_SCHEMA, compression=COMPRESSION,
                                   compression_level=COMPRESSION_LEVEL, use_dictionary=True,
                                   write_statistics=True)
@@ -578,7 +577,7 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
     blank = f'"{_MANIFEST_DIGEST_KEY}": "{_BLANK_DIGEST}"'.encode("ascii")
     head, _, tail = text.rpartition(blank)
     signed = f'"{_MANIFEST_DIGEST_KEY}": "{out[_MANIFEST_DIGEST_KEY]}"'.encode("ascii")
-    _atomic_write_bytes(folder / MANIFEST_FILE, head + signed + tail)
+    atomic_write(folder / MANIFEST_FILE, head + signed + tail)
     return out
 
 
@@ -837,7 +836,7 @@ def export_cad60(data: Iterable[Sequence] | str | os.PathLike, out_dir: str | os
     ------
     DatasetError
         `data` is a damaged or malformed dataset folder.
-    recognizer._io.OutputExistsError
+    recognizer.files.OutputExistsError
         `out_dir` is not empty and not an export (without `force`).
     ValueError
         `out_dir` is a file or below one.
@@ -861,7 +860,7 @@ def export_cad60(data: Iterable[Sequence] | str | os.PathLike, out_dir: str | os
     w.writerow(ID_MAP_HEADER)
     w.writerows(rows)
     # the id map first: a killed export leaves a folder recognised (and cleaned) as ours
-    _atomic_write_bytes(out_dir / ID_MAP_FILE, buf.getvalue().encode("utf-8"))
+    atomic_write(out_dir / ID_MAP_FILE, buf.getvalue().encode("utf-8"))
     # activities outside CAD-60's twelve (falling, waving with arm, ...) are written as they
     # are, and activities.txt declares the set (strict reading checks the labels against it)
     return cad60.write_dataset(renamed, out_dir, strict=False)
@@ -960,7 +959,7 @@ def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | o
     DatasetError
         A damaged dataset folder, repeated sequence ids, a split naming an
         unknown id, or an activity missing from `label_names`.
-    recognizer._io.OutputExistsError
+    recognizer.files.OutputExistsError
         `out_path` exists and is not a previous export (without `force`).
     """
     out_path = check_output(out_path, kind="file", force=force, ours=_is_pyskl_export,
@@ -1003,33 +1002,8 @@ def export_pyskl(data: Iterable[Sequence] | str | os.PathLike, out_path: str | o
             annotations[-1]["keypoint_score"] = seq.confidence.astype(np.float32)[None]
     out = {PYSKL_MARK[0]: PYSKL_MARK[1], "split": split, "annotations": annotations, "label_names": names,
            "graph": {k: (list(v) if isinstance(v, list) else v) for k, v in OPENNI15_GRAPH.items()}}
-    _atomic_write_bytes(Path(out_path), pickle.dumps(out, protocol=4))
+    atomic_write(Path(out_path), pickle.dumps(out, protocol=4))
     return out
-
-
-# --- Atomic files -------------------------------------------------------------------
-@contextlib.contextmanager
-def _atomic_path(path: Path) -> Iterator[str]:
-    """A temporary path beside `path`; renamed over it (after fsync) when the block succeeds."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    with _atomic_path(Path(path)) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
 
 
 def _sha256(path: str | os.PathLike) -> str:
@@ -1038,15 +1012,6 @@ def _sha256(path: str | os.PathLike) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def _read_umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-_UMASK = _read_umask()
 
 
 def main_export(argv: list[str] | None = None) -> int:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recognizer._io import atomic_write_json, check_output
+from recognizer.files import atomic_write_json, check_output
 from recognizer.evaluate import confusion, fold_metrics, plot_confusion
 from recognizer.outputs import json_ours, marked, npz_ours, png_ours
 from recognizer.forest import DEForestClassifier
@@ -27,9 +27,10 @@ from recognizer.skeleton import UNKNOWN
 
 from .dataset import read_dataset
 from .generate import GenerateError, generate
+from .paths import data_path
 from .recipe import load_recipe
 
-DEFAULT_RECIPE = Path(__file__).resolve().parent.parent / "datasets" / "daily-living.toml"
+DEFAULT_RECIPE = data_path("datasets/daily-living.toml")
 WRITTEN_BY = "harsim demo"  # the marker of its report JSON and PNG (recognizer.outputs)
 # keys only the demo's report has (reports written before the written_by marker)
 REPORT_KEYS = ("recipe", "dataset", "train_subjects", "test_subjects", "confusion_png", "generate_seconds")

@@ -110,63 +110,20 @@ from gymnasium import spaces
 
 from recognizer.skeleton import N_JOINTS
 
+from .actions import (ACTIONS, ALERT, ASSIST, FOLLOW, GREET, RESPONSE_ACTIONS, RESPONSES, WAIT,  # noqa: F401
+                      check_action, response_for)
 from .scenario import (FALLING, Scenario, ScenarioCache, SimulatedScenario, Transitions, draw_scenario,
-                       resolve_recipe, CACHE_DIR)
+                       resolve_recipe, scenario_cache_dir)
 
-__all__ = ["ActivityStreamEnv", "AssistiveRobotEnv", "AssistiveRobotV1Env", "V1Layout", "ACTIONS", "RESPONSES",
+__all__ = ["ActivityStreamEnv", "AssistiveRobotEnv", "AssistiveRobotV1Env", "V1Layout", "ObservationView", "ACTIONS", "RESPONSES",
            "RESPONSE_ACTIONS", "Rewards", "response_for", "default_fall_detector", "check_action",
            "check_reset_options", "MIN_FRAMES", "MAX_DURATION_S", "MAX_NOISE"]
-
-#: The robot's responses, in action order.
-ACTIONS: tuple[str, ...] = ("wait", "greet", "follow", "assist", "alert")
-WAIT, GREET, FOLLOW, ASSIST, ALERT = range(len(ACTIONS))
-
-#: The right response per true activity; every other activity: "wait" (see the module docstring).
-RESPONSES: dict[str, str] = {
-    "waving with arm": "greet",
-    "follow me": "follow",
-    "sitting down": "assist",
-    "standing up": "assist",
-    "opening pill container": "assist",
-    FALLING: "alert",
-}
 
 JOINT_LIMIT_M = 10.0
 SCENARIO_FPS = 30.0       # the rate draw_scenario plans at (the env's default)
 MIN_FRAMES = 2            # a step moves from one frame to the next: an episode needs two
 MAX_DURATION_S = 3600.0   # one drawn scenario: 108,000 frames, ~0.1 GB simulated
 MAX_NOISE = 100.0         # factor on the recipe's sensor noise
-
-
-_NP_INTS = frozenset(np.dtype(c).type for c in "bhilqpBHILQP")   # numpy's integer scalar types
-
-
-def check_action(action, n: int = len(ACTIONS)) -> int:
-    """``action`` as an int in ``0..n-1``; anything else raises ValueError naming it.
-
-    Accepted: a Python int, a numpy integer scalar, a 0-d integer array.
-    Refused: bools (Python and numpy), floats (2.0 too), strings, arrays of
-    another shape or dtype, out-of-range values.
-    """
-    if type(action) is int and 0 <= action < n:        # the common cases first: a few hundred ns
-        return action
-    if type(action) in _NP_INTS:
-        a = int(action)
-        if 0 <= a < n:
-            return a
-    value = action
-    if isinstance(value, np.ndarray):
-        if value.ndim != 0 or value.dtype.kind not in "iu":
-            raise ValueError(f"action must be an integer in 0..{n - 1} ({', '.join(ACTIONS[:n])}), got an "
-                             f"array of {value.dtype} with shape {value.shape}: {action!r}")
-        value = value[()]
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"action must be an integer in 0..{n - 1} ({', '.join(ACTIONS[:n])}), got "
-                         f"{action!r} of type {type(action).__name__}")
-    a = int(value)
-    if not 0 <= a < n:
-        raise ValueError(f"action must be in 0..{n - 1} ({', '.join(ACTIONS[:n])}), got {action!r}")
-    return a
 
 
 def _real(name: str, value) -> float:
@@ -229,11 +186,6 @@ def check_reset_options(options: Mapping[str, Any] | None, known=frozenset({"sce
         elif isinstance(sc, (bool, np.bool_)) or not isinstance(sc, (int, np.integer)) or sc < 0:
             raise ValueError(f"options['scenario'] must be a Scenario or a seed int >= 0, got {sc!r}")
     return opts
-
-
-def response_for(activity: str) -> str:
-    """The right response to ``activity`` (`RESPONSES`, else "wait")."""
-    return RESPONSES.get(activity, "wait")
 
 
 @dataclass(frozen=True)
@@ -311,7 +263,7 @@ class ActivityStreamEnv(gym.Env):
         self.n_scenarios = None if n_scenarios is None else int(n_scenarios)
         self.rewards = Rewards() if rewards is None else rewards
         self.cache = cache if cache is not None else ScenarioCache(
-            maxsize=cache_size, directory=CACHE_DIR if disk_cache else None)
+            maxsize=cache_size, directory=scenario_cache_dir() if disk_cache else None)
         self.render_size = (int(render_width), int(render_height))
 
         self.observation_space = spaces.Dict({
@@ -551,7 +503,6 @@ class AssistiveRobotEnv(gym.Env):
 # =====================================================================================================
 
 #: Non-wait actions, in the order of the last-action one-hot of the v1 observation.
-RESPONSE_ACTIONS: tuple[int, ...] = (GREET, FOLLOW, ASSIST, ALERT)
 
 
 @dataclass(frozen=True)
@@ -641,6 +592,61 @@ class _Answers:
         self.names = {int(c): code_name(int(c), classes) for c in np.unique(self.label)}
         for a in (self.label, self.shares, self.new, self.since, self.fall, self.armed):
             a.setflags(write=False)
+
+
+class ObservationView:
+    """Reads a v1 observation: the current answer, decision points, what was answered."""
+
+    def __init__(self, n_classes: int):
+        self.n = int(n_classes)
+        self.L = V1Layout(self.n)
+        self.prev_fall = None
+
+    def reset(self) -> None:
+        self.prev_fall = None
+
+    def check(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs)
+        if obs.shape != (self.L.size,):
+            raise ValueError(f"expected an AssistiveRobot-v1 observation of {self.L.size} values for "
+                             f"{self.n} classes, got shape {obs.shape}")
+        return obs
+
+    @staticmethod
+    def fall_state(obs: np.ndarray, L: V1Layout) -> int:
+        return 2 if obs[L.confirmed] >= 0.5 else (1 if obs[L.suspected] >= 0.5 else 0)
+
+    def decision(self, obs: np.ndarray) -> bool:
+        """A decision point: the first frame, a new answer or a change of the fall detector's state."""
+        fall = self.fall_state(obs, self.L)
+        point = self.prev_fall is None or obs[self.L.new] >= 0.5 or fall != self.prev_fall
+        self.prev_fall = fall
+        return bool(point)
+
+    def leading(self, obs: np.ndarray) -> tuple[int, float]:
+        """(class with the largest share or -1 before any answer, its share)."""
+        shares = obs[self.L.shares]
+        if shares.sum() <= 0:
+            return -1, 0.0
+        c = int(np.argmax(shares))
+        return c, float(shares[c])
+
+    #: "recent": any non-wait action of the last ``max_time_s`` counts as answered;
+    #: "answer": only one given since the current answer began. On 30 validation episodes
+    #: the reactive rule returned 2.152 with "recent" and 2.126 with "answer".
+    scope = "recent"
+
+    def last_action(self, obs: np.ndarray) -> int:
+        """The last non-wait action if it counts as answered (see `scope`), else -1: given
+        within ``max_time_s`` (and, for ``scope = "answer"``, since the current answer began)."""
+        one = obs[self.L.last_action]
+        since_action = obs[self.L.since_action]
+        if one.max() < 0.5 or since_action >= 1.0:
+            return -1
+        if self.scope == "answer" and since_action > obs[self.L.since] + 1e-6:
+            return -1
+        return int(RESPONSE_ACTIONS[int(np.argmax(one))])
+
 
 
 def default_fall_detector():

@@ -65,8 +65,8 @@ from typing import Any
 
 import numpy as np
 
-from recognizer import _fall_kernels as _k
-from recognizer._io import atomic_write_json
+from recognizer.falls import decide_states, estimate_signals
+from recognizer.files import atomic_write_json
 from recognizer.falls import CONFIRMED, SUSPECTED, FallParams, alarm_onsets, real_data_rows
 
 from . import scenario as _scenario
@@ -119,7 +119,7 @@ GRID: dict[str, tuple[float, ...]] = {
 EPISODE_OFFSET = 300_000
 
 
-#: FallParams fields that only the decision uses (`recognizer._fall_kernels.decide`); the others
+#: FallParams fields that only the decision uses (`recognizer.falls.decide_states`); the others
 #: (smoothing, up / floor estimation, calibration) shape the signals.
 DECISION_FIELDS = ("down_height_m", "hysteresis_m", "head_down_m", "lying_axis_deg", "impact_speed_mps",
                    "impact_window_s", "confirm_s", "long_lie_s", "still_speed_mps", "head_floor_m",
@@ -217,14 +217,10 @@ def _signals(P: np.ndarray, st: Stream) -> tuple[np.ndarray, np.ndarray]:
     key = tuple(float(v) for i, v in enumerate(P) if i in _ESTIMATION_INDEX)
     cache = st.__dict__.setdefault("_sig_cache", {})
     if key not in cache:
-        S = _k.new_state()
-        T = len(st.positions)
-        state = np.zeros(T, np.int8)
-        armed = np.zeros(T, np.bool_)
-        sig = np.zeros((T, _k.N_SIGNALS))
-        bad = _k.run(S, P, st.positions, st.confidence, st.fps, state, armed, sig)
-        if bad >= 0:
-            raise ValueError(f"stream of seed {st.seed}: bad input at frame {bad}")
+        try:
+            sig, armed = estimate_signals(P, st.positions, st.confidence, st.fps)
+        except ValueError as exc:
+            raise ValueError(f"stream of seed {st.seed}: {exc}") from None
         cache.clear()
         cache[key] = (sig, armed)
     return cache[key]
@@ -234,9 +230,7 @@ def _run(P: np.ndarray, st: Stream) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame state and armed flags: the cached signals replayed through the decision kernel
     (identical to `recognizer.falls.FallDetector.run`, which runs the same `decide` after the same estimation)."""
     sig, armed = _signals(P, st)
-    state = np.zeros(len(armed), np.int8)
-    _k.decide_run(_k.new_state(), P, sig, armed, st.fps, state)
-    return state, armed
+    return decide_states(P, sig, armed, st.fps), armed
 
 
 def _pct(v: list[float], q: float) -> float | None:
@@ -444,7 +438,7 @@ def _main(argv: SequenceABC[str] | None = None) -> int:
     a = ap.parse_args(argv)
     what = "harsim.fall_fit"
     try:
-        from recognizer._io import check_output  # noqa: PLC0415
+        from recognizer.files import check_output  # noqa: PLC0415
         from recognizer.outputs import json_ours  # noqa: PLC0415
 
         check_output(a.json, force=a.force, ours=json_ours(what, ("params", "look_alikes", "fall_clips",

@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import functools
 import importlib
 import importlib.metadata
@@ -64,16 +63,16 @@ import traceback
 import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence as SequenceABC
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from recognizer._io import OutputExistsError, check_output
+from recognizer.files import OutputExistsError, atomic_write, check_output
 from recognizer.skeleton import Sequence
 
 from . import dataset
+from .jobs import ClipJob, Synthesizer
 from .recipe import Recipe, RecipeError, check_size, load_recipe, size_estimate
 
 __all__ = [
@@ -88,7 +87,6 @@ BUILTIN_CLIPS = "harsim.motions:list_clips"
 RUN_FILE = "run.json"
 LOCK_FILE = ".harsim.lock"
 
-Synthesizer = Callable[["ClipJob", Recipe], Sequence]
 
 
 class GenerateError(RuntimeError):
@@ -104,65 +102,6 @@ class NoSequencesError(GenerateError):
 
 
 # --- Jobs ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ClipJob:
-    """One sequence to synthesize.
-
-    Attributes
-    ----------
-    index : int
-        Position in the job list (0-based); fixes the seed and the row order.
-    sequence_id : str
-        ``<activity-slug>-<subject>-c<clip>`` for built-in clips (``drinking-water-s03-c02``),
-        ``cad60-<subject>-<recording id>-v<variant>`` for CAD-60 variants.
-    activity : str
-        The label of the sequence.
-    subject : str
-        ``s01`` .. ``sNN`` (simulated people) or the CAD-60 subject folder (``data1``).
-    clip : int
-        1-based clip number (built-in) or variant number (CAD-60).
-    source : str
-        ``builtin:<clip name>`` or ``cad60:<subject>/<recording id>`` (relative to
-        ``recipe.sources.cad60``; see `source_path`).
-    seed : int
-        The job's seed (see the module docstring): ``np.random.default_rng(job.seed)``.
-    subject_seed : int
-        Same for every job of one subject: draw the body (height, proportions) from it.
-    """
-
-    index: int
-    sequence_id: str
-    activity: str
-    subject: str
-    clip: int
-    source: str
-    seed: int
-    subject_seed: int
-
-    @property
-    def kind(self) -> str:
-        """``"builtin"`` or ``"cad60"``."""
-        return self.source.split(":", 1)[0]
-
-    @property
-    def source_name(self) -> str:
-        """The part of `source` after ``kind:``."""
-        return self.source.split(":", 1)[1]
-
-    def source_path(self, recipe: Recipe) -> Path | None:
-        """The CAD-60 sequence file of a ``cad60:`` job; None for built-in clips."""
-        if self.kind != "cad60" or recipe.sources.cad60 is None:
-            return None
-        return recipe.sources.cad60 / f"{self.source_name}.txt"
-
-    def rng(self) -> np.random.Generator:
-        """A fresh generator seeded with `seed`."""
-        return np.random.default_rng(self.seed)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
 def _state(seed: int, key: tuple[int, ...]) -> int:
     # SeedSequence(seed, spawn_key=k) is exactly the child that .spawn() would hand out at k.
     ss = np.random.SeedSequence(seed, spawn_key=key)
@@ -473,7 +412,7 @@ def generate(recipe: Recipe, out_dir: str | os.PathLike, synthesize: Synthesizer
 
     Raises
     ------
-    GenerateError, RecipeError, recognizer._io.OutputExistsError
+    GenerateError, RecipeError, recognizer.files.OutputExistsError
         Before any work: bad arguments, synthesizer, sources, a run over the
         recipe's ``[limits]``, or a foreign folder. `NoSequencesError` (a
         GenerateError) when every job failed: nothing is written then.
@@ -620,7 +559,7 @@ def _claim(out: Path, recipe: Recipe, synth_name: str, n_jobs: int) -> None:
         return
     if (out / dataset.PARTS_DIR).is_dir() and any((out / dataset.PARTS_DIR).glob("*.parquet")):
         raise GenerateError(f"{out}: has parts but no {RUN_FILE}; use another --out or delete the folder")
-    dataset._atomic_write_bytes(path, (json.dumps(claim, indent=2) + "\n").encode("utf-8"))
+    atomic_write(path, (json.dumps(claim, indent=2) + "\n").encode("utf-8"))
 
 
 @contextlib.contextmanager
@@ -729,7 +668,7 @@ def _run_ray(jobs: list[ClipJob], recipe: Recipe, synth, workers: int) -> Iterat
 # --- Command line -------------------------------------------------------------------
 def build_parser(prog: str = "harsim generate") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description="Generate a synthetic skeleton dataset from a recipe.")
-    p.add_argument("recipe", metavar="RECIPE", help="recipe file (datasets/*.toml)")
+    p.add_argument("recipe", metavar="RECIPE", help="recipe file, or a built-in recipe by name (smoke, daily-living, ...)")
     p.add_argument("--out", required=True, metavar="DIR", help="dataset folder (resumed if unfinished)")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="parallel workers (default 1)")
     p.add_argument("--engine", choices=("local", "ray"), default="local",

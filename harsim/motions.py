@@ -53,6 +53,7 @@ import numpy as np
 
 from .body import Body, BodyShape, build_model
 from .motion import Motion
+from .paths import CLIPS_DIR
 
 __all__ = [
     "CLIPS_DIR", "ClipError", "Clip", "Keyframe", "Variation", "VariationGroup", "FURNITURE", "FALL_MODES",
@@ -61,7 +62,6 @@ __all__ = [
 ]
 
 #: The shipped clip library.
-CLIPS_DIR = Path(__file__).resolve().parent.parent / "datasets" / "motions"
 
 #: Root offsets a keyframe may set: metres (dx forward, dy to the person's
 #: left, dz up) and degrees (dyaw + = turn left, dpitch + = lean forward,

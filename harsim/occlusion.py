@@ -47,7 +47,7 @@ import mujoco
 import numpy as np
 
 from . import _occlusion_kernels as _k
-from .body import SITE_NAMES, Body, _KinematicTree
+from .body import SITE_NAMES, Body, KinematicTree
 
 __all__ = ["BodyOcclusion", "StaticGeoms", "body_geomgroups", "BODY_CONTYPE", "CONTAIN_TOL", "SUPPORTED_GEOMS"]
 
@@ -95,7 +95,7 @@ def _ray_visible(model: mujoco.MjModel, g: int, geomgroup: np.ndarray | None, fl
     return bool(geomgroup[min(max(int(model.geom_group[g]), 0), 5)])
 
 
-def _tree_body_ids(tree: _KinematicTree, model: mujoco.MjModel, site_ids: np.ndarray) -> np.ndarray:
+def _tree_body_ids(tree: KinematicTree, model: mujoco.MjModel, site_ids: np.ndarray) -> np.ndarray:
     """MuJoCo body id of every body of ``tree`` (whose own numbering is 0 .. nb - 1).
 
     Read off the tree itself: each site's body, then up both parent chains together.
@@ -226,7 +226,7 @@ class BodyOcclusion:
             if (site_ids < 0).any():
                 missing = [n for n, i in zip(SITE_NAMES, site_ids) if i < 0]
                 raise ValueError(f"BodyOcclusion: the model has no sites {missing}")
-            tree = _KinematicTree(model, site_ids)
+            tree = KinematicTree(model, site_ids)
         else:
             raise TypeError(f"BodyOcclusion needs a harsim.body.Body or a mujoco.MjModel, "
                             f"got {type(body_or_model).__name__}")

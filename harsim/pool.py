@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recognizer._io import atomic_savez
+from recognizer.files import atomic_savez
 from recognizer.skeleton import Sequence
 
 from .paths import cache_dir

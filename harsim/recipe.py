@@ -106,6 +106,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .paths import builtin_recipes, recipe_path
+
 __all__ = [
     "Camera", "Clips", "Limits", "Perturb", "Range", "Recipe", "RecipeError", "Sensor", "SizeEstimate",
     "Sources", "Subjects", "check_size", "load_recipe", "parse_recipe", "size_estimate",
@@ -349,8 +351,9 @@ def load_recipe(path: str | os.PathLike, *, cad60: str | os.PathLike | None = No
     Parameters
     ----------
     path : path-like
-        The ``.toml`` file. Relative paths inside it (``sources.cad60``) are
-        resolved against its folder.
+        The ``.toml`` file, or the name of a built-in recipe (``"daily-living"``:
+        `harsim.paths.recipe_path`; an existing file of that name wins).
+        Relative paths inside it (``sources.cad60``) are resolved against its folder.
     cad60 : path-like, optional
         Read the recordings from this CAD-60 folder instead (``sources.cad60``
         replaced before validation, so the file's own folder need not exist).
@@ -366,11 +369,11 @@ def load_recipe(path: str | os.PathLike, *, cad60: str | os.PathLike | None = No
         out of bounds, an empty range, or names a missing folder. The message
         starts with the file name and names the dotted key.
     """
-    path = Path(path)
+    path = recipe_path(path)
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
-        raise RecipeError(f"{path}: recipe file not found") from None
+        raise RecipeError(f"{path}: recipe file not found (built-in recipes: {', '.join(builtin_recipes())})") from None
     except OSError as exc:
         raise RecipeError(f"{path}: cannot read the recipe: {exc}") from None
     try:

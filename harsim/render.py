@@ -517,7 +517,7 @@ def frames_folder_ours(folder: str | os.PathLike, what: str = WRITTEN_BY) -> boo
 
 def check_video_target(path: str | os.PathLike, *, force: bool = False, what: str = WRITTEN_BY) -> Path:
     """Refuse (one line) a video file or PNG folder target that ``what`` did not write, unless ``force``."""
-    from recognizer._io import check_output  # noqa: PLC0415
+    from recognizer.files import check_output  # noqa: PLC0415
     from recognizer.outputs import video_ours  # noqa: PLC0415
 
     folder = _is_folder_target(path)
@@ -548,7 +548,7 @@ def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, fps: floa
     ``free`` box, an AVI ``JUNK`` chunk; players skip both), each PNG frame
     holds a ``written_by`` text chunk. With ``force=False`` an existing target
     (the AVI fallback included) that does not carry the same marker is refused
-    (`recognizer._io.OutputExistsError`) before anything is written.
+    (`recognizer.files.OutputExistsError`) before anything is written.
     """
     fps = float(fps)
     if not (math.isfinite(fps) and fps > 0):
@@ -674,7 +674,7 @@ def build_parser(prog: str = "harsim render") -> argparse.ArgumentParser:
         description="Re-simulate one sequence of a recipe (same seed, so the same skeleton as in the "
                     "dataset) and write a preview: the humanoid seen from the Kinect with the noisy "
                     "skeleton drawn over it, optionally with the depth image.")
-    p.add_argument("recipe", metavar="RECIPE", help="recipe file (datasets/*.toml)")
+    p.add_argument("recipe", metavar="RECIPE", help="recipe file, or a built-in recipe by name (smoke, daily-living, ...)")
     p.add_argument("--list", action="store_true", help="print the recipe's sequence ids and exit")
     p.add_argument("--sequence", metavar="ID", help="sequence id (see --list)")
     p.add_argument("--out", metavar="FILE.mp4|DIR/",

@@ -67,12 +67,13 @@ from typing import Any
 
 import numpy as np
 
-from recognizer._io import atomic_savez as _atomic_savez
+from recognizer.files import atomic_savez as _atomic_savez
 from recognizer.skeleton import BONES, JOINTS, J, N_JOINTS, Sequence
 
 from . import _fk_kernels, _ik_kernels
 from .body import Body, BodyShape
 from .motion import Motion
+from .paths import cache_dir
 from .sensor import CameraPose
 
 __all__ = [
@@ -88,7 +89,6 @@ DEFAULT_CAMERA_HEIGHT = 0.8
 #: A joint is "tracked" for the shape fit above this confidence (OpenNI: 1 tracked, 0.5 inferred).
 TRACKED_ABOVE = 0.5
 
-_REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 class RetargetWarning(UserWarning):
@@ -365,7 +365,7 @@ class IKTree:
 
 
 def _tree_bodies(m, site_ids) -> set[int]:
-    """MuJoCo ids of the bodies of `harsim.body._KinematicTree`: the sites' bodies and their ancestors."""
+    """MuJoCo ids of the bodies of `harsim.body.KinematicTree`: the sites' bodies and their ancestors."""
     needed: set[int] = set()
     for sid in site_ids:
         b = int(m.site_bodyid[sid])
@@ -661,10 +661,8 @@ def _make_settings(options: dict) -> SolverSettings:
 
 # --------------------------------------------------------------------------- cache
 def default_cache_dir() -> Path:
-    """``$HARSIM_CACHE/retarget`` when HARSIM_CACHE is set, else ``.cache/retarget`` in the repository."""
-    env = os.environ.get("HARSIM_CACHE")
-    base = Path(env).expanduser() if env else _REPO_ROOT / ".cache"
-    return base / "retarget"
+    """``harsim.paths.cache_dir("retarget")``: ``$HARSIM_CACHE/retarget`` or the user cache folder's."""
+    return cache_dir("retarget")
 
 
 def cache_key(seq: Sequence, *, camera: CameraPose | None = None, shape: BodyShape | None = None,

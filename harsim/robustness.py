@@ -108,7 +108,7 @@ processes) into ``<cache>/<recipe name>-<fingerprint>`` with the fingerprint of
 the level's recipe after dropping sensor keys equal to their defaults, so a
 level whose recipe equals another's (level 1 of every factor) is generated
 once, and a rerun only reads the datasets back. Default cache:
-``.cache/robustness`` (relative to the working directory).
+``harsim.paths.cache_dir("robustness")`` (``$HARSIM_CACHE/robustness`` or the user cache folder).
 """
 
 from __future__ import annotations
@@ -127,10 +127,12 @@ from typing import Any, Callable, Iterable, Sequence as Seq
 
 import numpy as np
 
-from recognizer._io import atomic_write, check_output
+from recognizer.files import atomic_write, check_output
 from recognizer.cli import UNKNOWN_HELP, unknown_threshold_arg
 from recognizer.outputs import json_ours, marked, png_metadata, png_ours
 
+from . import paths
+from .paths import data_path
 from .recipe import Range, Recipe, RecipeError, load_recipe
 
 __all__ = [
@@ -143,9 +145,8 @@ __all__ = [
 DEFAULT_LEVELS = (0.0, 0.5, 1.0, 2.0, 4.0)
 DEFAULT_MODELS = ("approach1:de-forest", "approach1:random-forest",
                   "approach2:de-forest", "approach2:random-forest")
-DEFAULT_CACHE = Path(".cache") / "robustness"
 #: The recipe of ``--data CAD60_DIR``: each real recording replayed once, as recorded.
-REAL_MOTION_RECIPE = Path(__file__).resolve().parent.parent / "datasets" / "cad60-robustness.toml"
+REAL_MOTION_RECIPE = data_path("datasets/cad60-robustness.toml")
 DEFAULT_UNKNOWN_THRESHOLD = "auto"  # min(0.45, 2 / classes): 1/12 for the 24 of the default recipe, as harsim demo
 TRAIN_LEVEL = 1.0
 CSV_COLUMNS = ("recognizer", "factor", "level", "precision", "recall", "n_windows", "n_sequences",
@@ -301,9 +302,11 @@ def level_recipe(recipe: Recipe, factor: str, level: float) -> Recipe:
 
 
 # --- Datasets -------------------------------------------------------------------------
-def cache_folder(recipe: Recipe, cache_dir: str | os.PathLike = DEFAULT_CACHE) -> Path:
-    """``<cache_dir>/<name>-<first 16 hex digits of the fingerprint>``."""
-    return Path(cache_dir) / f"{recipe.name}-{recipe.fingerprint()[:16]}"
+def cache_folder(recipe: Recipe, cache_dir: str | os.PathLike | None = None) -> Path:
+    """``<cache_dir>/<name>-<first 16 hex digits of the fingerprint>``; default ``cache_dir``:
+    ``harsim.paths.cache_dir("robustness")``."""
+    base = Path(cache_dir) if cache_dir is not None else paths.cache_dir("robustness")
+    return base / f"{recipe.name}-{recipe.fingerprint()[:16]}"
 
 
 def _complete(folder: Path, recipe: Recipe) -> bool:
@@ -325,7 +328,7 @@ def failed_jobs(folder: str | os.PathLike) -> list[dict[str, Any]]:
     return [f for f in failed if isinstance(f, dict)] if isinstance(failed, list) else []
 
 
-def dataset_for(recipe: Recipe, cache_dir: str | os.PathLike = DEFAULT_CACHE, *, workers: int = 1,
+def dataset_for(recipe: Recipe, cache_dir: str | os.PathLike | None = None, *, workers: int = 1,
                 progress: bool = True) -> Path:
     """Generate (or reuse) the dataset of `recipe` in the cache; returns its folder."""
     from .generate import generate  # noqa: PLC0415
@@ -451,7 +454,7 @@ def _summary(y_true: np.ndarray, y_pred: np.ndarray, activities: list[str]) -> d
 def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float] = DEFAULT_LEVELS,
                    models: Iterable[str | Recognizer] | None = None, *,
                    out_dir: str | os.PathLike | None = None,
-                   cache_dir: str | os.PathLike = DEFAULT_CACHE, workers: int = 1,
+                   cache_dir: str | os.PathLike | None = None, workers: int = 1,
                    n_estimators: int = 100, unknown_threshold: float | str = DEFAULT_UNKNOWN_THRESHOLD,
                    progress: bool = True, plot: bool = True, force: bool = False) -> dict[str, Any]:
     """Evaluate recognizers on the recipe's datasets at each level of one factor.
@@ -467,8 +470,9 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
     out_dir : path-like, optional
         Where ``robustness.csv``, ``robustness.png`` and ``robustness.json`` go;
         default ``out/robustness-<factor>``.
-    cache_dir : path-like
-        Generated datasets, one folder per distinct level recipe (`cache_folder`).
+    cache_dir : path-like, optional
+        Generated datasets, one folder per distinct level recipe (`cache_folder`;
+        default ``harsim.paths.cache_dir("robustness")``).
     workers : int
         Generation processes; also the threads of each forest.
     n_estimators : int
@@ -821,8 +825,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--levels", default=",".join(f"{v:g}" for v in DEFAULT_LEVELS), metavar="L,L,...",
                    help="levels, comma-separated (default 0,0.5,1,2,4)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default out/robustness-<factor>)")
-    p.add_argument("--cache", default=str(DEFAULT_CACHE), metavar="DIR",
-                   help=f"generated datasets (default {DEFAULT_CACHE})")
+    p.add_argument("--cache", default=None, metavar="DIR",
+                   help="generated datasets (default $HARSIM_CACHE/robustness or the user cache folder's)")
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="generation processes and forest threads (default 1)")
     p.add_argument("--trees", type=int, default=100, metavar="N", help="trees per forest trained here (default 100)")
@@ -871,7 +875,7 @@ def main_robustness(argv: list[str] | None = None) -> int:
         print(f"harsim robustness: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"harsim robustness: interrupted; finished sequences are kept in {args.cache}: rerun to resume",
+        print(f"harsim robustness: interrupted; finished sequences are kept in {args.cache or paths.cache_dir('robustness')}: rerun to resume",
               file=sys.stderr)
         return 130
     print(format_table(result["rows"]))

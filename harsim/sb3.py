@@ -23,12 +23,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from recognizer._io import atomic_write_json
+from recognizer.files import atomic_write_json
 from recognizer.validate import ModelFileError, ModelFileNotFoundError, read_json_file
 
-__all__ = ["SB3Agent", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE"]
+from .env import AssistiveRobotV1Env, ObservationView
+
+__all__ = ["SB3Agent", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE", "META_FORMAT",
+           "sb3_meta_path", "sb3_zip_path"]
 
 ALGOS = ("ppo", "dqn")
 META_FORMAT = 1
@@ -44,11 +45,13 @@ def require_sb3():
     return stable_baselines3
 
 
-def _meta_path(path: Path) -> Path:
+def sb3_meta_path(path: Path) -> Path:
+    """The JSON description written beside an SB3 agent file (``agent.zip.json``)."""
     return path.with_name(path.name + ".json")
 
 
-def _zip_path(path) -> Path:
+def sb3_zip_path(path) -> Path:
+    """The file SB3 writes for ``path`` (it appends ``.zip`` when missing)."""
     p = Path(path)
     return p if p.suffix == ".zip" else p.with_name(p.name + ".zip")
 
@@ -59,11 +62,9 @@ class SB3Agent:
     name = "sb3"
 
     def __init__(self, model, classes, *, decision_points: bool = True, algo: str = "ppo"):
-        from .agents import _View
-
         self.model, self.classes = model, [str(c) for c in classes]
         self.decision_points, self.algo = bool(decision_points), str(algo)
-        self._view = _View(len(self.classes))
+        self._view = ObservationView(len(self.classes))
 
     def reset(self) -> None:
         self._view.reset()
@@ -110,10 +111,9 @@ def FrameBudget(frames: int, progress: bool = False):
 
 
 def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s: float, seed: int):
-    from .agents import make_env
     from .wrappers import DecisionPoints
 
-    env = make_env(recognizer, duration_s=duration_s, fall_detector=fall_detector, scenarios=sims)
+    env = AssistiveRobotV1Env(model=recognizer, duration_s=duration_s, fall_detector=fall_detector, scenarios=sims)
     if decision_points:
         env = DecisionPoints(env)
     env.reset(seed=seed)
@@ -180,14 +180,14 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
     # steps in the frame budget; the budget callback stops training at the frame budget itself
     fps_step = frames_per_step(venv.envs[0], sims) if decision_points else 1.0
     model.learn(total_timesteps=int(frames / fps_step * 1.5) + 1000, callback=budget)
-    path = _zip_path(out)
+    path = sb3_zip_path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
     env0 = venv.envs[0].unwrapped
     meta = {"format": META_FORMAT, "algo": algo, "classes": [str(c) for c in env0.classes],
             "decision_points": bool(decision_points), "frames": int(budget.frames), "seed": int(seed),
             "scenarios": len(sims), "env": "harsim/AssistiveRobot-v1", "hyper": {k: v for k, v in kw.items()}}
-    atomic_write_json(_meta_path(path), meta)
+    atomic_write_json(sb3_meta_path(path), meta)
     venv.close()
     return path, int(budget.frames)
 
@@ -208,8 +208,8 @@ def load_sb3(path, *, notice: bool = True) -> SB3Agent:
     file raises `recognizer.ModelFileError` (a ValueError) naming it.
     """
     sb3 = require_sb3()
-    path = _zip_path(path)
-    meta_path = _meta_path(path)
+    path = sb3_zip_path(path)
+    meta_path = sb3_meta_path(path)
     if not path.is_file():
         raise ModelFileNotFoundError(path, "no such SB3 agent file")
     meta = read_json_file(meta_path, what="SB3 agent description")

@@ -133,21 +133,19 @@ from recognizer.skeleton import Sequence
 from . import motions, perturb, physics, synth
 from .motion import Motion
 from .occlusion import StaticGeoms
+from .paths import cache_dir, data_path
 from .recipe import Recipe, load_recipe, parse_recipe
 from .sensor import CameraPose, KinectConfig
 
 __all__ = [
     "resolve_recipe", "json_default",
     "Segment", "Scenario", "Furniture", "Transitions", "SimulatedScenario", "ScenarioCache", "draw_scenario",
-    "simulate", "simulate_cached", "catalogue", "blend_frames", "DEFAULT_RECIPE", "CACHE_DIR", "WALKING",
+    "simulate", "simulate_cached", "catalogue", "blend_frames", "DEFAULT_RECIPE", "scenario_cache_dir", "WALKING",
     "FALLING", "SITTING_DOWN", "STANDING_UP", "LYING_DOWN", "GETTING_UP", "LOOK_ALIKES", "SEATS", "SIM_VERSION",
 ]
 
-ROOT = Path(__file__).resolve().parent.parent
 #: The settings a scenario is simulated with by default.
-DEFAULT_RECIPE = ROOT / "datasets" / "daily-living.toml"
-#: Where `ScenarioCache` keeps simulated scenarios on disk (when asked to).
-CACHE_DIR = ROOT / ".cache" / "scenarios"
+DEFAULT_RECIPE = data_path("datasets/daily-living.toml")
 #: Bumped whenever `simulate` changes what it produces (invalidates disk caches).
 #: 2: furniture in the plan (physics, ray casts), more falls, getting up, look-alikes.
 SIM_VERSION = 2
@@ -1242,7 +1240,7 @@ class ScenarioCache:
     maxsize : int, default=16
         Scenarios kept in memory (a 60 s scenario is about 1.2 MB).
     directory : path, optional
-        Also keep them as .npz files there (e.g. `CACHE_DIR`); a file is
+        Also keep them as .npz files there (e.g. `scenario_cache_dir`); a file is
         written atomically and read back when the memory misses. The key holds
         `SIM_VERSION`, so files of an older simulation are never used.
 
@@ -1325,12 +1323,17 @@ _CACHE = ScenarioCache()
 _DISK_CACHE: ScenarioCache | None = None
 
 
+def scenario_cache_dir() -> Path:
+    """Where `ScenarioCache` keeps simulated scenarios on disk when asked to: ``harsim.paths.cache_dir("scenarios")``."""
+    return cache_dir("scenarios")
+
+
 def simulate_cached(scenario: Scenario, recipe_or_settings=None, *, noise: float = 1.0,
                     disk: bool = False) -> SimulatedScenario:
-    """`simulate` through the process-wide `ScenarioCache` (and `CACHE_DIR` with ``disk=True``)."""
+    """`simulate` through the process-wide `ScenarioCache` (and `scenario_cache_dir` with ``disk=True``)."""
     global _DISK_CACHE
     if disk:
         if _DISK_CACHE is None:
-            _DISK_CACHE = ScenarioCache(directory=CACHE_DIR)
+            _DISK_CACHE = ScenarioCache(directory=scenario_cache_dir())
         return _DISK_CACHE.get(scenario, recipe_or_settings, noise=noise)
     return _CACHE.get(scenario, recipe_or_settings, noise=noise)

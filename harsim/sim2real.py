@@ -60,7 +60,7 @@ from recognizer.cad60 import ACTIVITIES, SHORT_NAMES
 from recognizer.selection import SelectionConfig, feature_names, n_features, sequence_windows
 from recognizer.skeleton import J, Sequence
 
-from .paths import ROOT, cache_dir
+from .paths import cache_dir, data_path
 from .recipe import Recipe, load_recipe
 
 __all__ = [
@@ -71,7 +71,7 @@ __all__ = [
 ]
 
 WRITTEN_BY = "harsim sim2real"  # the marker of its JSON (recognizer.outputs)
-DEFAULT_RECIPE = ROOT / "datasets" / "sim2real.toml"
+DEFAULT_RECIPE = data_path("datasets/sim2real.toml")
 REAL_TRAIN = ("data1", "data2")  # the real reference's training subjects, and the tuning subjects
 REAL_TEST = ("data3", "data4")   # where every figure is measured
 CLASSIFIERS = ("de-forest", "rf")
@@ -553,7 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="how many of the forest seeds the discriminator is also run with (default 1: seed 0; "
                          "one run costs about 45 s on 2 cores)")
     ap.add_argument("--workers", type=int, default=1, help="generation processes and forest threads")
-    ap.add_argument("--cache", default=None, help="where the synthetic dataset is kept (default .cache/sim2real)")
+    ap.add_argument("--cache", default=None, help="where the synthetic dataset is kept (default $HARSIM_CACHE/sim2real or the user cache folder)")
     ap.add_argument("--json", required=True, help="write the figures here (JSON)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--force", action="store_true", help="overwrite --json even if harsim sim2real did not write it")
@@ -568,7 +568,7 @@ def main_sim2real(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None = None) -> int:
-    from recognizer._io import atomic_write_json, check_output, json_safe  # noqa: PLC0415
+    from recognizer.files import atomic_write_json, check_output, json_safe  # noqa: PLC0415
     from recognizer.cad60 import read_dataset  # noqa: PLC0415
     from recognizer.outputs import json_ours, marked  # noqa: PLC0415
 

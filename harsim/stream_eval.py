@@ -799,7 +799,7 @@ def _main_stream_eval(argv: list[str] | None = None) -> int:
     if args.plot is not None and not 0 <= args.plot_episode < args.episodes:
         ap.error(f"--plot-episode must be in 0..{args.episodes - 1}")
     try:
-        from recognizer._io import check_output
+        from recognizer.files import check_output
         from recognizer.outputs import json_ours, png_ours
 
         if args.json:
@@ -826,7 +826,7 @@ def _main_stream_eval(argv: list[str] | None = None) -> int:
         return 2
     print(format_table(result))
     if args.json:
-        from recognizer._io import atomic_write_json, json_safe
+        from recognizer.files import atomic_write_json, json_safe
         from recognizer.outputs import marked
 
         atomic_write_json(args.json, marked(json_safe(result), WRITTEN_BY))

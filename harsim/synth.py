@@ -1,7 +1,7 @@
 """One clip of a dataset, end to end: source motion -> perturbation -> physics -> Kinect.
 
 `synthesize_clip(job, recipe)` is the synthesizer `harsim generate` runs for
-each job (`harsim.generate.ClipJob`); `simulate_clip` runs the same steps and
+each job (`harsim.jobs.ClipJob`); `simulate_clip` runs the same steps and
 also returns the motion, the body and the camera (what `harsim render` draws):
 
 1. the motion: a built-in clip played by `harsim.motions.play` on the
@@ -38,7 +38,7 @@ from recognizer.skeleton import J, Sequence
 
 from . import motions, perturb, physics
 from .body import Body, BodyShape
-from .generate import ClipJob
+from .jobs import ClipJob
 from .motion import Motion
 from .recipe import Recipe
 from .occlusion import BodyOcclusion, StaticGeoms

@@ -299,7 +299,7 @@ class ActivityStreamVectorEnv(VectorEnv):
 
             n_sc = kwargs.get("n_scenarios")
             size = max(int(cache_size), 2 * self.num_envs, min(int(n_sc or 0), _MAX_SHARED_CACHE))
-            cache = ScenarioCache(maxsize=size, directory=_scenario.CACHE_DIR if disk_cache else None)
+            cache = ScenarioCache(maxsize=size, directory=_scenario.scenario_cache_dir() if disk_cache else None)
         self.cache = cache
         self.envs = [self._make_single(render_mode=render_mode, cache=cache, **kwargs)
                      for _ in range(self.num_envs)]

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from recognizer.files import atomic_path
 from recognizer.skeleton import BONES, JOINTS, Sequence
 
 __all__ = ["confidence_colors", "record", "load_sequence", "main_view"]
@@ -93,15 +94,13 @@ def record(seq: Sequence, out: str | Path, *, track=None, key_poses: np.ndarray 
     out = Path(out)
     if out.suffix != ".rrd":
         raise ValueError(f"--out {out}: a Rerun recording ends in .rrd")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
     T = seq.n_frames
     fps = float(seq.fps)
     frames = np.arange(T, dtype=np.int64)
     times = [rr.TimeColumn("frame", sequence=frames), rr.TimeColumn("time", duration=frames / fps)]
     rec = rr.RecordingStream(application_id="harsim", send_properties=False)
-    try:
-        rec.save(str(tmp))
+    with atomic_path(out) as tmp:     # a failed run leaves no half-written recording
+        rec.save(tmp)
         rec.log("world", rr.ViewCoordinates.RUF, static=True)
         fovy = math.radians(43.0)
         rec.log("world/kinect", rr.Pinhole(fov_y=fovy, aspect_ratio=640 / 480, camera_xyz=rr.ViewCoordinates.RUF,
@@ -145,10 +144,6 @@ def record(seq: Sequence, out: str | Path, *, track=None, key_poses: np.ndarray 
                 _text_events(rec, rr, "events/alarms", on, [text] * len(on), fps, level)
         rec.flush()
         rec.disconnect()
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    tmp.replace(out)
     return out
 
 

@@ -27,7 +27,7 @@ is then an index. ``precompute=False`` pushes each frame as it comes.
 
 The model: an `ActivityModel`, a path to a saved one, or None for
 `default_model` (trained once from the built-in clips and cached under
-.cache/models).
+``harsim.paths.cache_dir("models")``).
 """
 
 from __future__ import annotations
@@ -52,12 +52,11 @@ from recognizer.model import ActivityModel
 from recognizer.skeleton import UNKNOWN
 from recognizer.validate import ModelFileError, ModelFileNotFoundError
 
-from .paths import file_lock
+from .actions import WAIT
+from .paths import cache_dir, data_path, file_lock
 
-__all__ = ["RecognizerObservation", "DecisionPoints", "default_model", "resolve_model", "MODEL_DIR", "TRAINING_SETTINGS"]
+__all__ = ["RecognizerObservation", "DecisionPoints", "default_model", "resolve_model", "model_dir", "TRAINING_SETTINGS"]
 
-ROOT = Path(__file__).resolve().parent.parent
-MODEL_DIR = ROOT / ".cache" / "models"
 #: How `default_model` trains: a daily-living draw of the built-in clips (6 subjects x 2 clips per
 #: activity, 6-10 s each: 240 clips), Approach II with the causal selection (so the online answers
 #: equal the offline ones), the seed's DE forest with the demo's unknown threshold.
@@ -83,6 +82,11 @@ def _settings_key(settings: dict[str, Any]) -> str:
 
 
 
+def model_dir() -> Path:
+    """Where `default_model` keeps its trained models: ``harsim.paths.cache_dir("models")``."""
+    return cache_dir("models")
+
+
 def train_default_model(settings: dict[str, Any] | None = None) -> ActivityModel:
     """Train the default model from the built-in clips (deterministic; ~10 s on one core)."""
     from recognizer.forest import DEForestClassifier
@@ -93,7 +97,7 @@ def train_default_model(settings: dict[str, Any] | None = None) -> ActivityModel
     from .synth import synthesize_clip
 
     s = dict(TRAINING_SETTINGS if settings is None else settings)
-    base = load_recipe(ROOT / s["recipe"]).to_dict()
+    base = load_recipe(data_path(s["recipe"])).to_dict()
     base["subjects"]["count"] = int(s["subjects"])
     base["clips"] = {"per_activity": int(s["per_activity"]), "duration_s": list(s["duration_s"])}
     recipe = parse_recipe(base, source=f"default model ({s['recipe']})")
@@ -108,10 +112,10 @@ def default_model(*, directory: str | os.PathLike | None = None, verbose: bool =
     """The recognizer trained from the built-in clips (`TRAINING_SETTINGS`), cached on disk.
 
     The first call trains it (about 10 s: 240 clips synthesised, then the
-    forest) and saves it to ``.cache/models/default-<settings hash>.npz``;
+    forest) and saves it to ``model_dir() / "default-<settings hash>.npz"``;
     later calls (and other processes) load that file (well under a second).
     """
-    folder = MODEL_DIR if directory is None else Path(directory)
+    folder = model_dir() if directory is None else Path(directory)
     path = folder / f"default-{_settings_key(TRAINING_SETTINGS)}.npz"
     key = str(path)
     with _MEMO_LOCK:
@@ -336,8 +340,6 @@ class DecisionPoints(gym.Wrapper):
         return obs, info
 
     def step(self, action):
-        from .env import WAIT
-
         total, frames, a = 0.0, 0, action
         fps = float(getattr(self.env.unwrapped, "fps", 30.0))
         limit = math.inf if self.max_wait_s is None else self.max_wait_s * fps

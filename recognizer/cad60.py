@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write as _atomic_write
+from .files import atomic_write as _atomic_write
 from .skeleton import JOINTS, N_JOINTS, Sequence
 
 __all__ = [

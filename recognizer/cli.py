@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
+from .cache import first_compile_notice
 
 
 def _e_min(text: str):
@@ -100,7 +101,7 @@ EVALUATE_KEYS = ("approach", "classifier", "locations", "metric_unit", "overall"
 
 
 def _write_json(obj, path: str, what: str) -> None:
-    from ._io import atomic_write_json
+    from .files import atomic_write_json
     from .outputs import marked
 
     atomic_write_json(path, marked(obj, what))
@@ -118,7 +119,7 @@ def check_plot_targets(folder, files, what: str, force: bool) -> None:
 
     Other files in the folder are left alone, so they do not block the command.
     """
-    from ._io import check_output
+    from .files import check_output
     from .outputs import png_ours
 
     check_output(folder, force=True, kind="dir", what=what)
@@ -183,7 +184,7 @@ def cmd_evaluate(args) -> int:
 def cmd_train(args) -> int:
     from .cad60 import read_dataset
     from .forest import DEForestClassifier
-    from ._io import check_output
+    from .files import check_output
     from .model import ActivityModel
     from .outputs import npz_ours
 
@@ -289,7 +290,7 @@ def _action_list(text: str) -> list[int]:
 
 
 def cmd_import_ntu(args) -> int:
-    from ._io import check_output
+    from .files import check_output
     from .cad60 import write_dataset
     from .evaluate import write_split
     from .ntu import read_folder
@@ -420,6 +421,9 @@ def one_line_warnings(prog: str):
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     prog = f"recognizer {args.command}"
+    notice = first_compile_notice(prog)
+    if notice:
+        print(notice, file=sys.stderr)
     try:
         with one_line_warnings(prog):
             return args.func(args)

@@ -179,7 +179,7 @@ def read_split(root) -> tuple[str, ...] | None:
 
 def write_split(root, train_subjects) -> Path:
     """Write ``root/split.txt`` naming the training subjects (`read_split` reads it)."""
-    from ._io import atomic_write
+    from .files import atomic_write
 
     names = list(dict.fromkeys(str(s) for s in train_subjects))
     text = "# training subjects of the standard split; every other subject is tested\n" + "".join(

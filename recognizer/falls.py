@@ -65,12 +65,12 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from . import _fall_kernels as _k
-from ._io import atomic_write_json
+from .files import atomic_write_json
 from .skeleton import N_JOINTS, Sequence
 from .validate import ModelFileError, read_json_file
 
 __all__ = ["FallParams", "FallDetector", "FallTrack", "RealDataCheck", "alarm_onsets", "real_data_check",
-           "real_data_rows",
+           "real_data_rows", "estimate_signals", "decide_states", "N_SIGNALS",
            "NOTHING", "SUSPECTED", "CONFIRMED"]
 
 NOTHING, SUSPECTED, CONFIRMED = 0, 1, 2
@@ -359,6 +359,61 @@ class FallDetector:
         return FallTrack(state, armed, sig[:, _k.SIG_HEAD], sig[:, _k.SIG_TORSO], sig[:, _k.SIG_VSPEED],
                          sig[:, _k.SIG_AXIS], sig[:, _k.SIG_SPEED], sig[:, _k.SIG_FLOOR], fps,
                          sig[:, _k.SIG_HVSPEED])
+
+
+#: Columns of `estimate_signals`'s signal array (head and trunk height, vertical speeds, body axis, ...).
+N_SIGNALS = _k.N_SIGNALS
+
+
+def _param_vector(params: FallParams | np.ndarray) -> np.ndarray:
+    if isinstance(params, FallParams):
+        return params.to_array()
+    P = np.ascontiguousarray(params, dtype=np.float64)
+    if P.shape != (_k.N_PARAMS,) or not np.isfinite(P).all():
+        raise ValueError(f"fall parameters: expected a FallParams or {_k.N_PARAMS} finite numbers "
+                         f"(FallParams.to_array()), got shape {P.shape}")
+    return P
+
+
+def estimate_signals(params: FallParams | np.ndarray, positions: np.ndarray, confidence: np.ndarray,
+                     fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """The detector's estimation over a whole stream, from a reset state: the per-frame signals
+    (T, `N_SIGNALS`) and armed flags (T,) that its decision reads. With `decide_states` this is
+    `FallDetector.run` in two halves, so that a fit of the decision thresholds replays cached
+    signals (`harsim.fall_fit`). Input is checked as `FallDetector.run` checks it."""
+    P = _param_vector(params)
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    conf = np.ascontiguousarray(confidence, dtype=np.float64)
+    if pos.ndim != 3 or pos.shape[1:] != (N_JOINTS, 3) or conf.shape != pos.shape[:2]:
+        raise ValueError(f"estimate_signals: positions (T, {N_JOINTS}, 3) and confidence (T, {N_JOINTS}) expected, "
+                         f"got {pos.shape} and {conf.shape}")
+    fps = float(fps)
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"estimate_signals: fps must be positive, got {fps!r}")
+    T = pos.shape[0]
+    state = np.zeros(T, np.int8)
+    armed = np.zeros(T, np.bool_)
+    sig = np.zeros((T, _k.N_SIGNALS))
+    bad = _k.run(_k.new_state(), P, pos, conf, fps, state, armed, sig)
+    if bad >= 0:
+        what = "positions are not finite" if not np.isfinite(pos[bad]).all() else "confidence must lie in [0, 1]"
+        raise ValueError(f"estimate_signals: frame {bad}: {what}")
+    return sig, armed
+
+
+def decide_states(params: FallParams | np.ndarray, signals: np.ndarray, armed: np.ndarray, fps: float) -> np.ndarray:
+    """The detector's per-frame state (0 nothing, 1 suspected, 2 confirmed) from the signals and armed
+    flags of `estimate_signals`, from a reset state (identical to `FallDetector.run`'s states when
+    the signals were estimated with the same estimation parameters)."""
+    P = _param_vector(params)
+    sig = np.ascontiguousarray(signals, dtype=np.float64)
+    arm = np.ascontiguousarray(armed, dtype=np.bool_)
+    if sig.ndim != 2 or sig.shape[1] != _k.N_SIGNALS or arm.shape != sig.shape[:1]:
+        raise ValueError(f"decide_states: signals (T, {_k.N_SIGNALS}) and armed flags (T,) expected, "
+                         f"got {sig.shape} and {arm.shape}")
+    state = np.zeros(len(arm), np.int8)
+    _k.decide_run(_k.new_state(), P, sig, arm, float(fps), state)
+    return state
 
 
 class RealDataCheck(NamedTuple):

@@ -24,7 +24,7 @@ from sklearn.utils.multiclass import check_classification_targets
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from . import _forest_kernels as _k
-from ._io import atomic_write
+from .files import atomic_write
 from .skeleton import UNKNOWN
 from .validate import FOREST_KEYS, FOREST_OPTIONAL_KEYS, FOREST_SCALARS, ModelFileError, check_forest_arrays, read_npz
 

@@ -17,7 +17,7 @@ from typing import Iterable
 
 import numpy as np
 
-from ._io import atomic_savez
+from .files import atomic_savez
 from .features import MinMaxNormalizer
 from .forest import AUTO, DEForestClassifier, resolve_unknown_threshold
 from .selection import (SelectionConfig, StreamConfig, Windows, n_features, sequence_sliding_windows,

@@ -1,6 +1,6 @@
 """Recognising the project's own output files, so a command rewrites what it wrote and nothing else.
 
-Every command that writes checks each target with `recognizer._io.check_output`
+Every command that writes checks each target with `recognizer.files.check_output`
 before its long work starts: a target that exists is refused unless it was
 written by the same command (or ``--force`` is given). "Written by" is read
 from the file itself, never from its name alone:
@@ -73,8 +73,8 @@ def json_ours(what: str, legacy_keys: Iterable[str] = (), legacy_without: Iterab
 
 def check_report(path, what: str, *, force: bool = False, legacy_keys: Iterable[str] = (),
                  legacy_without: Iterable[str] = ()) -> Path:
-    """`recognizer._io.check_output` for a JSON report written by ``what`` (its marker or ``legacy_keys``)."""
-    from ._io import check_output
+    """`recognizer.files.check_output` for a JSON report written by ``what`` (its marker or ``legacy_keys``)."""
+    from .files import check_output
 
     return check_output(path, force=force, ours=json_ours(what, legacy_keys, legacy_without), kind="file",
                         what=what)
@@ -82,7 +82,7 @@ def check_report(path, what: str, *, force: bool = False, legacy_keys: Iterable[
 
 def write_report(path, obj: dict, what: str) -> Path:
     """``obj`` marked as written by ``what``, as indented JSON, atomically."""
-    from ._io import atomic_write_json
+    from .files import atomic_write_json
 
     return atomic_write_json(path, marked(obj, what))
 

@@ -36,7 +36,8 @@ _THIGHS = ((J["L_HIP"], J["L_KNEE"]), (J["R_HIP"], J["R_KNEE"]))
 _SHANKS = ((J["L_KNEE"], J["L_FOOT"]), (J["R_KNEE"], J["R_FOOT"]))
 
 
-def _check_positions(positions: np.ndarray) -> np.ndarray:
+def check_positions(positions: np.ndarray) -> np.ndarray:
+    """``positions`` as a float64 array, or ValueError when its shape is not (T, 15, 3)."""
     P = np.asarray(positions, dtype=np.float64)
     if P.ndim != 3 or P.shape[1:] != (N_JOINTS, 3):
         raise ValueError(f"positions must have shape (T, {N_JOINTS}, 3), got {P.shape}")
@@ -80,7 +81,7 @@ def fill_untracked(positions: np.ndarray, confidence: np.ndarray, *, causal: boo
     -------
     (T, 15, 3) float64 array, a new array.
     """
-    P = _check_positions(positions)
+    P = check_positions(positions)
     T = P.shape[0]
     ok = _check_confidence(confidence, T) > 0
     out = P.copy()
@@ -120,7 +121,7 @@ def fill_untracked(positions: np.ndarray, confidence: np.ndarray, *, causal: boo
 
 def translate(positions: np.ndarray, origin: int = TORSO) -> np.ndarray:
     """Eq. 3.1: C_j^t = P_j^t - P*, with P* the joint ``origin`` of the same frame."""
-    P = _check_positions(positions)
+    P = check_positions(positions)
     return P - P[:, origin:origin + 1, :]
 
 
@@ -152,7 +153,7 @@ def subject_height(positions: np.ndarray, confidence: np.ndarray | None = None) 
         If the estimate is not a positive finite number (e.g. every joint at the
         same point in every frame).
     """
-    P = _check_positions(positions)
+    P = check_positions(positions)
     T = P.shape[0]
     if T == 0:
         raise ValueError("subject_height: empty sequence")
@@ -203,7 +204,7 @@ def calibration_heights(positions: np.ndarray, confidence: np.ndarray | None = N
     taken from ``raw`` (the positions as recorded, default ``positions``), as
     `preprocess` does for a whole sequence.
     """
-    P = _check_positions(positions)
+    P = check_positions(positions)
     T = P.shape[0]
     if T == 0:
         raise ValueError("calibration_heights: empty sequence")
@@ -211,7 +212,7 @@ def calibration_heights(positions: np.ndarray, confidence: np.ndarray | None = N
     if n_cal < 1:
         raise ValueError(f"calibration_frames must be >= 1, got {calibration_frames!r}")
     C = None if confidence is None else _check_confidence(confidence, T)
-    R = P if raw is None else _check_positions(raw)
+    R = P if raw is None else check_positions(raw)
     n = min(T, n_cal)
     h = np.empty(T)
     for k in range(n):
@@ -222,7 +223,7 @@ def calibration_heights(positions: np.ndarray, confidence: np.ndarray | None = N
 
 def normalize(positions: np.ndarray, height) -> np.ndarray:
     """Eq. 3.2: N_j^t = C_j^t / h; ``height`` a number, or one per frame (T,)."""
-    P = _check_positions(positions)
+    P = check_positions(positions)
     if np.ndim(height) == 1:
         h = np.asarray(height, dtype=np.float64)
         if h.shape != (P.shape[0],) or not (np.isfinite(h).all() and (h > 0).all()):
@@ -252,7 +253,7 @@ def torso_normals(positions: np.ndarray) -> np.ndarray:
     one, hips below the torso) this points to +z, i.e. along e_perp, so the
     rotation of a person facing the camera is near the identity.
     """
-    P = _check_positions(positions)
+    P = check_positions(positions)
     t = P[:, TORSO]
     return np.cross(P[:, J["L_HIP"]] - t, P[:, J["R_HIP"]] - t)
 
@@ -277,7 +278,7 @@ def torso_rotations(positions: np.ndarray, confidence: np.ndarray | None = None,
     * pi antiparallel to e (axis undefined): 180 degrees about y, diag(-1, 1, -1).
     Output is always finite, orthonormal with determinant +1.
     """
-    P = _check_positions(positions)
+    P = check_positions(positions)
     T = P.shape[0]
     e = np.asarray(e_perp, dtype=np.float64)
     e = e / np.linalg.norm(e)
@@ -327,7 +328,7 @@ def _half_turn(e: np.ndarray) -> np.ndarray:
 
 def rotate(positions: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Apply R_t to every joint of frame t: p' = R_t p (R of shape (T,3,3) or (3,3))."""
-    P = _check_positions(positions)
+    P = check_positions(positions)
     R = np.asarray(R, dtype=np.float64)
     if R.ndim == 2:
         return P @ R.T
@@ -346,7 +347,7 @@ def mirror(positions: np.ndarray, confidence: np.ndarray | None = None):
     Returns the mirrored positions, or ``(positions, confidence)`` with the
     confidence columns swapped the same way when ``confidence`` is given.
     """
-    P = _check_positions(positions)
+    P = check_positions(positions)
     out = P[:, MIRROR].copy()
     out[..., 0] *= -1.0
     if confidence is None:
@@ -393,7 +394,7 @@ def preprocess(seq: Sequence, *, mirror: bool = False, fill: bool = False, fill_
     if fill:
         P = fill_untracked(seq.positions, conf, causal=fill_mode == "causal")
     else:
-        P = _check_positions(seq.positions).copy()
+        P = check_positions(seq.positions).copy()
     if height is not None:
         h = float(height)
     elif height_mode == "calibration":

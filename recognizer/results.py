@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     p.add_argument("--check", action="store_true", help="compare with the README and write nothing")
     args = p.parse_args(argv)
     try:
-        from ._io import atomic_write
+        from .files import atomic_write
         from .cad60 import read_dataset
 
         if args.seeds < 1:

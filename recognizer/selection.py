@@ -32,7 +32,7 @@ from .preprocess import (
     CALIBRATION_FRAMES,
     FILL_MODES,
     HEIGHT_MODES,
-    _check_positions,
+    check_positions,
     height_or_raw,
     calibration_heights,
     fill_untracked,
@@ -662,7 +662,7 @@ def sequence_sliding_windows(seq: Sequence, config: SelectionConfig, stream: Str
         if config.fill_untracked:
             R = fill_untracked(seq.positions, conf, causal=config.fill_mode == "causal")
         else:
-            R = _check_positions(seq.positions)
+            R = check_positions(seq.positions)
         if config.height_mode == "calibration":
             h = calibration_heights(R, conf, config.calibration_frames, raw=seq.positions)
         else:

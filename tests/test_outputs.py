@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from recognizer import outputs
-from recognizer._io import OutputExistsError, check_output
+from recognizer.files import OutputExistsError, check_output
 from recognizer.cad60 import LOCATIONS
 from recognizer.cli import main as recognizer_main
 from synthetic import write_cad60_like

@@ -1,21 +1,12 @@
-"""harsim.paths, harsim.seeds and harsim.pool: cache folders, seed splits, the on-disk scenario pool."""
+"""harsim.seeds and harsim.pool: seed splits, the on-disk scenario pool (cache folders: test_paths.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from harsim import paths, pool, seeds
+from harsim import pool, seeds
 from harsim.scenario import Transitions, draw_scenario, simulate
-
-
-def test_cache_dir_honours_env(monkeypatch, tmp_path):
-    monkeypatch.setenv("HARSIM_CACHE", str(tmp_path))
-    assert paths.cache_dir("scenarios") == tmp_path / "scenarios"
-    monkeypatch.delenv("HARSIM_CACHE")
-    assert paths.cache_dir("models") == paths.ROOT / ".cache" / "models"
-    with pytest.raises(ValueError, match="plain folder name"):
-        paths.cache_dir("../x")
 
 
 def test_splits_are_disjoint_and_checked():

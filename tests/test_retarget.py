@@ -260,7 +260,9 @@ def test_cache_default_dir_follows_harsim_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path))
     assert rt.default_cache_dir() == tmp_path / "retarget"
     monkeypatch.delenv("HARSIM_CACHE")
-    assert rt.default_cache_dir().parts[-2:] == (".cache", "retarget")
+    from harsim.paths import user_cache_root
+
+    assert rt.default_cache_dir() == user_cache_root() / "retarget"
 
 
 def test_corrupt_cache_entry_is_solved_again(tmp_path, body, motion):

@@ -1,0 +1,100 @@
+"""Where harsim and recognizer keep their caches, numba's compiled kernels included.
+
+`cache_root` is ``$HARSIM_CACHE`` when that environment variable is set, else the
+platform's user cache folder (``$XDG_CACHE_HOME/harsim`` or ``~/.cache/harsim`` on
+Linux, ``~/Library/Caches/harsim`` on macOS, ``%LOCALAPPDATA%\\harsim\\Cache`` on
+Windows): never the folder the packages are installed in. Nothing is created
+until a cache writes into it.
+
+`configure_numba` runs when `recognizer` is imported, before any numba import of
+the two packages: unless the user chose otherwise in the environment it sets
+
+- ``NUMBA_CACHE_DIR`` to ``cache_root() / "numba"`` (numba's default writes
+  ``__pycache__`` folders next to the sources, that is into the installed
+  package);
+- ``NUMBA_CACHE_LOCATOR_CLASSES`` to `recognizer.numba_cache.PackageLocator`
+  first, which files a kernel under its package-relative folder
+  (``recognizer``, ``harsim``) instead of a hash of its absolute path. numba
+  checks a cached kernel against a hash of its source file's content, so the
+  same code installed at another path (a wheel in a fresh virtual environment,
+  a second checkout) reuses the compiled kernels instead of compiling them
+  again, and changed code is still recompiled.
+
+If numba was imported before `recognizer`, the same values are set on
+``numba.config`` (read when a kernel is first compiled).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+__all__ = ["CACHE_ENV", "cache_root", "cache_dir", "user_cache_root", "configure_numba", "LOCATORS", "first_compile_notice"]
+
+#: The environment variable that moves every cache.
+CACHE_ENV = "HARSIM_CACHE"
+
+#: numba's cache locators, ours first (`recognizer.numba_cache`): the value given to
+#: ``NUMBA_CACHE_LOCATOR_CLASSES`` (numba's own names as its caching module spells them).
+LOCATORS = ("recognizer.numba_cache.PackageLocator", "UserProvidedCacheLocator", "InTreeCacheLocator",
+            "UserWideCacheLocator", "IPythonCacheLocator", "ZipCacheLocator")
+
+
+def user_cache_root() -> Path:
+    """The platform's user cache folder for harsim (see the module docstring)."""
+    if sys.platform == "win32":
+        base = os.environ.get("LOCALAPPDATA") or str(Path.home() / "AppData" / "Local")
+        return Path(base) / "harsim" / "Cache"
+    if sys.platform == "darwin":
+        return Path.home() / "Library" / "Caches" / "harsim"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
+    return base / "harsim"
+
+
+def cache_root() -> Path:
+    """``$HARSIM_CACHE`` (expanded, made absolute) or `user_cache_root`."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env).expanduser().absolute() if env else user_cache_root()
+
+
+def cache_dir(name: str) -> Path:
+    """The folder of one cache (``scenarios``, ``models``, ``numba``, ...) under `cache_root`."""
+    if not isinstance(name, str) or not name or "/" in name or "\\" in name or name in (".", ".."):
+        raise ValueError(f"cache_dir: expected a plain folder name, got {name!r}")
+    return cache_root() / name
+
+
+def configure_numba() -> None:
+    """Point numba's cache at ``cache_dir("numba")`` with relocatable entries, unless the
+    user set ``NUMBA_CACHE_DIR`` / ``NUMBA_CACHE_LOCATOR_CLASSES`` (see the module docstring)."""
+    if not os.environ.get("NUMBA_CACHE_DIR"):
+        os.environ["NUMBA_CACHE_DIR"] = str(cache_dir("numba"))
+    if not os.environ.get("NUMBA_CACHE_LOCATOR_CLASSES"):
+        os.environ["NUMBA_CACHE_LOCATOR_CLASSES"] = ",".join(LOCATORS)
+    numba = sys.modules.get("numba")
+    config = getattr(numba, "config", None)
+    if config is not None:     # imported already: its config was read before we set the variables
+        if not getattr(config, "CACHE_DIR", ""):
+            config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+        if not getattr(config, "CACHE_LOCATOR_CLASSES", ""):
+            config.CACHE_LOCATOR_CLASSES = os.environ["NUMBA_CACHE_LOCATOR_CLASSES"]
+
+
+def first_compile_notice(prog: str) -> str | None:
+    """A one-line notice when numba's cache holds no compiled kernel of the two packages yet
+    (a first run: numba compiles each kernel when it is first called, a minute or more in all,
+    then loads it from the cache), else None. The command lines print it on stderr."""
+    import numba  # noqa: PLC0415  (configured by then: recognizer imports this module first)
+
+    config = numba.config
+    folder = getattr(config, "CACHE_DIR", "") or ""
+    if not folder or not str(getattr(config, "CACHE_LOCATOR_CLASSES", "")).startswith(LOCATORS[0]):
+        return None      # another cache layout: nothing reliable to say
+    for pkg in ("recognizer", "harsim"):
+        sub = Path(folder) / f"pkg-{pkg}"
+        if sub.is_dir() and any(sub.glob("*.nbi")):
+            return None
+    return (f"{prog}: first run with this cache: numba compiles its kernels as they are first used (a minute "
+            f"or more in all, once) into {folder}; later runs load them")
