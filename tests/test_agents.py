@@ -170,9 +170,9 @@ def test_training_is_deterministic_and_learns_from_reward(env):
 
 
 def test_cli_train_then_evaluate(tmp_path, capsys, monkeypatch):
+    rec = ["--recognizer", small_model_path()]   # from the shared cache, before the scenarios' cache moves
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "agent.npz"
-    rec = ["--recognizer", small_model_path()]
     assert main_train_agent(["--episodes", "2", "--duration", "6", "--out", str(out), "--quiet", *rec]) == 0
     assert "trained 2 episodes" in capsys.readouterr().out
     js = tmp_path / "m.json"
