@@ -232,6 +232,14 @@ class Sensor:
         """``noise`` and the free keys (lists as tuples), ready for ``KinectConfig(**kwargs)``."""
         return {"noise": self.noise, **dict(self.options)}
 
+    def kinect_config(self, noise_factor: float = 1.0, **changes: Any):
+        """The `harsim.sensor.KinectConfig` of this section: the one place a recipe becomes a sensor
+        model. ``noise_factor`` multiplies the section's noise (an environment's or a sweep's level);
+        ``changes`` set other fields (``fps``). Raises ValueError naming a bad field."""
+        from .sensor import KinectConfig  # noqa: PLC0415 (lazy: MuJoCo loads only when a sensor is built)
+
+        return KinectConfig(**{**self.config_kwargs(), "noise": self.noise * float(noise_factor), **changes})
+
     def as_dict(self) -> dict[str, Any]:
         return {"noise": self.noise, **{k: _plain(v) for k, v in self.options}}
 
@@ -470,7 +478,7 @@ def _check_sensor_config(ctx: "_Context", recipe: Recipe) -> None:
         except (ValueError, TypeError) as exc:
             raise ctx.error(f"sensor.{key}", _without_class(str(exc), key)) from None
     try:
-        KinectConfig(**kwargs, fps=recipe.fps)
+        recipe.sensor.kinect_config(fps=recipe.fps)
     except (ValueError, TypeError) as exc:
         raise ctx.error("sensor", _without_class(str(exc), None)) from None
 
@@ -661,7 +669,7 @@ def _kinect_config_fields(ctx: "_Context", first_key: str) -> dict[str, Any]:
 def _check_like(ctx: "_Context", key: str, value: Any, default: Any) -> Any:
     """Check a free sensor key against the type of its KinectConfig default."""
     if isinstance(value, Mapping):
-        raise ctx.error(key, f"expected a value, got a table")
+        raise ctx.error(key, "expected a value, got a table")
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ctx.error(key, f"expected true or false, got {_describe(value)}")

@@ -184,13 +184,11 @@ def _check_level(level: float) -> float:
 
 def _with_sensor(recipe: Recipe, **changes: Any) -> Recipe:
     """The recipe with sensor keys set (``noise`` or any KinectConfig field), validated."""
-    from .sensor import KinectConfig  # noqa: PLC0415
-
     noise = float(changes.pop("noise", recipe.sensor.noise))
     options = dict(recipe.sensor.options)
     options.update(changes)
     sensor = dataclasses.replace(recipe.sensor, noise=noise, options=tuple(sorted(options.items())))
-    KinectConfig(**sensor.config_kwargs())  # raises ValueError naming the field
+    sensor.kinect_config()  # raises ValueError naming the field
     return dataclasses.replace(recipe, sensor=sensor)
 
 

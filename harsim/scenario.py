@@ -135,7 +135,7 @@ from .motion import Motion
 from .occlusion import StaticGeoms
 from .paths import cache_dir, data_path
 from .recipe import Recipe, load_recipe, parse_recipe
-from .sensor import CameraPose, KinectConfig
+from .sensor import CameraPose
 
 __all__ = [
     "resolve_recipe", "json_default",
@@ -1206,7 +1206,7 @@ def simulate(scenario: Scenario, recipe_or_settings=None, rng: np.random.Generat
     labels = np.concatenate(label_parts)
 
     # forward kinematics -> self-occlusion -> Kinect, as for dataset clips
-    config = KinectConfig(**{**recipe.sensor.config_kwargs(), "noise": recipe.sensor.noise * float(noise)})
+    config = recipe.sensor.kinect_config(noise_factor=noise)
     meta = {"scenario": scenario.to_dict(), "segments": seg_meta, "fall_onset_frame": fall_onset,
             "body_shape": dataclasses.asdict(shape), "mirrored": bool(p0.mirror), "noise": float(noise),
             "recipe": recipe.name}

@@ -34,7 +34,7 @@ import functools
 import numpy as np
 
 from recognizer.cad60 import read_sequence
-from recognizer.skeleton import J, Sequence
+from recognizer.skeleton import Sequence
 
 from . import motions, perturb, physics
 from .body import Body, BodyShape
@@ -182,7 +182,7 @@ def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPos
         motion = physics.track(motion, pushes=perturb.pushes_for(p, motion), rng=g_physics)
 
     camera = perturb.camera_pose(p)
-    config = KinectConfig(**recipe.sensor.config_kwargs())
+    config = recipe.sensor.kinect_config()
     meta = {"perturbation": p.to_dict(), "clip": motion.meta.get("clip"),
             "simulation": motion.meta.get("simulation")}
     layout = (motion.meta.get("simulation") or {}).get("furniture")
@@ -200,7 +200,3 @@ def synthesize_clip(job: ClipJob, recipe: Recipe) -> Sequence:
     """Simulate one job and observe it with the Kinect model; returns its `Sequence` (see `simulate_clip`)."""
     return simulate_clip(job, recipe)[3]
 
-
-def torso_in_view(seq: Sequence) -> float:
-    """Share of frames whose TORSO is tracked (confidence > 0): a quick framing check."""
-    return float((seq.confidence[:, J["TORSO"]] > 0).mean())

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable, Sequence as Seq
 
 import numpy as np
@@ -591,11 +591,6 @@ def plot_confusions(result: dict, out_dir, *, written_by: str | None = None) -> 
         paths.append(plot_confusion(cm[:, :len(cols)], labels[:len(cm)], cols, targets[loc], title,
                                     written_by=written_by))
     return paths
-
-
-def with_selection(config: EvalConfig, **changes) -> EvalConfig:
-    """A copy of ``config`` with selection settings changed."""
-    return replace(config, selection=replace(config.selection, **changes))
 
 
 def save_figure(fig, path, *, dpi: int = 110, written_by: str | None = None) -> Path:

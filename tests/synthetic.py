@@ -15,14 +15,14 @@ from recognizer.skeleton import J, Sequence
 # As in CAD-60, the person's left joints are at smaller x than the right ones.
 STANDING = {
     "HEAD": (0.0, 0.65, 2.5), "NECK": (0.0, 0.45, 2.5), "TORSO": (0.0, 0.20, 2.5),
-    "L_SHOULDER": (0.18, 0.43, 2.5), "L_ELBOW": (0.25, 0.18, 2.5),
-    "R_SHOULDER": (-0.18, 0.43, 2.5), "R_ELBOW": (-0.25, 0.18, 2.5),
-    "L_HIP": (0.10, -0.05, 2.5), "L_KNEE": (0.11, -0.45, 2.5),
-    "R_HIP": (-0.10, -0.05, 2.5), "R_KNEE": (-0.11, -0.45, 2.5),
-    "L_HAND": (0.28, -0.05, 2.45), "R_HAND": (-0.28, -0.05, 2.45),
-    "L_FOOT": (0.12, -0.85, 2.5), "R_FOOT": (-0.12, -0.85, 2.5),
+    "L_SHOULDER": (-0.18, 0.43, 2.5), "L_ELBOW": (-0.25, 0.18, 2.5),
+    "R_SHOULDER": (0.18, 0.43, 2.5), "R_ELBOW": (0.25, 0.18, 2.5),
+    "L_HIP": (-0.10, -0.05, 2.5), "L_KNEE": (-0.11, -0.45, 2.5),
+    "R_HIP": (0.10, -0.05, 2.5), "R_KNEE": (0.11, -0.45, 2.5),
+    "L_HAND": (-0.28, -0.05, 2.45), "R_HAND": (0.28, -0.05, 2.45),
+    "L_FOOT": (-0.12, -0.85, 2.5), "R_FOOT": (0.12, -0.85, 2.5),
 }
-BASE = np.array([STANDING[name] for name in J], dtype=float) * [-1.0, 1.0, 1.0]
+BASE = np.array([STANDING[name] for name in J], dtype=float)
 
 # activity -> (hand joints, amplitude m, frequency Hz, hand height offset m)
 ACTIVITIES = {

@@ -218,6 +218,12 @@ def small_model():
     return default_model()
 
 
+def small_model_for(env_id: str) -> dict:
+    """``model=small_model()`` for v1 (its default, the stream recognizer, trains for minutes on a
+    fresh machine: 640 simulated scenarios), nothing for the other ids."""
+    return {"model": small_model()} if env_id == V1_ID else {}
+
+
 @pytest.fixture(scope="module")
 def v1():
     from harsim.env import AssistiveRobotV1Env
@@ -352,7 +358,7 @@ GOOD_ACTIONS = [0, 4, np.int64(3), np.int32(2), np.uint8(1), np.array(2), np.arr
 @pytest.mark.parametrize("env_id", IDS + ("harsim/AssistiveRobot-v1",))
 @pytest.mark.filterwarnings("ignore:.*out of date.*:DeprecationWarning")
 def test_only_integer_actions_in_the_space_are_accepted(env_id):
-    env = gym.make(env_id, duration_s=2.0)
+    env = gym.make(env_id, duration_s=2.0, **small_model_for(env_id))
     env.reset(seed=0, options={"scenario": 7})
     base = env.unwrapped
     base = getattr(base, "stream", base)         # v0 / v1: the frame counter is the stream's
@@ -394,7 +400,7 @@ BAD_OPTIONS = [
 @pytest.mark.parametrize("env_id", IDS + ("harsim/AssistiveRobot-v1",))
 @pytest.mark.filterwarnings("ignore:.*out of date.*:DeprecationWarning")
 def test_bad_reset_options_are_refused_naming_the_option(env_id):
-    env = gym.make(env_id, duration_s=2.0)
+    env = gym.make(env_id, duration_s=2.0, **small_model_for(env_id))
     env.reset(seed=0)          # gymnasium's passive checker needs its first reset to succeed
     for options, words in BAD_OPTIONS:
         with pytest.raises(ValueError, match="options|duration_s|noise|scenario") as info:
@@ -408,7 +414,7 @@ def test_bad_reset_options_are_refused_naming_the_option(env_id):
 
 
 def test_v1_simulated_option_must_be_a_simulated_scenario():
-    env = gym.make("harsim/AssistiveRobot-v1", duration_s=2.0)
+    env = gym.make("harsim/AssistiveRobot-v1", duration_s=2.0, model=small_model())
     with pytest.raises(ValueError, match="simulated"):
         env.reset(options={"simulated": "scenario.npz"})
     env.close()
