@@ -37,6 +37,11 @@ sequence (no agent cost), resets included:
   output says so. A raw ``mujoco.mj_step`` loop on Gymnasium's humanoid.xml (5
   steps per env step) is measured as well.
 
+``fresh_reset_ms`` (issue 11): the median milliseconds of a reset on a
+scenario never simulated before (a new env each time, so no cache), also
+apart for scenarios without a fall (``fresh_reset_ms_no_fall``, target <= 50)
+and with one (``fresh_reset_ms_fall``, target <= 150).
+
 Targets (issue): >= 20,000 steps/s for ActivityStream, >= 5,000 for AssistiveRobot,
 >= 1,000,000 for the native vector env (64 streams), async_fork_ok true.
 ``--json FILE`` writes activity_stream_sps, assistive_robot_sps,
@@ -167,6 +172,29 @@ def fresh_costs(duration_s: float, seeds=(101, 102, 103)) -> dict[str, float]:
             "scenario_frames": int(np.mean(frames))}
 
 
+def fresh_resets(duration_s: float, per_kind: int = 3, first_seed: int = 900_000) -> dict:
+    """Milliseconds of ``ActivityStream.reset`` on a scenario seed never simulated (no cache: a new
+    env per reset, seeds of the training split above the pools'), with and without a fall."""
+    from harsim.env import ActivityStreamEnv
+    from harsim.scenario import FALLING, draw_scenario
+
+    times: dict[str, list[float]] = {"fall": [], "no_fall": []}
+    seed = first_seed
+    while min(len(v) for v in times.values()) < per_kind:
+        kind = "fall" if any(seg.activity == FALLING for seg in draw_scenario(seed, duration_s=duration_s).segments) \
+            else "no_fall"
+        if len(times[kind]) < per_kind:
+            env = ActivityStreamEnv(duration_s=duration_s)
+            t0 = time.perf_counter()
+            env.reset(options={"scenario": seed})
+            times[kind].append(1000 * (time.perf_counter() - t0))
+            env.close()
+        seed += 1
+    allv = times["fall"] + times["no_fall"]
+    return {"fresh_reset_ms": float(np.median(allv)), "fresh_reset_ms_no_fall": float(np.median(times["no_fall"])),
+            "fresh_reset_ms_fall": float(np.median(times["fall"])), "fresh_reset_seeds": [first_seed, seed - 1]}
+
+
 def time_native(env_id: str, n_envs: int, n_scenarios: int, duration_s: float, steps: int) -> dict:
     """Env-steps/s of the native vector env on a pool of ``n_scenarios`` cached scenarios (resets included)."""
     from harsim.vector_env import pool_cache
@@ -233,6 +261,7 @@ def main(argv=None) -> int:
     default_model()
     out["default_model_s"] = time.perf_counter() - t0       # training on the first run, then a load
     out.update(fresh_costs(args.duration_s))
+    out.update(fresh_resets(args.duration_s))
 
     for key, env_id in (("activity_stream_sps", ACTIVITY_STREAM_ID), ("assistive_robot_sps", ASSISTIVE_ROBOT_ID)):
         env = gym.make(env_id, **kw)
@@ -300,6 +329,9 @@ def main(argv=None) -> int:
           f"({d['pool_s']:.1f} s to load/simulate the pool, {d['load_s']:.1f} s to load each once)")
     print(f"  a new {out['scenario_frames']}-frame scenario: {out['scenario_simulation_s']:.2f} s to simulate, "
           f"{out['recognizer_pass_s']:.3f} s for the recognizer; default model {out['default_model_s']:.1f} s")
+    print(f"  fresh_reset_ms (a new {args.duration_s:g} s scenario, no cache): {out['fresh_reset_ms']:.0f} ms median; "
+          f"without a fall {out['fresh_reset_ms_no_fall']:.0f} ms (target 50), with one "
+          f"{out['fresh_reset_ms_fall']:.0f} ms (target 150)")
     print(f"  Humanoid-v5: {out['humanoid_v5_note']}")
     if args.json:
         write_report(args.json, out, "bench/env.py")

@@ -26,6 +26,15 @@ those of the fastest of ``--repeats`` runs, the loop runs once over ``--loop-fra
 (default: all). ``--json FILE`` writes frames_per_second (vectorised),
 loop_frames_per_second, ratio_vs_loop, the per-stage rates of both, n_frames,
 occluded_share and the agreement of the two occlusion masks.
+
+End to end (issue 11): ``end_to_end_frames_per_second`` is the real
+``harsim generate`` path (`harsim.generate.generate`: plan, clip playback,
+perturbation, physics for falls and pushes, forward kinematics, occlusion,
+Kinect model, Parquet parts, manifest) on ``--e2e-recipe`` (daily-living: 24
+activities, falls included), one worker, in a fresh temporary folder, after a
+warm-up run of the smoke recipe (compile excluded). ``--e2e-recipe none`` skips it.
+Its ratio to ``frames_per_second`` is what the per-clip Python around the
+kernels costs.
 """
 
 from __future__ import annotations
@@ -187,6 +196,25 @@ def _rates(n: int, seconds: dict[str, float]) -> dict[str, float]:
     return out
 
 
+def end_to_end(recipe_name: str) -> dict:
+    """The real ``harsim generate`` path, one worker, timed after a warm-up run of the smoke recipe."""
+    import tempfile
+
+    from harsim.generate import DEFAULT_SYNTHESIZER, generate
+    from harsim.recipe import load_recipe
+
+    recipe = load_recipe(recipe_name)
+    with tempfile.TemporaryDirectory(prefix="harsim-bench-") as tmp:
+        generate(load_recipe("smoke"), Path(tmp) / "warm-up", DEFAULT_SYNTHESIZER, workers=1, progress=False)
+        t0 = time.perf_counter()
+        manifest = generate(recipe, Path(tmp) / recipe.name, DEFAULT_SYNTHESIZER, workers=1, progress=False)
+        seconds = time.perf_counter() - t0
+    counts = manifest["counts"]
+    return {"end_to_end_frames_per_second": counts["frames"] / seconds, "end_to_end_seconds": seconds,
+            "end_to_end_frames": int(counts["frames"]), "end_to_end_sequences": int(counts["sequences"]),
+            "end_to_end_recipe": recipe.name, "end_to_end_failures": int(counts["failures"])}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=30_000, help="frames of the replay (default 30000)")
@@ -194,6 +222,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=5, help="best of this many vectorised runs (default 5)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU")
+    ap.add_argument("--e2e-recipe", default="daily-living",
+                    help="recipe of the end-to-end run (a built-in name or a file; 'none' skips it)")
     ap.add_argument("--json", type=Path, default=None, help="write the figures to this file")
     ap.add_argument("--force", action="store_true", help="overwrite --json even if this bench did not write it")
     args = ap.parse_args(argv)
@@ -258,6 +288,13 @@ def main(argv=None) -> dict:
                     "vectorised": sum(best.values()), "loop": sum(sec_loop.values())},
         "versions": {"mujoco": mujoco.__version__, "numba": numba.__version__, "numpy": np.__version__},
     }
+
+    if args.e2e_recipe != "none":
+        result.update(end_to_end(args.e2e_recipe))
+        print(f"end to end (harsim generate {args.e2e_recipe}, 1 worker): {result['end_to_end_frames']:,} frames of "
+              f"{result['end_to_end_sequences']} sequences in {result['end_to_end_seconds']:.1f} s = "
+              f"{result['end_to_end_frames_per_second']:,.0f} frames/s "
+              f"({result['end_to_end_frames_per_second'] / result['frames_per_second']:.1%} of the kernels' rate)")
 
     print(f"replay: {T} frames ({T / FPS:.0f} s at 30 fps) of {len(CLIPS)} perturbed clips; "
           f"occluded {result['occluded_share']:.1%} of joint-frames; one core "

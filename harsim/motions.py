@@ -52,7 +52,7 @@ import mujoco
 import numpy as np
 
 from .body import Body, BodyShape, build_model
-from .motion import Motion
+from .trajectory import Motion
 from .paths import CLIPS_DIR
 
 __all__ = [

@@ -86,7 +86,7 @@ from typing import Any
 import numpy as np
 
 from .body import FACTORS, Body, BodyShape
-from .motion import Motion
+from .trajectory import Motion
 
 __all__ = [
     "Perturbation", "PushSpec", "draw", "draw_shape", "body_shape", "apply", "mirror", "time_map",
@@ -649,7 +649,7 @@ def apply(motion: Motion, p: Perturbation, *, body: Body | None = None, loop: bo
     meta gains "perturbation" (`Perturbation.to_dict`) and "perturb_stats".
     """
     if not isinstance(motion, Motion):
-        raise TypeError(f"apply: motion must be a harsim.motion.Motion, got {type(motion).__name__}")
+        raise TypeError(f"apply: motion must be a harsim.trajectory.Motion, got {type(motion).__name__}")
     if not isinstance(p, Perturbation):
         raise TypeError(f"apply: p must be a Perturbation, got {type(p).__name__}")
     shape_out = body_shape(p) if reshape else motion.shape

@@ -99,7 +99,7 @@ import mujoco
 import numpy as np
 
 from .body import ROOT_BODY, Body, BodyShape, build_model
-from .motion import Motion
+from .trajectory import Motion
 
 __all__ = [
     "Assist", "Push", "PhysicsError", "track", "simulate_fall", "FALL_LABEL", "FLOOR_TORSO_M",
@@ -446,7 +446,7 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
         Bad arguments (named).
     """
     if not isinstance(motion, Motion):
-        raise TypeError(f"track: motion must be a harsim.motion.Motion, got {type(motion).__name__}")
+        raise TypeError(f"track: motion must be a harsim.trajectory.Motion, got {type(motion).__name__}")
     if root not in ("assisted", "free"):
         raise ValueError(f"track: root must be 'assisted' or 'free', got {root!r}")
     for name, v in (("kp_scale", kp_scale), ("kd_scale", kd_scale), ("fall_gain", fall_gain),

@@ -1,7 +1,7 @@
 """Replay of recorded skeletons on the humanoid: body shape fit and per-frame inverse kinematics.
 
 A recording (`recognizer.skeleton.Sequence`, OpenNI sensor frame) becomes a
-`harsim.motion.Motion` (qpos over time) in three steps:
+`harsim.trajectory.Motion` (qpos over time) in three steps:
 
 1. Body shape (`fit_shape`): the median length of every OpenNI bone over the
    frames where both its joints are tracked (confidence > 0.5), fitted with
@@ -72,7 +72,7 @@ from recognizer.skeleton import BONES, JOINTS, J, N_JOINTS, Sequence
 
 from . import _fk_kernels, _ik_kernels
 from .body import Body, BodyShape
-from .motion import Motion
+from .trajectory import Motion
 from .paths import cache_dir
 from .sensor import CameraPose
 

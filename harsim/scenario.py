@@ -131,7 +131,7 @@ import numpy as np
 from recognizer.skeleton import Sequence
 
 from . import motions, perturb, physics, synth
-from .motion import Motion
+from .trajectory import Motion
 from .occlusion import StaticGeoms
 from .paths import cache_dir, data_path
 from .recipe import Recipe, load_recipe, parse_recipe

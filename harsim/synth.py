@@ -39,7 +39,7 @@ from recognizer.skeleton import Sequence
 from . import motions, perturb, physics
 from .body import Body, BodyShape
 from .jobs import ClipJob
-from .motion import Motion
+from .trajectory import Motion
 from .recipe import Recipe
 from .occlusion import BodyOcclusion, StaticGeoms
 from .sensor import CameraPose, KinectConfig, KinectSensor

@@ -16,7 +16,7 @@ import pytest
 
 from harsim import motions as M
 from harsim.body import Body, BodyShape
-from harsim.motion import Motion
+from harsim.trajectory import Motion
 from recognizer.cad60 import ACTIVITIES
 from recognizer.skeleton import JOINTS
 

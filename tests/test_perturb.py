@@ -11,7 +11,7 @@ import pytest
 
 from harsim import perturb as P
 from harsim.body import FACTORS, Body, BodyShape
-from harsim.motion import Motion
+from harsim.trajectory import Motion
 from harsim.recipe import Camera, Perturb, Range, RecipeError, Subjects, load_recipe
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -9,7 +9,7 @@ import pytest
 
 from harsim import physics as ph
 from harsim.body import Body, BodyShape
-from harsim.motion import Motion
+from harsim.trajectory import Motion
 
 FPS = 30.0
 

@@ -371,7 +371,7 @@ def test_furniture_occludes_joints_in_the_stream(desk):
 def test_a_chair_fall_without_planned_furniture_gets_a_chair_under_her():
     """Transitions(furniture=False): no furniture in the plan, yet sliding off a chair needs one (synth.seat_under)."""
     from harsim import synth
-    from harsim.motion import Motion
+    from harsim.trajectory import Motion
 
     cat = catalogue()
     tr = Transitions(furniture=False, fall_probability=1.0, get_up_probability=0.0,
