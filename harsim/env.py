@@ -238,7 +238,7 @@ class ActivityStreamEnv(gym.Env):
     rewards : Rewards, optional
     cache : ScenarioCache, optional
         Default: one per environment (``cache_size`` scenarios in memory;
-        with ``disk_cache=True`` also on disk under .cache/scenarios).
+        with ``disk_cache=True`` also on disk under `harsim.scenario.scenario_cache_dir`).
     render_width, render_height : int, default 640 x 480
     """
 

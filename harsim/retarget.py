@@ -46,8 +46,9 @@ A recording (`recognizer.skeleton.Sequence`, OpenNI sensor frame) becomes a
 
 Residuals are reported per joint and frame (`RetargetResult.residual`, metres,
 **NaN where the confidence is 0**) and summarised in ``motion.meta["retarget"]``.
-`retarget_cached` keeps results in ``.cache/retarget`` (or
-``$HARSIM_CACHE/retarget``) so a dataset build solves each recording once.
+`retarget_cached` keeps results in ``harsim.paths.cache_dir("retarget")``
+(``$HARSIM_CACHE/retarget`` or the user cache folder's) so a dataset build solves
+each recording once.
 
 On CAD-60 (all 60 sequences, default settings; ``bench/retarget.py``): mean
 residual 11.1 mm, p95 34.7 mm over the joints with confidence > 0.

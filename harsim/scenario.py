@@ -8,7 +8,7 @@ a chair or a couch at the seat, a table where it is used) and a seed.
 clips, perturbations, physics and sensor model as the datasets (`harsim.synth`)
 and returns the Kinect `Sequence` with per-frame labels, the humanoid's qpos
 and the camera. `ScenarioCache` keeps simulated scenarios (LRU in memory,
-optionally on disk under ``.cache/scenarios``) so that repeated environment
+optionally on disk under `scenario_cache_dir`) so that repeated environment
 resets are cheap.
 
 Ordering rules (`draw_scenario`)
