@@ -310,18 +310,9 @@ class FallDetector:
         r = _k.step(self._S, self._P, np.ascontiguousarray(frame[None]), np.ascontiguousarray(conf[None]), 0,
                     float(t), self._sig)
         if r == _k.BAD_INPUT:
-            raise ValueError(self._bad(frame, conf, t, "FallDetector.push"))
+            raise ValueError(_bad_input(self._S, frame, conf, t, "FallDetector.push"))
         self.state = int(r)
         return self.state
-
-    def _bad(self, frame, conf, t, where) -> str:
-        if not np.isfinite(frame).all():
-            return f"{where}: positions are not finite"
-        if not ((conf >= 0) & (conf <= 1)).all():
-            return f"{where}: confidence must lie in [0, 1]"
-        if not math.isfinite(float(t)):
-            return f"{where}: time must be finite, got {t!r}"
-        return f"{where}: time went backwards ({float(t):g} s after {self._S[_k.TPREV]:g} s)"
 
     def run(self, positions: np.ndarray | Sequence, confidence: np.ndarray | None = None,
             fps: float | None = None) -> FallTrack:
@@ -336,29 +327,52 @@ class FallDetector:
             fps = seq.fps if fps is None else fps
         if confidence is None or fps is None:
             raise TypeError("FallDetector.run: needs positions, confidence and fps (or a Sequence)")
-        pos = np.ascontiguousarray(positions, dtype=np.float64)
-        conf = np.ascontiguousarray(confidence, dtype=np.float64)
-        if pos.ndim != 3 or pos.shape[1:] != (N_JOINTS, 3):
-            raise ValueError(f"FallDetector.run: positions must have shape (T, {N_JOINTS}, 3), got {pos.shape}")
-        if conf.shape != pos.shape[:2]:
-            raise ValueError(f"FallDetector.run: confidence must have shape {pos.shape[:2]}, got {conf.shape}")
-        fps = float(fps)
-        if not (math.isfinite(fps) and fps > 0):
-            raise ValueError(f"FallDetector.run: fps must be positive, got {fps!r}")
-        T = pos.shape[0]
+        pos, conf, fps = _checked_stream(positions, confidence, fps, "FallDetector.run")
         self.reset()
-        state = np.zeros(T, np.int8)
-        armed = np.zeros(T, np.bool_)
-        sig = np.zeros((T, _k.N_SIGNALS))
-        bad = _k.run(self._S, self._P, pos, conf, fps, state, armed, sig)
+        state, armed, sig, bad = _run_stream(self._S, self._P, pos, conf, fps)
         if bad >= 0:
-            raise ValueError(self._bad(pos[bad], conf[bad], bad / fps, f"FallDetector.run: frame {bad}"))
-        if T:
+            raise ValueError(_bad_input(self._S, pos[bad], conf[bad], bad / fps, f"FallDetector.run: frame {bad}"))
+        if len(pos):
             self._sig[0] = sig[-1]
             self.state = int(state[-1])
         return FallTrack(state, armed, sig[:, _k.SIG_HEAD], sig[:, _k.SIG_TORSO], sig[:, _k.SIG_VSPEED],
                          sig[:, _k.SIG_AXIS], sig[:, _k.SIG_SPEED], sig[:, _k.SIG_FLOOR], fps,
                          sig[:, _k.SIG_HVSPEED])
+
+
+def _checked_stream(positions, confidence, fps, where: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """A whole stream's arrays as the kernel takes them, or ValueError naming ``where`` and the field."""
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    conf = np.ascontiguousarray(confidence, dtype=np.float64)
+    if pos.ndim != 3 or pos.shape[1:] != (N_JOINTS, 3):
+        raise ValueError(f"{where}: positions must have shape (T, {N_JOINTS}, 3), got {pos.shape}")
+    if conf.shape != pos.shape[:2]:
+        raise ValueError(f"{where}: confidence must have shape {pos.shape[:2]}, got {conf.shape}")
+    fps = float(fps)
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"{where}: fps must be positive, got {fps!r}")
+    return pos, conf, fps
+
+
+def _run_stream(S: np.ndarray, P: np.ndarray, pos: np.ndarray, conf: np.ndarray, fps: float):
+    """The kernel over a checked stream from state ``S``: (state, armed, signals, first bad frame or -1)."""
+    T = pos.shape[0]
+    state = np.zeros(T, np.int8)
+    armed = np.zeros(T, np.bool_)
+    sig = np.zeros((T, _k.N_SIGNALS))
+    bad = _k.run(S, P, pos, conf, fps, state, armed, sig)
+    return state, armed, sig, bad
+
+
+def _bad_input(S: np.ndarray, frame, conf, t, where: str) -> str:
+    """Why the kernel refused a frame (it stops at the first one it cannot use)."""
+    if not np.isfinite(frame).all():
+        return f"{where}: positions are not finite"
+    if not ((conf >= 0) & (conf <= 1)).all():
+        return f"{where}: confidence must lie in [0, 1]"
+    if not math.isfinite(float(t)):
+        return f"{where}: time must be finite, got {t!r}"
+    return f"{where}: time went backwards ({float(t):g} s after {S[_k.TPREV]:g} s)"
 
 
 #: Columns of `estimate_signals`'s signal array (head and trunk height, vertical speeds, body axis, ...).
@@ -382,22 +396,11 @@ def estimate_signals(params: FallParams | np.ndarray, positions: np.ndarray, con
     `FallDetector.run` in two halves, so that a fit of the decision thresholds replays cached
     signals (`harsim.fall_fit`). Input is checked as `FallDetector.run` checks it."""
     P = _param_vector(params)
-    pos = np.ascontiguousarray(positions, dtype=np.float64)
-    conf = np.ascontiguousarray(confidence, dtype=np.float64)
-    if pos.ndim != 3 or pos.shape[1:] != (N_JOINTS, 3) or conf.shape != pos.shape[:2]:
-        raise ValueError(f"estimate_signals: positions (T, {N_JOINTS}, 3) and confidence (T, {N_JOINTS}) expected, "
-                         f"got {pos.shape} and {conf.shape}")
-    fps = float(fps)
-    if not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"estimate_signals: fps must be positive, got {fps!r}")
-    T = pos.shape[0]
-    state = np.zeros(T, np.int8)
-    armed = np.zeros(T, np.bool_)
-    sig = np.zeros((T, _k.N_SIGNALS))
-    bad = _k.run(_k.new_state(), P, pos, conf, fps, state, armed, sig)
+    pos, conf, fps = _checked_stream(positions, confidence, fps, "estimate_signals")
+    S = _k.new_state()
+    _, armed, sig, bad = _run_stream(S, P, pos, conf, fps)
     if bad >= 0:
-        what = "positions are not finite" if not np.isfinite(pos[bad]).all() else "confidence must lie in [0, 1]"
-        raise ValueError(f"estimate_signals: frame {bad}: {what}")
+        raise ValueError(_bad_input(S, pos[bad], conf[bad], bad / fps, f"estimate_signals: frame {bad}"))
     return sig, armed
 
 
