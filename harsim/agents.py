@@ -19,7 +19,11 @@ costs -1 per step, so a good agent answers a new recognition once, then waits.
     again within the observation's ``max_time_s``, 10 s, of its last alert) or
     when the recognizer itself names ``falling`` with a share of at least
     ``alert_threshold``.
-`TabularAgent` (``--agent learned``)
+`harsim.policy.PolicyAgent` (``--agent learned``, ``harsim train-agent --algo cem``, the default)
+    A response rule of ten parameters (share thresholds, how long an answer
+    must last, when to repeat a response, which fall state to alert on)
+    learned by the cross-entropy method from the return of training episodes.
+`TabularAgent` (``--agent learned`` with a file of ``--algo tabular``)
     Semi-Markov Q-learning over a small discrete state built from the same
     observation (the leading class, even of an ``unknown`` answer; its share
     bin; the fall detector's state; whether the last non-wait action already
@@ -48,6 +52,7 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -509,6 +514,9 @@ def _seeds_or_error(ap, seed: int, n: int, allowed: tuple[str, ...], what: str) 
 
 TRAIN_HELP = """\
 Train an agent on harsim/AssistiveRobot-v1 from the environment's reward alone.
+--algo cem: the policy-search agent (harsim.policy): the cross-entropy method learns the ten
+parameters of a response rule from the return of --episodes training episodes (default 200; the
+budget in frames is episodes x population x iterations, printed); a plain .npz agent file.
 --algo tabular: semi-Markov Q-learning of the table (a plain .npz agent file).
 --algo ppo|dqn: a stable-baselines3 policy (needs the optional extra: pip install -e '.[rl]');
 its agent file is SB3's .zip, which holds pickled objects: load only files you trust.
@@ -535,8 +543,10 @@ def check_agent_target(out, algo: str, *, force: bool = False) -> None:
     from recognizer.outputs import npz_ours
 
     what = "harsim train-agent"
-    if algo == "tabular":
-        check_output(out, force=force, ours=npz_ours(["format_version", "Q", "N", "meta"]), what=what)
+    if algo in ("tabular", "cem"):     # either kind of .npz agent may replace the other
+        tabular, policy = npz_ours(["format_version", "Q", "N", "meta"]), npz_ours(["format_version", "params",
+                                                                                    "meta"])
+        check_output(out, force=force, ours=lambda p: tabular(p) or policy(p), what=what)
         return
     from .sb3 import META_FORMAT, sb3_meta_path, sb3_zip_path
 
@@ -562,11 +572,11 @@ def main_train_agent(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="harsim train-agent", description=TRAIN_HELP,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--algo", choices=("tabular", "ppo", "dqn"), default="tabular")
+    ap.add_argument("--algo", choices=("cem", "tabular", "ppo", "dqn"), default="cem")
     budget = ap.add_mutually_exclusive_group()
     budget.add_argument("--steps", type=int, default=None, help="budget in env steps = 30 Hz frames")
     budget.add_argument("--episodes", type=int, default=None, help="budget in episodes (default 200 for "
-                        "tabular; ppo/dqn default --steps 500000)")
+                        "cem and tabular; ppo/dqn default --steps 500000)")
     ap.add_argument("--recognizer", "--model", dest="recognizer", default=None,
                     help="recognizer model (.npz); default: the built-in one (--model is the old spelling)")
     ap.add_argument("--no-fall-detector", action="store_true", help="observe without the fall detector")
@@ -576,6 +586,12 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="scenario length, s")
     ap.add_argument("--decision-points", choices=("on", "off"), default="on",
                     help="ppo/dqn: one step per recognizer answer (harsim.wrappers.DecisionPoints) or per frame")
+    ap.add_argument("--max-wait", type=float, default=None, metavar="S",
+                    help="ppo/dqn with decision points: also decide after S seconds without a decision point")
+    cem = ap.add_argument_group("cem")
+    cem.add_argument("--iterations", type=int, default=12, help="cem: iterations (default 12)")
+    cem.add_argument("--population", type=int, default=32, help="cem: candidates per iteration (default 32)")
+    cem.add_argument("--elite", type=int, default=6, help="cem: candidates kept per iteration (default 6)")
     ap.add_argument("--out", default=None, help="agent file (default out/agent.npz, out/agent-<algo>.zip)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--force", action="store_true", help="overwrite --out even if it is not an agent file "
@@ -583,10 +599,15 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.steps is not None and args.steps < 1 or args.episodes is not None and args.episodes < 1:
         ap.error("--steps / --episodes must be >= 1")
+    if args.algo == "cem":
+        if args.steps is not None:
+            ap.error("--algo cem takes --episodes (its budget in frames is episodes x population x iterations)")
+        if not (args.iterations >= 1 and args.population >= 2 and 1 <= args.elite <= args.population):
+            ap.error("--iterations must be >= 1, --population >= 2 and --elite in 1..population")
     _duration_or_error(ap, args.duration)
     fpe = int(round(args.duration * 30))
     if args.episodes is None and args.steps is None:
-        if args.algo == "tabular":
+        if args.algo in ("tabular", "cem"):
             args.episodes = 200
         else:
             args.steps = 500_000
@@ -605,7 +626,21 @@ def main_train_agent(argv: list[str] | None = None) -> int:
             resolve_model(args.recognizer)
         sims = episode_pool(range(args.seed, args.seed + n_pool), duration_s=args.duration,
                             progress=not args.quiet)
-        if args.algo == "tabular":
+        if args.algo == "cem":
+            from .policy import fit_policy, policy_episodes
+
+            env = make_env(args.recognizer, duration_s=args.duration, fall_detector=detector)
+            episodes = policy_episodes(env, sims[:args.episodes] if len(sims) >= args.episodes else
+                                       [sims[k % len(sims)] for k in range(args.episodes)], progress=not args.quiet)
+            agent, info = fit_policy(episodes, env.classes, iterations=args.iterations, population=args.population,
+                                     elite=args.elite, seed=args.seed, progress=not args.quiet)
+            path = agent.save(out)
+            print(f"trained by the cross-entropy method: {info['iterations']} iterations x {info['population']} "
+                  f"candidates on {info['episodes']} episodes ({info['frames']:,} frames played); mean return "
+                  f"of the start rule {info['start_return']:.3f}, "
+                  f"best {info['train_return']:.3f}; wrote {path}")
+            print("  " + ", ".join(f"{k}={v:.3g}" for k, v in asdict(agent.params).items()))
+        elif args.algo == "tabular":
             env = make_env(args.recognizer, duration_s=args.duration, fall_detector=detector, scenarios=sims)
             agent = TabularAgent(env.classes, seed=args.seed)
             returns = train(env, agent, args.episodes, frames=args.steps, seed=args.seed, sims=sims,
@@ -621,7 +656,7 @@ def main_train_agent(argv: list[str] | None = None) -> int:
             path, used = train_sb3(args.algo, frames, sims=sims, recognizer=args.recognizer, out=out,
                                    seed=args.seed, fall_detector=detector,
                                    decision_points=args.decision_points == "on", duration_s=args.duration,
-                                   progress=not args.quiet)
+                                   progress=not args.quiet, max_wait_s=args.max_wait)
             print(f"trained {args.algo} for {used} frames over {n_pool} scenarios; wrote {path}")
     except (ValueError, OSError, ImportError) as exc:
         print(f"harsim train-agent: error: {exc}", file=sys.stderr)
@@ -640,7 +675,8 @@ so load only agent files you trust; the project's own files (.npz) never unpickl
 def load_agent(kind: str, path, classes):
     """The agent ``kind`` (oracle / reactive / learned / sb3), from ``path`` where it needs a file.
 
-    A learned agent's .npz is validated in full (`TabularAgent.load`); an sb3 .zip is a pickle
+    A learned agent's .npz (a policy-search agent, `harsim.policy.PolicyAgent`, or a
+    `TabularAgent`) is validated in full by its loader; an sb3 .zip is a pickle
     that stable-baselines3 unpickles (`harsim.sb3.load_sb3` says so on stderr). A bad file raises
     `recognizer.ModelFileError` (a ValueError) naming it, also when its classes differ from
     ``classes``."""
@@ -649,8 +685,10 @@ def load_agent(kind: str, path, classes):
     if kind == "reactive":
         return ReactiveAgent(classes)
     if kind == "learned":
+        from .policy import PolicyAgent, is_policy_file
+
         path = path or "out/agent.npz"
-        agent = TabularAgent.load(path)
+        agent = PolicyAgent.load(path) if is_policy_file(path) else TabularAgent.load(path)
     elif kind == "sb3":
         if not path:
             raise ValueError("--agent sb3 needs --model FILE (from harsim train-agent --algo ppo|dqn)")

@@ -102,7 +102,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence as SequenceABC
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -214,6 +214,18 @@ class Rewards:
 
 
 _RESET_OPTIONS = frozenset({"scenario", "noise", "duration_s"})
+
+
+class RewardArrays(NamedTuple):
+    """One episode's reward inputs (`ActivityStreamEnv.reward_arrays`), the arrays of `harsim._reward_kernels`."""
+
+    resp: np.ndarray        # (T,) right response per frame (an `ACTIONS` index)
+    seg: np.ndarray         # (T,) segment index per frame
+    onset: np.ndarray       # (T,) fall onset frame of the frame's segment, -1 outside falls
+    n_segments: int
+    timeout: int            # frames a fall may go unanswered
+    decay: float            # alert decay per frame of delay
+    table: np.ndarray       # (correct, alert, false alarm, wrong, missed fall)
 
 
 class ActivityStreamEnv(gym.Env):
@@ -394,6 +406,31 @@ class ActivityStreamEnv(gym.Env):
             reward += r.missed_fall
         truncated = not terminated and t >= self._T - 1
         return self._obs(t), reward, terminated, truncated, self._info(t)
+
+    def reward_arrays(self) -> RewardArrays:
+        """The loaded episode's per-frame truth that the reward reads (right response, segment, fall onset)."""
+        if self.scenario is None:
+            raise RuntimeError("reward_arrays() before reset()")
+        r = self.rewards
+        return RewardArrays(np.asarray(self._resp, np.int64), np.asarray(self._seg, np.int64),
+                            np.asarray(self._onset, np.int64), len(self._answered), int(self._timeout),
+                            float(self._decay),
+                            np.array([r.correct, r.alert, r.false_alarm, r.wrong, r.missed_fall], np.float64))
+
+    def replay(self, actions) -> tuple[float, int]:
+        """(return, frames stepped) that `step` would pay for ``actions[t]`` at frames 0, 1, ... of the
+        loaded episode from its start, up to its termination or truncation (one numba call; the
+        env's own state is left as it is)."""
+        from ._reward_kernels import episode_return
+
+        ra = self.reward_arrays()
+        a = np.asarray(actions)
+        if a.shape != (self._T,) or a.dtype.kind not in "iu" or not (0 <= a.min() and a.max() < len(ACTIONS)):
+            raise ValueError(f"replay: actions must be {self._T} integers in 0..{len(ACTIONS) - 1} (one per frame), "
+                             f"got shape {a.shape} of {a.dtype}")
+        total, n = episode_return(a.astype(np.int64), ra.resp, ra.seg, ra.onset, ra.n_segments, ra.timeout,
+                                  ra.table, ra.decay)
+        return float(total), int(n)
 
     # ----------------------------------------------------------------- rendering
     def set_overlay(self, lines: SequenceABC[str]) -> None:
@@ -811,6 +848,24 @@ class AssistiveRobotV1Env(gym.Env):
             out[L.since_action] = min((t - self._action_frame) / (self.stream.fps * self.max_time_s), 1.0)
         else:
             out[L.since_action] = 1.0
+        return out
+
+    def observations(self) -> np.ndarray:
+        """(frames, `V1Layout.size`) float32: every observation of the episode just reset, as `step`
+        returns them to an agent that never acts (only the last-action columns depend on actions:
+        here all zero, ``since_action`` 1.0). Row t is the observation at frame t."""
+        if self._ans is None:
+            raise RuntimeError("observations() before reset()")
+        L, a = self.layout, self._ans
+        out = np.zeros((len(a.label), L.size), dtype=np.float32)
+        out[:, L.shares] = a.shares
+        out[:, L.new] = a.new
+        out[:, L.unknown] = a.label < 0
+        out[:, L.since] = np.minimum(np.maximum(a.since.astype(np.float64), 0.0) / self.max_time_s, 1.0)
+        out[:, L.suspected] = a.fall == 1
+        out[:, L.confirmed] = a.fall == 2
+        out[:, L.armed] = a.armed
+        out[:, L.since_action] = 1.0
         return out
 
     def _annotate(self, info: dict[str, Any], t: int) -> dict[str, Any]:

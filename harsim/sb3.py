@@ -20,6 +20,7 @@ models and agents) are read with ``allow_pickle=False``.
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -61,18 +62,29 @@ class SB3Agent:
 
     name = "sb3"
 
-    def __init__(self, model, classes, *, decision_points: bool = True, algo: str = "ppo"):
+    def __init__(self, model, classes, *, decision_points: bool = True, algo: str = "ppo",
+                 max_wait_s: float | None = None, fps: float = 30.0):
         self.model, self.classes = model, [str(c) for c in classes]
         self.decision_points, self.algo = bool(decision_points), str(algo)
+        self.max_wait_s = max_wait_s
+        self._limit = math.inf if max_wait_s is None else float(max_wait_s) * fps
         self._view = ObservationView(len(self.classes))
+        self._waited = 0
 
     def reset(self) -> None:
         self._view.reset()
+        self._waited = 0
 
     def act(self, obs, info=None) -> int:
+        """The policy's action at the decision points of `harsim.wrappers.DecisionPoints` (the same
+        ``max_wait_s``) it was trained with, ``wait`` in between."""
         obs = self._view.check(obs)
-        if self.decision_points and not self._view.decision(obs):
-            return 0
+        if self.decision_points:
+            self._waited += 1
+            point = self._view.decision(obs) or self._waited >= self._limit
+            if not point:
+                return 0
+            self._waited = 0
         action, _ = self.model.predict(obs, deterministic=True)
         return int(action)
 
@@ -110,12 +122,13 @@ def FrameBudget(frames: int, progress: bool = False):
     return _Budget()
 
 
-def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s: float, seed: int):
+def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s: float, seed: int,
+              max_wait_s: float | None = None):
     from .wrappers import DecisionPoints
 
     env = AssistiveRobotV1Env(model=recognizer, duration_s=duration_s, fall_detector=fall_detector, scenarios=sims)
     if decision_points:
-        env = DecisionPoints(env)
+        env = DecisionPoints(env, max_wait_s=max_wait_s)
     env.reset(seed=seed)
     return env
 
@@ -139,12 +152,13 @@ def frames_per_step(env, sims, n: int = 4) -> float:
 
 def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-ppo.zip", seed: int = 0,
               fall_detector="default", decision_points: bool = True, duration_s: float = 60.0, n_envs: int = 4,
-              progress: bool = True, hyper: dict | None = None) -> tuple[Path, int]:
+              progress: bool = True, hyper: dict | None = None, max_wait_s: float | None = None) -> tuple[Path, int]:
     """Train PPO or DQN for ``frames`` 30 Hz frames over the pool ``sims``; returns (file, frames used).
 
     ``n_envs`` copies of the env (each drawing scenarios of ``sims`` from its
     own seeded generator) step in one process (SB3's DummyVecEnv). ``hyper``
-    overrides the algorithm's keyword arguments.
+    overrides the algorithm's keyword arguments. ``max_wait_s`` (decision points only) adds a
+    decision point after that many seconds without one (`harsim.wrappers.DecisionPoints`).
     """
     sb3 = require_sb3()
     from stable_baselines3.common.env_util import make_vec_env
@@ -157,7 +171,10 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
     import torch
 
     torch.set_num_threads(1)
-    venv = make_vec_env(lambda: _make_env(sims, recognizer, fall_detector, decision_points, duration_s, seed),
+    if max_wait_s is not None and not decision_points:
+        raise ValueError("max_wait_s applies to decision points only")
+    venv = make_vec_env(lambda: _make_env(sims, recognizer, fall_detector, decision_points, duration_s, seed,
+                                          max_wait_s),
                         n_envs=n_envs if algo == "ppo" else 1, seed=seed)
     if algo == "ppo":
         kw = dict(n_steps=256, batch_size=256, n_epochs=8, gamma=0.9 if decision_points else 0.99,
@@ -185,7 +202,7 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
     model.save(path)
     env0 = venv.envs[0].unwrapped
     meta = {"format": META_FORMAT, "algo": algo, "classes": [str(c) for c in env0.classes],
-            "decision_points": bool(decision_points), "frames": int(budget.frames), "seed": int(seed),
+            "decision_points": bool(decision_points), "max_wait_s": max_wait_s, "frames": int(budget.frames), "seed": int(seed),
             "scenarios": len(sims), "env": "harsim/AssistiveRobot-v1", "hyper": {k: v for k, v in kw.items()}}
     atomic_write_json(sb3_meta_path(path), meta)
     venv.close()
@@ -222,6 +239,10 @@ def load_sb3(path, *, notice: bool = True) -> SB3Agent:
         raise ModelFileError(meta_path, "classes must be a non-empty list of distinct class names")
     if not isinstance(meta.get("decision_points"), bool):
         raise ModelFileError(meta_path, "decision_points must be true or false")
+    wait = meta.get("max_wait_s")
+    if wait is not None and (isinstance(wait, bool) or not isinstance(wait, (int, float))
+                             or not (math.isfinite(wait) and 0 < wait <= 3600)):
+        raise ModelFileError(meta_path, f"max_wait_s must be null or a number of seconds in (0, 3600], got {wait!r}")
     if notice:
         print(PICKLE_NOTICE.format(path=path), file=sys.stderr)
     cls = sb3.PPO if meta["algo"] == "ppo" else sb3.DQN
@@ -239,4 +260,5 @@ def load_sb3(path, *, notice: bool = True) -> SB3Agent:
     if getattr(model.action_space, "n", None) != len(ACTIONS):
         raise ModelFileError(path, f"policy action space {model.action_space} is not the {len(ACTIONS)} actions "
                                    f"of AssistiveRobot-v1")
-    return SB3Agent(model, classes, decision_points=meta["decision_points"], algo=meta["algo"])
+    return SB3Agent(model, classes, decision_points=meta["decision_points"], algo=meta["algo"],
+                    max_wait_s=None if wait is None else float(wait))

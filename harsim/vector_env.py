@@ -58,7 +58,6 @@ Fork safety
 from __future__ import annotations
 
 import collections
-import math
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
@@ -68,6 +67,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numba import njit
 
+from ._reward_kernels import MISSED_FALL, fall_missed, reward_step
 from .env import ACTIONS, ActivityStreamEnv, AssistiveRobotEnv, check_reset_options
 from .scenario import ScenarioCache
 
@@ -130,33 +130,14 @@ def _step_streams(actions, active, istate, fstate, frames, answered, max_steps, 
             return n + i
         if ti >= istate[i, 1] - 1:
             return i
-        right = frames[i, ti, 0]
-        s = frames[i, ti, 1]
-        r = 0.0
-        if a == 4:                                    # alert
-            if right == 4:
-                if not answered[i, s]:
-                    answered[i, s] = True
-                    d = ti - frames[i, ti, 2]
-                    if d < 0:
-                        d = 0
-                    r = table[1] * math.exp(-d * fstate[i, 0])
-            else:
-                r = table[2]
-        elif a != 0:                                  # greet / follow / assist
-            if a == right:
-                if not answered[i, s]:
-                    answered[i, s] = True
-                    r = table[0]
-            else:
-                r = table[3]
+        row = answered[i]
+        r = reward_step(a, frames[i, ti, 0], frames[i, ti, 1], frames[i, ti, 2], ti, row, table, fstate[i, 0])
         ti += 1
         istate[i, 0] = ti
         term = False
-        on = frames[i, ti, 2]
-        if on >= 0 and ti - on > istate[i, 2] and not answered[i, frames[i, ti, 1]]:
+        if fall_missed(ti, frames[i, ti, 2], frames[i, ti, 1], istate[i, 2], row):
             term = True
-            r += table[4]
+            r += table[MISSED_FALL]
         trunc = (not term) and ti >= istate[i, 1] - 1
         if max_steps > 0 and ti >= max_steps:         # gymnasium's TimeLimit
             trunc = True

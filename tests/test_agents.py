@@ -173,7 +173,8 @@ def test_cli_train_then_evaluate(tmp_path, capsys, monkeypatch):
     rec = ["--recognizer", small_model_path()]   # from the shared cache, before the scenarios' cache moves
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "agent.npz"
-    assert main_train_agent(["--episodes", "2", "--duration", "6", "--out", str(out), "--quiet", *rec]) == 0
+    assert main_train_agent(["--algo", "tabular", "--episodes", "2", "--duration", "6", "--out", str(out), "--quiet",
+                             *rec]) == 0
     assert "trained 2 episodes" in capsys.readouterr().out
     js = tmp_path / "m.json"
     assert main_evaluate_agent(["--agent", "learned", "--model", str(out), "--episodes", "2", "--duration", "6",
@@ -215,3 +216,44 @@ def test_sb3_agent_trains_for_a_frame_budget_and_loads(tmp_path, env):
     path.with_name(path.name + ".json").write_text("{}")
     with pytest.raises(ValueError, match="description"):
         load_sb3(path)
+
+
+class _CountingModel:
+    """A stand-in SB3 policy: answers ``greet`` and counts its calls."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def predict(self, obs, deterministic=True):
+        self.calls += 1
+        return GREET, None
+
+
+def test_sb3_agent_decides_where_its_decision_point_wrapper_does(env):
+    """Without stable-baselines3: the agent's decision frames equal `DecisionPoints`' (max_wait_s too)."""
+    from harsim.sb3 import SB3Agent
+    from harsim.wrappers import DecisionPoints
+
+    for wait in (None, 0.3):
+        wrapped = DecisionPoints(env, max_wait_s=wait)
+        _, info = wrapped.reset(seed=41)
+        points, frame = [0], 0
+        done = False
+        while not done:
+            _, _, term, trunc, info = wrapped.step(WAIT)
+            frame += info["frames"]
+            points.append(frame)
+            done = term or trunc
+        o, _ = env.reset(seed=41)
+        agent = SB3Agent(_CountingModel(), env.classes, max_wait_s=wait)
+        agent.reset()
+        decided, t, done = [], 0, False
+        while not done:
+            if agent.act(o) == GREET:
+                decided.append(t)
+            o, _, term, trunc, _ = env.step(WAIT)
+            t += 1
+            done = term or trunc
+        assert decided == points[:len(decided)] and len(decided) >= len(points) - 1
+        if wait is not None:
+            assert max(np.diff(decided)) <= 9                          # 0.3 s at 30 Hz
