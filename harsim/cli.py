@@ -17,8 +17,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "render": ("render", "main_render", "write a preview (MP4 or PNG frames) of a sequence seen from the Kinect camera"),
     "evaluate": ("augment", "main_evaluate",
                  "the recognizer's CAD-60 protocol with synthetic variants added to each training fold"),
-    "train-agent": ("agents", "main_train_agent", "train an agent on harsim/AssistiveRobot-v1: tabular Q-learning, "
-                    "or PPO / DQN (stable-baselines3, extra rl)"),
+    "train-agent": ("agents", "main_train_agent", "train an agent on harsim/AssistiveRobot-v1: policy search (cem, "
+                    "the default), tabular Q-learning, or PPO / DQN (stable-baselines3, extra rl)"),
     "evaluate-agent": ("agents", "main_evaluate_agent", "oracle, reactive, learned or SB3 agent: return, fall "
                        "detection and delay, false alarms over test episodes"),
     "demo": ("demo", "main_demo",

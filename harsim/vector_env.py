@@ -353,12 +353,13 @@ class ActivityStreamVectorEnv(VectorEnv):
     def _episode(self, env, noise: float) -> _Episode:
         """The per-frame arrays of the episode ``env`` (a stream's single env) was just reset to."""
         s = self._stream(env)
+        ra = s.reward_arrays()
         return _Episode(
             scenario=s.scenario, sim=s.simulated, noise=noise, stream_key=s.stream_key, T=int(s._T),
-            frame=int(s.frame), fps=float(s.fps), fall_onset_s=float(s._fall_onset_s), timeout=int(s._timeout),
-            decay=float(s._decay), n_segments=len(s._answered), answered=np.asarray(s._answered, np.bool_),
-            frames=np.stack([np.asarray(s._resp, np.int32), np.asarray(s._seg, np.int32),
-                             np.asarray(s._onset, np.int32), self._codes(s._labels)], axis=1),
+            frame=int(s.frame), fps=float(s.fps), fall_onset_s=float(s._fall_onset_s), timeout=ra.timeout,
+            decay=ra.decay, n_segments=ra.n_segments, answered=np.asarray(s._answered, np.bool_),
+            frames=np.stack([ra.resp.astype(np.int32), ra.seg.astype(np.int32), ra.onset.astype(np.int32),
+                             self._codes(s._labels)], axis=1),
             obs=self._frame_obs(env))
 
     def _frame_obs(self, env) -> dict[str, np.ndarray]:

@@ -204,15 +204,19 @@ def test_sb3_agent_trains_for_a_frame_budget_and_loads(tmp_path, env):
 
     sims = scenario_pool([3], duration_s=20.0, workers=1, progress=False)
     path, frames = train_sb3("ppo", 700, sims=sims, recognizer=small_model_path(), out=tmp_path / "ppo", seed=0,
-                             duration_s=20.0, n_envs=1,
+                             duration_s=20.0, n_envs=1, max_wait_s=0.5,
                              progress=False, hyper={"n_steps": 64, "batch_size": 32, "n_epochs": 1})
     assert path.suffix == ".zip" and path.is_file() and 700 <= frames < 700 + 600
     meta = json.loads(path.with_name(path.name + ".json").read_text())
     assert meta["algo"] == "ppo" and meta["frames"] == frames and meta["decision_points"]
+    assert meta["max_wait_s"] == 0.5
     agent = load_sb3(path)
-    assert agent.classes == [str(c) for c in env.classes]
+    assert agent.classes == [str(c) for c in env.classes] and agent.max_wait_s == 0.5
     m = evaluate_agent(env, agent, 1, seed=9, progress=False)
     assert np.isfinite(m["mean_return"])
+    path.with_name(path.name + ".json").write_text(json.dumps({**meta, "max_wait_s": -1}))
+    with pytest.raises(ValueError, match="max_wait_s"):
+        load_sb3(path)
     path.with_name(path.name + ".json").write_text("{}")
     with pytest.raises(ValueError, match="description"):
         load_sb3(path)
