@@ -374,10 +374,55 @@ def load_clip(path) -> Clip:
 
 
 def _parse(raw: Mapping[str, Any], *, name: str, path: Path | None) -> Clip:
+    """Validate the TOML table of a clip and build its `Clip`.
+
+    The steps, in file order (so the first error found is the one reported):
+    `_parse_header` (activity, posture, furniture, feet, interpolation, fill),
+    `_parse_pose` (the base pose), `_parse_keyframes`, `_parse_loop`, the
+    per-channel keys (`_hold_keys` for ``fill = "hold"``) and their
+    `Track` s (`_channel_track`), `_parse_flight`, `_parse_physics` and
+    `_parse_variation`.
+    """
     P = path if path is not None else name
     ranges = _reference()
     hinges = ranges[0]
     _unknown(P, "", raw, _TOP_KEYS)
+    head = _parse_header(P, raw)
+    channels = (*hinges, *ROOT_CHANNELS, "sit")
+    col = {c: i for i, c in enumerate(channels)}
+    base, pose = _parse_pose(P, raw, channels, col, ranges, head)
+    keyframes, keys = _parse_keyframes(P, raw, channels, ranges, head)
+    loop = _parse_loop(P, raw, keyframes)
+    if head.fill == "hold":
+        keys = _hold_keys(keys, keyframes, base, col)
+    tracks = {c: _channel_track(P, c, keys[c], base[col[c]], loop, hinges) for c in channels}
+    duration = loop[1] if loop else keyframes[-1].t
+    flight = _parse_flight(P, raw, duration, loop)
+    physics, push_time, push_dir, fall_mode = _parse_physics(P, raw, duration, loop)
+    variation = _parse_variation(P, raw.get("variation", {}), hinges, loop is not None)
+
+    return Clip(name=name, path=path, activity=head.activity, description=head.description,
+                posture=head.posture, furniture=head.furniture, feet=head.feet, interpolation=head.interpolation,
+                fill=head.fill, pose=types.MappingProxyType(pose), keyframes=keyframes, loop=loop,
+                flight=flight, physics=physics, push_time=push_time, push_direction_deg=push_dir,
+                variation=variation, channels=channels, tracks=types.MappingProxyType(tracks),
+                fall_mode=fall_mode)
+
+
+@dataclass(frozen=True)
+class _Header:
+    """The clip-wide scalar keys of a clip file, validated."""
+
+    activity: str            # stripped
+    description: str         # stripped
+    posture: str
+    furniture: str
+    feet: str
+    interpolation: str
+    fill: str
+
+
+def _parse_header(P, raw: Mapping[str, Any]) -> _Header:
     for req in ("activity", "keyframes"):
         if req not in raw:
             raise _err(P, req, "missing (required)")
@@ -394,29 +439,35 @@ def _parse(raw: Mapping[str, Any], *, name: str, path: Path | None) -> Clip:
     feet = _choice(P, "feet", raw.get("feet", "free"), FEET)
     interpolation = _choice(P, "interpolation", raw.get("interpolation", "monotone"), INTERPOLATIONS)
     fill = _choice(P, "fill", raw.get("fill", "hold"), FILLS)
+    return _Header(activity=activity.strip(), description=description.strip(), posture=posture,
+                   furniture=furniture, feet=feet, interpolation=interpolation, fill=fill)
 
-    channels = (*hinges, *ROOT_CHANNELS, "sit")
-    col = {c: i for i, c in enumerate(channels)}
-    allowed = _channel_keys(ranges)
 
-    # base pose
+def _parse_pose(P, raw: Mapping[str, Any], channels: tuple[str, ...], col: Mapping[str, int], ranges,
+                head: _Header) -> tuple[np.ndarray, dict[str, float]]:
+    """The base pose: every channel's value (SI) where no keyframe sets it, and the ``pose`` table as written."""
     pose_raw = raw.get("pose", {})
     if not isinstance(pose_raw, Mapping):
         raise _err(P, "pose", "expected a table of channel = value")
-    _unknown(P, "pose.", pose_raw, allowed)
+    _unknown(P, "pose.", pose_raw, _channel_keys(ranges))
     base = np.zeros(len(channels))
-    base[col["sit"]] = 1.0 if posture == "sitting" else 0.0
+    base[col["sit"]] = 1.0 if head.posture == "sitting" else 0.0
     pose = {}
     for k, v in pose_raw.items():
-        base[col[k]] = _channel_value(P, f"pose.{k}", k, v, ranges, furniture)
+        base[col[k]] = _channel_value(P, f"pose.{k}", k, v, ranges, head.furniture)
         pose[k] = float(v)
+    return base, pose
 
-    # keyframes: each sets only the channels it lists
+
+def _parse_keyframes(P, raw: Mapping[str, Any], channels: tuple[str, ...], ranges, head: _Header
+                     ) -> tuple[tuple[Keyframe, ...], dict[str, list[tuple[float, float, int]]]]:
+    """The keyframes as written, and per channel the keys they set: (t, value in SI, keyframe index)."""
     kfs_raw = raw["keyframes"]
     if not isinstance(kfs_raw, list) or not kfs_raw:
         raise _err(P, "keyframes", "expected a non-empty array of tables ([[keyframes]])")
+    allowed = _channel_keys(ranges)
     keyframes: list[Keyframe] = []
-    keys: dict[str, list[tuple[float, float, int]]] = {c: [] for c in channels}   # (t, value, keyframe index)
+    keys: dict[str, list[tuple[float, float, int]]] = {c: [] for c in channels}
     for i, kf in enumerate(kfs_raw):
         where = f"keyframes[{i}]"
         if not isinstance(kf, Mapping):
@@ -433,81 +484,94 @@ def _parse(raw: Mapping[str, Any], *, name: str, path: Path | None) -> Clip:
         for k, v in kf.items():
             if k == "t":
                 continue
-            keys[k].append((t, _channel_value(P, f"{where}.{k}", k, v, ranges, furniture), i))
+            keys[k].append((t, _channel_value(P, f"{where}.{k}", k, v, ranges, head.furniture), i))
             vals[k] = float(v)
-        if feet == "planted" and t > 0 and ("dx" in vals or "dy" in vals) and vals.get("sit") != 1.0:
+        if head.feet == "planted" and t > 0 and ("dx" in vals or "dy" in vals) and vals.get("sit") != 1.0:
             raise _err(P, where, "with feet = 'planted' the root's dx/dy follow from the legs while the "
                        "person is not seated: a keyframe after t = 0 may set dx/dy only together with sit = 1")
         keyframes.append(Keyframe(t=t, values=types.MappingProxyType(vals)))
-    last_t = keyframes[-1].t
+    return tuple(keyframes), keys
 
-    # loop
+
+def _parse_loop(P, raw: Mapping[str, Any], keyframes: tuple[Keyframe, ...]) -> tuple[float, float] | None:
+    """The loop (start, end) or None; a looping clip may have no keyframe after its end."""
+    if "loop" not in raw:
+        return None
+    last_t = keyframes[-1].t
     loop = None
-    if "loop" in raw:
-        lr = raw["loop"]
-        if lr is True:
-            if last_t <= 0:
-                raise _err(P, "loop", "loop = true needs keyframes after t = 0")
-            loop = (0.0, last_t)
-        elif isinstance(lr, Mapping):
-            _unknown(P, "loop.", lr, {"start", "end"})
-            for k in ("start", "end"):
-                if k not in lr:
-                    raise _err(P, f"loop.{k}", "missing")
-            s = _number(P, "loop.start", lr["start"], lo=0.0)
-            e = _number(P, "loop.end", lr["end"], lo=0.0)
-            if e <= s:
-                raise _err(P, "loop.end", f"must be after loop.start ({e:g} <= {s:g})")
-            loop = (s, e)
-        elif lr is not False:
-            raise _err(P, "loop", f"expected true/false or {{ start = .., end = .. }}, got {lr!r}")
+    lr = raw["loop"]
+    if lr is True:
+        if last_t <= 0:
+            raise _err(P, "loop", "loop = true needs keyframes after t = 0")
+        loop = (0.0, last_t)
+    elif isinstance(lr, Mapping):
+        _unknown(P, "loop.", lr, {"start", "end"})
+        for k in ("start", "end"):
+            if k not in lr:
+                raise _err(P, f"loop.{k}", "missing")
+        s = _number(P, "loop.start", lr["start"], lo=0.0)
+        e = _number(P, "loop.end", lr["end"], lo=0.0)
+        if e <= s:
+            raise _err(P, "loop.end", f"must be after loop.start ({e:g} <= {s:g})")
+        loop = (s, e)
+    elif lr is not False:
+        raise _err(P, "loop", f"expected true/false or {{ start = .., end = .. }}, got {lr!r}")
     if loop is not None:
-        s, e = loop
+        e = loop[1]
         for i, kf in enumerate(keyframes):
             if kf.t > e + 1e-9:
                 raise _err(P, f"keyframes[{i}].t", f"{kf.t:g} s is after loop.end = {e:g} s "
                            "(a looping clip ends with its loop)")
+    return loop
 
-    # per-channel tracks: the pose at t = 0 unless keyed there; loops get keys at start and end
-    if fill == "hold":                 # every keyframe is a full pose: unlisted channels keep their value
-        for c in channels:
-            value, filled = base[col[c]], []
-            given = {k[2]: k for k in keys[c]}
-            for i, kf in enumerate(keyframes):
-                if i in given:
-                    value = given[i][1]
-                    filled.append(given[i])
-                else:
-                    filled.append((kf.t, value, -1))
-            keys[c] = filled
-    tracks: dict[str, Track] = {}
-    for c in channels:
-        kc = keys[c]
-        if not kc or kc[0][0] > 0.0:
-            kc = [(0.0, base[col[c]], -1), *kc]
-        if loop is not None:
-            s, e = loop
-            before = [k for k in kc if k[0] <= s + 1e-9]
-            v_s = before[-1][1]                         # keyed at start, else held from the last earlier key
-            if not any(abs(k[0] - s) <= 1e-9 for k in kc):
-                kc = [*before, (s, v_s, -1), *[k for k in kc if k[0] > s + 1e-9]]
-            at_end = [k for k in kc if abs(k[0] - e) <= 1e-9]
-            if at_end:
-                if c not in ("dx", "dy", "dyaw") and abs(at_end[0][1] - v_s) > 1e-6:
-                    conv = math.degrees if (c in hinges or c in _ANGLE_ROOT) else float
-                    raise _err(P, f"keyframes[{at_end[0][2]}].{c}",
-                               f"the value at loop.end must repeat its value at loop.start ({conv(at_end[0][1]):g} "
-                               f"!= {conv(v_s):g}); leave it out to close the loop automatically")
+
+def _hold_keys(keys: Mapping[str, list[tuple[float, float, int]]], keyframes: tuple[Keyframe, ...],
+               base: np.ndarray, col: Mapping[str, int]) -> dict[str, list[tuple[float, float, int]]]:
+    """``fill = "hold"``: every keyframe is a full pose, a channel it does not list keeps its previous value."""
+    out = {}
+    for c, kc in keys.items():
+        value, filled = base[col[c]], []
+        given = {k[2]: k for k in kc}
+        for i, kf in enumerate(keyframes):
+            if i in given:
+                value = given[i][1]
+                filled.append(given[i])
             else:
-                kc = [*kc, (e, v_s, -1)]
-        tr = Track(times=np.array([k[0] for k in kc]), values=np.array([k[1] for k in kc]))
-        tr.times.setflags(write=False)
-        tr.values.setflags(write=False)
-        tracks[c] = tr
+                filled.append((kf.t, value, -1))
+        out[c] = filled
+    return out
 
-    duration = loop[1] if loop else last_t
 
-    # flight intervals (ballistic root height)
+def _channel_track(P, c: str, kc: list[tuple[float, float, int]], base_value: float,
+                   loop: tuple[float, float] | None, hinges: tuple[str, ...]) -> Track:
+    """The read-only `Track` of channel ``c``: its keys, the base value at t = 0 unless keyed there, and in a
+    looping clip keys at loop.start (held from the last earlier key) and loop.end (= the start value)."""
+    if not kc or kc[0][0] > 0.0:
+        kc = [(0.0, base_value, -1), *kc]
+    if loop is not None:
+        s, e = loop
+        before = [k for k in kc if k[0] <= s + 1e-9]
+        v_s = before[-1][1]                         # keyed at start, else held from the last earlier key
+        if not any(abs(k[0] - s) <= 1e-9 for k in kc):
+            kc = [*before, (s, v_s, -1), *[k for k in kc if k[0] > s + 1e-9]]
+        at_end = [k for k in kc if abs(k[0] - e) <= 1e-9]
+        if at_end:
+            if c not in ("dx", "dy", "dyaw") and abs(at_end[0][1] - v_s) > 1e-6:
+                conv = math.degrees if (c in hinges or c in _ANGLE_ROOT) else float
+                raise _err(P, f"keyframes[{at_end[0][2]}].{c}",
+                           f"the value at loop.end must repeat its value at loop.start ({conv(at_end[0][1]):g} "
+                           f"!= {conv(v_s):g}); leave it out to close the loop automatically")
+        else:
+            kc = [*kc, (e, v_s, -1)]
+    tr = Track(times=np.array([k[0] for k in kc]), values=np.array([k[1] for k in kc]))
+    tr.times.setflags(write=False)
+    tr.values.setflags(write=False)
+    return tr
+
+
+def _parse_flight(P, raw: Mapping[str, Any], duration: float,
+                  loop: tuple[float, float] | None) -> tuple[tuple[float, float], ...]:
+    """The flight intervals (takeoff, landing) of the ballistic root height: in order, within the clip."""
     flight = []
     fr = raw.get("flight", [])
     if not isinstance(fr, list):
@@ -521,8 +585,12 @@ def _parse(raw: Mapping[str, Any], *, name: str, path: Path | None) -> Clip:
         if loop is not None and a < loop[0] < b:
             raise _err(P, f"flight[{i}]", "a flight interval may not straddle loop.start")
         flight.append((a, b))
+    return tuple(flight)
 
-    # physics hand-over
+
+def _parse_physics(P, raw: Mapping[str, Any], duration: float, loop: tuple[float, float] | None
+                   ) -> tuple[str, float | None, float, str]:
+    """The physics hand-over: (physics, push_time, push_direction_deg, fall_mode)."""
     physics = _choice(P, "physics", raw.get("physics", "none"), PHYSICS)
     push_time, push_dir, fall_mode = None, 0.0, "push"
     if physics == "none":
@@ -537,15 +605,7 @@ def _parse(raw: Mapping[str, Any], *, name: str, path: Path | None) -> Clip:
         push_time = _number(P, "push_time", raw["push_time"], lo=0.0, hi=duration)
         push_dir = _number(P, "push_direction_deg", raw.get("push_direction_deg", 0.0), lo=-360.0, hi=360.0)
         fall_mode = _choice(P, "fall_mode", raw.get("fall_mode", "push"), FALL_MODES)
-
-    variation = _parse_variation(P, raw.get("variation", {}), hinges, loop is not None)
-
-    return Clip(name=name, path=path, activity=activity.strip(), description=description.strip(),
-                posture=posture, furniture=furniture, feet=feet, interpolation=interpolation, fill=fill,
-                pose=types.MappingProxyType(pose), keyframes=tuple(keyframes), loop=loop,
-                flight=tuple(flight), physics=physics, push_time=push_time, push_direction_deg=push_dir,
-                variation=variation, channels=channels, tracks=types.MappingProxyType(tracks),
-                fall_mode=fall_mode)
+    return physics, push_time, push_dir, fall_mode
 
 
 def _parse_variation(P, raw, hinges, looping: bool) -> Variation:
@@ -869,7 +929,47 @@ def play(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: f
         with the clip's activity; ``meta`` holds the clip name, the drawn
         variations, the furniture and, for clips handed over to physics, the
         push time and frame.
+
+    The steps: `_play_inputs` (checks), `_draw_variations` (every random
+    draw), `_channel_variation` (per-channel amplitude, offset, lag, noise),
+    `_varied_keys`, `_channel_curves` (the timeline: loop repeated, speed,
+    lag), `_hinge_angles`, `_flight_height`, `_assemble_qpos`, `_place_root`
+    (floor or seat), `_plant_feet`, `_move_to_furniture` and `_play_meta`.
     """
+    clip, body, duration_s, fps = _play_inputs(clip, body_or_shape, duration_s, rng, fps, variation)
+    nh = len(body.joint_names)
+    T = max(1, int(round(duration_s * fps)))
+    t_out = np.arange(T) / fps
+
+    draws = _draw_variations(rng, clip.variation, nh, variation, t_out)
+    cv = _channel_variation(clip, body, draws, variation)
+    tracks = _varied_keys(clip, nh, cv)
+    tc_frames, curves = _channel_curves(clip, tracks, t_out, draws.speed, draws.phase, cv.lag)
+    ch = {c: i for i, c in enumerate(clip.channels)}
+    hinge = _hinge_angles(body, curves[:, :nh], cv.noise_deg, draws.noise_shape)
+    root = {c: curves[:, ch[c]] for c in ROOT_CHANNELS}
+    sit = np.clip(curves[:, ch["sit"]], 0.0, 1.0)
+    flight_h = _flight_height(clip, tc_frames, draws.speed)
+
+    q = _assemble_qpos(body, hinge, root)
+    seat_h, low, ankles, geo = _place_root(body, clip, q, sit, root["dz"], flight_h)
+    if clip.feet == "planted":
+        _plant_feet(q, low[:, geo.foot], ankles, sit)
+    origin, yaw0 = np.zeros(2), 0.0
+    if at_furniture:
+        origin, yaw0 = _move_to_furniture(q, clip.furniture)
+    q = body.clip(q)
+
+    meta = _play_meta(clip, body, draws, cv.upper, variation, seat_h, at_furniture, origin, yaw0)
+    if clip.physics != "none":
+        meta["physics"] = _physics_meta(clip, draws.speed, fps, T)
+    labels = np.full(T, clip.activity, dtype=object)
+    return Motion(qpos=q, fps=fps, shape=body.shape, labels=labels, activity=clip.activity, meta=meta)
+
+
+def _play_inputs(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: float,
+                 rng: np.random.Generator, fps: float, variation: float) -> tuple[Clip, Body, float, float]:
+    """`play`'s arguments checked: the clip (a name is looked up), the body, duration and fps as floats."""
     if isinstance(clip, str):
         clip = get_clip(clip)
     if body_or_shape is None:
@@ -892,13 +992,25 @@ def play(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: f
         raise ValueError(f"play: variation must be >= 0, got {variation}")
     if tuple(body.joint_names) != clip.channels[:len(body.joint_names)]:
         raise ValueError("play: the body's hinges differ from the clip library's reference model")
+    return clip, body, duration_s, fps
 
-    nh = len(body.joint_names)
-    ch = {c: i for i, c in enumerate(clip.channels)}
-    var = clip.variation
-    T = max(1, int(round(duration_s * fps)))
 
-    # ---- draw the variations (always the same number of draws, in a fixed order)
+@dataclass(frozen=True, eq=False)
+class _Draws:
+    """The random draws of one `play`, already scaled by ``variation`` around their neutral values."""
+
+    speed: float
+    phase: float
+    amplitude: float
+    offsets: np.ndarray                                     # (nh,) clip-wide hinge offsets (deg)
+    groups: tuple[tuple[float, np.ndarray, float], ...]     # per group: amplitude, offsets (deg), lag (s)
+    noise_shape: np.ndarray                                 # (T, nh) unit smooth noise
+
+
+def _draw_variations(rng: np.random.Generator, var: Variation, nh: int, variation: float,
+                     t_out: np.ndarray) -> _Draws:
+    """Every draw of `play`: always the same number, in a fixed order (speed, phase, amplitude, offsets,
+    per group amplitude / offsets / lag, then the noise curves)."""
     speed = _draw(rng, var.speed, 1.0, variation)
     speed = max(speed, 0.05)
     phase = _draw(rng, var.phase, 0.0, variation)
@@ -910,16 +1022,34 @@ def play(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: f
         go = np.array([_draw(rng, g.offset, 0.0, variation) for _ in g.channels])
         gl = _draw(rng, g.lag, 0.0, variation)
         gdraws.append((ga, go, gl))
-    t_out = np.arange(T) / fps
     noise_shape = _smooth_noise(rng, t_out, nh)
+    return _Draws(speed=speed, phase=phase, amplitude=amp, offsets=offsets, groups=tuple(gdraws),
+                  noise_shape=noise_shape)
 
+
+@dataclass(frozen=True, eq=False)
+class _ChannelVariation:
+    """The draws spread over the channels of a clip."""
+
+    upper: np.ndarray       # (nh,) bool: hinge outside the legs (clip-wide offsets and noise apply)
+    amplitude: np.ndarray   # (C,) factor about the channel's centre
+    offset_deg: np.ndarray  # (nh,)
+    noise_deg: np.ndarray   # (nh,) noise standard deviation, times ``variation``
+    lag: np.ndarray         # (C,) seconds of clip time
+
+
+def _channel_variation(clip: Clip, body: Body, draws: _Draws, variation: float) -> _ChannelVariation:
+    """Clip-wide amplitude on the hinges, offsets and noise on the upper body, then the groups' own."""
+    nh = len(body.joint_names)
+    ch = {c: i for i, c in enumerate(clip.channels)}
+    var = clip.variation
     upper = np.array([not n.startswith(_LEG_PREFIXES) for n in body.joint_names])
     amp_ch = np.ones(len(clip.channels))
-    amp_ch[:nh] = amp
-    off_deg = np.where(upper, offsets, 0.0)         # clip-wide offsets/noise: trunk, neck, arms
+    amp_ch[:nh] = draws.amplitude
+    off_deg = np.where(upper, draws.offsets, 0.0)         # clip-wide offsets/noise: trunk, neck, arms
     noise_deg = np.where(upper, var.noise, 0.0)
     lag_ch = np.zeros(len(clip.channels))
-    for g, (ga, go, gl) in zip(var.groups, gdraws):
+    for g, (ga, go, gl) in zip(var.groups, draws.groups):
         for c, o in zip(g.channels, go):
             amp_ch[ch[c]] *= ga
             lag_ch[ch[c]] = gl
@@ -927,53 +1057,67 @@ def play(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: f
                 off_deg[ch[c]] += o
                 if g.noise is not None:
                     noise_deg[ch[c]] = g.noise
-    noise_deg = noise_deg * variation
+    return _ChannelVariation(upper=upper, amplitude=amp_ch, offset_deg=off_deg, noise_deg=noise_deg * variation,
+                             lag=lag_ch)
 
-    # ---- keys with amplitude and offsets applied (per channel)
+
+def _varied_keys(clip: Clip, nh: int, cv: _ChannelVariation) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per channel the keys (times, values) with the amplitude (about the loop mean or the first value) and
+    the hinge offsets applied."""
     tracks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for j, c in enumerate(clip.channels):
         tr = clip.tracks[c]
         tt, vv = tr.times.copy(), tr.values.copy()
-        if amp_ch[j] != 1.0:
+        if cv.amplitude[j] != 1.0:
             if clip.loop is not None:
                 sel = tt >= clip.loop[0] - 1e-9
                 center = vv[sel & (tt < clip.loop[1] - 1e-9)].mean()
             else:
                 sel = np.ones(tt.size, dtype=bool)
                 center = vv[0]
-            vv[sel] = center + amp_ch[j] * (vv[sel] - center)
+            vv[sel] = center + cv.amplitude[j] * (vv[sel] - center)
         if j < nh:
-            vv = vv + math.radians(off_deg[j])
+            vv = vv + math.radians(cv.offset_deg[j])
         tracks[c] = (tt, vv)
+    return tracks
 
-    # ---- timeline: repeat the loop, scale time by the speed, evaluate every channel
+
+def _channel_curves(clip: Clip, tracks: Mapping[str, tuple[np.ndarray, np.ndarray]], t_out: np.ndarray,
+                    speed: float, phase: float, lag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The timeline: clip time of every frame (speed, phase) and every channel evaluated there (T, C), the
+    loop repeated as often as needed (turning loops composed exactly, `_compose_planar`)."""
     shift = 0.0                                                     # clip time skipped at the start
     n_cycles, first_cycle = 0, 0
     if clip.loop is not None:
         cyc = clip.cycle
         shift = phase * cyc
-        t_need = (t_out[-1] + abs(lag_ch).max()) * speed + shift
+        t_need = (t_out[-1] + abs(lag).max()) * speed + shift
         n_cycles = max(1, int(math.ceil((t_need - clip.loop[0]) / cyc)) + 1)
         first_cycle = -1 if clip.loop[0] <= 0 else 0
     tc_frames = t_out * speed + shift                                # clip time of each frame
-    curves = np.empty((T, len(clip.channels)))
+    curves = np.empty((t_out.size, len(clip.channels)))
     for j, c in enumerate(clip.channels):
-        tq = tc_frames + lag_ch[j]
+        tq = tc_frames + lag[j]
         if first_cycle == 0:
             tq = np.maximum(tq, 0.0)
         curves[:, j] = _track_curve(clip, *tracks[c], tq, n_cycles, first_cycle)
     if clip.loop is not None:
+        ch = {c: i for i, c in enumerate(clip.channels)}
         curves[:, ch["dx"]], curves[:, ch["dy"]] = _compose_planar(
             clip, tracks, tc_frames, curves[:, ch["dx"]], curves[:, ch["dy"]], curves[:, ch["dyaw"]])
+    return tc_frames, curves
 
-    hinge = curves[:, :nh] + np.radians(noise_deg) * noise_shape
+
+def _hinge_angles(body: Body, curves: np.ndarray, noise_deg: np.ndarray, noise_shape: np.ndarray) -> np.ndarray:
+    """Hinge curves plus the smooth noise, clipped to the joint ranges."""
+    hinge = curves + np.radians(noise_deg) * noise_shape
     lo, hi = body.joint_ranges[:, 0], body.joint_ranges[:, 1]
-    hinge = np.clip(hinge, lo, hi)
-    root = {c: curves[:, ch[c]] for c in ROOT_CHANNELS}
-    sit = np.clip(curves[:, ch["sit"]], 0.0, 1.0)
+    return np.clip(hinge, lo, hi)
 
-    # ---- flight (ballistic) height, from clip-time intervals
-    flight_h = np.zeros(T)
+
+def _flight_height(clip: Clip, tc_frames: np.ndarray, speed: float) -> np.ndarray:
+    """(T,) ballistic root height of the frames inside a flight interval (clip time, folded into the loop)."""
+    flight_h = np.zeros(tc_frames.size)
     if clip.flight:
         tc = tc_frames.copy()
         if clip.loop is not None:
@@ -982,57 +1126,80 @@ def play(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: f
         for a, b in clip.flight:
             inside = (tc > a) & (tc < b)
             flight_h[inside] = 0.5 * _GRAVITY * (tc[inside] - a) * (b - tc[inside]) / speed ** 2
+    return flight_h
 
-    # ---- assemble qpos, place the root
-    q = np.tile(body.qpos0, (T, 1))
+
+def _assemble_qpos(body: Body, hinge: np.ndarray, root: Mapping[str, np.ndarray]) -> np.ndarray:
+    """qpos (T, nq): the hinges, the root orientation and dx/dy; the height (1 m) is set by `_place_root`."""
+    q = np.tile(body.qpos0, (hinge.shape[0], 1))
     q[:, body.joint_qpos_adr] = hinge
     q[:, 3:7] = _yaw_pitch_roll_quat(root["dyaw"], root["dpitch"], root["droll"])
     q[:, 0] = root["dx"]
     q[:, 1] = root["dy"]
     q[:, 2] = 1.0
+    return q
+
+
+def _place_root(body: Body, clip: Clip, q: np.ndarray, sit: np.ndarray, dz: np.ndarray, flight_h: np.ndarray):
+    """Set the pelvis height of ``q`` (in place; seated frames also get their legs, `_seat_legs`): on the floor,
+    on the seat, blended by ``sit``, never through the floor.
+
+    Returns the seat height (or None), the lowest z of every geom (T, G), the ankles (T, 2, 3) and the
+    `_Geometry`, all of the pose before the height is set (what `_plant_feet` needs).
+    """
     geo = _Geometry(body)
     _, _, seat_h = furniture_anchor(clip.furniture)
     seated = sit > 0
     if seated.any():
-        _seat_legs(body, geo, q, sit, root["dz"], seat_h)
+        _seat_legs(body, geo, q, sit, dz, seat_h)
     xpos, xmat, ankles = geo.run(q)
     low = geo.lowest(xpos, xmat)
-    z_floor = q[:, 2] - low.min(axis=1) + root["dz"] + flight_h
+    z_floor = q[:, 2] - low.min(axis=1) + dz + flight_h
     z = z_floor
     if seated.any():
-        z_seat = q[:, 2] - geo.seat_contact(xpos, xmat) + seat_h + root["dz"]
+        z_seat = q[:, 2] - geo.seat_contact(xpos, xmat) + seat_h + dz
         z = np.maximum((1.0 - sit) * z_floor + sit * z_seat, z_floor)   # never through the floor
     q[:, 2] = z
+    return seat_h, low, ankles, geo
 
-    if clip.feet == "planted":
-        foot_low = low[:, geo.foot]                                  # (T, 2)
-        support = np.argmin(foot_low, axis=1)
-        rel = ankles[:, :, :2] - q[:, None, :2]                      # ankles relative to the root
-        auth = q[:, :2].copy()
-        locked = auth.copy()          # the root that keeps the support foot where it was
-        for k in range(1, T):
-            if sit[k] >= 1.0:
-                continue
-            f = support[k]
-            locked[k] = locked[k - 1] - (rel[k, f] - rel[k - 1, f])
-        q[:, :2] = sit[:, None] * auth + (1.0 - sit[:, None]) * locked
 
-    origin, yaw0 = np.zeros(2), 0.0
-    if at_furniture:
-        origin, yaw0, _ = furniture_anchor(clip.furniture)
-        c0, s0 = math.cos(yaw0), math.sin(yaw0)
-        x, y = q[:, 0].copy(), q[:, 1].copy()
-        q[:, 0] = origin[0] + c0 * x - s0 * y
-        q[:, 1] = origin[1] + s0 * x + c0 * y
-        qy = np.array([math.cos(yaw0 / 2), 0.0, 0.0, math.sin(yaw0 / 2)])
-        w1, v1 = qy[0], qy[1:]
-        w2, v2 = q[:, 3].copy(), q[:, 4:7].copy()
-        q[:, 3] = w1 * w2 - v2 @ v1
-        q[:, 4:7] = w1 * v2 + w2[:, None] * v1 + np.cross(v1, v2)
+def _plant_feet(q: np.ndarray, foot_low: np.ndarray, ankles: np.ndarray, sit: np.ndarray) -> None:
+    """``feet = "planted"`` (in place): the lower foot stays put while not seated, the root x, y follow from
+    the legs (blended with the authored x, y by ``sit``)."""
+    support = np.argmin(foot_low, axis=1)
+    rel = ankles[:, :, :2] - q[:, None, :2]                      # ankles relative to the root
+    auth = q[:, :2].copy()
+    locked = auth.copy()          # the root that keeps the support foot where it was
+    for k in range(1, q.shape[0]):
+        if sit[k] >= 1.0:
+            continue
+        f = support[k]
+        locked[k] = locked[k - 1] - (rel[k, f] - rel[k - 1, f])
+    q[:, :2] = sit[:, None] * auth + (1.0 - sit[:, None]) * locked
 
-    q = body.clip(q)
 
-    meta: dict[str, Any] = {
+def _move_to_furniture(q: np.ndarray, furniture: str) -> tuple[np.ndarray, float]:
+    """Move ``q`` (in place) from the clip's frame to ``furniture``'s anchor in the scene; returns the anchor."""
+    origin, yaw0, _ = furniture_anchor(furniture)
+    c0, s0 = math.cos(yaw0), math.sin(yaw0)
+    x, y = q[:, 0].copy(), q[:, 1].copy()
+    q[:, 0] = origin[0] + c0 * x - s0 * y
+    q[:, 1] = origin[1] + s0 * x + c0 * y
+    qy = np.array([math.cos(yaw0 / 2), 0.0, 0.0, math.sin(yaw0 / 2)])
+    w1, v1 = qy[0], qy[1:]
+    w2, v2 = q[:, 3].copy(), q[:, 4:7].copy()
+    q[:, 3] = w1 * w2 - v2 @ v1
+    q[:, 4:7] = w1 * v2 + w2[:, None] * v1 + np.cross(v1, v2)
+    return origin, yaw0
+
+
+def _play_meta(clip: Clip, body: Body, draws: _Draws, upper: np.ndarray, variation: float, seat_h: float | None,
+               at_furniture: bool, origin: np.ndarray, yaw0: float) -> dict[str, Any]:
+    """The ``meta`` of a played clip (without ``physics``)."""
+    nh = len(body.joint_names)
+    ch = {c: i for i, c in enumerate(clip.channels)}
+    var = clip.variation
+    return {
         "clip": clip.name,
         "source": f"builtin:{clip.name}",
         "activity": clip.activity,
@@ -1045,26 +1212,26 @@ def play(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: f
         "looping": clip.looping,
         "variation_scale": float(variation),
         "variation": {
-            "speed": speed,
-            "phase": phase,
-            "amplitude": amp,
-            "offset_deg": {n: float(v) for n, v, u in zip(body.joint_names, offsets, upper) if u},
+            "speed": draws.speed,
+            "phase": draws.phase,
+            "amplitude": draws.amplitude,
+            "offset_deg": {n: float(v) for n, v, u in zip(body.joint_names, draws.offsets, upper) if u},
             "noise_deg": float(var.noise * variation),
             "groups": {g.name: {"amplitude": ga, "lag_s": gl,
                                 "offset_deg": {c: float(o) for c, o in zip(g.channels, go) if c in ch
                                                and ch[c] < nh}}
-                       for g, (ga, go, gl) in zip(var.groups, gdraws)},
+                       for g, (ga, go, gl) in zip(var.groups, draws.groups)},
         },
     }
-    if clip.physics != "none":
-        t_push = clip.push_time / speed
-        frame = int(round(t_push * fps))
-        meta["physics"] = {"mode": clip.physics, "push_time_s": t_push,
-                           "push_frame": frame if frame < T else None,
-                           "push_direction_deg": clip.push_direction_deg, "fall_mode": clip.fall_mode,
-                           "furniture": clip.furniture}
-    labels = np.full(T, clip.activity, dtype=object)
-    return Motion(qpos=q, fps=fps, shape=body.shape, labels=labels, activity=clip.activity, meta=meta)
+
+
+def _physics_meta(clip: Clip, speed: float, fps: float, T: int) -> dict[str, Any]:
+    """``meta["physics"]`` of a clip handed over to physics: the push time scaled by the speed, its frame."""
+    t_push = clip.push_time / speed
+    frame = int(round(t_push * fps))
+    return {"mode": clip.physics, "push_time_s": t_push, "push_frame": frame if frame < T else None,
+            "push_direction_deg": clip.push_direction_deg, "fall_mode": clip.fall_mode,
+            "furniture": clip.furniture}
 
 
 def _seat_legs(body: Body, geo: _Geometry, q: np.ndarray, sit: np.ndarray, dz: np.ndarray,
@@ -1077,7 +1244,6 @@ def _seat_legs(body: Body, geo: _Geometry, q: np.ndarray, sit: np.ndarray, dz: n
     """
     rows = np.flatnonzero(sit > 0)
     qs = q[rows].copy()
-    names = body.joint_names
 
     def place(qq):
         xpos, xmat, _ = geo.run(qq, ankles=False)

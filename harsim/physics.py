@@ -4,6 +4,15 @@ A fall here is not a scripted curve: the person is simulated in the room
 (models/scene.xml, floor and furniture) and collapses under gravity and
 contacts once it loses support.
 
+`track` takes its options as a frozen `TrackSettings` (or, equivalently, as
+keywords naming its fields); ``root``, ``fall_gain``, ``lose_support_at`` and
+the others below are those fields. It runs as a pipeline of small steps: the
+private model copy (`_private_model`, `_furnish`), the servos (`_Servos`), the
+reference at every MuJoCo step (`_reference`), the harness gains and the
+detector thresholds (`_harness_gains`, `_detector`), the pushes in steps
+(`_push_schedule`), the stepping loop (`_Simulation`, one method per part of a
+step) and the result (`_fall_timing`, `_fall_labels`, `_simulation_info`).
+
 Controller
 ----------
 * Joints: the model's position servos (one per hinge, ``ctrl`` = target
@@ -92,6 +101,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import types
 from collections.abc import Mapping, Sequence as SequenceABC
 from dataclasses import dataclass
 
@@ -102,7 +112,7 @@ from .body import ROOT_BODY, Body, BodyShape, build_model
 from .trajectory import Motion
 
 __all__ = [
-    "Assist", "Push", "PhysicsError", "track", "simulate_fall", "FALL_LABEL", "FLOOR_TORSO_M",
+    "Assist", "Push", "PhysicsError", "TrackSettings", "track", "simulate_fall", "FALL_LABEL", "FLOOR_TORSO_M",
     "standing_motion", "FURNITURE_BODIES", "place_furniture", "furniture_geoms",
 ]
 
@@ -370,33 +380,27 @@ def standing_motion(shape: BodyShape | None = None, *, duration_s: float = 3.0, 
     return Motion(q, fps, shape=body.shape, activity=activity, meta={"source": "physics.standing_motion"})
 
 
-# --------------------------------------------------------------------------- tracking
-def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjModel | None = None,
-          substeps: int | None = None, timestep: float = 0.002, kp_scale: float = 1.0,
-          kd_scale: float = 1.0, root: str = "assisted", assist: Assist | None = None,
-          gravity_comp: bool = True, fall_gain: float = 0.5, fall_label: str = FALL_LABEL,
-          lose_support_at: float | None = None, detect_falls: bool = True,
-          contact_timeconst: float | None = 0.008, furniture: bool | Mapping = True,
-          motor_noise_nm: float = 0.0, rng: np.random.Generator | None = None,
-          rest_stop_s: float | None = None) -> Motion:
-    """Simulate the humanoid following ``motion`` under PD tracking control.
+# --------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class TrackSettings:
+    """How `track` simulates: controller gains, harness, fall handling, contacts, room and numerics.
 
-    Parameters
-    ----------
-    motion : Motion
-        The reference: hinge targets and the reference root pose (for the
-        harness and the detector). The simulation starts at its first frame
-        with the reference velocities.
+    Every field is also a keyword of `track` (``track(motion, root="free")``
+    builds ``TrackSettings(root="free")``); a settings object can be reused
+    and varied with `dataclasses.replace`. The model and the random generator
+    are not settings: they are `track`'s ``model`` and ``rng``.
+
+    Fields
+    ------
     pushes : sequence of Push
-    model : MjModel, optional
-        Default: ``build_model(motion.shape, scene=True)`` (the room with its
-        floor and furniture). It is copied, never modified.
+        Stored as a tuple.
     substeps, timestep : MuJoCo steps per frame and the largest step (s).
         ``substeps`` defaults to ``ceil(1 / (fps timestep))``; the step used
         is ``1 / (fps substeps)`` (1.96 ms at 30 fps).
     kp_scale, kd_scale : factors on every servo's stiffness kp and damping kv.
     root : "assisted" (the harness, see `Assist`) or "free".
-    assist : Assist, optional (default gains).
+    assist : Assist, optional
+        Harness gains and detector thresholds; None is stored as ``Assist()``.
     gravity_comp : bool
         Upper-body gravity compensation while the person is in control.
     fall_gain : float
@@ -418,17 +422,604 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
         collides (chair, table, couch and walls are made non-colliding in the
         copy), for falls in an empty room. A mapping piece -> (x, y, yaw_deg)
         is a furniture layout (`place_furniture`): those pieces where it puts
-        them, the others removed, floor and walls kept.
-    motor_noise_nm, rng : float, Generator
+        them, the others removed, floor and walls kept. A mapping is stored as
+        a read-only copy (settings holding one are not hashable).
+    motor_noise_nm : float
         Optional physiological torque noise: each frame every hinge gets a
-        N(0, motor_noise_nm) torque (N m) drawn from ``rng`` (required when
-        ``motor_noise_nm > 0``). Off by default; without it no draw is made.
+        N(0, motor_noise_nm) torque (N m) drawn from `track`'s ``rng``
+        (required when ``motor_noise_nm > 0``). Off by default; without it no
+        draw is made.
     rest_stop_s : float, optional
         Stop simulating once the person has fallen, is on the floor (torso
         below `FLOOR_TORSO_M`) and every velocity has stayed below 0.05 (m or
         rad)/s for this long: the remaining frames hold that pose (lying
         still; ``meta["simulation"]["rest_from_frame"]``). None (default)
         simulates every frame. It saves most of the cost of the lying part.
+
+    Construction checks ``root``, the gains, ``timestep``, ``motor_noise_nm``
+    and the pushes (ValueError / TypeError with the messages of `track`).
+    What depends on the model or the motion (``substeps``,
+    ``contact_timeconst`` against the step, push bodies, the furniture
+    layout, ``lose_support_at``) is checked by `track`. Values are kept as
+    given (``meta["simulation"]`` records them).
+    """
+
+    pushes: tuple[Push, ...] = ()
+    substeps: int | None = None
+    timestep: float = 0.002
+    kp_scale: float = 1.0
+    kd_scale: float = 1.0
+    root: str = "assisted"
+    assist: Assist | None = None
+    gravity_comp: bool = True
+    fall_gain: float = 0.5
+    fall_label: str = FALL_LABEL
+    lose_support_at: float | None = None
+    detect_falls: bool = True
+    contact_timeconst: float | None = 0.008
+    furniture: bool | Mapping = True
+    motor_noise_nm: float = 0.0
+    rest_stop_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.root not in ("assisted", "free"):
+            raise ValueError(f"track: root must be 'assisted' or 'free', got {self.root!r}")
+        for name in ("kp_scale", "kd_scale", "fall_gain", "timestep", "motor_noise_nm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"track: {name} must be a finite number >= 0, got {v!r}")
+        if self.timestep <= 0:
+            raise ValueError("track: timestep must be > 0")
+        pushes = tuple(self.pushes)
+        for p in pushes:
+            if not isinstance(p, Push):
+                raise TypeError(f"track: pushes must be Push objects, got {type(p).__name__}")
+        object.__setattr__(self, "pushes", pushes)
+        if self.assist is None:
+            object.__setattr__(self, "assist", Assist())
+        if isinstance(self.furniture, Mapping):
+            object.__setattr__(self, "furniture", types.MappingProxyType(dict(self.furniture)))
+
+    @property
+    def assisted(self) -> bool:
+        """The root harness is on (``root="assisted"``)."""
+        return self.root == "assisted"
+
+
+_SETTING_NAMES = tuple(f.name for f in dataclasses.fields(TrackSettings))
+
+
+def _track_settings(settings: TrackSettings | None, options: Mapping) -> TrackSettings:
+    """``settings`` (default ``TrackSettings()``) with the keyword ``options`` of `track` replacing its fields."""
+    for name in options:
+        if name not in _SETTING_NAMES:
+            raise TypeError(f"track() got an unexpected keyword argument {name!r}")
+    if settings is None:
+        return TrackSettings(**options)
+    if not isinstance(settings, TrackSettings):
+        raise TypeError(f"track: settings must be a TrackSettings, got {type(settings).__name__}")
+    return dataclasses.replace(settings, **options) if options else settings
+
+
+# --------------------------------------------------------------------------- tracking: set-up steps
+def _private_model(motion: Motion, model: mujoco.MjModel | None, s: TrackSettings) -> tuple[mujoco.MjModel, int]:
+    """A copy of the model (default: the scene for ``motion.shape``) with the step size and the contacts set.
+
+    Returns the copy and the substeps per frame.
+    """
+    m = copy.copy(build_model(motion.shape, scene=True) if model is None else model)
+    if motion.qpos.shape[1] != m.nq:
+        raise ValueError(f"track: motion.qpos has {motion.qpos.shape[1]} columns, the model nq={m.nq}")
+    n_sub = _substeps(motion.fps, s)
+    m.opt.timestep = 1.0 / (motion.fps * n_sub)
+    _stiffen_contacts(m, s.contact_timeconst)
+    return m, n_sub
+
+
+def _substeps(fps: float, s: TrackSettings) -> int:
+    """MuJoCo steps per frame: ``s.substeps``, else the fewest steps no longer than ``s.timestep``."""
+    n_sub = int(s.substeps) if s.substeps is not None else max(1, math.ceil(1.0 / (fps * s.timestep) - 1e-9))
+    if n_sub < 1:
+        raise ValueError(f"track: substeps must be >= 1, got {s.substeps!r}")
+    return n_sub
+
+
+def _stiffen_contacts(m: mujoco.MjModel, contact_timeconst: float | None) -> None:
+    """Set every geom's ``solref`` time constant (at least two steps); None leaves the model's."""
+    if contact_timeconst is None:
+        return
+    dt = m.opt.timestep
+    if not (math.isfinite(contact_timeconst) and contact_timeconst >= 2 * dt):
+        raise ValueError(f"track: contact_timeconst must be >= 2 timesteps ({2 * dt:.4g} s), "
+                         f"got {contact_timeconst!r}")
+    m.geom_solref[:, 0] = contact_timeconst
+
+
+def _furnish(m: mujoco.MjModel, furniture) -> dict[str, tuple[float, float, float]] | None:
+    """Set up the room of the private copy (`TrackSettings.furniture`); returns the layout, if one was given."""
+    if isinstance(furniture, Mapping):
+        layout = _check_layout(furniture)
+        place_furniture(m, layout)
+        return layout
+    if not furniture:
+        human = _subtree_bodies(m, m.body(ROOT_BODY).id)
+        env = np.array([int(m.geom_bodyid[gi]) not in human and m.geom(gi).name != "floor"
+                        for gi in range(m.ngeom)], dtype=bool)
+        m.geom_contype[env] = 0
+        m.geom_conaffinity[env] = 0
+    return None
+
+
+@dataclass(frozen=True, eq=False)
+class _Indices:
+    """Where things are in the model: pelvis body, torso site, pushed bodies and the servos' joints."""
+
+    pelvis: int
+    torso_site: int
+    push_bodies: tuple[int, ...]
+    act_qadr: np.ndarray          # qpos address of each servo's hinge
+    act_dadr: np.ndarray          # dof address of each servo's hinge
+    upper: np.ndarray             # (nu,) bool: servo of the upper body (gravity compensation)
+
+
+def _indices(m: mujoco.MjModel, pushes: SequenceABC[Push]) -> _Indices:
+    push_bodies = []
+    for p in pushes:
+        bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, p.body)
+        if bid < 0:
+            raise ValueError(f"track: Push.body {p.body!r} is not a body of the model")
+        push_bodies.append(bid)
+    hinge_ids = np.array([j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE])
+    act_joint = m.actuator_trnid[:, 0].copy()
+    if m.nu != len(hinge_ids) or set(act_joint.tolist()) != set(hinge_ids.tolist()):
+        raise ValueError("track: the model needs exactly one position servo per hinge")
+    names = [m.joint(int(j)).name for j in act_joint]
+    return _Indices(pelvis=m.body(ROOT_BODY).id, torso_site=m.site("torso").id, push_bodies=tuple(push_bodies),
+                    act_qadr=m.jnt_qposadr[act_joint], act_dadr=m.jnt_dofadr[act_joint],
+                    upper=np.array([any(nm.startswith(u) for u in _UPPER_BODY) for nm in names]))
+
+
+class _Servos:
+    """The position servos of the private copy: gains scaled by `set_gains`, ``ctrllimited`` off.
+
+    ``kp_safe`` is kp with 0 replaced by 1 (a divisor), ``ff_vel`` = kv / kp
+    (the velocity feed-forward of the control, 0 where kp = 0).
+    """
+
+    def __init__(self, m: mujoco.MjModel, kp_scale: float, kd_scale: float) -> None:
+        self.m = m
+        self.kp0 = m.actuator_gainprm[:, 0].copy() * kp_scale
+        self.kv0 = -m.actuator_biasprm[:, 2].copy() * kd_scale
+        if np.any(m.actuator_biasprm[:, 1] != -m.actuator_gainprm[:, 0]):
+            raise ValueError("track: the actuators must be position servos (biasprm[1] = -kp)")
+        m.actuator_ctrllimited[:] = 0
+        self.set_gains(1.0)
+        self.kp_safe = np.where(self.kp0 > 0, self.kp0, 1.0)
+        self.ff_vel = np.where(self.kp0 > 0, self.kv0 / self.kp_safe, 0.0)
+
+    def set_gains(self, g: float) -> None:
+        """kp and kv of every servo = ``g`` times the scaled model gains."""
+        m = self.m
+        m.actuator_gainprm[:, 0] = self.kp0 * g
+        m.actuator_biasprm[:, 1] = -self.kp0 * g
+        m.actuator_biasprm[:, 2] = -self.kv0 * g
+
+
+@dataclass(frozen=True, eq=False)
+class _Reference:
+    """The reference interpolated to every MuJoCo step (``n_steps + 1`` rows): what the controller follows."""
+
+    qpos0: np.ndarray     # (nq,) first frame: the initial state
+    qvel0: np.ndarray     # (nv,) its velocity
+    hinge: np.ndarray     # servo targets (rad)
+    hinge_vel: np.ndarray
+    pos: np.ndarray       # pelvis position
+    vel: np.ndarray       # pelvis linear velocity
+    quat: np.ndarray      # pelvis orientation
+    omega: np.ndarray     # pelvis angular velocity, local (body) frame
+    com: np.ndarray       # centre of mass of the whole body
+    com_vel: np.ndarray
+
+    @property
+    def n_steps(self) -> int:
+        return self.hinge.shape[0] - 1
+
+
+def _reference(m: mujoco.MjModel, motion: Motion, n_sub: int, ids: _Indices) -> _Reference:
+    """Frame velocities and centres of mass of ``motion``, interpolated linearly (quaternions: nlerp) to every step."""
+    fps = motion.fps
+    qref = motion.qpos
+    T = qref.shape[0]
+    vref = _frame_velocities(m, qref, fps)
+    n_steps = (T - 1) * n_sub
+    f = np.arange(n_steps + 1) / n_sub
+    k0 = np.minimum(np.floor(f).astype(int), T - 1)
+    k1 = np.minimum(k0 + 1, T - 1)
+    a = f - k0
+
+    def lin(x: np.ndarray) -> np.ndarray:
+        return (1 - a)[:, None] * x[k0] + a[:, None] * x[k1]
+
+    com_f = _frame_coms(m, qref, ids.pelvis)
+    comv_f = np.gradient(com_f, 1.0 / fps, axis=0) if T > 1 else np.zeros_like(com_f)
+    return _Reference(qpos0=qref[0], qvel0=vref[0],
+                      hinge=lin(qref[:, ids.act_qadr]), hinge_vel=lin(vref[:, ids.act_dadr]),
+                      pos=lin(qref[:, :3]), vel=lin(vref[:, :3]),
+                      quat=_nlerp(qref[k0, 3:7], qref[k1, 3:7], a), omega=lin(vref[:, 3:6]),
+                      com=lin(com_f), com_vel=lin(comv_f))
+
+
+def _gravity(m: mujoco.MjModel) -> float:
+    return float(np.linalg.norm(m.opt.gravity)) or 9.81
+
+
+@dataclass(frozen=True)
+class _HarnessGains:
+    """The root harness of `Assist` scaled to the body (see there)."""
+
+    kp_pos: float
+    kd_pos: float
+    kp_rot: float
+    kd_rot: float
+    f_max: float
+    t_max: float
+
+    def to_dict(self) -> dict:
+        return {"kp_pos_n_per_m": self.kp_pos, "kd_pos_ns_per_m": self.kd_pos, "kp_rot_nm_per_rad": self.kp_rot,
+                "kd_rot_nms_per_rad": self.kd_rot, "max_force_n": self.f_max, "max_torque_nm": self.t_max}
+
+
+def _harness_gains(m: mujoco.MjModel, pelvis: int, shape: BodyShape, assist: Assist) -> _HarnessGains:
+    mass = float(m.body_subtreemass[pelvis])
+    g = _gravity(m)
+    L = 0.55 * shape.standing_height
+    w_pos = 2 * math.pi * assist.pos_hz
+    kp_rot = assist.rot_ratio * mass * g * L
+    return _HarnessGains(kp_pos=mass * w_pos ** 2, kd_pos=2 * assist.pos_zeta * mass * w_pos, kp_rot=kp_rot,
+                         kd_rot=2 * assist.rot_zeta * math.sqrt(kp_rot * mass * L * L),
+                         f_max=assist.max_force_frac * mass * g, t_max=assist.max_torque_frac * mass * g * L)
+
+
+@dataclass(frozen=True)
+class _Detector:
+    """The loss-of-support thresholds of `Assist`, lengths scaled to the body."""
+
+    g: float
+    xcom_tol: float
+    pos_tol: float
+    drop_tol: float
+    cos_tilt: float
+
+
+def _detector(m: mujoco.MjModel, shape: BodyShape, assist: Assist) -> _Detector:
+    scale = shape.scale
+    return _Detector(g=_gravity(m), xcom_tol=assist.xcom_tol_m * scale, pos_tol=assist.pos_tol_m * scale,
+                     drop_tol=assist.drop_tol_m * scale, cos_tilt=math.cos(math.radians(assist.tilt_tol_deg)))
+
+
+@dataclass(frozen=True, eq=False)
+class _PushSchedule:
+    """The pushes in MuJoCo steps, ``(first step, end step, body id, force, release)``, and the release step."""
+
+    pushes: tuple[tuple[int, int, int, np.ndarray, bool], ...]
+    release_step: int | None          # support lost (release push or lose_support_at), None = never forced
+
+    def released_by_push(self) -> bool:
+        """Whether a ``release`` push (not ``lose_support_at``) starts at the release step."""
+        return any(rel and s0 == self.release_step for s0, _, _, _, rel in self.pushes)
+
+    def recent(self, step: int, window_steps: float) -> bool:
+        """A push has started by ``step`` and ended less than ``window_steps`` before it."""
+        return bool([s0 for s0, s1, _, _, _ in self.pushes if s0 <= step and step - s1 < window_steps])
+
+
+def _push_schedule(pushes: SequenceABC[Push], bodies: SequenceABC[int], dt: float,
+                   lose_support_at: float | None) -> _PushSchedule:
+    steps = []
+    for p, bid in zip(pushes, bodies):
+        s0 = int(math.ceil(p.t / dt - 1e-9))
+        s1 = int(math.ceil((p.t + p.duration_s) / dt - 1e-9))
+        steps.append((s0, s1, bid, np.array(p.force_n), p.release))
+    release_steps = [s0 for s0, _, _, _, rel in steps if rel]
+    if lose_support_at is not None:
+        if not (math.isfinite(lose_support_at) and lose_support_at >= 0):
+            raise ValueError(f"track: lose_support_at must be a time >= 0, got {lose_support_at!r}")
+        release_steps.append(int(math.ceil(lose_support_at / dt - 1e-9)))
+    return _PushSchedule(tuple(steps), min(release_steps) if release_steps else None)
+
+
+# --------------------------------------------------------------------------- tracking: the simulation
+class _Simulation:
+    """One `track` run: MuJoCo stepped under the controller, the harness and the pushes, frame by frame.
+
+    `run` does the loop; each step is `_release_if_due`, `_draw_noise`,
+    `_set_joint_controls`, `_apply_harness`, `_apply_pushes`, ``mj_step``,
+    `_detect_loss_of_support`, `_measure_penetration`, `_record_frame` and
+    `_count_still`. The results are attributes: ``out`` (T, nq) and
+    ``torso_z`` (T,) per frame, the fall (``onset_step``, ``cause``,
+    ``onset_by``), ``rest_from``, and the statistics (``max_pen``,
+    ``xcom_peak``, the harness force sums).
+    """
+
+    def __init__(self, m: mujoco.MjModel, d: mujoco.MjData, s: TrackSettings, rng: np.random.Generator | None,
+                 ids: _Indices, servos: _Servos, ref: _Reference, harness: _HarnessGains, detector: _Detector,
+                 schedule: _PushSchedule, n_sub: int, fps: float, frames: np.ndarray) -> None:
+        self.m, self.d, self.s, self.rng = m, d, s, rng
+        self.ids, self.servos, self.ref = ids, servos, ref
+        self.harness, self.detector, self.schedule = harness, detector, schedule
+        self.n_sub = n_sub
+        self.fps = fps
+        self.dt = m.opt.timestep
+        self.assisted = s.assisted
+        self.fallen = False
+        self.onset_step: int | None = None
+        self.cause: str | None = None
+        self.onset_by: str | None = None
+        self.hold: np.ndarray | None = None
+        self.max_pen = 0.0
+        self.xcom_peak = 0.0
+        self.f_sq_sum, self.f_peak, self.f_count = 0.0, 0.0, 0
+        self.noise = np.zeros(m.nu)
+        self.ctrl = np.empty(m.nu)
+        self.still_steps = 0
+        self.rest_steps = None if s.rest_stop_s is None else max(1, int(math.ceil(float(s.rest_stop_s) / self.dt)))
+        self.rest_from: int | None = None
+        self.out = np.empty_like(frames)         # the simulated frames (``frames``: the reference's)
+        self.torso_z = np.empty(frames.shape[0])
+        self._start()
+
+    def _start(self) -> None:
+        """The initial state: the reference's first frame and velocity."""
+        d = self.d
+        d.qpos[:] = self.ref.qpos0
+        d.qvel[:] = self.ref.qvel0
+        mujoco.mj_forward(self.m, d)
+        self.com_prev = d.subtree_com[self.ids.pelvis].copy()
+        self.out[0] = d.qpos
+        self.torso_z[0] = d.site_xpos[self.ids.torso_site, 2]
+
+    def run(self) -> None:
+        for i in range(self.ref.n_steps):
+            if self._at_rest(i):
+                break
+            self._release_if_due(i)
+            self._draw_noise(i)
+            self._set_joint_controls(i)
+            self._apply_harness(i)
+            self._apply_pushes(i)
+            mujoco.mj_step(self.m, self.d)
+            self._detect_loss_of_support(i)
+            self._measure_penetration()
+            self._record_frame(i)
+            self._count_still()
+
+    def _fall_now(self, step: int, why: str, by: str) -> None:
+        """The fall onset: the harness is off from now, the servos hold the reference at ``step`` with ``fall_gain``."""
+        self.fallen, self.onset_step, self.cause, self.onset_by = True, step, why, by
+        self.hold = self.ref.hinge[step].copy()
+        self.servos.set_gains(self.s.fall_gain)
+
+    def _at_rest(self, i: int) -> bool:
+        """With ``rest_stop_s``: at a frame start, fallen and still long enough, hold the pose to the end."""
+        if self.rest_steps is not None and self.fallen and self.still_steps >= self.rest_steps \
+                and i % self.n_sub == 0:
+            k = i // self.n_sub
+            self.out[k:] = self.d.qpos
+            self.torso_z[k:] = self.d.site_xpos[self.ids.torso_site, 2]
+            self.rest_from = k
+            return True
+        return False
+
+    def _release_if_due(self, i: int) -> None:
+        """The forced loss of support (a ``release`` push or ``lose_support_at``) once its step is reached."""
+        step = self.schedule.release_step
+        if not self.fallen and step is not None and i >= step:
+            is_push = self.schedule.released_by_push()
+            self._fall_now(step, "push" if is_push else "collapse", "release" if is_push else "lose_support_at")
+
+    def _draw_noise(self, i: int) -> None:
+        """The motor noise of the frame, drawn at its first step."""
+        if self.s.motor_noise_nm > 0 and i % self.n_sub == 0:
+            self.noise = self.rng.normal(0.0, self.s.motor_noise_nm, self.m.nu)
+
+    def _set_joint_controls(self, i: int) -> None:
+        """Servo targets (reference + velocity feed-forward + gravity compensation, or the held pose) and noise."""
+        d, ctrl, ids = self.d, self.ctrl, self.ids
+        if self.fallen:
+            ctrl[:] = self.hold
+        else:
+            np.multiply(self.servos.ff_vel, self.ref.hinge_vel[i], out=ctrl)
+            ctrl += self.ref.hinge[i]
+            if self.s.gravity_comp:
+                upper = ids.upper
+                ctrl[upper] += d.qfrc_bias[ids.act_dadr[upper]] / self.servos.kp_safe[upper]
+        d.ctrl[:] = ctrl
+        d.qfrc_applied[:] = 0.0
+        if self.s.motor_noise_nm > 0:
+            d.qfrc_applied[ids.act_dadr] = self.noise
+
+    def _apply_harness(self, i: int) -> None:
+        """Clear the external forces; while assisted and not fallen, the pelvis spring-damper (capped)."""
+        d = self.d
+        d.xfrc_applied[:] = 0.0
+        if not (self.assisted and not self.fallen):
+            return
+        h, ref = self.harness, self.ref
+        quat = d.qpos[3:7]
+        R = _quat_mat(quat)
+        Rref = _quat_mat(ref.quat[i])
+        F = h.kp_pos * (ref.pos[i] - d.qpos[:3]) + h.kd_pos * (ref.vel[i] - d.qvel[:3])
+        fn = float(np.linalg.norm(F))
+        if fn > h.f_max:
+            F *= h.f_max / fn
+            fn = h.f_max
+        err = np.zeros(3)
+        mujoco.mju_subQuat(err, ref.quat[i], quat)        # local frame of the current pose
+        tau = h.kp_rot * (R @ err) + h.kd_rot * (Rref @ ref.omega[i] - R @ d.qvel[3:6])
+        tn = float(np.linalg.norm(tau))
+        if tn > h.t_max:
+            tau *= h.t_max / tn
+        pelvis = self.ids.pelvis
+        d.xfrc_applied[pelvis, :3] = F
+        d.xfrc_applied[pelvis, 3:] = tau
+        self.f_sq_sum += fn * fn
+        self.f_peak = max(self.f_peak, fn)
+        self.f_count += 1
+
+    def _apply_pushes(self, i: int) -> None:
+        for s0, s1, bid, force, _ in self.schedule.pushes:
+            if s0 <= i < s1:
+                self.d.xfrc_applied[bid, :3] += force
+
+    def _detect_loss_of_support(self, i: int) -> None:
+        """After step ``i``: XCoM error (``subtree_com`` is that of the state before the step: compared with
+        reference ``i``) and, with ``detect_falls``, the thresholds against reference ``i + 1``."""
+        d, ref, det = self.d, self.ref, self.detector
+        com = d.subtree_com[self.ids.pelvis]
+        if i > 0 and not self.fallen:
+            w0 = math.sqrt(det.g / max(float(ref.com[i, 2]), 0.2))
+            ex = (com[:2] - ref.com[i, :2]) + ((com[:2] - self.com_prev[:2]) / self.dt - ref.com_vel[i, :2]) / w0
+            xcom_err = math.hypot(float(ex[0]), float(ex[1]))
+            self.xcom_peak = max(self.xcom_peak, xcom_err)
+        else:
+            xcom_err = 0.0
+        self.com_prev[:] = com
+        if not self.fallen and self.s.detect_falls:
+            e = ref.pos[i + 1] - d.qpos[:3]
+            Rn = _quat_mat(d.qpos[3:7])
+            tilt_cos = float(Rn[:, 2] @ _quat_mat(ref.quat[i + 1])[:, 2])
+            if xcom_err > det.xcom_tol or math.hypot(e[0], e[1]) > det.pos_tol or e[2] > det.drop_tol or \
+                    tilt_cos < det.cos_tilt:
+                recent = self.schedule.recent(i + 1, 0.5 / self.dt)
+                self._fall_now(i + 1, "push" if recent else "lost_balance", "detector")
+
+    def _measure_penetration(self) -> None:
+        d = self.d
+        if d.ncon:
+            dist = d.contact.dist[:d.ncon]
+            self.max_pen = max(self.max_pen, -float(dist.min()))
+
+    def _record_frame(self, i: int) -> None:
+        """At a frame end: check the state (`PhysicsError`) and keep it."""
+        if (i + 1) % self.n_sub:
+            return
+        d = self.d
+        k = (i + 1) // self.n_sub
+        fps = self.fps
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()) or \
+                float(np.abs(d.qvel).max()) > _MAX_QVEL:
+            raise PhysicsError(f"track: the simulation went unstable at t = {k / fps:.3f} s "
+                               f"(max |qvel| = {float(np.abs(d.qvel).max()):.3g})")
+        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+            raise PhysicsError(f"track: MuJoCo reported bad accelerations at t = {k / fps:.3f} s")
+        self.out[k] = d.qpos
+        self.torso_z[k] = d.site_xpos[self.ids.torso_site, 2]
+
+    def _count_still(self) -> None:
+        """With ``rest_stop_s``, after the onset: consecutive steps lying on the floor without moving."""
+        if self.rest_steps is None or not self.fallen:
+            return
+        d = self.d
+        if d.site_xpos[self.ids.torso_site, 2] < FLOOR_TORSO_M and float(np.abs(d.qvel).max()) < 0.05:
+            self.still_steps += 1
+        else:
+            self.still_steps = 0
+
+
+# --------------------------------------------------------------------------- tracking: the result
+def _fall_timing(sim: _Simulation, fps: float, T: int) -> tuple[float | None, int | None, float | None]:
+    """Onset time (s), first fall frame and time from the onset to the floor (s), None where there is none."""
+    onset_t = None if sim.onset_step is None else sim.onset_step * sim.dt
+    onset_frame = None
+    time_to_floor = None
+    if onset_t is not None:
+        onset_frame = min(int(math.ceil(onset_t * fps - 1e-6)), T)
+        down = np.nonzero(sim.torso_z[onset_frame:] < FLOOR_TORSO_M)[0]
+        if down.size:
+            time_to_floor = float((onset_frame + down[0]) / fps - onset_t)
+    return onset_t, onset_frame, time_to_floor
+
+
+def _fall_labels(motion: Motion, onset_frame: int | None, fall_label: str) -> np.ndarray:
+    labels = np.array(motion.labels, dtype=object).copy()
+    if onset_frame is not None:
+        labels[onset_frame:] = fall_label
+    return labels
+
+
+def _tracking_rms_deg(sim: _Simulation, qref: np.ndarray, onset_frame: int | None) -> float:
+    """RMS hinge error (deg) of the frames before the onset (at least frame 0)."""
+    end = qref.shape[0] if onset_frame is None else max(onset_frame, 1)
+    qadr = sim.ids.act_qadr
+    err = sim.out[:end][:, qadr] - qref[:end][:, qadr]
+    return float(np.degrees(np.sqrt(np.mean(err ** 2)))) if err.size else 0.0
+
+
+def _simulation_info(sim: _Simulation, s: TrackSettings, layout, fall: tuple, tracking_rms_deg: float) -> dict:
+    """``meta["simulation"]`` (see the module docstring)."""
+    onset_t, onset_frame, time_to_floor = fall
+    torso_z = sim.torso_z
+    return {
+        "root": s.root,
+        "timestep_s": sim.dt,
+        "substeps": sim.n_sub,
+        "kp_scale": float(s.kp_scale),
+        "kd_scale": float(s.kd_scale),
+        "gravity_comp": bool(s.gravity_comp),
+        "fall_gain": float(s.fall_gain),
+        "assist": s.assist.to_dict() if s.assisted else None,
+        "assist_gains": sim.harness.to_dict() if s.assisted else None,
+        "assist_force_rms_n": math.sqrt(sim.f_sq_sum / sim.f_count) if sim.f_count else 0.0,
+        "assist_force_max_n": sim.f_peak,
+        "pushes": [p.to_dict() for p in s.pushes],
+        "lose_support_at": s.lose_support_at,
+        "fall": onset_t is not None,
+        "fall_cause": sim.cause,
+        "fall_onset_by": sim.onset_by,
+        "fall_onset_s": onset_t,
+        "fall_onset_frame": onset_frame,
+        "on_floor": bool(torso_z[-1] < FLOOR_TORSO_M),
+        "final_torso_height_m": float(torso_z[-1]),
+        "min_torso_height_m": float(torso_z.min()),
+        "time_to_floor_s": time_to_floor,
+        "max_penetration_m": sim.max_pen,
+        "xcom_error_max_m": sim.xcom_peak,
+        "tracking_rms_deg": tracking_rms_deg,
+        "motor_noise_nm": float(s.motor_noise_nm),
+        "contact_timeconst_s": s.contact_timeconst,
+        "furniture": ({k: list(v) for k, v in layout.items()} if layout is not None else bool(s.furniture)),
+        "rest_from_frame": sim.rest_from,
+    }
+
+
+# --------------------------------------------------------------------------- tracking
+def track(motion: Motion, settings: TrackSettings | None = None, *, model: mujoco.MjModel | None = None,
+          rng: np.random.Generator | None = None, **options) -> Motion:
+    """Simulate the humanoid following ``motion`` under PD tracking control.
+
+    Parameters
+    ----------
+    motion : Motion
+        The reference: hinge targets and the reference root pose (for the
+        harness and the detector). The simulation starts at its first frame
+        with the reference velocities.
+    settings : TrackSettings, optional
+        How to simulate (default ``TrackSettings()``).
+    model : MjModel, optional
+        Default: ``build_model(motion.shape, scene=True)`` (the room with its
+        floor and furniture). It is copied, never modified.
+    rng : numpy.random.Generator, optional
+        Source of the motor noise (required when ``motor_noise_nm > 0``).
+    **options
+        Fields of `TrackSettings` as keywords (``pushes``, ``substeps``,
+        ``timestep``, ``kp_scale``, ``kd_scale``, ``root``, ``assist``,
+        ``gravity_comp``, ``fall_gain``, ``fall_label``, ``lose_support_at``,
+        ``detect_falls``, ``contact_timeconst``, ``furniture``,
+        ``motor_noise_nm``, ``rest_stop_s``): they replace those of
+        ``settings``. ``track(motion, pushes=..., root="free")`` is
+        ``track(motion, TrackSettings(pushes=..., root="free"))``.
+
+    The pipeline of steps is listed in the module docstring.
 
     Returns
     -------
@@ -444,303 +1035,33 @@ def track(motion: Motion, *, pushes: SequenceABC[Push] = (), model: mujoco.MjMod
         The simulation went unstable (reported with the time).
     ValueError
         Bad arguments (named).
+    TypeError
+        ``motion`` is not a Motion, a push is not a `Push`, an unknown keyword.
     """
     if not isinstance(motion, Motion):
         raise TypeError(f"track: motion must be a harsim.trajectory.Motion, got {type(motion).__name__}")
-    if root not in ("assisted", "free"):
-        raise ValueError(f"track: root must be 'assisted' or 'free', got {root!r}")
-    for name, v in (("kp_scale", kp_scale), ("kd_scale", kd_scale), ("fall_gain", fall_gain),
-                    ("timestep", timestep), ("motor_noise_nm", motor_noise_nm)):
-        if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"track: {name} must be a finite number >= 0, got {v!r}")
-    if timestep <= 0:
-        raise ValueError("track: timestep must be > 0")
-    if motor_noise_nm > 0 and rng is None:
+    s = _track_settings(settings, options)
+    if s.motor_noise_nm > 0 and rng is None:
         raise ValueError("track: motor_noise_nm > 0 needs rng (a numpy.random.Generator)")
-    pushes = tuple(pushes)
-    for p in pushes:
-        if not isinstance(p, Push):
-            raise TypeError(f"track: pushes must be Push objects, got {type(p).__name__}")
-    assist = Assist() if assist is None else assist
 
-    m = copy.copy(build_model(motion.shape, scene=True) if model is None else model)
-    if motion.qpos.shape[1] != m.nq:
-        raise ValueError(f"track: motion.qpos has {motion.qpos.shape[1]} columns, the model nq={m.nq}")
-    fps = motion.fps
-    n_sub = int(substeps) if substeps is not None else max(1, math.ceil(1.0 / (fps * timestep) - 1e-9))
-    if n_sub < 1:
-        raise ValueError(f"track: substeps must be >= 1, got {substeps!r}")
-    dt = 1.0 / (fps * n_sub)
-    m.opt.timestep = dt
-    if contact_timeconst is not None:
-        if not (math.isfinite(contact_timeconst) and contact_timeconst >= 2 * dt):
-            raise ValueError(f"track: contact_timeconst must be >= 2 timesteps ({2 * dt:.4g} s), "
-                             f"got {contact_timeconst!r}")
-        m.geom_solref[:, 0] = contact_timeconst
-    layout = None
-    if isinstance(furniture, Mapping):
-        layout = _check_layout(furniture)
-        place_furniture(m, layout)
-    elif not furniture:
-        human = _subtree_bodies(m, m.body(ROOT_BODY).id)
-        env = np.array([int(m.geom_bodyid[gi]) not in human and m.geom(gi).name != "floor"
-                        for gi in range(m.ngeom)], dtype=bool)
-        m.geom_contype[env] = 0
-        m.geom_conaffinity[env] = 0
+    m, n_sub = _private_model(motion, model, s)
+    layout = _furnish(m, s.furniture)
     d = mujoco.MjData(m)
+    ids = _indices(m, s.pushes)
+    servos = _Servos(m, s.kp_scale, s.kd_scale)
+    ref = _reference(m, motion, n_sub, ids)
+    harness = _harness_gains(m, ids.pelvis, motion.shape, s.assist)
+    detector = _detector(m, motion.shape, s.assist)
+    schedule = _push_schedule(s.pushes, ids.push_bodies, m.opt.timestep, s.lose_support_at)
 
-    # ---- indices
-    pelvis = m.body(ROOT_BODY).id
-    torso_site = m.site("torso").id
-    push_bodies = []
-    for p in pushes:
-        bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, p.body)
-        if bid < 0:
-            raise ValueError(f"track: Push.body {p.body!r} is not a body of the model")
-        push_bodies.append(bid)
-    hinge_ids = np.array([j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE])
-    act_joint = m.actuator_trnid[:, 0].copy()
-    if m.nu != len(hinge_ids) or set(act_joint.tolist()) != set(hinge_ids.tolist()):
-        raise ValueError("track: the model needs exactly one position servo per hinge")
-    act_qadr = m.jnt_qposadr[act_joint]
-    act_dadr = m.jnt_dofadr[act_joint]
-    names = [m.joint(int(j)).name for j in act_joint]
-    upper = np.array([any(nm.startswith(u) for u in _UPPER_BODY) for nm in names])
+    sim = _Simulation(m, d, s, rng, ids, servos, ref, harness, detector, schedule, n_sub, motion.fps, motion.qpos)
+    sim.run()
 
-    # ---- servo gains (private copy)
-    kp0 = m.actuator_gainprm[:, 0].copy() * kp_scale
-    kv0 = -m.actuator_biasprm[:, 2].copy() * kd_scale
-    if np.any(m.actuator_biasprm[:, 1] != -m.actuator_gainprm[:, 0]):
-        raise ValueError("track: the actuators must be position servos (biasprm[1] = -kp)")
-    m.actuator_ctrllimited[:] = 0
-
-    def set_gains(g: float) -> None:
-        m.actuator_gainprm[:, 0] = kp0 * g
-        m.actuator_biasprm[:, 1] = -kp0 * g
-        m.actuator_biasprm[:, 2] = -kv0 * g
-
-    set_gains(1.0)
-    kp_safe = np.where(kp0 > 0, kp0, 1.0)
-    ff_vel = np.where(kp0 > 0, kv0 / kp_safe, 0.0)
-
-    # ---- reference, interpolated to every step
-    qref = motion.qpos
-    T = qref.shape[0]
-    vref = _frame_velocities(m, qref, fps)
-    n_steps = (T - 1) * n_sub
-    f = np.arange(n_steps + 1) / n_sub
-    k0 = np.minimum(np.floor(f).astype(int), T - 1)
-    k1 = np.minimum(k0 + 1, T - 1)
-    a = f - k0
-    lin = lambda x: (1 - a)[:, None] * x[k0] + a[:, None] * x[k1]  # noqa: E731
-    ref_h = lin(qref[:, act_qadr])
-    ref_hv = lin(vref[:, act_dadr])
-    ref_p = lin(qref[:, :3])
-    ref_v = lin(vref[:, :3])
-    ref_q = _nlerp(qref[k0, 3:7], qref[k1, 3:7], a)
-    ref_w = lin(vref[:, 3:6])                      # local (body-frame) angular velocity
-    com_f = _frame_coms(m, qref, pelvis)
-    comv_f = np.gradient(com_f, 1.0 / fps, axis=0) if T > 1 else np.zeros_like(com_f)
-    ref_c = lin(com_f)
-    ref_cv = lin(comv_f)
-
-    # ---- harness gains
-    mass = float(m.body_subtreemass[pelvis])
-    g = float(np.linalg.norm(m.opt.gravity)) or 9.81
-    L = 0.55 * motion.shape.standing_height
-    w_pos = 2 * math.pi * assist.pos_hz
-    kp_pos, kd_pos = mass * w_pos ** 2, 2 * assist.pos_zeta * mass * w_pos
-    kp_rot = assist.rot_ratio * mass * g * L
-    kd_rot = 2 * assist.rot_zeta * math.sqrt(kp_rot * mass * L * L)
-    f_max = assist.max_force_frac * mass * g
-    t_max = assist.max_torque_frac * mass * g * L
-    scale = motion.shape.scale
-    pos_tol, drop_tol = assist.pos_tol_m * scale, assist.drop_tol_m * scale
-    xcom_tol = assist.xcom_tol_m * scale
-    cos_tilt = math.cos(math.radians(assist.tilt_tol_deg))
-
-    # ---- pushes per step
-    push_steps = []
-    for p, bid in zip(pushes, push_bodies):
-        s0 = int(math.ceil(p.t / dt - 1e-9))
-        s1 = int(math.ceil((p.t + p.duration_s) / dt - 1e-9))
-        push_steps.append((s0, s1, bid, np.array(p.force_n), p.release))
-    release_steps = [s0 for s0, _, _, _, rel in push_steps if rel]
-    if lose_support_at is not None:
-        if not (math.isfinite(lose_support_at) and lose_support_at >= 0):
-            raise ValueError(f"track: lose_support_at must be a time >= 0, got {lose_support_at!r}")
-        release_steps.append(int(math.ceil(lose_support_at / dt - 1e-9)))
-    release_step = min(release_steps) if release_steps else None
-
-    # ---- initial state
-    d.qpos[:] = qref[0]
-    d.qvel[:] = vref[0]
-    mujoco.mj_forward(m, d)
-
-    com_prev = d.subtree_com[pelvis].copy()
-    xcom_peak = 0.0
-    out = np.empty_like(qref)
-    out[0] = d.qpos
-    torso_z = np.empty(T)
-    torso_z[0] = d.site_xpos[torso_site, 2]
-    assisted = root == "assisted"
-    fallen = False
-    onset_step: int | None = None
-    cause: str | None = None
-    onset_by: str | None = None
-    hold = None
-    max_pen = 0.0
-    f_sq_sum, f_peak, f_count = 0.0, 0.0, 0
-    noise = np.zeros(m.nu)
-    ctrl = np.empty(m.nu)
-    F = np.zeros(3)
-
-    def fall_now(step: int, why: str, by: str) -> None:
-        nonlocal fallen, onset_step, cause, onset_by, hold
-        fallen, onset_step, cause, onset_by = True, step, why, by
-        hold = ref_h[step].copy()
-        set_gains(fall_gain)
-
-    still_steps = 0
-    rest_steps = None if rest_stop_s is None else max(1, int(math.ceil(float(rest_stop_s) / dt)))
-    rest_from = None
-    for i in range(n_steps):
-        if rest_steps is not None and fallen and still_steps >= rest_steps and i % n_sub == 0:
-            k = i // n_sub
-            out[k:] = d.qpos
-            torso_z[k:] = d.site_xpos[torso_site, 2]
-            rest_from = k
-            break
-        if not fallen and release_step is not None and i >= release_step:
-            is_push = any(rel and s0 == release_step for s0, _, _, _, rel in push_steps)
-            fall_now(release_step, "push" if is_push else "collapse", "release" if is_push else "lose_support_at")
-        if motor_noise_nm > 0 and i % n_sub == 0:
-            noise = rng.normal(0.0, motor_noise_nm, m.nu)
-        # joints
-        if fallen:
-            ctrl[:] = hold
-        else:
-            np.multiply(ff_vel, ref_hv[i], out=ctrl)
-            ctrl += ref_h[i]
-            if gravity_comp:
-                ctrl[upper] += d.qfrc_bias[act_dadr[upper]] / kp_safe[upper]
-        d.ctrl[:] = ctrl
-        d.qfrc_applied[:] = 0.0
-        if motor_noise_nm > 0:
-            d.qfrc_applied[act_dadr] = noise
-        # external forces
-        d.xfrc_applied[:] = 0.0
-        p_cur = d.qpos[:3]
-        quat = d.qpos[3:7]
-        R = _quat_mat(quat)
-        Rref = _quat_mat(ref_q[i])
-        if assisted and not fallen:
-            F = kp_pos * (ref_p[i] - p_cur) + kd_pos * (ref_v[i] - d.qvel[:3])
-            fn = float(np.linalg.norm(F))
-            if fn > f_max:
-                F *= f_max / fn
-                fn = f_max
-            err = np.zeros(3)
-            mujoco.mju_subQuat(err, ref_q[i], quat)        # local frame of the current pose
-            tau = kp_rot * (R @ err) + kd_rot * (Rref @ ref_w[i] - R @ d.qvel[3:6])
-            tn = float(np.linalg.norm(tau))
-            if tn > t_max:
-                tau *= t_max / tn
-            d.xfrc_applied[pelvis, :3] = F
-            d.xfrc_applied[pelvis, 3:] = tau
-            f_sq_sum += fn * fn
-            f_peak = max(f_peak, fn)
-            f_count += 1
-        for s0, s1, bid, force, _ in push_steps:
-            if s0 <= i < s1:
-                d.xfrc_applied[bid, :3] += force
-        mujoco.mj_step(m, d)
-
-        # loss-of-support detector (subtree_com is that of the state before the step: compare with ref i)
-        com = d.subtree_com[pelvis]
-        if i > 0 and not fallen:
-            w0 = math.sqrt(g / max(float(ref_c[i, 2]), 0.2))
-            ex = (com[:2] - ref_c[i, :2]) + ((com[:2] - com_prev[:2]) / dt - ref_cv[i, :2]) / w0
-            xcom_err = math.hypot(float(ex[0]), float(ex[1]))
-            xcom_peak = max(xcom_peak, xcom_err)
-        else:
-            xcom_err = 0.0
-        com_prev[:] = com
-        if not fallen and detect_falls:
-            e = ref_p[i + 1] - d.qpos[:3]
-            Rn = _quat_mat(d.qpos[3:7])
-            tilt_cos = float(Rn[:, 2] @ _quat_mat(ref_q[i + 1])[:, 2])
-            if xcom_err > xcom_tol or math.hypot(e[0], e[1]) > pos_tol or e[2] > drop_tol or \
-                    tilt_cos < cos_tilt:
-                recent = [s0 for s0, s1, _, _, _ in push_steps if s0 <= i + 1 and i + 1 - s1 < 0.5 / dt]
-                fall_now(i + 1, "push" if recent else "lost_balance", "detector")
-        if d.ncon:
-            dist = d.contact.dist[:d.ncon]
-            max_pen = max(max_pen, -float(dist.min()))
-        if (i + 1) % n_sub == 0:
-            k = (i + 1) // n_sub
-            if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()) or \
-                    float(np.abs(d.qvel).max()) > _MAX_QVEL:
-                raise PhysicsError(f"track: the simulation went unstable at t = {k / fps:.3f} s "
-                                   f"(max |qvel| = {float(np.abs(d.qvel).max()):.3g})")
-            if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
-                raise PhysicsError(f"track: MuJoCo reported bad accelerations at t = {k / fps:.3f} s")
-            out[k] = d.qpos
-            torso_z[k] = d.site_xpos[torso_site, 2]
-        if rest_steps is not None and fallen:
-            if d.site_xpos[torso_site, 2] < FLOOR_TORSO_M and float(np.abs(d.qvel).max()) < 0.05:
-                still_steps += 1
-            else:
-                still_steps = 0
-
-    labels = np.array(motion.labels, dtype=object).copy()
-    onset_t = None if onset_step is None else onset_step * dt
-    onset_frame = None
-    time_to_floor = None
-    if onset_t is not None:
-        onset_frame = min(int(math.ceil(onset_t * fps - 1e-6)), T)
-        labels[onset_frame:] = fall_label
-        down = np.nonzero(torso_z[onset_frame:] < FLOOR_TORSO_M)[0]
-        if down.size:
-            time_to_floor = float((onset_frame + down[0]) / fps - onset_t)
-    end = T if onset_frame is None else max(onset_frame, 1)
-    err = out[:end][:, act_qadr] - qref[:end][:, act_qadr]
-    info = {
-        "root": root,
-        "timestep_s": dt,
-        "substeps": n_sub,
-        "kp_scale": float(kp_scale),
-        "kd_scale": float(kd_scale),
-        "gravity_comp": bool(gravity_comp),
-        "fall_gain": float(fall_gain),
-        "assist": assist.to_dict() if assisted else None,
-        "assist_gains": {"kp_pos_n_per_m": kp_pos, "kd_pos_ns_per_m": kd_pos, "kp_rot_nm_per_rad": kp_rot,
-                         "kd_rot_nms_per_rad": kd_rot, "max_force_n": f_max, "max_torque_nm": t_max}
-        if assisted else None,
-        "assist_force_rms_n": math.sqrt(f_sq_sum / f_count) if f_count else 0.0,
-        "assist_force_max_n": f_peak,
-        "pushes": [p.to_dict() for p in pushes],
-        "lose_support_at": lose_support_at,
-        "fall": onset_t is not None,
-        "fall_cause": cause,
-        "fall_onset_by": onset_by,
-        "fall_onset_s": onset_t,
-        "fall_onset_frame": onset_frame,
-        "on_floor": bool(torso_z[-1] < FLOOR_TORSO_M),
-        "final_torso_height_m": float(torso_z[-1]),
-        "min_torso_height_m": float(torso_z.min()),
-        "time_to_floor_s": time_to_floor,
-        "max_penetration_m": max_pen,
-        "xcom_error_max_m": xcom_peak,
-        "tracking_rms_deg": float(np.degrees(np.sqrt(np.mean(err ** 2)))) if err.size else 0.0,
-        "motor_noise_nm": float(motor_noise_nm),
-        "contact_timeconst_s": contact_timeconst,
-        "furniture": ({k: list(v) for k, v in layout.items()} if layout is not None else bool(furniture)),
-        "rest_from_frame": rest_from,
-    }
+    fall = _fall_timing(sim, motion.fps, motion.qpos.shape[0])
+    labels = _fall_labels(motion, fall[1], s.fall_label)
     meta = dict(motion.meta)
-    meta["simulation"] = info
-    return Motion(out, fps, shape=motion.shape, labels=labels, activity=motion.activity, meta=meta)
+    meta["simulation"] = _simulation_info(sim, s, layout, fall, _tracking_rms_deg(sim, motion.qpos, fall[1]))
+    return Motion(sim.out, motion.fps, shape=motion.shape, labels=labels, activity=motion.activity, meta=meta)
 
 
 # --------------------------------------------------------------------------- falls
@@ -778,7 +1099,10 @@ def simulate_fall(motion_or_pose, rng: np.random.Generator, *, direction_deg: fl
         buckle: support lost at ``t_push``, servo gains drop to
         ``fall_gain`` (default 0.03), plus a small push (a fifth of
         ``force_n``'s range, for 0.1 s) that picks the side it topples to.
-    **track_kwargs : passed on to `track` (e.g. ``root``, ``assist``).
+    **track_kwargs : passed on to `track`: ``model``, ``settings`` (a `TrackSettings`) or its
+        fields (e.g. ``root``, ``assist``). The fall's ``pushes``, ``fall_gain`` (and, for
+        "faint", ``lose_support_at``) replace those of ``settings``; ``pushes`` or
+        ``lose_support_at`` given here replace the fall's.
 
     Returns
     -------
