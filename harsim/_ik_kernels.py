@@ -1,13 +1,29 @@
 """Numba kernels for inverse kinematics (used by `harsim.retarget`).
 
-The kinematic tree is the flat-array form of `harsim.body.KinematicTree`
-(see `harsim._fk_kernels.fk_sites`, whose rotation helpers these kernels
-reuse), plus per joint its first velocity index (``jnt_dadr``) and body, per
-site the joints on its path to the root (``chain_start``, ``chain_len``,
-``chain_jnt``) and per dof its qpos address, limits and parent dof. Velocity
-coordinates follow MuJoCo: a free joint has 6 dofs (linear velocity in the
-world frame, then angular velocity in the body frame), a hinge or slide 1.
-Ball joints are not supported (the humanoid has none).
+The kinematic tree reaches the kernels as one structure, an `IKModel`: four
+NamedTuples of flat arrays (numba compiles NamedTuples of arrays as plain
+arguments: attribute access costs nothing), built in one place,
+`harsim.retarget.IKTree`.
+
+* `Tree` (``model.tree``): bodies and joints, the flat-array form of
+  `harsim.body.KinematicTree` (see `harsim._fk_kernels.fk_sites`, whose
+  rotation helpers these kernels reuse) plus per joint its first velocity index
+  (``jnt_dadr``) and body (``jnt_body``).
+* `Sites` (``model.sites``): per site its body and offset and the joints on its
+  path to the root (``chain_start``, ``chain_len``, ``chain_jnt``).
+* `Dofs` (``model.dofs``): per dof its qpos address, limits and parent dof, and
+  the limits per qpos coordinate.
+* `Seed` (``model.seed``): the index tables of the closed-form start
+  (`seed_root`, `seed_pose`).
+
+Two more NamedTuples hold the buffers the kernels write: `Pose` (the world
+frames of one configuration, `fk_frame`'s output) and `Work` (the scratch of
+the Levenberg-Marquardt iterations); `new_pose` and `new_work` allocate them
+for a model. `SolveOptions` carries the scalar settings of `solve_sequence`.
+
+Velocity coordinates follow MuJoCo: a free joint has 6 dofs (linear velocity
+in the world frame, then angular velocity in the body frame), a hinge or slide
+1. Ball joints are not supported (the humanoid has none).
 
 Per frame, `solve_sequence` runs Levenberg-Marquardt on the confidence-weighted
 site residuals: H = J^T W J + lambda I (nv x nv) solved by an LDL factorisation
@@ -23,25 +39,154 @@ models/humanoid.xml, checked by `harsim.retarget.IKTree`).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from ._fk_kernels import FREE, HINGE, SLIDE, axis_angle_to_mat, matmul_inplace, quat_to_mat, place_body
 
 
-@njit(cache=True)
-def fk_frame(q, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-             jnt_qadr, qpos0, site_body, site_pos, xpos, xmat, janchor, jaxis, sites, rloc, tmp):
-    """Forward kinematics of one configuration, with the world anchor and axis of every joint.
+# --------------------------------------------------------------------------- structures
+class Tree(NamedTuple):
+    """Bodies and joints of the kinematic tree (nb bodies, parents first; nj joints; int arrays int64)."""
 
-    q : (nq,). Outputs, written in place: xpos (nb, 3), xmat (nb, 3, 3),
-    janchor (nj, 3), jaxis (nj, 3) (world; for a free joint the body origin and
-    unused), sites (ns, 3). rloc, tmp : (3, 3) scratch.
+    parent: np.ndarray      #: (nb,) parent body, -1 for a child of the world
+    body_pos: np.ndarray    #: (nb, 3) offset in the parent's frame
+    body_mat: np.ndarray    #: (nb, 3, 3) rotation in the parent's frame
+    jnt_start: np.ndarray   #: (nb,) first joint of the body
+    jnt_count: np.ndarray   #: (nb,) number of joints of the body
+    jnt_type: np.ndarray    #: (nj,) mjtJoint (FREE, SLIDE or HINGE)
+    jnt_axis: np.ndarray    #: (nj, 3) axis in the body's frame
+    jnt_pos: np.ndarray     #: (nj, 3) anchor in the body's frame
+    jnt_qadr: np.ndarray    #: (nj,) first qpos index
+    jnt_dadr: np.ndarray    #: (nj,) first velocity (dof) index
+    jnt_body: np.ndarray    #: (nj,) body of the joint
+    qpos0: np.ndarray       #: (nq,) the reference configuration (hinge and slide angles are q - qpos0)
+
+
+class Sites(NamedTuple):
+    """The sites (ns) and the joints on each one's path to the root (root first)."""
+
+    site_body: np.ndarray    #: (ns,) body of the site
+    site_pos: np.ndarray     #: (ns, 3) offset in the body's frame
+    chain_start: np.ndarray  #: (ns,) first entry of the site's chain in chain_jnt
+    chain_len: np.ndarray    #: (ns,) number of joints on the chain
+    chain_jnt: np.ndarray    #: (sum chain_len,) the chains' joints, concatenated
+
+
+class Dofs(NamedTuple):
+    """Per dof (nv) its qpos address, limits and parent; the same limits per qpos coordinate (nq)."""
+
+    dof_qadr: np.ndarray    #: (nv,) qpos index of a hinge dof, -1 for the free root's six
+    dof_lo: np.ndarray      #: (nv,) lower limit (-inf for the root)
+    dof_hi: np.ndarray      #: (nv,) upper limit (inf for the root)
+    dof_parent: np.ndarray  #: (nv,) parent dof, -1 at the root (MuJoCo's dof_parentid)
+    qlo: np.ndarray         #: (nq,) lower limit per qpos coordinate (-inf for the root)
+    qhi: np.ndarray         #: (nq,) upper limit per qpos coordinate (inf for the root)
+
+
+class Seed(NamedTuple):
+    """Index tables of the closed-form start (`seed_root`, `seed_pose`; int64 unless said otherwise).
+
+    root : [l_hip site, r_hip site, neck site, root qadr, waist qadr x3].
+    limbs : (n, 9) [root site, middle site, end site, parent body, qadr of
+    swing, lift, twist, bend, bend sign (+1 elbow: the lower segment flexes
+    toward local +x, -1 knee: toward -x)]. limb_side : (n,) float, +1 left,
+    -1 right (right-side axes are the mirror images of the left ones).
+    neck : [neck site, head site, parent body, qadr of bend, qadr of side].
     """
-    nb = parent.shape[0]
+
+    root: np.ndarray
+    limbs: np.ndarray
+    limb_side: np.ndarray
+    neck: np.ndarray
+
+
+class IKModel(NamedTuple):
+    """Everything the kernels know of one body: the kinematic tree as one argument."""
+
+    tree: Tree
+    sites: Sites
+    dofs: Dofs
+    seed: Seed
+
+
+class Pose(NamedTuple):
+    """World frames of one configuration, written by `fk_frame`; allocate with `new_pose`."""
+
+    xpos: np.ndarray     #: (nb, 3) body origins
+    xmat: np.ndarray     #: (nb, 3, 3) body frames
+    janchor: np.ndarray  #: (nj, 3) joint anchors (a free joint: the body origin)
+    jaxis: np.ndarray    #: (nj, 3) joint axes (a free joint: unused, 0)
+    sites: np.ndarray    #: (ns, 3) site positions
+    rloc: np.ndarray     #: (3, 3) scratch
+    tmp: np.ndarray      #: (3, 3) scratch
+
+
+class Work(NamedTuple):
+    """Scratch of the Levenberg-Marquardt iterations (`_lm`); allocate with `new_work`."""
+
+    cols: np.ndarray     #: (nv, 3) non-zero Jacobian columns of one site (`site_columns`)
+    col_dof: np.ndarray  #: (nv,) int64, their dofs
+    H: np.ndarray        #: (nv, nv) normal matrix at the current point (lower triangle)
+    g: np.ndarray        #: (nv,) gradient at the current point
+    H1: np.ndarray       #: (nv, nv) the same at the trial point
+    g1: np.ndarray       #: (nv,)
+    A: np.ndarray        #: (nv, nv) damped system, then its factors (`limited_step`)
+    rhs: np.ndarray      #: (nv,)
+    dq: np.ndarray       #: (nv,) the step
+    fixed: np.ndarray    #: (nv,) bool, dofs held at a limit
+    q_try: np.ndarray    #: (nq,) the trial point
+
+
+class SolveOptions(NamedTuple):
+    """Scalar settings of `solve_sequence` (see there)."""
+
+    first_iters: int
+    iters: int
+    damping: float
+    tol: float
+    reseed_above: float
+    smooth: float
+
+
+@njit(cache=True)
+def new_pose(model):
+    """Zeroed `Pose` buffers for ``model``."""
+    nb = model.tree.parent.shape[0]
+    nj = model.tree.jnt_type.shape[0]
+    ns = model.sites.site_body.shape[0]
+    return Pose(np.zeros((nb, 3)), np.zeros((nb, 3, 3)), np.zeros((nj, 3)), np.zeros((nj, 3)),
+                np.zeros((ns, 3)), np.zeros((3, 3)), np.zeros((3, 3)))
+
+
+@njit(cache=True)
+def new_work(model):
+    """Zeroed `Work` buffers for ``model``."""
+    nv = model.dofs.dof_qadr.shape[0]
+    nq = model.tree.qpos0.shape[0]
+    return Work(np.zeros((nv, 3)), np.zeros(nv, dtype=np.int64), np.zeros((nv, nv)), np.zeros(nv),
+                np.zeros((nv, nv)), np.zeros(nv), np.zeros((nv, nv)), np.zeros(nv), np.zeros(nv),
+                np.zeros(nv, dtype=np.bool_), np.zeros(nq))
+
+
+# --------------------------------------------------------------------------- kinematics
+@njit(cache=True)
+def fk_frame(q, model, pose):
+    """Forward kinematics of one configuration q (nq,) into ``pose`` (a `Pose`, written in place).
+
+    Besides the body frames and sites, gives the world anchor and axis of every
+    joint (a free joint's anchor is the body origin, its axis unused).
+    """
+    tree, st = model.tree, model.sites
+    body_pos, body_mat, jnt_axis, jnt_pos = tree.body_pos, tree.body_mat, tree.jnt_axis, tree.jnt_pos
+    jnt_type, jnt_qadr, qpos0 = tree.jnt_type, tree.jnt_qadr, tree.qpos0
+    xpos, xmat, janchor, jaxis, rloc, tmp = pose.xpos, pose.xmat, pose.janchor, pose.jaxis, pose.rloc, pose.tmp
+    nb = tree.parent.shape[0]
     for b in range(nb):
-        j0 = jnt_start[b]
-        nj = jnt_count[b]
+        j0 = tree.jnt_start[b]
+        nj = tree.jnt_count[b]
         if nj == 1 and jnt_type[j0] == FREE:
             a = jnt_qadr[j0]
             for i in range(3):
@@ -50,7 +195,7 @@ def fk_frame(q, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_
                 jaxis[j0, i] = 0.0
             quat_to_mat(q[a + 3], q[a + 4], q[a + 5], q[a + 6], xmat[b])
             continue
-        place_body(b, parent[b], body_pos, body_mat, xpos, xmat)
+        place_body(b, tree.parent[b], body_pos, body_mat, xpos, xmat)
         for j in range(j0, j0 + nj):
             a = jnt_qadr[j]
             for i in range(3):
@@ -69,28 +214,30 @@ def fk_frame(q, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_
             for i in range(3):
                 xpos[b, i] = janchor[j, i] - (xmat[b, i, 0] * jnt_pos[j, 0] + xmat[b, i, 1] * jnt_pos[j, 1]
                                               + xmat[b, i, 2] * jnt_pos[j, 2])
-    for s in range(site_body.shape[0]):
-        b = site_body[s]
+    site_pos, sites = st.site_pos, pose.sites
+    for s in range(st.site_body.shape[0]):
+        b = st.site_body[s]
         for i in range(3):
             sites[s, i] = (xpos[b, i] + xmat[b, i, 0] * site_pos[s, 0] + xmat[b, i, 1] * site_pos[s, 1]
                            + xmat[b, i, 2] * site_pos[s, 2])
 
 
 @njit(cache=True)
-def site_columns(s, chain_start, chain_len, chain_jnt, jnt_type, jnt_dadr, xpos, xmat, janchor, jaxis,
-                 jnt_body, sites, cols, dofs):
-    """Non-zero columns of the translational Jacobian of site ``s``.
+def site_columns(s, model, pose, cols, col_dof):
+    """Non-zero columns of the translational Jacobian of site ``s`` at ``pose`` (from `fk_frame`).
 
-    Writes cols[k] (3,) = d site / d qvel[dofs[k]] for k < n and returns n.
-    cols : (maxcols, 3), dofs : (maxcols,) int64.
+    Writes cols[k] (3,) = d site / d qvel[col_dof[k]] for k < n and returns n.
+    cols : (maxcols, 3), col_dof : (maxcols,) int64.
     """
+    tree, st = model.tree, model.sites
+    xpos, xmat, janchor, jaxis, sites = pose.xpos, pose.xmat, pose.janchor, pose.jaxis, pose.sites
     n = 0
-    for c in range(chain_start[s], chain_start[s] + chain_len[s]):
-        j = chain_jnt[c]
-        d = jnt_dadr[j]
-        jt = jnt_type[j]
+    for c in range(st.chain_start[s], st.chain_start[s] + st.chain_len[s]):
+        j = st.chain_jnt[c]
+        d = tree.jnt_dadr[j]
+        jt = tree.jnt_type[j]
         if jt == FREE:
-            b = jnt_body[j]
+            b = tree.jnt_body[j]
             rx = sites[s, 0] - xpos[b, 0]
             ry = sites[s, 1] - xpos[b, 1]
             rz = sites[s, 2] - xpos[b, 2]
@@ -99,7 +246,7 @@ def site_columns(s, chain_start, chain_len, chain_jnt, jnt_type, jnt_dadr, xpos,
                 cols[n, 1] = 0.0
                 cols[n, 2] = 0.0
                 cols[n, k] = 1.0
-                dofs[n] = d + k
+                col_dof[n] = d + k
                 n += 1
             for k in range(3):
                 ax = xmat[b, 0, k]
@@ -108,7 +255,7 @@ def site_columns(s, chain_start, chain_len, chain_jnt, jnt_type, jnt_dadr, xpos,
                 cols[n, 0] = ay * rz - az * ry
                 cols[n, 1] = az * rx - ax * rz
                 cols[n, 2] = ax * ry - ay * rx
-                dofs[n] = d + 3 + k
+                col_dof[n] = d + 3 + k
                 n += 1
         elif jt == HINGE:
             ax = jaxis[j, 0]
@@ -120,54 +267,43 @@ def site_columns(s, chain_start, chain_len, chain_jnt, jnt_type, jnt_dadr, xpos,
             cols[n, 0] = ay * rz - az * ry
             cols[n, 1] = az * rx - ax * rz
             cols[n, 2] = ax * ry - ay * rx
-            dofs[n] = d
+            col_dof[n] = d
             n += 1
         else:  # SLIDE
             cols[n, 0] = jaxis[j, 0]
             cols[n, 1] = jaxis[j, 1]
             cols[n, 2] = jaxis[j, 2]
-            dofs[n] = d
+            col_dof[n] = d
             n += 1
     return n
 
 
 @njit(cache=True)
-def site_jacobians(q, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                   jnt_qadr, jnt_dadr, jnt_body, qpos0, site_body, site_pos, chain_start, chain_len,
-                   chain_jnt, nv, out):
+def site_jacobians(q, model, out):
     """Dense translational Jacobians out (ns, 3, nv) of every site at q (nq,); for tests and tools."""
-    nb = parent.shape[0]
-    nj = jnt_type.shape[0]
-    ns = site_body.shape[0]
-    xpos = np.zeros((nb, 3))
-    xmat = np.zeros((nb, 3, 3))
-    janchor = np.zeros((nj, 3))
-    jaxis = np.zeros((nj, 3))
-    sites = np.zeros((ns, 3))
-    rloc = np.zeros((3, 3))
-    tmp = np.zeros((3, 3))
-    cols = np.zeros((nv, 3))
-    dofs = np.zeros(nv, dtype=np.int64)
-    fk_frame(q, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-             jnt_qadr, qpos0, site_body, site_pos, xpos, xmat, janchor, jaxis, sites, rloc, tmp)
+    pose = new_pose(model)
+    work = new_work(model)
+    cols, col_dof = work.cols, work.col_dof
+    fk_frame(q, model, pose)
     out[:] = 0.0
-    for s in range(ns):
-        n = site_columns(s, chain_start, chain_len, chain_jnt, jnt_type, jnt_dadr, xpos, xmat, janchor,
-                         jaxis, jnt_body, sites, cols, dofs)
+    for s in range(model.sites.site_body.shape[0]):
+        n = site_columns(s, model, pose, cols, col_dof)
         for k in range(n):
             for i in range(3):
-                out[s, i, dofs[k]] = cols[k, i]
+                out[s, i, col_dof[k]] = cols[k, i]
 
 
+# --------------------------------------------------------------------------- Levenberg-Marquardt
 @njit(cache=True)
-def normal_equations(sites, target, w, chain_start, chain_len, chain_jnt, jnt_type, jnt_dadr, xpos, xmat,
-                     janchor, jaxis, jnt_body, cols, dofs, H, g, q, q_prev, smooth, dof_qadr):
-    """Gauss-Newton normal equations of the frame's cost at q.
+def normal_equations(target, w, q, q_prev, smooth, model, pose, cols, col_dof, H, g):
+    """Gauss-Newton normal equations of the frame's cost at q, whose kinematics ``pose`` holds.
 
     cost = sum_s w_s |target_s - site_s|^2 + smooth * sum_hinges (q - q_prev)^2;
     H = J^T W J + smooth I_hinges (lower triangle), g = -1/2 d cost / d qvel.
-    Returns the cost.
+    target (ns, 3), w (ns,); cols, col_dof : `site_columns` scratch. Returns the cost.
     """
+    sites = pose.sites
+    dof_qadr = model.dofs.dof_qadr
     nv = H.shape[0]
     for a in range(nv):
         g[a] = 0.0
@@ -182,13 +318,12 @@ def normal_equations(sites, target, w, chain_start, chain_len, chain_jnt, jnt_ty
         ey = target[s, 1] - sites[s, 1]
         ez = target[s, 2] - sites[s, 2]
         cost += ws * (ex * ex + ey * ey + ez * ez)
-        n = site_columns(s, chain_start, chain_len, chain_jnt, jnt_type, jnt_dadr, xpos, xmat, janchor,
-                         jaxis, jnt_body, sites, cols, dofs)
+        n = site_columns(s, model, pose, cols, col_dof)
         for k in range(n):
-            dk = dofs[k]
+            dk = col_dof[k]
             g[dk] += ws * (cols[k, 0] * ex + cols[k, 1] * ey + cols[k, 2] * ez)
             for m in range(n):
-                dm = dofs[m]
+                dm = col_dof[m]
                 if dm <= dk:
                     H[dk, dm] += ws * (cols[k, 0] * cols[m, 0] + cols[k, 1] * cols[m, 1]
                                        + cols[k, 2] * cols[m, 2])
@@ -246,14 +381,17 @@ def tree_ldl_solve(A, dof_parent, b, x):
 
 
 @njit(cache=True)
-def limited_step(H, g, lam, q, dof_qadr, dof_lo, dof_hi, dof_parent, A, rhs, dq, fixed):
-    """The damped Gauss-Newton step dq (nv,) projected onto the hinge limits.
+def limited_step(H, g, lam, q, model, A, rhs, dq, fixed):
+    """The damped Gauss-Newton step dq (nv,) projected onto the hinge limits of ``model.dofs``.
 
     Solves (H + lam I) dq = g (`tree_ldl_solve`); every dof whose value
     q[dof_qadr] + dq would leave [dof_lo, dof_hi] is fixed at the limit it
     crosses and the others are solved again with it (up to nv passes, usually
-    one or two). Returns False if the system could not be factorised.
+    one or two). A (nv, nv), rhs (nv,), fixed (nv,) bool : scratch (`Work`).
+    Returns False if the system could not be factorised.
     """
+    dofs = model.dofs
+    dof_qadr, dof_lo, dof_hi = dofs.dof_qadr, dofs.dof_lo, dofs.dof_hi
     nv = H.shape[0]
     n_fixed = 0
     for a in range(nv):
@@ -278,7 +416,7 @@ def limited_step(H, g, lam, q, dof_qadr, dof_lo, dof_hi, dof_parent, A, rhs, dq,
                     A[a, b] = H[a, b]
             rhs[a] = r
             A[a, a] = H[a, a] + lam
-        if not tree_ldl_solve(A, dof_parent, rhs, dq):
+        if not tree_ldl_solve(A, dofs.dof_parent, rhs, dq):
             return False
         changed = False
         for a in range(nv):
@@ -301,8 +439,11 @@ def limited_step(H, g, lam, q, dof_qadr, dof_lo, dof_hi, dof_parent, A, rhs, dq,
 
 
 @njit(cache=True)
-def integrate(q, dq, jnt_type, jnt_qadr, jnt_dadr, dof_qadr, dof_lo, dof_hi, out):
-    """out = q (+) dq: MuJoCo's mj_integratePos (dt = 1), then hinges clipped to their limits."""
+def integrate(q, dq, model, out):
+    """out = q (+) dq: MuJoCo's mj_integratePos (dt = 1), then hinges clipped to ``model.dofs``' limits."""
+    tree = model.tree
+    jnt_type, jnt_qadr, jnt_dadr = tree.jnt_type, tree.jnt_qadr, tree.jnt_dadr
+    dof_lo, dof_hi = model.dofs.dof_lo, model.dofs.dof_hi
     for i in range(q.shape[0]):
         out[i] = q[i]
     for j in range(jnt_type.shape[0]):
@@ -340,7 +481,7 @@ def integrate(q, dq, jnt_type, jnt_qadr, jnt_dadr, dof_qadr, dof_lo, dof_hi, out
             out[a] = v
 
 
-
+# --------------------------------------------------------------------------- closed-form start
 @njit(cache=True)
 def _mat_to_quat(R, q, a):
     """Unit quaternion (w, x, y, z) of rotation matrix R (3, 3), written to q[a:a + 4] (Shepperd)."""
@@ -402,7 +543,7 @@ def _violation(v, lo, hi):
 
 
 @njit(cache=True)
-def seed_pose(q, target, w, root, limbs, limb_side, neck, qlo, qhi, xmat, d, f):
+def seed_pose(q, target, w, model, xmat, d, f):
     """Closed-form start pose from the targets of one frame (the conventions of models/humanoid.xml).
 
     q (nq,) is changed in place. Root: position = mid-hip, orientation = the
@@ -410,17 +551,14 @@ def seed_pose(q, target, w, root, limbs, limb_side, neck, qlo, qhi, xmat, d, f):
     0. Each limb whose middle joint pulls: swing and lift point the upper
     segment at it, and if its end joint pulls too, the bend and twist put the
     lower segment through it; the head: neck bend and side. Joints the frame
-    does not weigh keep their angles; every hinge is clipped to its limits.
+    does not weigh keep their angles; every hinge is clipped to its limits
+    (``model.dofs.qlo`` / ``qhi``). The index tables are ``model.seed`` (`Seed`).
 
-    root : int64 [l_hip site, r_hip site, neck site, root qadr, waist qadr x3].
-    limbs : int64 (n, 9) [root site, middle site, end site, parent body, qadr of
-    swing, lift, twist, bend, bend sign (+1 elbow: the lower segment flexes
-    toward local +x, -1 knee: toward -x)]. limb_side : (n,) +1 left, -1 right
-    (right-side axes are the mirror images of the left ones).
-    neck : int64 [neck site, head site, parent body, qadr of bend, qadr of side].
     xmat : (nb, 3, 3) world frames at the seeded root (the caller runs fk_frame
     in between: see `solve_sequence`); d, f : (3,) scratch.
     """
+    root, limbs, limb_side, neck = model.seed.root, model.seed.limbs, model.seed.limb_side, model.seed.neck
+    qlo, qhi = model.dofs.qlo, model.dofs.qhi
     for i in range(4, 7):
         q[root[i]] = _clip(0.0, qlo[root[i]], qhi[root[i]])
     nl = limbs.shape[0]
@@ -467,12 +605,14 @@ def seed_pose(q, target, w, root, limbs, limb_side, neck, qlo, qhi, xmat, d, f):
 
 
 @njit(cache=True)
-def seed_root(q, target, w, root, R):
+def seed_root(q, target, w, model, R):
     """Root of q (in place) at the recorded hips: position mid-hip, orientation the trunk frame.
 
-    Needs both hips and the neck weighted; returns False (q untouched) otherwise or when degenerate.
-    R : (3, 3) scratch.
+    The sites and the root's qpos address are ``model.seed.root``. Needs both
+    hips and the neck weighted; returns False (q untouched) otherwise or when
+    degenerate. R : (3, 3) scratch.
     """
+    root = model.seed.root
     lh, rh, nk, a = root[0], root[1], root[2], root[3]
     if w[lh] <= 0.0 or w[rh] <= 0.0 or w[nk] <= 0.0:
         return False
@@ -501,22 +641,22 @@ def seed_root(q, target, w, root, R):
     return True
 
 
+# --------------------------------------------------------------------------- solver
 @njit(cache=True)
-def _lm(q, target, w, q_prev, smooth, n_it, damping, tol, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type,
-        jnt_axis, jnt_pos, jnt_qadr, jnt_dadr, jnt_body, qpos0, site_body, site_pos, chain_start, chain_len,
-        chain_jnt, dof_qadr, dof_lo, dof_hi, dof_parent, xpos, xmat, janchor, jaxis, sites, best_sites, rloc,
-        tmp, cols, dofs, H, g, H1, g1, A, rhs, dq, fixed, q_try):
-    """Levenberg-Marquardt from q (improved in place); best_sites gets the sites at the result.
+def _lm(q, target, w, q_prev, smooth, n_it, damping, tol, model, pose, work, best_sites):
+    """Levenberg-Marquardt from q (improved in place); best_sites (ns, 3) gets the sites at the result.
 
-    Returns (cost, iterations): cost = sum of w |target - site|^2 at the result.
+    pose (`Pose`) and work (`Work`) are scratch. Returns (cost, iterations):
+    cost = sum of w |target - site|^2 at the result.
     """
+    cols, col_dof, H, g, H1, g1 = work.cols, work.col_dof, work.H, work.g, work.H1, work.g1
+    A, rhs, dq, fixed, q_try = work.A, work.rhs, work.dq, work.fixed, work.q_try
+    sites = pose.sites
     nq = q.shape[0]
-    nv = dof_qadr.shape[0]
-    ns = site_body.shape[0]
-    fk_frame(q, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-             jnt_qadr, qpos0, site_body, site_pos, xpos, xmat, janchor, jaxis, sites, rloc, tmp)
-    cost = normal_equations(sites, target, w, chain_start, chain_len, chain_jnt, jnt_type, jnt_dadr,
-                            xpos, xmat, janchor, jaxis, jnt_body, cols, dofs, H, g, q, q_prev, smooth, dof_qadr)
+    nv = model.dofs.dof_qadr.shape[0]
+    ns = model.sites.site_body.shape[0]
+    fk_frame(q, model, pose)
+    cost = normal_equations(target, w, q, q_prev, smooth, model, pose, cols, col_dof, H, g)
     for s in range(ns):
         for i in range(3):
             best_sites[s, i] = sites[s, i]
@@ -526,15 +666,12 @@ def _lm(q, target, w, q_prev, smooth, n_it, damping, tol, parent, body_pos, body
         done = it + 1
         for a in range(nv):
             dq[a] = 0.0
-        if not limited_step(H, g, lam, q, dof_qadr, dof_lo, dof_hi, dof_parent, A, rhs, dq, fixed):
+        if not limited_step(H, g, lam, q, model, A, rhs, dq, fixed):
             lam *= 10.0
             continue
-        integrate(q, dq, jnt_type, jnt_qadr, jnt_dadr, dof_qadr, dof_lo, dof_hi, q_try)
-        fk_frame(q_try, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                 jnt_qadr, qpos0, site_body, site_pos, xpos, xmat, janchor, jaxis, sites, rloc, tmp)
-        cost_try = normal_equations(sites, target, w, chain_start, chain_len, chain_jnt, jnt_type,
-                                    jnt_dadr, xpos, xmat, janchor, jaxis, jnt_body, cols, dofs, H1, g1,
-                                    q_try, q_prev, smooth, dof_qadr)
+        integrate(q, dq, model, q_try)
+        fk_frame(q_try, model, pose)
+        cost_try = normal_equations(target, w, q_try, q_prev, smooth, model, pose, cols, col_dof, H1, g1)
         step = 0.0
         for a in range(nv):
             step = max(step, abs(dq[a]))
@@ -571,65 +708,44 @@ def _worst(target, best_sites, w):
 
 
 @njit(cache=True)
-def solve_sequence(targets, weights, q_init, first_iters, iters, damping, tol, reseed_above, smooth,
-                   parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                   jnt_qadr, jnt_dadr, jnt_body, qpos0, site_body, site_pos, chain_start, chain_len,
-                   chain_jnt, dof_qadr, dof_lo, dof_hi, dof_parent, qlo, qhi, root, limbs, limb_side, neck,
-                   qpos_out, resid_out, iters_out, reseeded_out):
+def solve_sequence(targets, weights, q_init, options, model, qpos_out, resid_out, iters_out, reseeded_out):
     """Levenberg-Marquardt inverse kinematics of every frame, warm started from the previous one.
 
     Parameters
     ----------
     targets : (T, ns, 3) site targets (world, m). weights : (T, ns), >= 0 (0 = the joint does not pull).
     q_init : (nq,) start of frame 0 before seeding (hinges within limits).
-    first_iters, iters : maximum iterations for frame 0 (and a re-seeded frame) and for the others.
-    damping : Levenberg-Marquardt lambda and its floor (it grows tenfold on a rejected step).
-    tol : a frame stops when the largest step component (m or rad) falls below it.
-    reseed_above : when a warm-started frame ends with a pulling joint farther than this (m) from
+    options : `SolveOptions`
+        first_iters, iters : maximum iterations for frame 0 (and a re-seeded frame) and for the others.
+        damping : Levenberg-Marquardt lambda and its floor (it grows tenfold on a rejected step).
+        tol : a frame stops when the largest step component (m or rad) falls below it.
+        reseed_above : when a warm-started frame ends with a pulling joint farther than this (m) from
         its target, the frame is solved again from `seed_pose` and the better solution kept.
-    smooth : weight (m^2 / rad^2) of the hinges' squared change from the previous frame's solution in
-        the cost (not on frame 0): it steadies angles the joints barely determine.
-    dof_qadr : (nv,) qpos index of a hinge dof, -1 for the root's six; dof_lo / dof_hi its limits;
-    dof_parent : (nv,) parent dof (MuJoCo's dof_parentid);
-    qlo / qhi : (nq,) the same per qpos (infinite for the root).
-    root, limbs, limb_side, neck : see `seed_pose`.
+        smooth : weight (m^2 / rad^2) of the hinges' squared change from the previous frame's solution
+        in the cost (not on frame 0): it steadies angles the joints barely determine.
+    model : `IKModel`
+        The kinematic tree (``model.tree``, ``model.sites``), the dofs' limits and parents
+        (``model.dofs``) and the seed's tables (``model.seed``, see `seed_pose`).
     qpos_out : (T, nq), resid_out : (T, ns) |target - site| (m) at the solution, for every joint
     whatever its weight; iters_out : (T,) int64 iterations run; reseeded_out : (T,) bool, the
     seeded solve won.
 
     Frame 0 starts from q_init with the root and limbs seeded from its targets.
     """
+    first_iters, iters, damping, tol = options.first_iters, options.iters, options.damping, options.tol
+    reseed_above, smooth = options.reseed_above, options.smooth
     T = targets.shape[0]
-    ns = site_body.shape[0]
-    nb = parent.shape[0]
-    nj = jnt_type.shape[0]
+    ns = model.sites.site_body.shape[0]
     nq = q_init.shape[0]
-    nv = dof_qadr.shape[0]
-    xpos = np.zeros((nb, 3))
-    xmat = np.zeros((nb, 3, 3))
-    janchor = np.zeros((nj, 3))
-    jaxis = np.zeros((nj, 3))
-    sites = np.zeros((ns, 3))
+    pose = new_pose(model)
+    work = new_work(model)
     best_sites = np.zeros((ns, 3))
     best2 = np.zeros((ns, 3))
-    rloc = np.zeros((3, 3))
-    tmp = np.zeros((3, 3))
-    cols = np.zeros((nv, 3))
-    dofs = np.zeros(nv, dtype=np.int64)
-    H = np.zeros((nv, nv))
-    g = np.zeros(nv)
-    H1 = np.zeros((nv, nv))
-    g1 = np.zeros(nv)
-    A = np.zeros((nv, nv))
-    rhs = np.zeros(nv)
-    dq = np.zeros(nv)
-    fixed = np.zeros(nv, dtype=np.bool_)
     d = np.zeros(3)
     f = np.zeros(3)
     q = q_init.copy()
     q_prev = q_init.copy()
     q2 = np.zeros(nq)
-    q_try = np.zeros(nq)
     for t in range(T):
         target = targets[t]
         w = weights[t]
@@ -638,11 +754,7 @@ def solve_sequence(targets, weights, q_init, first_iters, iters, damping, tol, r
         for i in range(nq):
             q_prev[i] = q[i]
         if t > 0:
-            cost, done = _lm(q, target, w, q_prev, mu, iters, damping, tol, parent, body_pos, body_mat, jnt_start,
-                             jnt_count, jnt_type, jnt_axis, jnt_pos, jnt_qadr, jnt_dadr, jnt_body, qpos0,
-                             site_body, site_pos, chain_start, chain_len, chain_jnt, dof_qadr, dof_lo, dof_hi,
-                             dof_parent, xpos, xmat, janchor, jaxis, sites, best_sites, rloc, tmp, cols, dofs, H,
-                             g, H1, g1, A, rhs, dq, fixed, q_try)
+            cost, done = _lm(q, target, w, q_prev, mu, iters, damping, tol, model, pose, work, best_sites)
             seed = _worst(target, best_sites, w) > reseed_above
         else:
             cost, done = np.inf, 0
@@ -650,15 +762,10 @@ def solve_sequence(targets, weights, q_init, first_iters, iters, damping, tol, r
         if seed:
             for i in range(nq):
                 q2[i] = q[i]
-            seed_root(q2, target, w, root, rloc)
-            fk_frame(q2, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                     jnt_qadr, qpos0, site_body, site_pos, xpos, xmat, janchor, jaxis, sites, rloc, tmp)
-            seed_pose(q2, target, w, root, limbs, limb_side, neck, qlo, qhi, xmat, d, f)
-            cost2, done2 = _lm(q2, target, w, q_prev, mu, first_iters, damping, tol, parent, body_pos, body_mat,
-                               jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos, jnt_qadr, jnt_dadr, jnt_body,
-                               qpos0, site_body, site_pos, chain_start, chain_len, chain_jnt, dof_qadr, dof_lo,
-                               dof_hi, dof_parent, xpos, xmat, janchor, jaxis, sites, best2, rloc, tmp, cols, dofs,
-                               H, g, H1, g1, A, rhs, dq, fixed, q_try)
+            seed_root(q2, target, w, model, pose.rloc)
+            fk_frame(q2, model, pose)
+            seed_pose(q2, target, w, model, pose.xmat, d, f)
+            cost2, done2 = _lm(q2, target, w, q_prev, mu, first_iters, damping, tol, model, pose, work, best2)
             done += done2
             if cost2 < cost:
                 seeded = True

@@ -42,7 +42,9 @@ A recording (`recognizer.skeleton.Sequence`, OpenNI sensor frame) becomes a
    a hand comes back from an untracked stretch). The solver is the numba
    kernel `harsim._ik_kernels.solve_sequence`: its own forward kinematics and
    analytic Jacobian over the tree of `harsim.body`, and a sparse LDL solve
-   that follows the kinematic tree (MuJoCo's mj_factorM order).
+   that follows the kinematic tree (MuJoCo's mj_factorM order). The kernels
+   take that tree as one structure, an `_ik_kernels.IKModel` (NamedTuples of
+   flat arrays), which `IKTree` builds.
 
 Residuals are reported per joint and frame (`RetargetResult.residual`, metres,
 **NaN where the confidence is 0**) and summarised in ``motion.meta["retarget"]``.
@@ -244,29 +246,33 @@ def _estimate_camera(seq: Sequence, shape: BodyShape | None, *, min_frames: int 
 
 # --------------------------------------------------------------------------- kinematic tree
 class IKTree:
-    """The flat arrays `harsim._ik_kernels` works on, for one `Body`.
+    """One `Body`'s kinematic tree in the form `harsim._ik_kernels` works on, and the solver on it.
 
-    Extends the forward-kinematics tree of `harsim.body` (``Body._tree``) with
-    each joint's velocity address and body, each site's chain of joints to the
-    root, each dof's qpos address, limits and parent dof, and the index tables
-    of the closed-form seed (checked against the hinge axes it assumes).
-    `jacobians` gives the analytic site Jacobians; `solve` runs the solver.
+    ``model`` is the `_ik_kernels.IKModel` every kernel takes, built here and
+    only here: ``model.tree`` the forward-kinematics arrays of `harsim.body`'s
+    tree (``Body._tree``) with each joint's velocity address and body,
+    ``model.sites`` each site's chain of joints to the root, ``model.dofs``
+    each dof's qpos address, limits and parent dof (and the limits per qpos),
+    ``model.seed`` the index tables of the closed-form seed (checked against
+    the hinge axes it assumes). `jacobians` gives the analytic site Jacobians;
+    `solve` runs the solver.
     """
 
     def __init__(self, body: Body) -> None:
         m = body.model
         t = body._tree
-        self.body = body
-        self.nq, self.nv = body.nq, body.nv
-        self.fk = (t.parent, t.body_pos, t.body_mat, t.jnt_start, t.jnt_count, t.jnt_type, t.jnt_axis,
-                   t.jnt_pos, t.jnt_qadr)
         if np.any(t.jnt_type == _fk_kernels.BALL):
             raise ValueError("harsim.retarget does not support ball joints")
+        self.body = body
+        self.nq, self.nv = body.nq, body.nv
         qadr_to_dof = {int(m.jnt_qposadr[j]): int(m.jnt_dofadr[j]) for j in range(m.njnt)}
-        self.jnt_dadr = np.array([qadr_to_dof[int(a)] for a in t.jnt_qadr], dtype=np.int64)
-        self.jnt_body = np.repeat(np.arange(t.parent.size, dtype=np.int64), t.jnt_count)
-        self.qpos0 = t.qpos0
-        self.site_body, self.site_pos = t.site_body, t.site_pos
+        tree = _ik_kernels.Tree(
+            parent=t.parent, body_pos=t.body_pos, body_mat=t.body_mat, jnt_start=t.jnt_start,
+            jnt_count=t.jnt_count, jnt_type=t.jnt_type, jnt_axis=t.jnt_axis, jnt_pos=t.jnt_pos,
+            jnt_qadr=t.jnt_qadr,
+            jnt_dadr=np.array([qadr_to_dof[int(a)] for a in t.jnt_qadr], dtype=np.int64),
+            jnt_body=np.repeat(np.arange(t.parent.size, dtype=np.int64), t.jnt_count),
+            qpos0=t.qpos0)
         chains = []
         for b in t.site_body:
             bodies = []
@@ -276,93 +282,88 @@ class IKTree:
                 b = int(t.parent[b])
             chains.append([j for bb in reversed(bodies)
                            for j in range(t.jnt_start[bb], t.jnt_start[bb] + t.jnt_count[bb])])
-        self.chain_len = np.array([len(c) for c in chains], dtype=np.int64)
-        self.chain_start = np.concatenate([[0], np.cumsum(self.chain_len)[:-1]]).astype(np.int64)
-        self.chain_jnt = np.array([j for c in chains for j in c], dtype=np.int64)
-        self.dof_qadr = np.full(self.nv, -1, dtype=np.int64)
-        self.dof_lo = np.full(self.nv, -np.inf)
-        self.dof_hi = np.full(self.nv, np.inf)
+        chain_len = np.array([len(c) for c in chains], dtype=np.int64)
+        sites = _ik_kernels.Sites(
+            site_body=t.site_body, site_pos=t.site_pos,
+            chain_start=np.concatenate([[0], np.cumsum(chain_len)[:-1]]).astype(np.int64),
+            chain_len=chain_len, chain_jnt=np.array([j for c in chains for j in c], dtype=np.int64))
+        dof_qadr = np.full(self.nv, -1, dtype=np.int64)
+        dof_lo = np.full(self.nv, -np.inf)
+        dof_hi = np.full(self.nv, np.inf)
         for k, (qa, da) in enumerate(zip(body.joint_qpos_adr, body.joint_dof_adr)):
-            self.dof_qadr[da] = qa
-            self.dof_lo[da], self.dof_hi[da] = body.joint_ranges[k]
-        self.dof_parent = np.array(m.dof_parentid, dtype=np.int64)
-        self.qlo = np.ascontiguousarray(body.qpos_lower)
-        self.qhi = np.ascontiguousarray(body.qpos_upper)
-        self._seed_tables(body)
-
-    def _seed_tables(self, body: Body) -> None:
-        """Index tables of `_ik_kernels.seed_pose`, checked against the axes it assumes."""
-        m = body.model
-        bodies = sorted(_tree_bodies(m, body.site_ids))       # the numbering of harsim.body's tree
-        if len(bodies) != body._tree.parent.size:
-            raise ValueError("harsim.retarget: the kinematic tree of harsim.body has changed its bodies")
-        index = {b: k for k, b in enumerate(bodies)}
-
-        def jnt(name, axis):
-            j = m.joint(name)
-            if not np.allclose(m.jnt_axis[j.id], axis):
-                raise ValueError(f"harsim.retarget: joint {name!r} has axis {m.jnt_axis[j.id]}, the seed "
-                                 f"assumes {axis} (the conventions of models/humanoid.xml)")
-            return int(m.jnt_qposadr[j.id])
-
-        def site(name):
-            return J[name]
-
-        def parent_of(joint_name):
-            return index[int(m.body_parentid[int(m.jnt_bodyid[m.joint(joint_name).id])])]
-
-        self.seed_root = np.array([site("L_HIP"), site("R_HIP"), site("NECK"), 0,
-                                   jnt("waist_bend", (0, 1, 0)), jnt("waist_side", (-1, 0, 0)),
-                                   jnt("waist_twist", (0, 0, 1))], dtype=np.int64)
-        limbs, sides = [], []
-        for prefix, s in (("l", 1.0), ("r", -1.0)):
-            P = prefix.upper()
-            for root_j, mid_j, end_j, upper, bend, bend_axis, bend_sign in (
-                    ("SHOULDER", "ELBOW", "HAND", "shoulder", "elbow", (0, -1, 0), 1),
-                    ("HIP", "KNEE", "FOOT", "hip", "knee", (0, 1, 0), -1)):
-                limbs.append([site(f"{P}_{root_j}"), site(f"{P}_{mid_j}"), site(f"{P}_{end_j}"),
-                              parent_of(f"{prefix}_{upper}_swing"),
-                              jnt(f"{prefix}_{upper}_swing", (0, -1, 0)), jnt(f"{prefix}_{upper}_lift", (s, 0, 0)),
-                              jnt(f"{prefix}_{upper}_twist", (0, 0, s)), jnt(f"{prefix}_{bend}", bend_axis),
-                              bend_sign])
-                sides.append(s)
-        self.seed_limbs = np.array(limbs, dtype=np.int64)
-        self.seed_side = np.array(sides)
-        self.seed_neck = np.array([site("NECK"), site("HEAD"), parent_of("neck_bend"),
-                                   jnt("neck_bend", (0, 1, 0)), jnt("neck_side", (-1, 0, 0))], dtype=np.int64)
-
-    def kinematic_args(self) -> tuple:
-        return (*self.fk, self.jnt_dadr, self.jnt_body, self.qpos0, self.site_body, self.site_pos,
-                self.chain_start, self.chain_len, self.chain_jnt)
+            dof_qadr[da] = qa
+            dof_lo[da], dof_hi[da] = body.joint_ranges[k]
+        dofs = _ik_kernels.Dofs(
+            dof_qadr=dof_qadr, dof_lo=dof_lo, dof_hi=dof_hi, dof_parent=np.array(m.dof_parentid, dtype=np.int64),
+            qlo=np.ascontiguousarray(body.qpos_lower), qhi=np.ascontiguousarray(body.qpos_upper))
+        self.model = _ik_kernels.IKModel(tree=tree, sites=sites, dofs=dofs, seed=_seed_tables(body))
 
     def jacobians(self, qpos) -> np.ndarray:
         """Translational Jacobians (15, 3, nv) of the OpenNI sites at qpos (nq,), analytic (numba)."""
         q = np.ascontiguousarray(qpos, dtype=np.float64)
-        out = np.zeros((self.site_body.size, 3, self.nv))
-        _ik_kernels.site_jacobians(q, *self.kinematic_args(), self.nv, out)
+        out = np.zeros((self.model.sites.site_body.size, 3, self.nv))
+        _ik_kernels.site_jacobians(q, self.model, out)
         return out
 
     def solve(self, targets, weights, q_init, *, first_iters, iters, damping, tol, reseed_above, smooth):
-        """Run `_ik_kernels.solve_sequence`.
+        """Run `_ik_kernels.solve_sequence` on ``model``.
 
         Returns qpos (T, nq), residual (T, 15) for every joint, iterations (T,), reseeded (T,) bool.
         """
         T = targets.shape[0]
         qpos = np.empty((T, self.nq))
-        resid = np.empty((T, self.site_body.size))
+        resid = np.empty((T, self.model.sites.site_body.size))
         n_iter = np.empty(T, dtype=np.int64)
         reseeded = np.empty(T, dtype=np.bool_)
+        options = _ik_kernels.SolveOptions(
+            first_iters=int(first_iters), iters=int(iters), damping=float(damping), tol=float(tol),
+            reseed_above=float(reseed_above), smooth=float(smooth))
         _ik_kernels.solve_sequence(np.ascontiguousarray(targets, dtype=np.float64),
                                    np.ascontiguousarray(weights, dtype=np.float64),
                                    np.ascontiguousarray(q_init, dtype=np.float64),
-                                   int(first_iters), int(iters), float(damping), float(tol), float(reseed_above),
-                                   float(smooth),
-                                   *self.fk, self.jnt_dadr, self.jnt_body, self.qpos0, self.site_body,
-                                   self.site_pos, self.chain_start, self.chain_len, self.chain_jnt,
-                                   self.dof_qadr, self.dof_lo, self.dof_hi, self.dof_parent, self.qlo, self.qhi,
-                                   self.seed_root, self.seed_limbs, self.seed_side, self.seed_neck,
-                                   qpos, resid, n_iter, reseeded)
+                                   options, self.model, qpos, resid, n_iter, reseeded)
         return qpos, resid, n_iter, reseeded
+
+
+def _seed_tables(body: Body) -> _ik_kernels.Seed:
+    """Index tables of `_ik_kernels.seed_pose`, checked against the axes it assumes."""
+    m = body.model
+    bodies = sorted(_tree_bodies(m, body.site_ids))       # the numbering of harsim.body's tree
+    if len(bodies) != body._tree.parent.size:
+        raise ValueError("harsim.retarget: the kinematic tree of harsim.body has changed its bodies")
+    index = {b: k for k, b in enumerate(bodies)}
+
+    def jnt(name, axis):
+        j = m.joint(name)
+        if not np.allclose(m.jnt_axis[j.id], axis):
+            raise ValueError(f"harsim.retarget: joint {name!r} has axis {m.jnt_axis[j.id]}, the seed "
+                             f"assumes {axis} (the conventions of models/humanoid.xml)")
+        return int(m.jnt_qposadr[j.id])
+
+    def site(name):
+        return J[name]
+
+    def parent_of(joint_name):
+        return index[int(m.body_parentid[int(m.jnt_bodyid[m.joint(joint_name).id])])]
+
+    root = np.array([site("L_HIP"), site("R_HIP"), site("NECK"), 0,
+                     jnt("waist_bend", (0, 1, 0)), jnt("waist_side", (-1, 0, 0)),
+                     jnt("waist_twist", (0, 0, 1))], dtype=np.int64)
+    limbs, sides = [], []
+    for prefix, s in (("l", 1.0), ("r", -1.0)):
+        P = prefix.upper()
+        for root_j, mid_j, end_j, upper, bend, bend_axis, bend_sign in (
+                ("SHOULDER", "ELBOW", "HAND", "shoulder", "elbow", (0, -1, 0), 1),
+                ("HIP", "KNEE", "FOOT", "hip", "knee", (0, 1, 0), -1)):
+            limbs.append([site(f"{P}_{root_j}"), site(f"{P}_{mid_j}"), site(f"{P}_{end_j}"),
+                          parent_of(f"{prefix}_{upper}_swing"),
+                          jnt(f"{prefix}_{upper}_swing", (0, -1, 0)), jnt(f"{prefix}_{upper}_lift", (s, 0, 0)),
+                          jnt(f"{prefix}_{upper}_twist", (0, 0, s)), jnt(f"{prefix}_{bend}", bend_axis),
+                          bend_sign])
+            sides.append(s)
+    neck = np.array([site("NECK"), site("HEAD"), parent_of("neck_bend"),
+                     jnt("neck_bend", (0, 1, 0)), jnt("neck_side", (-1, 0, 0))], dtype=np.int64)
+    return _ik_kernels.Seed(root=root, limbs=np.array(limbs, dtype=np.int64), limb_side=np.array(sides), neck=neck)
 
 
 def _tree_bodies(m, site_ids) -> set[int]:

@@ -84,7 +84,8 @@ def test_kernel_integration_matches_mj_integratepos(body):
     mujoco.mj_integratePos(body.model, expected, dq, 1.0)
     out = np.empty(body.nq)
     inf = np.full(body.nv, np.inf)
-    _ik_kernels.integrate(q, dq, tree.fk[5], tree.fk[8], tree.jnt_dadr, tree.dof_qadr, -inf, inf, out)
+    unlimited = tree.model._replace(dofs=tree.model.dofs._replace(dof_lo=-inf, dof_hi=inf))
+    _ik_kernels.integrate(q, dq, unlimited, out)
     np.testing.assert_allclose(out, expected, atol=1e-14)
 
 
@@ -108,13 +109,10 @@ def test_seed_pose_recovers_limb_angles(body):
         q2 = body.qpos0.copy()
         w = np.ones(N_JOINTS)
         rot = np.zeros((3, 3))
-        assert _ik_kernels.seed_root(q2, target, w, tree.seed_root, rot)
-        xmat = np.zeros((tree.fk[0].size, 3, 3))
-        scratch = [np.zeros((tree.fk[5].size, 3)) for _ in range(2)]
-        _ik_kernels.fk_frame(q2, *tree.fk, tree.qpos0, tree.site_body, tree.site_pos, np.zeros((xmat.shape[0], 3)),
-                             xmat, *scratch, np.zeros((N_JOINTS, 3)), np.zeros((3, 3)), np.zeros((3, 3)))
-        _ik_kernels.seed_pose(q2, target, w, tree.seed_root, tree.seed_limbs, tree.seed_side, tree.seed_neck,
-                              tree.qlo, tree.qhi, xmat, np.zeros(3), np.zeros(3))
+        assert _ik_kernels.seed_root(q2, target, w, tree.model, rot)
+        pose = _ik_kernels.new_pose(tree.model)
+        _ik_kernels.fk_frame(q2, tree.model, pose)
+        _ik_kernels.seed_pose(q2, target, w, tree.model, pose.xmat, np.zeros(3), np.zeros(3))
         np.testing.assert_allclose(q2[idx], q[idx], atol=1e-9)
         np.testing.assert_allclose(body.joints(q2), target, atol=1e-9)   # twists follow from the bends
 
@@ -294,7 +292,7 @@ def test_cad60_sequence_replays_upright_on_the_floor(cad60_subject1):
     soles = joints[:, [J["L_FOOT"], J["R_FOOT"]], 2].min(axis=1) - ankle
     assert abs(np.median(soles)) < 0.03
     # facing the camera (at the origin, looking along +x): the pelvis' forward axis points to -x
-    w, z = q[:, 3], q[:, 6]
+    z = q[:, 6]
     forward_x = 1.0 - 2.0 * (y * y + z * z)
     assert np.median(forward_x) < -0.8
     assert np.median(joints[:, J["TORSO"], 0]) > 1.0
