@@ -58,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from recognizer.exits import EXIT_OK, bad_input
 from recognizer.files import atomic_savez, atomic_write_json, json_safe
 from recognizer.validate import ModelFileError, int_scalar, json_scalar, read_npz, real_array
 
@@ -658,10 +659,9 @@ def main_train_agent(argv: list[str] | None = None) -> int:
                                    decision_points=args.decision_points == "on", duration_s=args.duration,
                                    progress=not args.quiet, max_wait_s=args.max_wait)
             print(f"trained {args.algo} for {used} frames over {n_pool} scenarios; wrote {path}")
-    except (ValueError, OSError, ImportError) as exc:
-        print(f"harsim train-agent: error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    except (ValueError, OSError, ImportError) as exc:  # a bad model or output path, an extra not installed
+        return bad_input("harsim train-agent", exc)
+    return EXIT_OK
 
 
 EVAL_HELP = """\
@@ -725,9 +725,8 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
     _duration_or_error(ap, args.duration)
     _seeds_or_error(ap, args.seed, args.episodes, ("train", "validation", "test"), "evaluation")
     if args.agent == "sb3" and not args.model:
-        print("harsim evaluate-agent: error: --agent sb3 needs --model FILE (from harsim train-agent --algo "
-              "ppo|dqn)", file=sys.stderr)
-        return 1
+        return bad_input("harsim evaluate-agent", "--agent sb3 needs --model FILE (from harsim train-agent --algo "
+                                                  "ppo|dqn)")
     try:
         if args.json:
             from recognizer.files import check_output
@@ -742,13 +741,12 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
         sims = episode_pool(range(args.seed, args.seed + args.episodes), duration_s=args.duration,
                             progress=not args.quiet)
         metrics = evaluate_agent(env, agent, args.episodes, seed=args.seed, sims=sims, progress=not args.quiet)
-    except (ValueError, OSError, ImportError) as exc:
-        print(f"harsim evaluate-agent: error: {exc}", file=sys.stderr)
-        return 1
+    except (ValueError, OSError, ImportError) as exc:  # a bad agent / model file or output path
+        return bad_input("harsim evaluate-agent", exc)
     print(format_metrics(metrics))
     if args.json:
         from recognizer.outputs import marked
 
         atomic_write_json(args.json, marked(json_safe(metrics), EVAL_WRITTEN_BY))
         print(f"wrote {args.json}")
-    return 0
+    return EXIT_OK

@@ -18,6 +18,7 @@ import os
 import sys
 from pathlib import Path
 
+from recognizer.exits import EXIT_OK, bad_input, run_failed
 from recognizer.files import atomic_write_json
 from recognizer.cad60 import default_data_dir, read_dataset
 from recognizer.cli import (EVALUATE_KEYS, UNKNOWN_HELP, check_json_target, check_plot_targets, one_line_warnings,
@@ -28,7 +29,7 @@ from recognizer.outputs import marked
 from recognizer.selection import SelectionConfig
 
 from .dataset import read_dataset as read_synthetic
-from .generate import GenerateError, generate
+from .generate import GenerateError, RunFailedError, generate
 from .paths import cache_dir
 from .recipe import load_recipe
 
@@ -131,9 +132,10 @@ def _main_evaluate(argv: list[str] | None = None) -> int:
                                  cache=args.cache, progress=not args.quiet)
         without = evaluate_cad60(sequences, config)
         with_aug = evaluate_cad60(sequences, config, augment=synth, augment_policy=args.augment_policy)
-    except (ValueError, OSError, GenerateError) as exc:
-        print(f"harsim evaluate: error: {exc}", file=sys.stderr)
-        return 1
+    except RunFailedError as exc:  # generating the variants failed (every job)
+        return run_failed("harsim evaluate", exc)
+    except (ValueError, OSError, GenerateError) as exc:  # bad data, recipe, argument or refused output
+        return bad_input("harsim evaluate", exc)
     print(format_report(with_aug))
     print(f"\nvariants: {len(synth)} sequences from {folder}; "
           f"{with_aug['augment']['train_examples_added_mean']:.1f} training windows added per fold; policy "
@@ -146,4 +148,4 @@ def _main_evaluate(argv: list[str] | None = None) -> int:
         print(f"wrote {args.json}")
     if args.plots:
         plot_confusions(with_aug, args.plots, written_by=WRITTEN_BY)
-    return 0
+    return EXIT_OK

@@ -6,6 +6,7 @@ import importlib
 import sys
 
 from recognizer.cache import first_compile_notice
+from recognizer.exits import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 
 from . import __version__
 
@@ -48,17 +49,17 @@ def main(argv=None) -> int:
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
+        return EXIT_FAILED
 
 
 def _dispatch(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
-        return 0 if argv else 2
+        return EXIT_OK if argv else EXIT_BAD_INPUT  # no command: a usage error, as argparse's
     if argv[0] == "--version":
         print(f"harsim {__version__}")
-        return 0
+        return EXIT_OK
     command, rest = argv[0], argv[1:]
     if command in COMMANDS:
         module, function, _ = COMMANDS[command]
@@ -69,7 +70,7 @@ def _dispatch(argv=None) -> int:
                 print(notice, file=sys.stderr)
         return entry(rest)
     print(f"harsim: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
-    return 2
+    return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

@@ -1017,11 +1017,13 @@ def _sha256(path: str | os.PathLike) -> str:
 def main_export(argv: list[str] | None = None) -> int:
     """``harsim export DATASET --to {cad60,pyskl} --out PATH [--force] [--no-verify]``.
 
-    Returns 0, or 2 with one line on stderr (a damaged or malformed dataset, an
-    existing target that is not a previous export, a path error).
+    Returns 0, or 2 (bad input, `recognizer.exits`) with one line on stderr (a
+    damaged or malformed dataset, an existing target that is not a previous
+    export, a path error).
     """
     import argparse
-    import sys
+
+    from recognizer.exits import EXIT_OK, bad_input
 
     ap = argparse.ArgumentParser(prog="harsim export", description="Export a generated dataset.")
     ap.add_argument("dataset", help="a folder written by `harsim generate`")
@@ -1045,6 +1047,5 @@ def main_export(argv: list[str] | None = None) -> int:
                                scores=args.scores)
             print(f"wrote {len(ann['annotations'])} annotations, splits {sorted(ann['split'])}, to {args.out}")
     except (DatasetError, OutputExistsError, OSError, ValueError) as exc:
-        print(f"harsim export: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+        return bad_input("harsim export", exc)
+    return EXIT_OK

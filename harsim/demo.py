@@ -11,12 +11,12 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from recognizer.exits import EXIT_OK, bad_input, run_failed
 from recognizer.files import atomic_write_json, check_output
 from recognizer.evaluate import confusion, fold_metrics, plot_confusion
 from recognizer.outputs import json_ours, marked, npz_ours, png_ours
@@ -26,7 +26,7 @@ from recognizer.selection import SelectionConfig
 from recognizer.skeleton import UNKNOWN
 
 from .dataset import read_dataset
-from .generate import GenerateError, generate
+from .generate import GenerateError, RunFailedError, generate
 from .paths import data_path
 from .recipe import load_recipe
 
@@ -155,8 +155,9 @@ def main_demo(argv: list[str] | None = None) -> int:
     try:
         report = run(args.recipe, args.out, workers=args.workers, seed=args.seed, progress=not args.quiet,
                      force=args.force)
-    except (ValueError, OSError, GenerateError) as exc:
-        print(f"harsim demo: error: {exc}", file=sys.stderr)
-        return 1
+    except RunFailedError as exc:  # generating the dataset failed (every job)
+        return run_failed("harsim demo", exc)
+    except (ValueError, OSError, GenerateError) as exc:  # a bad recipe, argument or refused output
+        return bad_input("harsim demo", exc)
     print(format_report(report))
-    return 0
+    return EXIT_OK

@@ -65,6 +65,7 @@ from typing import Any
 
 import numpy as np
 
+from recognizer.exits import EXIT_OK, bad_input
 from recognizer.falls import decide_states, estimate_signals
 from recognizer.files import atomic_write_json
 from recognizer.falls import CONFIRMED, SUSPECTED, FallParams, alarm_onsets, real_data_rows
@@ -404,12 +405,12 @@ def fit(falls: SequenceABC[Stream], free: SequenceABC[Stream], *, base: FallPara
 
 # --------------------------------------------------------------------------- command
 def main(argv: SequenceABC[str] | None = None) -> int:
-    """``python -m harsim.fall_fit --json FILE ...``: 0 on success, 2 with one line for bad input."""
+    """``python -m harsim.fall_fit --json FILE ...``: 0 on success, 2 with one line for bad input
+    (`recognizer.exits`)."""
     try:
         return _main(argv)
     except (ValueError, OSError) as exc:
-        print(f"python -m harsim.fall_fit: error: {exc}", file=sys.stderr)
-        return 2
+        return bad_input("python -m harsim.fall_fit", exc)
 
 
 def _main(argv: SequenceABC[str] | None = None) -> int:
@@ -446,8 +447,7 @@ def _main(argv: SequenceABC[str] | None = None) -> int:
         if a.params_out:
             check_output(a.params_out, force=a.force, ours=lambda p: FallParams.load(p) is not None, what=what)
     except ValueError as exc:
-        print(f"python -m harsim.fall_fit: error: {exc}", file=sys.stderr)
-        return 2
+        return bad_input("python -m harsim.fall_fit", exc)
     t0 = time.perf_counter()
     kw = dict(noise=a.noise, workers=a.workers)
     tr_falls = fall_streams("train", a.train_falls, duration_s=a.fall_stream_s, **kw)
@@ -511,7 +511,7 @@ def _main(argv: SequenceABC[str] | None = None) -> int:
         r = report["real"]
         print(f"CAD-60: {r['real_false_fall_alarms']} alarms in {r['real_minutes']:.1f} min, "
               f"armed {r['real_armed_share']:.3f}")
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":  # pragma: no cover

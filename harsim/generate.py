@@ -68,6 +68,7 @@ from typing import Any
 
 import numpy as np
 
+from recognizer.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, bad_input
 from recognizer.files import OutputExistsError, atomic_write, check_output
 from recognizer.skeleton import Sequence
 
@@ -76,9 +77,9 @@ from .jobs import ClipJob, Synthesizer
 from .recipe import Recipe, RecipeError, check_size, load_recipe, size_estimate
 
 __all__ = [
-    "DEFAULT_SYNTHESIZER", "ClipJob", "GenerateError", "NoSequencesError", "discover_sources",
-    "estimate_run", "generate", "job_seed", "main_generate", "plan_jobs", "resolve_synthesizer",
-    "subject_seed",
+    "DEFAULT_SYNTHESIZER", "ClipJob", "GenerateError", "NoSequencesError", "RunFailedError",
+    "discover_sources", "estimate_run", "generate", "job_seed", "main_generate", "plan_jobs",
+    "resolve_synthesizer", "subject_seed",
 ]
 
 DEFAULT_SYNTHESIZER = "harsim.synth:synthesize_clip"
@@ -93,7 +94,12 @@ class GenerateError(RuntimeError):
     """The run cannot start or continue (bad synthesizer, foreign output folder, no Ray, ...)."""
 
 
-class NoSequencesError(GenerateError):
+class RunFailedError(GenerateError):
+    """The run started and failed (a Ray worker died, every job failed): a failed run, exit 1, not
+    bad input (exit 2, the other GenerateErrors)."""
+
+
+class NoSequencesError(RunFailedError):
     """Every job failed: no dataset was written. ``failures`` lists them (as the manifest would)."""
 
     def __init__(self, message: str, failures: list[dict[str, Any]]) -> None:
@@ -656,7 +662,7 @@ def _run_ray(jobs: list[ClipJob], recipe: Recipe, synth, workers: int) -> Iterat
                 try:
                     yield ray.get(ref)
                 except Exception as exc:  # the worker itself died (run_job catches the job's errors)
-                    raise GenerateError(f"a Ray worker failed: {exc}") from exc
+                    raise RunFailedError(f"a Ray worker failed: {exc}") from exc
                 nxt = next(queue, None)
                 if nxt is not None:
                     running.append(task.remote(nxt, recipe_ref, synth))
@@ -695,10 +701,11 @@ def main_generate(argv: list[str] | None = None) -> int:
     Returns
     -------
     int
-        0 when every job succeeded, 1 when some failed (the dataset holds the
-        others and the manifest lists the failures; when all failed, nothing is
-        written), 2 for a bad recipe, output folder or arguments (nothing was
-        run; one line on stderr), 130 when interrupted (rerun to resume).
+        The codes of `recognizer.exits`: 0 when every job succeeded, 1 when some
+        failed (the dataset holds the others and the manifest lists the
+        failures; when all failed, nothing is written) or a Ray worker died, 2
+        for a bad recipe, output folder or arguments (nothing was run; one line
+        on stderr), 130 when interrupted (rerun to resume).
     """
     args = build_parser().parse_args(argv)
     t0 = time.perf_counter()
@@ -711,28 +718,26 @@ def main_generate(argv: list[str] | None = None) -> int:
                                         max_job_memory_gib=args.max_job_memory)
         manifest = generate(recipe, args.out, args.synthesizer, workers=args.workers,
                             engine=args.engine, progress=not args.no_progress, force=args.force)
-    except NoSequencesError as exc:
+    except RunFailedError as exc:  # every job failed (nothing written) or a Ray worker died
         print(f"harsim generate: error: {exc}", file=sys.stderr)
-        for f in exc.failures:
+        for f in getattr(exc, "failures", ()):
             print(f"  failed: job {f['index']} {f['sequence_id']} seed {f['seed']}: {f['error']}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
     except (RecipeError, GenerateError, dataset.DatasetError, OutputExistsError) as exc:
-        print(f"harsim generate: error: {exc}", file=sys.stderr)
-        return 2
+        return bad_input("harsim generate", exc)
     except OSError as exc:
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        print(f"harsim generate: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return 2
+        return bad_input("harsim generate", f"{where}{exc.strerror or exc}")
     except KeyboardInterrupt:
         print(f"harsim generate: interrupted; finished sequences are kept in {args.out}/parts: "
               f"rerun the same command to resume", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     c = manifest["counts"]
     print(f"harsim generate: {args.out}: {c['sequences']} sequences, {c['frames']} frames, "
           f"{c['failures']} failed ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
     for f in manifest["failures"]:
         print(f"  failed: job {f['index']} {f['sequence_id']} seed {f['seed']}: {f['error']}", file=sys.stderr)
-    return 1 if c["failures"] else 0
+    return EXIT_FAILED if c["failures"] else EXIT_OK
 
 
 if __name__ == "__main__":

@@ -69,6 +69,7 @@ import cv2
 import mujoco
 import numpy as np
 
+from recognizer.exits import EXIT_OK, bad_input, run_failed
 from recognizer.skeleton import BONES, JOINTS, Sequence
 
 from .body import BodyShape, build_model
@@ -713,7 +714,7 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
 
     ``harsim render --list RECIPE`` prints the recipe's sequence ids. Returns
     0 on success, 2 for a bad recipe, argument or sequence id, 1 when the
-    simulation or the rendering fails.
+    simulation or the rendering fails (`recognizer.exits`).
     """
     from .generate import GenerateError  # noqa: PLC0415
     from .recipe import RecipeError, load_recipe  # noqa: PLC0415
@@ -726,16 +727,14 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
             recipe = recipe.with_seed(args.seed)
         jobs = _jobs(recipe)
     except (RecipeError, GenerateError, OSError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+        return bad_input(prog, exc)
     if args.list:
         for job in jobs:
             print(f"{job.sequence_id}\t{job.activity}\t{job.source}")
-        return 0
+        return EXIT_OK
     if not args.sequence:
-        print(f"{prog}: error: give --sequence ID (or --list to see the ids); e.g. --sequence "
-              f"{jobs[0].sequence_id}", file=sys.stderr)
-        return 2
+        return bad_input(prog, f"give --sequence ID (or --list to see the ids); e.g. --sequence "
+                               f"{jobs[0].sequence_id}")
     by_id = {job.sequence_id: job for job in jobs}
     job = by_id.get(args.sequence)
     if job is None:
@@ -743,10 +742,9 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
 
         close = difflib.get_close_matches(args.sequence, list(by_id), n=5, cutoff=0.4)
         shown = close or [j.sequence_id for j in jobs[:5]]
-        print(f"{prog}: error: {args.recipe}: no sequence {args.sequence!r} among its {len(jobs)} sequences; "
-              f"{'close matches' if close else 'e.g.'}: {', '.join(shown)} "
-              f"(harsim render --list {args.recipe} lists them all)", file=sys.stderr)
-        return 2
+        return bad_input(prog, f"{args.recipe}: no sequence {args.sequence!r} among its {len(jobs)} sequences; "
+                               f"{'close matches' if close else 'e.g.'}: {', '.join(shown)} "
+                               f"(harsim render --list {args.recipe} lists them all)")
     try:
         width, height = _size(args.size)
         if args.stride < 1:
@@ -756,17 +754,15 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
         out = args.out if args.out is not None else f"{job.sequence_id}.mp4"
         check_video_target(out, force=args.force)
     except (RenderError, ValueError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+        return bad_input(prog, exc)
 
     from .synth import simulate_clip  # noqa: PLC0415
 
     try:
         motion, body, camera, seq = simulate_clip(job, recipe)
     except Exception as exc:  # the job's own failure, as harsim generate would report it
-        print(f"{prog}: error: simulating {job.sequence_id} (job {job.index}, seed {job.seed}) failed: "
-              f"{type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+        return run_failed(prog, f"simulating {job.sequence_id} (job {job.index}, seed {job.seed}) failed: "
+                                f"{type(exc).__name__}: {exc}")
     max_frames = None if args.seconds is None else max(1, int(math.ceil(args.seconds * motion.fps - 1e-9)))
     try:
         with Renderer(body.shape, width, height, furniture=not args.no_furniture) as r:
@@ -779,11 +775,10 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
                 path = write_video(frames, out, fps=motion.fps / args.stride, force=args.force)
             for w in caught:
                 print(f"{prog}: warning: {w.message}", file=sys.stderr)
-    except (RenderError, ValueError, OSError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 1
+    except (RenderError, ValueError, OSError) as exc:  # the rendering or the writing failed
+        return run_failed(prog, exc)
     print(path)
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":

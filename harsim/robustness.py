@@ -127,6 +127,7 @@ from typing import Any, Callable, Iterable, Sequence as Seq
 
 import numpy as np
 
+from recognizer.exits import EXIT_INTERRUPTED, EXIT_OK, bad_input, run_failed
 from recognizer.files import atomic_write, check_output
 from recognizer.cli import UNKNOWN_HELP, unknown_threshold_arg
 from recognizer.outputs import json_ours, marked, png_metadata, png_ours
@@ -841,7 +842,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main_robustness(argv: list[str] | None = None) -> int:
     """``harsim robustness [--recipe R] [--model M ...] [--factor F] [--levels L,...] [--out DIR] ...``.
 
-    Returns 0 on success, 2 for bad arguments or a bad recipe, 1 when the run fails, 130 on Ctrl-C.
+    Returns 0 on success, 2 for bad arguments or a bad recipe, 1 when the run fails, 130 on Ctrl-C
+    (`recognizer.exits`).
     """
     from .dataset import DatasetError  # noqa: PLC0415
     from .generate import GenerateError  # noqa: PLC0415
@@ -862,25 +864,23 @@ def main_robustness(argv: list[str] | None = None) -> int:
             args.out = Path("out") / (f"robustness-cad60-{args.factor}" if args.data else f"robustness-{args.factor}")
         check_targets(args.out, plot=not args.no_plot, force=args.force)
     except (ValueError, RecipeError) as exc:
-        print(f"harsim robustness: error: {exc}", file=sys.stderr)
-        return 2
+        return bad_input("harsim robustness", exc)
     try:
         result = run_robustness(recipe, args.factor, levels, models, out_dir=args.out, cache_dir=args.cache,
                                 workers=args.workers, n_estimators=args.trees,
                                 unknown_threshold=args.unknown_threshold, progress=not args.no_progress,
                                 plot=not args.no_plot, force=args.force)
-    except (GenerateError, DatasetError, RecipeError, ValueError, OSError) as exc:
-        print(f"harsim robustness: error: {exc}", file=sys.stderr)
-        return 1
+    except (GenerateError, DatasetError, RecipeError, ValueError, OSError) as exc:  # the run, once started
+        return run_failed("harsim robustness", exc)
     except KeyboardInterrupt:
         print(f"harsim robustness: interrupted; finished sequences are kept in {args.cache or paths.cache_dir('robustness')}: rerun to resume",
               file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     print(format_table(result["rows"]))
     print(f"\ntrained at level {TRAIN_LEVEL:g} on {', '.join(result['train_subjects'])}; tested on "
           f"{', '.join(result['test_subjects'])}; {time.perf_counter() - t0:.1f} s")
     print(f"wrote {result['csv']}" + (f", {result['png']}" if result["png"] else ""))
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":

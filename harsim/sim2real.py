@@ -570,9 +570,10 @@ def main_sim2real(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None = None) -> int:
     from recognizer.files import atomic_write_json, check_output, json_safe  # noqa: PLC0415
     from recognizer.cad60 import read_dataset  # noqa: PLC0415
+    from recognizer.exits import EXIT_OK, bad_input, run_failed  # noqa: PLC0415
     from recognizer.outputs import json_ours, marked  # noqa: PLC0415
 
-    from .generate import GenerateError  # noqa: PLC0415
+    from .generate import GenerateError, RunFailedError  # noqa: PLC0415
 
     args = build_parser().parse_args(argv)
     try:
@@ -594,9 +595,10 @@ def _main(argv: list[str] | None = None) -> int:
         result = run_sim2real(real, synth, approach=args.approach, seeds=range(args.seeds),
                               classifier=args.classifier, n_jobs=args.workers,
                               discriminator_seeds=args.discriminator_seeds, progress=not args.quiet)
-    except (ValueError, OSError, GenerateError) as exc:
-        print(f"{WRITTEN_BY}: error: {exc}", file=sys.stderr)
-        return 1
+    except RunFailedError as exc:  # generating the synthetic dataset failed (every job)
+        return run_failed(WRITTEN_BY, exc)
+    except (ValueError, OSError, GenerateError) as exc:  # bad arguments, recipe, data, output path
+        return bad_input(WRITTEN_BY, exc)
     result["settings"].update({"recipe": str(args.recipe), "recipe_name": recipe.name, "recipe_seed": recipe.seed,
                                "recipe_fingerprint": recipe.fingerprint(), "synthetic_dataset": str(folder),
                                "data": str(args.data), "workers": args.workers})
@@ -604,7 +606,7 @@ def _main(argv: list[str] | None = None) -> int:
     print(format_table(result))
     atomic_write_json(args.json, marked(json_safe(result), WRITTEN_BY))
     print(f"wrote {args.json}")
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":

@@ -764,6 +764,8 @@ def main_stream_eval(argv: list[str] | None = None) -> int:
 
 
 def _main_stream_eval(argv: list[str] | None = None) -> int:
+    from recognizer.exits import EXIT_OK, bad_input, run_failed
+
     ap = argparse.ArgumentParser(
         prog="harsim stream-eval", epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="The stream benchmark: seeded scenarios scored per frame on the recognizer's current\n"
@@ -808,11 +810,9 @@ def _main_stream_eval(argv: list[str] | None = None) -> int:
         if args.plot:
             check_output(args.plot, force=args.force, ours=png_ours(WRITTEN_BY), what=WRITTEN_BY)
     except ValueError as exc:
-        print(f"harsim stream-eval: error: {exc}", file=sys.stderr)
-        return 2
+        return bad_input("harsim stream-eval", exc)
     if args.real_data is not None and not Path(args.real_data).is_dir():
-        print(f"harsim stream-eval: error: --real-data {args.real_data}: no such folder", file=sys.stderr)
-        return 2
+        return bad_input("harsim stream-eval", f"--real-data {args.real_data}: no such folder")
     try:
         result, kept = stream_eval(args.recognizer, episodes=args.episodes, seed=args.seed,
                                    fall_free_hours=args.fall_free_hours, noise=args.noise,
@@ -821,9 +821,10 @@ def _main_stream_eval(argv: list[str] | None = None) -> int:
                                    workers=args.workers, fall_detector=args.fall_detector,
                                    fall_params=args.fall_params, progress=not args.quiet,
                                    keep_episode=args.plot_episode if args.plot else None, split=args.split)
-    except (ValueError, OSError, RuntimeError) as exc:
-        print(f"harsim stream-eval: error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError) as exc:    # a bad argument value, model or --fall-params file
+        return bad_input("harsim stream-eval", exc)
+    except RuntimeError as exc:             # the run: no fall-free plan drawn, a simulation failed
+        return run_failed("harsim stream-eval", exc)
     print(format_table(result))
     if args.json:
         from recognizer.files import atomic_write_json, json_safe
@@ -837,7 +838,7 @@ def _main_stream_eval(argv: list[str] | None = None) -> int:
                       title=f"episode seed {kept['seed']}: recognizer {result['settings']['recognizer']}, "
                             f"fall detector {result['settings']['fall_detector']}")
         print(f"wrote {args.plot}")
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":

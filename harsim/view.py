@@ -27,11 +27,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
+from recognizer.exits import EXIT_OK, bad_input
 from recognizer.files import atomic_path
 from recognizer.skeleton import BONES, JOINTS, Sequence
 
@@ -218,8 +218,7 @@ def main_view(argv=None) -> int:
             track = make_stream_recognizer(model, fps=seq.fps).run(seq.positions, seq.confidence)
             title += f"; recognizer {args.recognizer}"
         path = record(seq, out, track=track, key_poses=key_poses, falls=falls, title=title)
-    except (ValueError, OSError, ImportError) as exc:
-        print(f"{WRITTEN_BY}: error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError, ImportError) as exc:  # bad arguments, input, output path or no Rerun SDK
+        return bad_input(WRITTEN_BY, exc)
     print(f"wrote {path} ({seq.n_frames} frames; open it with: rerun {path})")
-    return 0
+    return EXIT_OK

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from . import __version__
 from .cache import first_compile_notice
+from .exits import EXIT_FAILED, EXIT_OK, bad_input
 
 
 def _e_min(text: str):
@@ -178,7 +179,7 @@ def cmd_evaluate(args) -> int:
     if args.plots:
         paths = plot_confusions(result, args.plots, written_by=what)
         print(f"wrote {len(paths)} confusion matrices to {args.plots}")
-    return 0
+    return EXIT_OK
 
 
 def cmd_train(args) -> int:
@@ -229,7 +230,7 @@ def cmd_train(args) -> int:
     print(f"trained on {len(sequences)} sequences ({len(X)} windows, fit {fit_s:.1f} s), {sum(forest.n_nodes_)} "
           f"nodes in {forest.n_estimators} trees, classes {list(model.classes_)}, unknown threshold "
           f"{forest.unknown_threshold:.3g}{' (auto)' if args.unknown_threshold == 'auto' else ''}; wrote {args.out}")
-    return 0
+    return EXIT_OK
 
 
 def cmd_predict(args) -> int:
@@ -269,7 +270,7 @@ def cmd_predict(args) -> int:
         _write_json({"model": str(args.model), "data": str(args.data), "sequences": rows}, args.json,
                     "recognizer predict")
         print(f"wrote {args.json}")
-    return 0
+    return EXIT_OK
 
 
 def _action_list(text: str) -> list[int]:
@@ -322,7 +323,7 @@ def cmd_import_ntu(args) -> int:
     if empty:
         print(f"recognizer import-ntu: {len(empty)} files with no tracked body skipped: "
               + ", ".join(empty[:10]) + (" ..." if len(empty) > 10 else ""), file=sys.stderr)
-    return 0
+    return EXIT_OK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -431,10 +432,9 @@ def main(argv=None) -> int:
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
-    except (ValueError, OSError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
+    except (ValueError, OSError) as exc:  # a bad argument value, input file or output path
+        return bad_input(prog, exc)
 
 
 if __name__ == "__main__":

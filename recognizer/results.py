@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .exits import EXIT_FAILED, EXIT_OK, bad_input
+
 __all__ = ["ROWS", "SWEEP", "run_rows", "table_markdown", "replace_block", "main"]
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -166,7 +168,7 @@ def main(argv=None) -> int:
         if args.check:
             same = new_text == text
             print(f"README table {'matches' if same else 'DIFFERS from'} this run", file=sys.stderr)
-            return 0 if same else 1
+            return EXIT_OK if same else EXIT_FAILED  # the figures drifted from the code: a failed check
         docs = Path(args.docs)
         docs.mkdir(parents=True, exist_ok=True)
         meta = {"written_by": "python -m recognizer.results", "data": str(args.data),
@@ -187,10 +189,9 @@ def main(argv=None) -> int:
         atomic_write(docs / "results.md", md.encode())
         atomic_write(readme, new_text.encode("utf-8"))
         print(f"wrote {docs / 'results.json'}, {docs / 'results.md'} and the table of {readme}", file=sys.stderr)
-        return 0
-    except (ValueError, OSError) as exc:
-        print(f"recognizer results: error: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_OK
+    except (ValueError, OSError) as exc:  # no data, a bad README (markers) or docs folder
+        return bad_input("recognizer results", exc)
 
 
 if __name__ == "__main__":

@@ -185,7 +185,7 @@ def test_cli_train_then_evaluate(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit):
         main_train_agent(["--episodes", "2", "--seed", "2000000", "--out", str(out), "--quiet"])  # test seeds
     assert "training" in capsys.readouterr().err
-    assert main_evaluate_agent(["--agent", "sb3", "--episodes", "1", "--duration", "6", "--quiet", *rec]) == 1
+    assert main_evaluate_agent(["--agent", "sb3", "--episodes", "1", "--duration", "6", "--quiet", *rec]) == 2
     assert "--model" in capsys.readouterr().err
 
 
@@ -193,7 +193,7 @@ def test_train_agent_keeps_the_old_model_spelling_for_the_recognizer(tmp_path, m
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
     missing = tmp_path / "no-such-recognizer.npz"
     assert main_train_agent(["--episodes", "1", "--duration", "5", "--model", str(missing),
-                             "--out", str(tmp_path / "a.npz"), "--quiet"]) == 1
+                             "--out", str(tmp_path / "a.npz"), "--quiet"]) == 2
     assert "no-such-recognizer" in capsys.readouterr().err
 
 

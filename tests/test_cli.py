@@ -28,7 +28,7 @@ def test_train_then_predict(folder, tmp_path, capsys):
 
 
 def test_errors_are_one_line_and_nonzero(tmp_path, capsys):
-    assert main(["predict", "--model", str(tmp_path / "missing.npz"), "--data", str(tmp_path)]) == 1
+    assert main(["predict", "--model", str(tmp_path / "missing.npz"), "--data", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing.npz" in err[0]
 
@@ -92,11 +92,11 @@ def test_evaluate_any_dataset_with_its_declared_activities(tmp_path, capsys):
     assert "no seed figures" in cap.out
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["protocol"] == "loso" and list(report["locations"]) == ["all activities"]
-    assert main(["evaluate", "--data", str(tmp_path / "own"), "--protocol", "locations"]) == 1
+    assert main(["evaluate", "--data", str(tmp_path / "own"), "--protocol", "locations"]) == 2
     assert "use --protocol loso" in capsys.readouterr().err
     # a label outside the declared set is refused, naming the file and the set
     (tmp_path / "own" / ACTIVITY_SET_FILE).write_text("wave\nstir\n")
-    assert main(["evaluate", "--data", str(tmp_path / "own")]) == 1
+    assert main(["evaluate", "--data", str(tmp_path / "own")]) == 2
     err = capsys.readouterr().err
     assert "unknown activity 'still'" in err and "declared in activities.txt" in err
     assert main(["evaluate", "--data", str(tmp_path / "own"), "--no-strict", "--approach", "2"]) == 0
@@ -136,3 +136,16 @@ def test_python_dash_m_runs_both_command_lines():
                              timeout=120)
         assert out.returncode == 0, out.stderr
         assert out.stdout.startswith(package)
+
+
+def test_both_command_lines_share_one_exit_code_convention(capsys):
+    from harsim.cli import main as harsim_main
+    from recognizer.exits import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+
+    assert (EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT) == (0, 1, 2)
+    assert harsim_main(["no-such-command"]) == EXIT_BAD_INPUT            # as argparse's unknown choice
+    assert "unknown command 'no-such-command'" in capsys.readouterr().err
+    assert harsim_main([]) == EXIT_BAD_INPUT and harsim_main(["--help"]) == EXIT_OK
+    with pytest.raises(SystemExit) as info:
+        main(["no-such-command"])
+    assert info.value.code == EXIT_BAD_INPUT

@@ -747,18 +747,19 @@ def test_recognizer_predict_refuses_bad_models(base, tmp_path):
     # one real process end to end: exit code and stderr as a user sees them
     proc = subprocess.run([sys.executable, "-m", "recognizer.cli", *argv(bad[0])], capture_output=True, text=True,
                           cwd=ROOT, env=_env(), timeout=120)
-    _one_clean_line(proc, bad[0].name, 1)
+    _one_clean_line(proc, bad[0].name, 2)
     _in_one_process("recognizer.cli", [argv(p) for p in bad[1:]], [p.name for p in bad[1:]], _env())
 
 
 def _in_one_process(module: str, runs: list[list[str]], names: list[str], env: dict) -> None:
-    """Each argv through ``module.main`` in one subprocess (a crash fails): rc 1, one line naming the file."""
+    """Each argv through ``module.main`` in one subprocess (a crash fails): rc 2 (bad input), one line naming
+    the file."""
     proc = subprocess.run([sys.executable, "-c", _CLI_SNIPPET.replace("harsim.cli", module), json.dumps(runs)],
                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-800:]
     for argv, name, (rc, err) in zip(runs, names, json.loads(proc.stdout.strip().splitlines()[-1])):
         lines = [ln for ln in err.splitlines() if ln.strip()]
-        assert rc == 1 and "Traceback" not in err and len(lines) == 1 and name in lines[0], (argv, rc, err)
+        assert rc == 2 and "Traceback" not in err and len(lines) == 1 and name in lines[0], (argv, rc, err)
 
 
 _CLI_SNIPPET = """

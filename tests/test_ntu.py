@@ -215,10 +215,10 @@ def test_import_ntu_actions_and_split_errors(tmp_path, capsys):
 
     assert {q.activity for q in read_dataset(one)} == {"hand waving"}
     assert recognizer_main(["import-ntu", str(src), "--out", str(out), "--actions", "23,43", "--quiet"]) == 0
-    assert recognizer_main(["evaluate", "--data", str(out), "--protocol", "split", "--quiet"]) == 1
+    assert recognizer_main(["evaluate", "--data", str(out), "--protocol", "split", "--quiet"]) == 2
     assert "split.txt does not exist" in capsys.readouterr().err
     (out / "split.txt").write_text("P001\nP009\n")
-    assert recognizer_main(["evaluate", "--data", str(out), "--quiet"]) == 1
+    assert recognizer_main(["evaluate", "--data", str(out), "--quiet"]) == 2
     assert "training subjects ['P009'] have no sequence" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         recognizer_main(["import-ntu", str(src), "--out", str(tmp_path / "x"), "--actions", "0-3"])

@@ -157,7 +157,7 @@ def test_agent_targets(tmp_path):
 # --------------------------------------------------------------------------- recognizer commands
 def test_recognizer_train_refuses_a_foreign_file_and_rewrites_its_own(folder, tmp_path, capsys):
     bad = foreign(tmp_path / "notes.npz")
-    assert_refused(capsys, recognizer_main(["train", "--data", str(folder), "--out", str(bad)]), 1, bad)
+    assert_refused(capsys, recognizer_main(["train", "--data", str(folder), "--out", str(bad)]), 2, bad)
     model = tmp_path / "m.npz"
     for _ in range(2):
         assert recognizer_main(["train", "--data", str(folder), "--out", str(model)]) == 0
@@ -171,7 +171,7 @@ def test_recognizer_train_refuses_a_foreign_file_and_rewrites_its_own(folder, tm
     capsys.readouterr()
     bad = foreign(tmp_path / "p.json")
     assert_refused(capsys, recognizer_main(["predict", "--model", str(model), "--data", str(folder),
-                                            "--json", str(bad)]), 1, bad)
+                                            "--json", str(bad)]), 2, bad)
 
 
 @pytest.mark.parametrize("target", ["json", "plots"])
@@ -183,7 +183,7 @@ def test_recognizer_evaluate_checks_before_reading_the_data(tmp_path, capsys, ta
         bad = foreign(tmp_path / "plots" / "confusion-approach2-de-forest-bathroom.png")
         args = ["--plots", str(tmp_path / "plots")]
     code = recognizer_main(["evaluate", "--data", str(tmp_path / "nowhere"), *args])   # no data: checked first
-    assert_refused(capsys, code, 1, bad)
+    assert_refused(capsys, code, 2, bad)
 
 
 @pytest.mark.parametrize("make_target, words", [
@@ -192,7 +192,7 @@ def test_recognizer_evaluate_checks_before_reading_the_data(tmp_path, capsys, ta
 ])
 def test_path_errors_are_one_line(folder, tmp_path, capsys, make_target, words):
     out = make_target(tmp_path)
-    assert recognizer_main(["train", "--data", str(folder), "--out", str(out)]) == 1
+    assert recognizer_main(["train", "--data", str(folder), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0], err
 
@@ -201,7 +201,7 @@ def test_evaluate_explains_missing_activities_instead_of_nan(folder, tmp_path, c
     from recognizer.cad60 import read_dataset
     from recognizer.evaluate import EvalConfig, evaluate_cad60
 
-    assert recognizer_main(["evaluate", "--data", str(folder), "--quiet"]) == 1
+    assert recognizer_main(["evaluate", "--data", str(folder), "--quiet"]) == 2
     err = capsys.readouterr()
     lines = err.err.strip().splitlines()
     assert len(lines) == 1 and "location 'bedroom'" in lines[0] and "'talking on the phone'" in lines[0], lines
@@ -229,16 +229,16 @@ def test_harsim_commands_refuse_foreign_targets_before_the_work(tmp_path, capsys
     png = foreign(tmp_path / "t.png")
     assert_refused(capsys, main_stream_eval(["--episodes", "1", "--plot", str(png), "--quiet"]), 2, png)
     assert_refused(capsys, main_evaluate(["--augment", "datasets/cad60-augmented.toml", "--json", str(bad),
-                                          "--quiet"]), 1, bad)
+                                          "--quiet"]), 2, bad)
     assert_refused(capsys, main_evaluate_agent(["--agent", "oracle", "--episodes", "1", "--json", str(bad),
-                                                "--quiet"]), 1, bad)
+                                                "--quiet"]), 2, bad)
     npz = foreign(tmp_path / "agent.npz")
-    assert_refused(capsys, main_train_agent(["--episodes", "1", "--out", str(npz), "--quiet"]), 1, npz)
+    assert_refused(capsys, main_train_agent(["--episodes", "1", "--out", str(npz), "--quiet"]), 2, npz)
     assert_refused(capsys, fall_fit_main(["--json", str(bad)]), 2, bad)
     csv = foreign(tmp_path / "rob" / "robustness.csv")
     assert_refused(capsys, main_robustness(["--recipe", SMOKE, "--out", str(tmp_path / "rob")]), 2, csv)
     report = foreign(tmp_path / "demo" / "smoke-report.json")
-    assert_refused(capsys, main_demo(["--recipe", SMOKE, "--out", str(tmp_path / "demo"), "--quiet"]), 1, report)
+    assert_refused(capsys, main_demo(["--recipe", SMOKE, "--out", str(tmp_path / "demo"), "--quiet"]), 2, report)
     assert not (tmp_path / "demo" / "smoke").exists()                     # nothing generated
     assert not (tmp_path / "cache").exists()                              # nothing simulated
 

@@ -183,10 +183,10 @@ def test_cli_writes_the_json_keys(cad60_like, tmp_path, capsys):
     assert main_sim2real(argv) == 0  # its own file: rewritten
     foreign = tmp_path / "foreign.json"
     foreign.write_text("{}")
-    assert main_sim2real(argv[:-3] + ["--json", str(foreign), "--quiet"]) == 1
+    assert main_sim2real(argv[:-3] + ["--json", str(foreign), "--quiet"]) == 2
     assert "--force" in capsys.readouterr().err
     path.write_text(TINY.format(cad60=cad60_like))
-    assert main_sim2real(argv + ["--force"]) == 1
+    assert main_sim2real(argv + ["--force"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "sources.cad60 is set" in err[0]
 
