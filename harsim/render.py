@@ -70,6 +70,7 @@ import mujoco
 import numpy as np
 
 from recognizer.exits import EXIT_OK, bad_input, run_failed
+from recognizer.files import atomic_path
 from recognizer.skeleton import BONES, JOINTS, Sequence
 
 from .body import BodyShape, build_model
@@ -630,42 +631,48 @@ def _open_writer(path: Path, fourcc: str, fps: float, size: tuple[int, int]):
     return w
 
 
-def _write_video_file(first: np.ndarray, it: Iterator, target: Path, fps: float, *, force: bool = True,
-                      written_by: str = WRITTEN_BY) -> Path:
+class _NoWriter(Exception):
+    """OpenCV cannot open a writer for this container here."""
+
+
+def _encode(first: np.ndarray, it: Iterator, target: Path, fourcc: str, fps: float, written_by: str) -> Path:
+    """The frames encoded into ``target`` through a temporary file of the same suffix (`atomic_path`)."""
     from recognizer.outputs import append_video_marker  # noqa: PLC0415
 
-    suffix = target.suffix.lower()
-    fourcc = VIDEO_SUFFIXES[suffix]
     size = first.shape[:2]
-    tmp = _tmp_name(target, suffix)
-    writer = _open_writer(tmp, fourcc, fps, size)
-    if writer is None and suffix != ".avi":
-        tmp.unlink(missing_ok=True)
-        fallback = target.with_suffix(".avi")
-        check_video_target(fallback, force=force, what=written_by)
-        warnings.warn(f"write_video: OpenCV cannot write {suffix} ({fourcc}) here; writing {fallback} "
-                      f"(Motion-JPEG) instead", RuntimeWarning, stacklevel=3)
-        target, suffix = fallback, ".avi"
-        tmp = _tmp_name(target, suffix)
-        writer = _open_writer(tmp, "MJPG", fps, size)
-    if writer is None:
-        tmp.unlink(missing_ok=True)
-        raise RenderError(f"write_video: OpenCV cannot open a video writer for {target}; "
-                          f"give a folder ending in '/' to write PNG frames")
-    try:
-        for frame in _chain(first, it):
-            writer.write(_check_frame(frame, size))
-        writer.release()
-        if not tmp.exists() or tmp.stat().st_size == 0:
+    with atomic_path(target, suffix=target.suffix.lower()) as tmp:
+        writer = _open_writer(Path(tmp), fourcc, fps, size)
+        if writer is None:
+            raise _NoWriter
+        try:
+            for frame in _chain(first, it):
+                writer.write(_check_frame(frame, size))
+        finally:
+            writer.release()
+        if os.path.getsize(tmp) == 0:
             raise RenderError(f"write_video: OpenCV wrote nothing to {tmp}")
         append_video_marker(tmp, written_by)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, target)
-    except BaseException:
-        writer.release()
-        tmp.unlink(missing_ok=True)
-        raise
     return target
+
+
+def _write_video_file(first: np.ndarray, it: Iterator, target: Path, fps: float, *, force: bool = True,
+                      written_by: str = WRITTEN_BY) -> Path:
+    suffix = target.suffix.lower()
+    try:
+        return _encode(first, it, target, VIDEO_SUFFIXES[suffix], fps, written_by)
+    except _NoWriter:
+        if suffix == ".avi":
+            raise RenderError(f"write_video: OpenCV cannot open a video writer for {target}; "
+                              f"give a folder ending in '/' to write PNG frames") from None
+    fallback = target.with_suffix(".avi")
+    check_video_target(fallback, force=force, what=written_by)
+    warnings.warn(f"write_video: OpenCV cannot write {suffix} ({VIDEO_SUFFIXES[suffix]}) here; writing {fallback} "
+                  f"(Motion-JPEG) instead", RuntimeWarning, stacklevel=3)
+    try:
+        return _encode(first, it, fallback, "MJPG", fps, written_by)
+    except _NoWriter:
+        raise RenderError(f"write_video: OpenCV cannot open a video writer for {fallback}; "
+                          f"give a folder ending in '/' to write PNG frames") from None
 
 
 # --------------------------------------------------------------------------- command line

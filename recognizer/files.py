@@ -68,13 +68,14 @@ def check_output(path: str | os.PathLike, *, force: bool = False, ours=None,
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[str]:
+def atomic_path(path: str | os.PathLike, *, suffix: str = ".tmp") -> Iterator[str]:
     """A temporary file name beside ``path`` (parents created) for a writer that wants a path
     (Parquet, an encoder); when the block succeeds the file is fsynced, given the usual
-    permissions and renamed over ``path``; when it fails the temporary file is removed."""
+    permissions and renamed over ``path``; when it fails the temporary file is removed.
+    ``suffix`` ends the temporary name (a video encoder picks its container by it)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     os.close(fd)
     try:
         yield tmp
