@@ -563,6 +563,11 @@ def check_agent_target(out, algo: str, *, force: bool = False) -> None:
     check_output(sb3_meta_path(path), force=force, ours=described, what=what)
 
 
+#: ``--max-wait`` of ``train-agent --algo dqn``: a decision at least every 0.3 s. On 100 validation
+#: episodes (seed 1,000,000; 500k frames, 278 scenarios, training seed 0) the DQN returned 2.229
+#: with it against 1.938 at the recognizer's answers alone (reactive 2.304, oracle 2.960).
+DQN_MAX_WAIT_S = 0.3
+
 EVAL_WRITTEN_BY = "harsim evaluate-agent"  # the marker of its --json report
 # keys only its report has (reports written before the written_by marker)
 EVAL_KEYS = ("agent", "episodes", "mean_return", "fall_detection_rate", "correct_response_share")
@@ -588,7 +593,8 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     ap.add_argument("--decision-points", choices=("on", "off"), default="on",
                     help="ppo/dqn: one step per recognizer answer (harsim.wrappers.DecisionPoints) or per frame")
     ap.add_argument("--max-wait", type=float, default=None, metavar="S",
-                    help="ppo/dqn with decision points: also decide after S seconds without a decision point")
+                    help="ppo/dqn with decision points: also decide after S seconds without a decision point "
+                         "(default: 0.3 for dqn, chosen on validation episodes; none for ppo)")
     cem = ap.add_argument_group("cem")
     cem.add_argument("--iterations", type=int, default=12, help="cem: iterations (default 12)")
     cem.add_argument("--population", type=int, default=32, help="cem: candidates per iteration (default 32)")
@@ -606,6 +612,8 @@ def main_train_agent(argv: list[str] | None = None) -> int:
         if not (args.iterations >= 1 and args.population >= 2 and 1 <= args.elite <= args.population):
             ap.error("--iterations must be >= 1, --population >= 2 and --elite in 1..population")
     _duration_or_error(ap, args.duration)
+    if args.max_wait is None and args.algo == "dqn" and args.decision_points == "on":
+        args.max_wait = DQN_MAX_WAIT_S
     fpe = int(round(args.duration * 30))
     if args.episodes is None and args.steps is None:
         if args.algo in ("tabular", "cem"):
