@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from recognizer.files import atomic_savez
+from recognizer.outputs import npz_ours
 from recognizer.validate import ModelFileError, int_scalar, json_scalar, read_npz, real_array
 
 from . import _policy_kernels as K
@@ -227,15 +228,9 @@ class PolicyAgent:
 
 
 def is_policy_file(path) -> bool:
-    """Whether the agent .npz ``path`` holds a policy-search agent (a ``params`` array), from its
-    member names only (any problem with the file is left to the loader to report)."""
-    import zipfile
-
-    try:
-        with zipfile.ZipFile(path) as z:
-            return "params.npy" in z.namelist()
-    except (OSError, zipfile.BadZipFile, ValueError):
-        return False
+    """Whether the agent .npz ``path`` holds a policy-search agent (its ``params`` array), from the
+    archive's member names only (any problem with the file is left to the loader to report)."""
+    return npz_ours(["format_version", "params", "meta"])(Path(path))
 
 
 # --- training --------------------------------------------------------------------------
