@@ -17,6 +17,7 @@ __version__ = "0.1.0"
 
 import os as _os
 import sys as _sys
+import warnings as _warnings
 
 
 def _use_forksafe_numba_threads() -> None:
@@ -30,11 +31,9 @@ def _use_forksafe_numba_threads() -> None:
     numba.config.THREADING_LAYER = "forksafe"                   # imported already: effective until the first
     parallel = _sys.modules.get("numba.np.ufunc.parallel")      # parallel kernel; after one it is fixed
     if parallel is not None and getattr(parallel, "_is_initialized", False) and numba.threading_layer() == "omp":
-        import warnings
-
-        warnings.warn("harsim: numba's GNU OpenMP threading layer is already running (a parallel kernel ran "
-                      "before `import harsim`), so a fork (gymnasium's async vector envs) will abort; import "
-                      "harsim first or set NUMBA_THREADING_LAYER=forksafe", RuntimeWarning, stacklevel=3)
+        _warnings.warn("harsim: numba's GNU OpenMP threading layer is already running (a parallel kernel ran "
+                       "before `import harsim`), so a fork (gymnasium's async vector envs) will abort; import "
+                       "harsim first or set NUMBA_THREADING_LAYER=forksafe", RuntimeWarning, stacklevel=3)
 
 
 _use_forksafe_numba_threads()

@@ -57,12 +57,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from recognizer.exits import EXIT_OK, bad_input
-from recognizer.files import atomic_savez, atomic_write_json, json_safe
+from recognizer.files import atomic_savez, atomic_write_json, check_output, json_safe
+from recognizer.outputs import json_ours, marked, npz_ours
 from recognizer.validate import ModelFileError, int_scalar, json_scalar, read_npz, real_array
 
-from .env import ACTIONS, ALERT, WAIT, ObservationView, response_for
+from .env import ACTIONS, ALERT, WAIT, AssistiveRobotV1Env, ObservationView, check_duration, response_for
+from .policy import PolicyAgent, fit_policy, is_policy_file, policy_episodes
+from .pool import scenario_pool
+from .sb3 import META_FORMAT, load_sb3, sb3_meta_path, sb3_zip_path, train_sb3
+from .seeds import TEST, TRAIN, check_split
 
 AGENT_FORMAT_VERSION = 2
 SHARE_BINS = (0.15, 0.3, 0.5)  # share bin edges of the tabular state (0.15: the reactive threshold)
@@ -345,16 +351,12 @@ _META_CHECKS = {
 def make_env(model=None, *, duration_s: float = 60.0, split: str = "train", fall_detector="default",
              scenarios=None, **kwargs):
     """A `harsim.env.AssistiveRobotV1Env` (``harsim/AssistiveRobot-v1``) for the agents."""
-    from .env import AssistiveRobotV1Env
-
     return AssistiveRobotV1Env(model=model, duration_s=duration_s, split=split, fall_detector=fall_detector,
                                scenarios=scenarios, **kwargs)
 
 
 def episode_pool(seeds, *, duration_s: float = 60.0, progress: bool = True, workers: int | None = None):
     """The simulated scenarios of ``seeds`` through `harsim.pool.scenario_pool` (parallel, cached on disk)."""
-    from .pool import scenario_pool
-
     return scenario_pool(list(seeds), duration_s=duration_s, progress=progress, workers=workers)
 
 
@@ -369,8 +371,6 @@ def train(env, agent: TabularAgent, episodes: int | None = None, *, frames: int 
     """Semi-Markov Q-learning over seeded episodes (``seed``, ``seed + 1``, ...; with ``sims``, episode
     k plays ``sims[k % len(sims)]``) until ``episodes`` episodes or ``frames`` 30 Hz frames (the
     episode that reaches the budget stops there). Returns the episode returns."""
-    from tqdm import tqdm
-
     if (episodes is None) == (frames is None):
         raise ValueError("train: give episodes or frames")
     returns: list[float] = []
@@ -420,10 +420,6 @@ def evaluate_agent(env, agent, episodes: int, *, seed: int | None = None, sims=N
     alarm. A segment is answered right when its response was given (for a
     ``wait`` activity: when no other action was).
     """
-    from tqdm import tqdm
-
-    from .seeds import TEST
-
     seed = TEST.start if seed is None else int(seed)
     returns, delays, falls, detected = [], [], 0, 0
     false_alarms, frames = 0, 0
@@ -502,8 +498,6 @@ def format_metrics(m: dict) -> str:
 
 
 def _seeds_or_error(ap, seed: int, n: int, allowed: tuple[str, ...], what: str) -> None:
-    from .seeds import check_split
-
     try:
         split = check_split(range(seed, seed + n))
     except ValueError as exc:
@@ -525,8 +519,6 @@ Budgets count 30 Hz frames (--steps) or episodes; seeds come from the training s
 
 
 def _duration_or_error(ap, duration: float) -> None:
-    from .env import check_duration
-
     try:
         check_duration(duration, "--duration")
     except ValueError as exc:
@@ -540,16 +532,12 @@ def check_agent_target(out, algo: str, *, force: bool = False) -> None:
     meta), an SB3 .zip by the ``<file>.json`` description beside it (its
     ``format``); that description is a target too.
     """
-    from recognizer.files import check_output
-    from recognizer.outputs import npz_ours
-
     what = "harsim train-agent"
     if algo in ("tabular", "cem"):     # either kind of .npz agent may replace the other
         tabular, policy = npz_ours(["format_version", "Q", "N", "meta"]), npz_ours(["format_version", "params",
                                                                                     "meta"])
         check_output(out, force=force, ours=lambda p: tabular(p) or policy(p), what=what)
         return
-    from .sb3 import META_FORMAT, sb3_meta_path, sb3_zip_path
 
     def described(meta_path) -> bool:
         try:
@@ -574,8 +562,6 @@ EVAL_KEYS = ("agent", "episodes", "mean_return", "fall_detection_rate", "correct
 
 
 def main_train_agent(argv: list[str] | None = None) -> int:
-    from .seeds import TRAIN
-
     ap = argparse.ArgumentParser(prog="harsim train-agent", description=TRAIN_HELP,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", choices=("cem", "tabular", "ppo", "dqn"), default="cem")
@@ -630,14 +616,12 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     try:
         check_agent_target(out, args.algo, force=args.force)
         if args.recognizer is not None:     # a bad model file is refused before any scenario is simulated
-            from .wrappers import resolve_model
+            from .wrappers import resolve_model  # heavy: sklearn and pandas (recognizer.model, harsim.generate)
 
             resolve_model(args.recognizer)
         sims = episode_pool(range(args.seed, args.seed + n_pool), duration_s=args.duration,
                             progress=not args.quiet)
         if args.algo == "cem":
-            from .policy import fit_policy, policy_episodes
-
             env = make_env(args.recognizer, duration_s=args.duration, fall_detector=detector)
             episodes = policy_episodes(env, sims[:args.episodes] if len(sims) >= args.episodes else
                                        [sims[k % len(sims)] for k in range(args.episodes)], progress=not args.quiet)
@@ -659,8 +643,6 @@ def main_train_agent(argv: list[str] | None = None) -> int:
             print(f"trained {len(returns)} episodes: mean return first {k} {np.mean(returns[:k]):.3f}, "
                   f"last {k} {np.mean(returns[-k:]):.3f}; wrote {path}")
         else:
-            from .sb3 import train_sb3
-
             frames = args.steps if args.steps is not None else args.episodes * fpe
             path, used = train_sb3(args.algo, frames, sims=sims, recognizer=args.recognizer, out=out,
                                    seed=args.seed, fall_detector=detector,
@@ -693,15 +675,11 @@ def load_agent(kind: str, path, classes):
     if kind == "reactive":
         return ReactiveAgent(classes)
     if kind == "learned":
-        from .policy import PolicyAgent, is_policy_file
-
         path = path or "out/agent.npz"
         agent = PolicyAgent.load(path) if is_policy_file(path) else TabularAgent.load(path)
     elif kind == "sb3":
         if not path:
             raise ValueError("--agent sb3 needs --model FILE (from harsim train-agent --algo ppo|dqn)")
-        from .sb3 import load_sb3
-
         agent = load_sb3(path)
     else:
         raise ValueError(f"unknown agent {kind!r}")
@@ -711,8 +689,6 @@ def load_agent(kind: str, path, classes):
 
 
 def main_evaluate_agent(argv: list[str] | None = None) -> int:
-    from .seeds import TEST
-
     ap = argparse.ArgumentParser(prog="harsim evaluate-agent", description=EVAL_HELP,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--agent", choices=("oracle", "reactive", "learned", "sb3"), required=True)
@@ -737,9 +713,6 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
                                                   "ppo|dqn)")
     try:
         if args.json:
-            from recognizer.files import check_output
-            from recognizer.outputs import json_ours
-
             check_output(args.json, force=args.force, ours=json_ours(EVAL_WRITTEN_BY, EVAL_KEYS),
                          what=EVAL_WRITTEN_BY)
         # the model files first: a bad one is refused before any scenario is simulated
@@ -753,8 +726,6 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
         return bad_input("harsim evaluate-agent", exc)
     print(format_metrics(metrics))
     if args.json:
-        from recognizer.outputs import marked
-
         atomic_write_json(args.json, marked(json_safe(metrics), EVAL_WRITTEN_BY))
         print(f"wrote {args.json}")
     return EXIT_OK

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 from recognizer.cache import first_compile_notice
@@ -46,8 +47,6 @@ def main(argv=None) -> int:
     try:
         return _dispatch(argv)
     except BrokenPipeError:  # `harsim render --list ... | head`: stop quietly, as a filter should
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_FAILED
 

@@ -67,6 +67,7 @@ naming the file; every read error names the file. Manifests of format 1
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import csv
 import hashlib
@@ -86,6 +87,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from recognizer import cad60
+from recognizer.exits import EXIT_OK, bad_input
 from recognizer.files import OutputExistsError, atomic_path, atomic_write, check_output
 from recognizer.skeleton import JOINTS, N_JOINTS, J, Sequence
 
@@ -1021,10 +1023,6 @@ def main_export(argv: list[str] | None = None) -> int:
     damaged or malformed dataset, an existing target that is not a previous
     export, a path error).
     """
-    import argparse
-
-    from recognizer.exits import EXIT_OK, bad_input
-
     ap = argparse.ArgumentParser(prog="harsim export", description="Export a generated dataset.")
     ap.add_argument("dataset", help="a folder written by `harsim generate`")
     ap.add_argument("--to", choices=("cad60", "pyskl"), required=True)

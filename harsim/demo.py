@@ -25,7 +25,7 @@ from recognizer.model import ActivityModel, windows_dataset
 from recognizer.selection import SelectionConfig
 from recognizer.skeleton import UNKNOWN
 
-from .dataset import read_dataset
+from .dataset import is_dataset_folder, read_dataset
 from .generate import GenerateError, RunFailedError, generate
 from .paths import data_path
 from .recipe import load_recipe
@@ -46,8 +46,6 @@ def targets(out, recipe_name: str) -> dict[str, Path]:
 def _dataset_ours(folder: Path) -> bool:
     # a folder harsim generate started or finished (harsim.dataset.is_dataset_folder); generate itself
     # then refuses a run of another recipe or seed
-    from .dataset import is_dataset_folder
-
     return is_dataset_folder(folder)
 
 

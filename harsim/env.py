@@ -109,11 +109,16 @@ import numpy as np
 from gymnasium import spaces
 
 from recognizer.skeleton import N_JOINTS
+from recognizer.stream import StreamRecognizer, code_name
 
+from ._reward_kernels import episode_return
 from .actions import (ACTIONS, ALERT, ASSIST, FOLLOW, GREET, RESPONSE_ACTIONS, RESPONSES, WAIT,  # noqa: F401
                       check_action, response_for)
+from .body import BodyShape
+from .physics import place_furniture
 from .scenario import (FALLING, Scenario, ScenarioCache, SimulatedScenario, Transitions, draw_scenario,
                        resolve_recipe, scenario_cache_dir)
+from .seeds import SPLITS
 
 __all__ = ["ActivityStreamEnv", "AssistiveRobotEnv", "AssistiveRobotV1Env", "V1Layout", "ObservationView", "ACTIONS", "RESPONSES",
            "RESPONSE_ACTIONS", "Rewards", "response_for", "default_fall_detector", "check_action",
@@ -421,8 +426,6 @@ class ActivityStreamEnv(gym.Env):
         """(return, frames stepped) that `step` would pay for ``actions[t]`` at frames 0, 1, ... of the
         loaded episode from its start, up to its termination or truncation (one numba call; the
         env's own state is left as it is)."""
-        from ._reward_kernels import episode_return
-
         ra = self.reward_arrays()
         a = np.asarray(actions)
         if a.shape != (self._T,) or a.dtype.kind not in "iu" or not (0 <= a.min() and a.max() < len(ACTIONS)):
@@ -446,8 +449,7 @@ class ActivityStreamEnv(gym.Env):
         return self._render_frame(self._t)
 
     def _render_frame(self, t: int) -> np.ndarray:
-        from .body import BodyShape
-        from .render import Renderer, text_box, draw_skeleton
+        from .render import Renderer, text_box, draw_skeleton  # heavy: cv2, only for render_mode='rgb_array'
 
         shape = BodyShape(**self.simulated.sequence.meta["body_shape"])
         if self._renderer is None or self._renderer.shape != shape:
@@ -458,8 +460,6 @@ class ActivityStreamEnv(gym.Env):
         r = self._renderer
         layout = self.scenario.layout
         if getattr(self, "_placed", None) != layout:    # the scenario's furniture, where its plan puts it
-            from .physics import place_furniture
-
             place_furniture(r.model, layout)
             self._placed = layout
         camera = self.simulated.camera
@@ -498,7 +498,7 @@ class AssistiveRobotEnv(gym.Env):
 
     def __init__(self, render_mode: str | None = None, *, model=None, precompute: bool = True,
                  max_time_s: float = 10.0, **stream_kwargs) -> None:
-        from .wrappers import RecognizerObservation
+        from .wrappers import RecognizerObservation  # heavy: sklearn, pandas (recognizer.model, harsim.generate)
 
         self._env = RecognizerObservation(ActivityStreamEnv(render_mode=render_mode, **stream_kwargs),
                                           model, precompute=precompute, max_time_s=max_time_s)
@@ -618,8 +618,6 @@ class _Answers:
     __slots__ = ("label", "shares", "new", "since", "fall", "armed", "names")
 
     def __init__(self, track, classes) -> None:
-        from recognizer.stream import code_name
-
         self.label = np.asarray(track.label, dtype=np.int16)
         self.shares = np.asarray(track.shares, dtype=np.float32)
         self.new = np.asarray(track.new, dtype=bool)
@@ -693,7 +691,7 @@ def default_fall_detector():
     thresholds fitted on training people), then ``recognizer.falls.FallDetector()``.
     """
     try:
-        from recognizer import falls
+        from recognizer import falls  # optional by design: None where recognizer.falls is missing
     except ImportError:
         return None
     for name in ("default_detector", "default_fall_detector"):
@@ -769,10 +767,7 @@ class AssistiveRobotV1Env(gym.Env):
     def __init__(self, render_mode: str | None = None, *, model=None, fall_detector="default",
                  scenarios: SequenceABC | None = None, split: str = "train", max_time_s: float = 10.0,
                  track_cache: int = 512, **stream_kwargs) -> None:
-        from recognizer.stream import StreamRecognizer
-
-        from .seeds import SPLITS
-        from .wrappers import resolve_model
+        from .wrappers import resolve_model  # heavy: sklearn, pandas (recognizer.model, harsim.generate)
 
         if not (math.isfinite(max_time_s) and max_time_s > 0):
             raise ValueError(f"max_time_s must be > 0, got {max_time_s!r}")
@@ -784,6 +779,7 @@ class AssistiveRobotV1Env(gym.Env):
         self.stream = ActivityStreamEnv(render_mode=render_mode, **stream_kwargs)
         self.render_mode = render_mode
         if model is None:
+            # heavy (sklearn), and looked up at the call: the test suite replaces default_stream_model
             from .stream_model import default_stream_model, stream_model_path
 
             self.model, model_key = default_stream_model(), f"stream-default:{stream_model_path().name}"
@@ -822,8 +818,6 @@ class AssistiveRobotV1Env(gym.Env):
             self._tracks.move_to_end(key)
             return ans
         if self._recognizer.fps != base.fps:
-            from recognizer.stream import StreamRecognizer
-
             self._recognizer = StreamRecognizer(self.model, fall_detector=self.fall_detector, fps=base.fps)
         self._recognizer.reset()
         ans = _Answers(self._recognizer.run(base.joints, base.confidence), self._recognizer.classes)
@@ -881,8 +875,6 @@ class AssistiveRobotV1Env(gym.Env):
 
     # ----------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
-        from .seeds import SPLITS
-
         options = check_reset_options(options, _RESET_OPTIONS | {"simulated"})
         sim = options.pop("simulated", None)
         if sim is not None and not (isinstance(sim, SimulatedScenario) and "scenario" in sim.sequence.meta):

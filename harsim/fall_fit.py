@@ -65,14 +65,16 @@ from typing import Any
 
 import numpy as np
 
+from recognizer.cad60 import default_data_dir
 from recognizer.exits import EXIT_OK, bad_input
 from recognizer.falls import decide_states, estimate_signals
-from recognizer.files import atomic_write_json
+from recognizer.files import atomic_write_json, check_output
 from recognizer.falls import CONFIRMED, SUSPECTED, FallParams, alarm_onsets, real_data_rows
+from recognizer.outputs import json_ours, marked
 
 from . import scenario as _scenario
-from .pool import scenario_pool
-from .stream_eval import FALLBACK_LOOK_ALIKES, falls_of, look_alikes
+from .pool import scenario_pool, simulated_scenarios
+from .stream_eval import FALLBACK_LOOK_ALIKES, episode_plans, falls_of, look_alikes
 from .seeds import check_split, split_seeds
 
 _FIELDS = [f.name for f in dataclasses.fields(FallParams)]
@@ -160,9 +162,6 @@ def fall_episodes(split: str, n: int, *, duration_s: float = 60.0, offset: int =
                   noise: float = 1.0, workers: int | None = None, progress: bool = True) -> list[Stream]:
     """``n`` fall episodes as `harsim stream-eval` draws them (``episode_plans``: every fall type in turn,
     ``duration_s`` long), seeds ``offset`` .. into ``split``."""
-    from .pool import simulated_scenarios
-    from .stream_eval import episode_plans
-
     seeds = split_seeds(split, n, offset)
     check_split(seeds, split)
     plans = episode_plans(seeds[0], n, duration_s)
@@ -439,9 +438,6 @@ def _main(argv: SequenceABC[str] | None = None) -> int:
     a = ap.parse_args(argv)
     what = "harsim.fall_fit"
     try:
-        from recognizer.files import check_output  # noqa: PLC0415
-        from recognizer.outputs import json_ours  # noqa: PLC0415
-
         check_output(a.json, force=a.force, ours=json_ours(what, ("params", "look_alikes", "fall_clips",
                                                                  "validation")), what=what)
         if a.params_out:
@@ -482,7 +478,6 @@ def _main(argv: SequenceABC[str] | None = None) -> int:
     }
     root = a.real_data
     if root is None:
-        from recognizer.cad60 import default_data_dir  # noqa: PLC0415
         root = default_data_dir()
     if root is not None and Path(root).is_dir():
         rows = real_data_rows(root, params)
@@ -493,8 +488,6 @@ def _main(argv: SequenceABC[str] | None = None) -> int:
                           "real_sequences": len(rows), "alarm_sequences": [r["id"] for r in rows if r["alarms"]],
                           "least_armed": sorted(((r["armed"] / r["frames"], r["id"]) for r in rows))[:3]}
     report["seconds"] = time.perf_counter() - t0
-    from recognizer.outputs import marked  # noqa: PLC0415
-
     atomic_write_json(a.json, marked(report, what))
     if a.params_out:
         params.save(a.params_out)

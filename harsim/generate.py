@@ -67,7 +67,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
+from recognizer import cad60
 from recognizer.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, bad_input
 from recognizer.files import OutputExistsError, atomic_write, check_output
 from recognizer.skeleton import Sequence
@@ -147,8 +149,6 @@ def discover_sources(recipe: Recipe) -> dict[str, list[str]]:
     GenerateError
         The built-in catalogue is not importable, or a CAD-60 label file is malformed.
     """
-    from recognizer import cad60  # noqa: PLC0415
-
     found: dict[str, list[str]] = {}
     if recipe.sources.builtin:
         provider = _import_callable(BUILTIN_CLIPS, what="built-in clip catalogue")
@@ -572,7 +572,7 @@ def _claim(out: Path, recipe: Recipe, synth_name: str, n_jobs: int) -> None:
 def _lock(out: Path) -> Iterator[None]:
     """Hold an exclusive lock on the folder: two runs must not write the same parts."""
     try:
-        import fcntl  # noqa: PLC0415 (POSIX)
+        import fcntl  # noqa: PLC0415 (POSIX only: no lock on Windows)
     except ImportError:  # pragma: no cover - Windows: no lock
         yield
         return
@@ -588,8 +588,6 @@ def _lock(out: Path) -> Iterator[None]:
 
 
 def _progress(**kwargs):
-    from tqdm.auto import tqdm  # noqa: PLC0415
-
     return tqdm(unit="seq", file=sys.stderr, dynamic_ncols=True, **kwargs)
 
 
@@ -626,7 +624,7 @@ def _run_local(jobs: list[ClipJob], recipe: Recipe, synth, workers: int) -> Iter
 
 def _import_ray():
     try:
-        import ray  # noqa: PLC0415
+        import ray  # noqa: PLC0415 (optional extra: harsim[ray])
     except ImportError:
         raise GenerateError("--engine ray needs Ray: pip install 'harsim[ray]'") from None
     return ray

@@ -52,6 +52,7 @@ import mujoco
 import numpy as np
 
 from .body import Body, BodyShape, build_model
+from .occlusion import BodyOcclusion
 from .trajectory import Motion
 from .paths import CLIPS_DIR
 
@@ -841,7 +842,6 @@ class _Geometry:
         self.seat = [name.index(n) for n in _SEAT_GEOMS]
         self.thigh = [name.index(n) for n in _THIGH_GEOMS]
         self.foot_site = [body.site_ids[13], body.site_ids[14]]   # L_FOOT, R_FOOT (ankles)
-        from .occlusion import BodyOcclusion   # noqa: PLC0415 (harsim.occlusion imports nothing of this module)
 
         self.body = body
         self.caster = BodyOcclusion(body, geoms=self.ids)

@@ -48,6 +48,7 @@ import numpy as np
 
 from . import _occlusion_kernels as _k
 from .body import SITE_NAMES, Body, KinematicTree
+from .physics import furniture_geoms
 
 __all__ = ["BodyOcclusion", "StaticGeoms", "body_geomgroups", "BODY_CONTYPE", "CONTAIN_TOL", "SUPPORTED_GEOMS"]
 
@@ -179,8 +180,6 @@ class StaticGeoms:
     @classmethod
     def from_layout(cls, layout) -> "StaticGeoms":
         """The geoms of the furniture pieces of ``layout`` (piece -> (x, y, yaw_deg) of its body)."""
-        from .physics import furniture_geoms
-
         if not layout:
             return cls.empty()
         g = furniture_geoms(layout)

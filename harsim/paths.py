@@ -72,7 +72,7 @@ def file_lock(path: str | os.PathLike) -> Iterator[None]:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a+") as fh:
         try:
-            import fcntl
+            import fcntl  # POSIX only: no lock elsewhere
 
             fcntl.flock(fh, fcntl.LOCK_EX)
         except ImportError:  # pragma: no cover - not POSIX: no lock, at worst computed twice

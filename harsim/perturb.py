@@ -83,9 +83,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import mujoco
 import numpy as np
 
 from .body import FACTORS, Body, BodyShape
+from .physics import Push
+from .recipe import Camera, Perturb, Range, Subjects, parse_recipe
+from .sensor import CameraPose
 from .trajectory import Motion
 
 __all__ = [
@@ -250,9 +254,7 @@ def _stream(seed: int, name: str) -> np.random.Generator:
 
 def _sections(perturb, subjects, camera):
     """The three recipe sections as harsim.recipe dataclasses (dicts are validated by parse_recipe)."""
-    from . import recipe as R  # noqa: PLC0415
-
-    given = {"perturb": (perturb, R.Perturb), "subjects": (subjects, R.Subjects), "camera": (camera, R.Camera)}
+    given = {"perturb": (perturb, Perturb), "subjects": (subjects, Subjects), "camera": (camera, Camera)}
     raw: dict[str, Any] = {}
     out: dict[str, Any] = {}
     for name, (value, cls) in given.items():
@@ -261,12 +263,12 @@ def _sections(perturb, subjects, camera):
         elif isinstance(value, cls):
             out[name] = value
         elif isinstance(value, Mapping):
-            raw[name] = {k: (v.to_list() if isinstance(v, R.Range) else v) for k, v in value.items()}
+            raw[name] = {k: (v.to_list() if isinstance(v, Range) else v) for k, v in value.items()}
         else:
             raise TypeError(f"draw: {name} must be a harsim.recipe.{cls.__name__}, a dict or None, "
                             f"got {type(value).__name__}")
     if raw:
-        rec = R.parse_recipe({"name": "perturb.draw", "seed": 0, **raw}, source="perturb.draw")
+        rec = parse_recipe({"name": "perturb.draw", "seed": 0, **raw}, source="perturb.draw")
         for name in raw:
             out[name] = getattr(rec, name)
     return out["perturb"], out["subjects"], out["camera"]
@@ -572,8 +574,6 @@ def mirror(motion: Motion, *, body: Body | None = None) -> Motion:
 
 def _feet(b: Body, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ankle positions (T, 2, 3) and the lowest point of each sole box (T, 2) per frame (MuJoCo kinematics)."""
-    import mujoco  # noqa: PLC0415
-
     m, d = b.model, b.data
     gids = [m.geom(f"{side}_foot").id for side in "lr"]
     sids = [m.site(f"{side}_foot").id for side in "lr"]
@@ -734,8 +734,6 @@ def camera_pose(p: Perturbation, *, camera_xy=(0.0, 0.0), camera_yaw: float = 0.
     the optical axis exactly at it from the same position, replacing the
     drawn tilt. ``kwargs`` go to `CameraPose` (fovy, width, height, near, far).
     """
-    from .sensor import CameraPose  # noqa: PLC0415
-
     cam = np.asarray(camera_xy, dtype=float)
     axis = np.array([math.cos(camera_yaw), math.sin(camera_yaw)])
     xy = cam + p.camera_shift_m * axis
@@ -752,8 +750,6 @@ def pushes_for(p: Perturbation, motion: Motion) -> tuple:
     Time = ``t_frac`` x the clip's duration; the world direction turns
     ``direction_deg`` from the pelvis' facing at that frame.
     """
-    from .physics import Push  # noqa: PLC0415
-
     out = []
     for s in p.pushes:
         t = s.t_frac * motion.duration

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from recognizer.files import atomic_savez
 from recognizer.outputs import npz_ours
@@ -263,8 +264,6 @@ class PolicyEpisodes:
 def policy_episodes(env, sims, *, progress: bool = False) -> PolicyEpisodes:
     """Each scenario of ``sims`` reset on ``env`` (an `AssistiveRobotV1Env`), its observations and
     reward truth kept (`AssistiveRobotV1Env.observations`, `ActivityStreamEnv.reward_arrays`)."""
-    from tqdm import tqdm
-
     parts: dict[str, list] = {k: [] for k in ("lead", "share", "unknown", "since", "fall", "resp", "seg", "onset")}
     starts, nseg, timeout, decay, table, fps = [0], [], [], [], None, None
     for sim in tqdm(list(sims), desc="episodes", unit="ep", disable=not progress, file=sys.stderr):
@@ -311,8 +310,6 @@ def fit_policy(episodes: PolicyEpisodes, classes, *, iterations: int = 12, popul
     Returns the agent of the best candidate seen and a history (per iteration: best and mean
     return, the mean parameters; the frames played in all).
     """
-    from tqdm import tqdm
-
     if not (iterations >= 1 and population >= 2 and 1 <= elite <= population):
         raise ValueError(f"fit_policy: need iterations >= 1, population >= 2 and 1 <= elite <= population, "
                          f"got {iterations}, {population}, {elite}")

@@ -30,6 +30,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from recognizer.files import atomic_savez
 from recognizer.skeleton import Sequence
@@ -138,8 +139,6 @@ def iter_simulated(plans: SequenceABC[Scenario], recipe=None, *, noise: float = 
     folder = Path(directory) if directory is not None else pool_dir()
     paths = [folder / f"{ScenarioCache.key(p, rec, noise)}.npz" for p in plans]
     missing = [i for i, path in enumerate(paths) if not path.is_file()]
-    from tqdm import tqdm
-
     bar = tqdm(total=len(plans), desc=desc, unit="sc", disable=not progress or not missing, file=sys.stderr)
     n_workers = _workers(workers, len(missing)) if missing else 1
     if missing:

@@ -106,6 +106,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from recognizer.cad60 import LABEL_FILE
+
 from .paths import builtin_recipes, recipe_path
 
 __all__ = [
@@ -236,7 +238,7 @@ class Sensor:
         """The `harsim.sensor.KinectConfig` of this section: the one place a recipe becomes a sensor
         model. ``noise_factor`` multiplies the section's noise (an environment's or a sweep's level);
         ``changes`` set other fields (``fps``). Raises ValueError naming a bad field."""
-        from .sensor import KinectConfig  # noqa: PLC0415 (lazy: MuJoCo loads only when a sensor is built)
+        from .sensor import KinectConfig  # noqa: PLC0415 (heavy: harsim.sensor loads numba; only to build a sensor)
 
         return KinectConfig(**{**self.config_kwargs(), "noise": self.noise * float(noise_factor), **changes})
 
@@ -469,7 +471,7 @@ def _check_sensor_config(ctx: "_Context", recipe: Recipe) -> None:
     """Build the job's KinectConfig once here: its range checks, named with the recipe's keys."""
     if not recipe.sensor.options:
         return
-    from harsim.sensor import KinectConfig  # noqa: PLC0415 (lazy: MuJoCo loads only when a recipe has [sensor] keys)
+    from harsim.sensor import KinectConfig  # noqa: PLC0415 (heavy: numba; only when a recipe has [sensor] keys)
 
     kwargs = recipe.sensor.config_kwargs()
     for key, value in [("noise", kwargs["noise"]), *recipe.sensor.options]:
@@ -647,7 +649,7 @@ def _parse_sensor(ctx: "_Context", fields: dict, data: Mapping[str, Any]) -> Sen
 def _kinect_config_fields(ctx: "_Context", first_key: str) -> dict[str, Any]:
     """KinectConfig field name -> default (or None); imported lazily: the sensor module is optional here."""
     try:
-        from harsim.sensor import KinectConfig  # noqa: PLC0415 (lazy: mujoco-side module)
+        from harsim.sensor import KinectConfig  # noqa: PLC0415 (heavy: numba; optional here, see the except)
     except Exception as exc:  # a half-installed sensor module must not break reading recipes
         raise ctx.error(f"sensor.{first_key}",
                         "cannot check this sensor option: harsim.sensor.KinectConfig is not "
@@ -697,8 +699,6 @@ def _freeze(value: Any) -> Any:
 def _check_cad60(ctx: "_Context", sources: Sources) -> None:
     folder = sources.cad60
     assert folder is not None
-    from recognizer.cad60 import LABEL_FILE  # noqa: PLC0415
-
     subjects = sorted(d.name for d in folder.iterdir()
                       if d.is_dir() and (re.fullmatch(r"data\d+", d.name) or (d / LABEL_FILE).is_file()))
     if not subjects:

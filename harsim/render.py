@@ -46,6 +46,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import difflib
 import math
 import os
 import re
@@ -70,10 +71,12 @@ import mujoco
 import numpy as np
 
 from recognizer.exits import EXIT_OK, bad_input, run_failed
-from recognizer.files import atomic_path
+from recognizer.files import atomic_path, check_output
+from recognizer.outputs import WRITTEN_BY as MARKER_KEY, append_video_marker, png_text, video_ours
 from recognizer.skeleton import BONES, JOINTS, Sequence
 
 from .body import BodyShape, build_model
+from .recipe import RecipeError, load_recipe
 from .sensor import INFERRED, TRACKED, CameraPose
 
 __all__ = [
@@ -508,20 +511,15 @@ def _png_with_marker(png: bytes, what: str) -> bytes:
 
 def frames_folder_ours(folder: str | os.PathLike, what: str = WRITTEN_BY) -> bool:
     """Is ``folder`` a folder of PNG frames written by `write_video`? (frame_NNNNN.png only, marked or older)"""
-    from recognizer.outputs import WRITTEN_BY as KEY, png_text  # noqa: PLC0415
-
     names = sorted(p.name for p in Path(folder).iterdir())
     if not names or not all(_FRAME_RE.fullmatch(n) for n in names):
         return False
     text = png_text(Path(folder) / names[0])
-    return text.get(KEY, what) == what
+    return text.get(MARKER_KEY, what) == what
 
 
 def check_video_target(path: str | os.PathLike, *, force: bool = False, what: str = WRITTEN_BY) -> Path:
     """Refuse (one line) a video file or PNG folder target that ``what`` did not write, unless ``force``."""
-    from recognizer.files import check_output  # noqa: PLC0415
-    from recognizer.outputs import video_ours  # noqa: PLC0415
-
     folder = _is_folder_target(path)
     target = Path(os.fspath(path).rstrip("/" + os.sep) or ".")
     if folder:
@@ -637,8 +635,6 @@ class _NoWriter(Exception):
 
 def _encode(first: np.ndarray, it: Iterator, target: Path, fourcc: str, fps: float, written_by: str) -> Path:
     """The frames encoded into ``target`` through a temporary file of the same suffix (`atomic_path`)."""
-    from recognizer.outputs import append_video_marker  # noqa: PLC0415
-
     size = first.shape[:2]
     with atomic_path(target, suffix=target.suffix.lower()) as tmp:
         writer = _open_writer(Path(tmp), fourcc, fps, size)
@@ -703,7 +699,7 @@ def build_parser(prog: str = "harsim render") -> argparse.ArgumentParser:
 
 
 def _jobs(recipe):
-    from .generate import discover_sources, plan_jobs  # noqa: PLC0415
+    from .generate import discover_sources, plan_jobs  # noqa: PLC0415 (heavy: pandas, pyarrow; not for Renderer users)
 
     return plan_jobs(recipe, discover_sources(recipe))
 
@@ -723,8 +719,7 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
     0 on success, 2 for a bad recipe, argument or sequence id, 1 when the
     simulation or the rendering fails (`recognizer.exits`).
     """
-    from .generate import GenerateError  # noqa: PLC0415
-    from .recipe import RecipeError, load_recipe  # noqa: PLC0415
+    from .generate import GenerateError  # noqa: PLC0415 (heavy: pandas, pyarrow; not for Renderer users)
 
     args = build_parser().parse_args(None if argv is None else list(argv))
     prog = "harsim render"
@@ -745,8 +740,6 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
     by_id = {job.sequence_id: job for job in jobs}
     job = by_id.get(args.sequence)
     if job is None:
-        import difflib  # noqa: PLC0415
-
         close = difflib.get_close_matches(args.sequence, list(by_id), n=5, cutoff=0.4)
         shown = close or [j.sequence_id for j in jobs[:5]]
         return bad_input(prog, f"{args.recipe}: no sequence {args.sequence!r} among its {len(jobs)} sequences; "
@@ -763,7 +756,7 @@ def main_render(argv: SequenceABC[str] | None = None) -> int:
     except (RenderError, ValueError) as exc:
         return bad_input(prog, exc)
 
-    from .synth import simulate_clip  # noqa: PLC0415
+    from .synth import simulate_clip  # noqa: PLC0415 (heavy: the simulation stack, after the arguments are checked)
 
     try:
         motion, body, camera, seq = simulate_clip(job, recipe)

@@ -131,6 +131,7 @@ from recognizer.exits import EXIT_INTERRUPTED, EXIT_OK, bad_input, run_failed
 from recognizer.files import atomic_write, check_output
 from recognizer.cli import UNKNOWN_HELP, unknown_threshold_arg
 from recognizer.outputs import json_ours, marked, png_metadata, png_ours
+from recognizer.skeleton import UNKNOWN
 
 from . import paths
 from .paths import data_path
@@ -164,7 +165,7 @@ DROP_BURST_MAX = 0.95
 
 # --- Factors --------------------------------------------------------------------------
 def _kinect_defaults() -> dict[str, Any]:
-    from .sensor import KinectConfig  # noqa: PLC0415
+    from .sensor import KinectConfig  # noqa: PLC0415 (heavy: numba)
 
     return KinectConfig().to_dict()
 
@@ -330,7 +331,7 @@ def failed_jobs(folder: str | os.PathLike) -> list[dict[str, Any]]:
 def dataset_for(recipe: Recipe, cache_dir: str | os.PathLike | None = None, *, workers: int = 1,
                 progress: bool = True) -> Path:
     """Generate (or reuse) the dataset of `recipe` in the cache; returns its folder."""
-    from .generate import generate  # noqa: PLC0415
+    from .generate import generate  # noqa: PLC0415 (heavy: pandas, pyarrow)
 
     folder = cache_folder(recipe, cache_dir)
     if not _complete(folder, recipe):
@@ -365,7 +366,7 @@ def parse_model(text: str) -> Recognizer:
     if raw.endswith(".npz") or path.is_file():
         if not path.is_file():
             raise ValueError(f"model file not found: {path}")
-        from recognizer.model import ActivityModel  # noqa: PLC0415
+        from recognizer.model import ActivityModel  # noqa: PLC0415 (heavy: sklearn, numba)
 
         model = ActivityModel.load(path)  # ValueError when not a model file
         return Recognizer(f"{path.stem} (approach{model.config.approach}:de-forest)",
@@ -387,7 +388,7 @@ class _Fitted:
         self.model = model
 
     def predict(self, X: np.ndarray) -> np.ndarray:
-        from recognizer.model import ActivityModel  # noqa: PLC0415
+        from recognizer.model import ActivityModel  # noqa: PLC0415 (heavy: sklearn, numba)
 
         if isinstance(self.model, ActivityModel):
             return self.model.predict_windows(X)[0]
@@ -406,8 +407,8 @@ class _Fitted:
 
 def _train(rec: Recognizer, selection, X: np.ndarray, y: np.ndarray, *, n_estimators: int,
            unknown_threshold: float | str, seed: int, n_jobs: int) -> _Fitted:
-    from recognizer.forest import DEForestClassifier, seed_random_forest  # noqa: PLC0415
-    from recognizer.model import ActivityModel  # noqa: PLC0415
+    from recognizer.forest import DEForestClassifier, seed_random_forest  # noqa: PLC0415 (heavy: sklearn, numba)
+    from recognizer.model import ActivityModel  # noqa: PLC0415 (heavy: sklearn, numba)
 
     if rec.classifier == "de-forest":
         forest = DEForestClassifier(n_estimators=n_estimators, random_state=seed, n_jobs=n_jobs)
@@ -419,7 +420,7 @@ def _train(rec: Recognizer, selection, X: np.ndarray, y: np.ndarray, *, n_estima
 
 
 def _load(rec: Recognizer) -> _Fitted:
-    from recognizer.model import ActivityModel  # noqa: PLC0415
+    from recognizer.model import ActivityModel  # noqa: PLC0415 (heavy: sklearn, numba)
 
     model = ActivityModel.load(rec.path)
     return _Fitted(rec, model.config, model)
@@ -439,8 +440,7 @@ def parse_levels(text: str | Iterable[float]) -> tuple[float, ...]:
 
 
 def _summary(y_true: np.ndarray, y_pred: np.ndarray, activities: list[str]) -> dict[str, Any]:
-    from recognizer.evaluate import fold_metrics  # noqa: PLC0415
-    from recognizer.skeleton import UNKNOWN  # noqa: PLC0415
+    from recognizer.evaluate import fold_metrics  # noqa: PLC0415 (heavy: sklearn, numba)
 
     m = fold_metrics(y_true, y_pred, activities)
     recalls = [m[a][1] for a in activities if not math.isnan(m[a][1])]
@@ -494,11 +494,11 @@ def run_robustness(recipe: Recipe, factor: str = "noise", levels: Iterable[float
         ``rows`` (one per recognizer x level, the CSV's columns), the paths
         written, the train / test subjects, the datasets and timings.
     """
-    from recognizer.model import windows_dataset  # noqa: PLC0415
-    from recognizer.selection import SelectionConfig  # noqa: PLC0415
+    from recognizer.model import windows_dataset  # noqa: PLC0415 (heavy: sklearn, numba)
+    from recognizer.selection import SelectionConfig  # noqa: PLC0415 (heavy: numba)
 
-    from .dataset import read_dataset  # noqa: PLC0415
-    from .demo import split_subjects  # noqa: PLC0415
+    from .dataset import read_dataset  # noqa: PLC0415 (heavy: pandas, pyarrow)
+    from .demo import split_subjects  # noqa: PLC0415 (heavy: sklearn, pandas)
 
     if factor not in FACTORS:
         raise ValueError(f"unknown factor {factor!r}; expected one of {', '.join(FACTORS)}")
@@ -661,7 +661,7 @@ def check_targets(out: str | os.PathLike, *, plot: bool = True, force: bool = Fa
 
 
 def _bar(total: int, enabled: bool):
-    from tqdm.auto import tqdm  # noqa: PLC0415
+    from tqdm.auto import tqdm  # noqa: PLC0415 (heavy: ~55 ms, a sixth of this module's import)
 
     return tqdm(total=total, desc="robustness", unit="step", file=sys.stderr, dynamic_ncols=True,
                 disable=not enabled)
@@ -700,10 +700,10 @@ def plot_results(rows: Seq[dict[str, Any]], path: str | os.PathLike, *, factor: 
                  title: str = "", train_level: float | None = TRAIN_LEVEL) -> Path:
     """Precision and recall (two panels) against the level, one line per recognizer,
     each point annotated with its number of test windows (in the line's colour)."""
-    import matplotlib  # noqa: PLC0415
+    import matplotlib  # noqa: PLC0415 (heavy: only for plots)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    import matplotlib.pyplot as plt  # noqa: PLC0415 (heavy: only for plots)
 
     names = list(dict.fromkeys(r["recognizer"] for r in rows))
     levels = sorted({r["level"] for r in rows})
@@ -787,7 +787,7 @@ def format_table(rows: Seq[dict[str, Any]]) -> str:
 def recipe_for(recipe_path: str | os.PathLike | None, data: str | os.PathLike | None) -> Recipe:
     """The recipe of a run: ``recipe_path`` (default `harsim.demo.DEFAULT_RECIPE`), or with ``data``
     (a CAD-60 folder) ``recipe_path`` or `REAL_MOTION_RECIPE` reading its recordings from ``data``."""
-    from .demo import DEFAULT_RECIPE  # noqa: PLC0415
+    from .demo import DEFAULT_RECIPE  # noqa: PLC0415 (heavy: sklearn, pandas)
 
     if data is None:
         return load_recipe(recipe_path if recipe_path is not None else DEFAULT_RECIPE)
@@ -845,8 +845,8 @@ def main_robustness(argv: list[str] | None = None) -> int:
     Returns 0 on success, 2 for bad arguments or a bad recipe, 1 when the run fails, 130 on Ctrl-C
     (`recognizer.exits`).
     """
-    from .dataset import DatasetError  # noqa: PLC0415
-    from .generate import GenerateError  # noqa: PLC0415
+    from .dataset import DatasetError  # noqa: PLC0415 (heavy: pandas, pyarrow)
+    from .generate import GenerateError  # noqa: PLC0415 (heavy: pandas, pyarrow)
 
     args = build_parser().parse_args(argv)
     t0 = time.perf_counter()

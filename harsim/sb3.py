@@ -24,10 +24,12 @@ import math
 import sys
 from pathlib import Path
 
+from tqdm import tqdm
+
 from recognizer.files import atomic_write_json
 from recognizer.validate import ModelFileError, ModelFileNotFoundError, read_json_file
 
-from .env import AssistiveRobotV1Env, ObservationView
+from .env import ACTIONS, WAIT, AssistiveRobotV1Env, ObservationView, V1Layout
 
 __all__ = ["SB3Agent", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE", "META_FORMAT",
            "sb3_meta_path", "sb3_zip_path"]
@@ -39,7 +41,7 @@ META_FORMAT = 1
 def require_sb3():
     """The stable_baselines3 module, or ImportError saying how to install the extra."""
     try:
-        import stable_baselines3
+        import stable_baselines3  # optional extra: rl
     except ImportError as exc:
         raise ImportError("stable-baselines3 is not installed: pip install -e '.[rl]' (the optional extra "
                           f"'rl': stable-baselines3 with a CPU torch) ({exc})") from None
@@ -93,7 +95,7 @@ class SB3Agent:
 def FrameBudget(frames: int, progress: bool = False):
     """An SB3 callback that stops training once ``frames`` 30 Hz frames were played (summed over
     the vectorised envs; a `DecisionPoints` step counts its ``info["frames"]``, a plain step 1)."""
-    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.callbacks import BaseCallback  # optional extra: rl
 
     class _Budget(BaseCallback):
         def __init__(self):
@@ -104,8 +106,6 @@ def FrameBudget(frames: int, progress: bool = False):
 
         def _on_training_start(self) -> None:
             if progress:
-                from tqdm import tqdm
-
                 self._bar = tqdm(total=self.budget, desc="train-agent", unit="frame", file=sys.stderr)
 
         def _on_step(self) -> bool:
@@ -124,7 +124,7 @@ def FrameBudget(frames: int, progress: bool = False):
 
 def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s: float, seed: int,
               max_wait_s: float | None = None):
-    from .wrappers import DecisionPoints
+    from .wrappers import DecisionPoints  # heavy: sklearn, pandas (recognizer.model, harsim.generate)
 
     env = AssistiveRobotV1Env(model=recognizer, duration_s=duration_s, fall_detector=fall_detector, scenarios=sims)
     if decision_points:
@@ -136,8 +136,6 @@ def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s
 def frames_per_step(env, sims, n: int = 4) -> float:
     """Mean 30 Hz frames per `DecisionPoints` step over the first ``n`` scenarios of the pool
     (waiting at every decision point: the recognizer's answers do not depend on the actions)."""
-    from .env import WAIT
-
     frames = steps = 0
     for sim in list(sims)[:n]:
         env.reset(options={"simulated": sim})
@@ -161,14 +159,14 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
     decision point after that many seconds without one (`harsim.wrappers.DecisionPoints`).
     """
     sb3 = require_sb3()
-    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.env_util import make_vec_env  # optional extra: rl
 
     algo = algo.lower()
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
-    import torch
+    import torch  # optional extra: rl
 
     torch.set_num_threads(1)
     if max_wait_s is not None and not decision_points:
@@ -252,8 +250,6 @@ def load_sb3(path, *, notice: bool = True) -> SB3Agent:
         text = " ".join(str(exc).split())[:160]
         raise ModelFileError(path, f"cannot load the {meta['algo']} policy ({type(exc).__name__}: {text})") from None
     n = len(classes)
-    from .env import ACTIONS, V1Layout
-
     if getattr(model.observation_space, "shape", None) != (V1Layout(n).size,):
         raise ModelFileError(path, f"policy observation shape {getattr(model.observation_space, 'shape', None)} "
                                    f"does not fit {n} classes")

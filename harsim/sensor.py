@@ -334,7 +334,7 @@ class CameraPose:
         run ``mj_forward`` first. ``fovy`` comes from the camera and the image
         size from its ``resolution`` (640x480 when the MJCF leaves the default 1x1).
         """
-        import mujoco
+        import mujoco  # heavy: ~0.2 s (OpenGL); this module is MuJoCo-free otherwise
 
         cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
         if cam < 0:
@@ -794,7 +794,7 @@ def ray_occlusion(model, data, camera_pos_world, joints_world, *, body_exclude=N
     ``data.qpos`` and runs ``mj_kinematics`` per frame (``data`` is left at the
     last frame), or the current ``data`` is used for every frame (a static scene).
     """
-    import mujoco
+    import mujoco  # heavy: ~0.2 s (OpenGL); this module is MuJoCo-free otherwise
 
     J = np.asarray(joints_world, dtype=float)
     single = J.ndim == 2

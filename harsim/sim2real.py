@@ -54,14 +54,22 @@ from pathlib import Path
 from typing import Any, Callable, Sequence as Seq
 
 import numpy as np
+from tqdm import tqdm
 
-from recognizer.forest import SEED_UNKNOWN_THRESHOLD, unknown_threshold_for
-from recognizer.cad60 import ACTIVITIES, SHORT_NAMES
+from recognizer.cad60 import ACTIVITIES, SHORT_NAMES, read_dataset
+from recognizer.cli import one_line_warnings
+from recognizer.exits import EXIT_OK, bad_input, run_failed
+from recognizer.files import atomic_write_json, check_output, json_safe
+from recognizer.forest import SEED_UNKNOWN_THRESHOLD, DEForestClassifier, seed_random_forest, unknown_threshold_for
+from recognizer.outputs import json_ours, marked
 from recognizer.selection import SelectionConfig, feature_names, n_features, sequence_windows
 from recognizer.skeleton import J, Sequence
 
+from .dataset import read_dataset as read_synthetic
+from .generate import GenerateError, RunFailedError
 from .paths import cache_dir, data_path
 from .recipe import Recipe, load_recipe
+from .robustness import dataset_for
 
 __all__ = [
     "CLASSIFIERS", "DEFAULT_RECIPE", "REAL_TEST", "REAL_TRAIN", "WRITTEN_BY", "check_recipe", "discriminator",
@@ -104,13 +112,10 @@ def check_recipe(recipe: Recipe) -> None:
 def synthetic_sequences(recipe: Recipe, *, workers: int = 1, cache: str | os.PathLike | None = None,
                         progress: bool = True) -> tuple[list[Sequence], Path]:
     """Generate (or reuse, from the cache) the recipe's dataset; returns its sequences and folder."""
-    from .dataset import read_dataset  # noqa: PLC0415
-    from .robustness import dataset_for  # noqa: PLC0415
-
     check_recipe(recipe)
     folder = dataset_for(recipe, Path(cache) if cache is not None else cache_dir("sim2real"), workers=workers,
                          progress=progress)
-    return read_dataset(folder), folder
+    return read_synthetic(folder), folder
 
 
 def split_real(sequences: Seq[Sequence]) -> tuple[list[Sequence], list[Sequence]]:
@@ -183,8 +188,6 @@ def ratio(sim: float | None, real: float | None) -> float | None:
 def make_classifier(classifier: str, n_feat: int, seed: int, n_jobs: int | None = None):
     """The recognizer's forest: ``recognizer train``'s DE forest (its defaults, argmax), or
     scikit-learn's seed forest (`recognizer.forest.seed_random_forest`)."""
-    from recognizer.forest import DEForestClassifier, seed_random_forest  # noqa: PLC0415
-
     if classifier == "de-forest":
         return DEForestClassifier(unknown_threshold=0.0, random_state=seed, n_jobs=n_jobs)
     if classifier == "rf":
@@ -219,9 +222,9 @@ def discriminator(X_real: np.ndarray, y_real: np.ndarray, g_real: np.ndarray, X_
     Returns ``{"auc": mean over activities, "per_activity": {activity: auc}, "importances": (n_features,)
     mean over folds and activities}``.
     """
-    from sklearn.ensemble import RandomForestClassifier  # noqa: PLC0415
-    from sklearn.metrics import roc_auc_score  # noqa: PLC0415
-    from sklearn.model_selection import StratifiedGroupKFold  # noqa: PLC0415
+    from sklearn.ensemble import RandomForestClassifier  # noqa: PLC0415 (heavy: ~0.5 s, only for the discriminator)
+    from sklearn.metrics import roc_auc_score  # noqa: PLC0415 (heavy: only for the discriminator)
+    from sklearn.model_selection import StratifiedGroupKFold  # noqa: PLC0415 (heavy: only for the discriminator)
 
     y_real, y_sim = np.asarray(y_real, dtype=object), np.asarray(y_sim, dtype=object)
     acts = sorted(set(y_real) & set(y_sim)) if activities is None else list(activities)
@@ -311,8 +314,6 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
                  discriminator_seeds: int = 1, progress: bool = False) -> dict[str, Any]:
     """The sim-to-real protocol (module docstring) on CAD-60 ``real`` sequences (``meta["subject"]``
     data1..data4) and ``synthetic`` ones; returns the JSON-ready result (without ``written_by``)."""
-    from tqdm import tqdm  # noqa: PLC0415
-
     if classifier not in CLASSIFIERS:
         raise ValueError(f"classifier: expected one of {CLASSIFIERS}, got {classifier!r}")
     seeds = [int(s) for s in seeds]
@@ -561,20 +562,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main_sim2real(argv: list[str] | None = None) -> int:
-    from recognizer.cli import one_line_warnings  # noqa: PLC0415
-
     with one_line_warnings(WRITTEN_BY):
         return _main(argv)
 
 
 def _main(argv: list[str] | None = None) -> int:
-    from recognizer.files import atomic_write_json, check_output, json_safe  # noqa: PLC0415
-    from recognizer.cad60 import read_dataset  # noqa: PLC0415
-    from recognizer.exits import EXIT_OK, bad_input, run_failed  # noqa: PLC0415
-    from recognizer.outputs import json_ours, marked  # noqa: PLC0415
-
-    from .generate import GenerateError, RunFailedError  # noqa: PLC0415
-
     args = build_parser().parse_args(argv)
     try:
         if args.seeds < 1:

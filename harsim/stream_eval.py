@@ -83,6 +83,7 @@ Scoring (`score_stream`, a pure function of the true labels, the falls and the `
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -93,6 +94,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from recognizer.cad60 import read_dataset
+from recognizer.cli import one_line_warnings
+from recognizer.exits import EXIT_OK, bad_input, run_failed
+from recognizer.files import atomic_write_json, check_output, json_safe
+from recognizer.outputs import json_ours, marked, png_ours
+
+from .seeds import SPLITS, check_split
 
 __all__ = [
     "FallEvent", "StreamScore", "score_stream", "summarize", "alarm_mask", "alarm_events", "answer_names",
@@ -404,7 +413,7 @@ def falls_of(sequence) -> list[FallEvent]:
 
 def look_alikes() -> tuple[str, ...]:
     """The look-alike activities the clip library holds (`harsim.scenario.LOOK_ALIKES`, or the fallback)."""
-    from . import scenario
+    from . import scenario  # heavy: MuJoCo, numba (harsim stream-eval --help, harsim view stay light)
 
     names = getattr(scenario, "LOOK_ALIKES", FALLBACK_LOOK_ALIKES)
     known = set(scenario.catalogue().activities)
@@ -416,7 +425,7 @@ def look_alikes() -> tuple[str, ...]:
 
 def fall_types() -> tuple[str, ...]:
     """The fall types of the clip library (its fall clips), sorted."""
-    from .scenario import catalogue
+    from .scenario import catalogue  # heavy: MuJoCo, numba
 
     return tuple(sorted(catalogue().fall))
 
@@ -426,9 +435,7 @@ def episode_plans(seed: int, n: int, duration_s: float, *, balanced: bool = True
     s = seed .. seed+n-1. ``balanced``: episode i falls with type ``fall_types()[i % n_types]``
     (``Transitions.clip_weights`` 1 for it, 0 for the other fall clips), so that every type
     gets n / n_types falls; otherwise the type is drawn at random."""
-    import dataclasses
-
-    from .scenario import Transitions, draw_scenario
+    from .scenario import Transitions, draw_scenario  # heavy: MuJoCo, numba
 
     tr = Transitions(fall_probability=1.0)
     types = fall_types()
@@ -447,7 +454,7 @@ def fall_free_plans(seed: int, hours: float, stream_s: float = 600.0, *, max_tri
                     ) -> tuple[list, int]:
     """Fall-free plans adding up to ``hours`` (equal streams of at most ``stream_s``), look-alikes
     weighted up; plans without a look-alike are skipped. Returns (plans, skipped)."""
-    from .scenario import Transitions, draw_scenario
+    from .scenario import Transitions, draw_scenario  # heavy: MuJoCo, numba
 
     if hours <= 0:
         return [], 0
@@ -478,7 +485,7 @@ def _load_fall_detector(kind: str, params: str | None):
             raise ValueError("--fall-params needs a fall detector (not --fall-detector none)")
         return None
     try:
-        from recognizer.falls import FallDetector
+        from recognizer.falls import FallDetector  # optional by design (see the except); heavy: numba
     except ImportError:
         if params:
             raise ValueError("--fall-params: recognizer.falls is not available") from None
@@ -490,9 +497,9 @@ def default_recognizer():
     """The default stream recognizer (`harsim.stream_model.default_stream_model` when there),
     else the built-in key-pose one (`harsim.wrappers.default_model`)."""
     try:
-        from .stream_model import default_stream_model
+        from .stream_model import default_stream_model  # optional by design; heavy: sklearn; tests patch it
     except ImportError:
-        from .wrappers import default_model
+        from .wrappers import default_model  # heavy: sklearn, pandas
 
         return default_model(), "default (harsim.wrappers.default_model)"
     return default_stream_model(), "default (harsim.stream_model.default_stream_model)"
@@ -500,7 +507,7 @@ def default_recognizer():
 
 def make_stream_recognizer(model, fall_detector="default", fall_params: str | None = None, fps: float = 30.0):
     """`recognizer.stream.StreamRecognizer` over ``model`` with a fall detector (see `_load_fall_detector`)."""
-    from recognizer.stream import StreamRecognizer
+    from recognizer.stream import StreamRecognizer  # heavy: numba
 
     det = _load_fall_detector(fall_detector, fall_params) if isinstance(fall_detector, str) else fall_detector
     return StreamRecognizer(model, fall_detector=det, fps=fps)
@@ -508,9 +515,7 @@ def make_stream_recognizer(model, fall_detector="default", fall_params: str | No
 
 def real_data_scores(folder, recognizer, *, progress: bool = True) -> list[StreamScore]:
     """Each CAD-60 recording of ``folder`` streamed from a reset and scored (no falls in them)."""
-    from tqdm import tqdm
-
-    from recognizer.cad60 import read_dataset
+    from tqdm import tqdm  # heavy: ~30 ms, a seventh of this module's import
 
     seqs = read_dataset(folder)
     out = []
@@ -525,8 +530,6 @@ def real_data_scores(folder, recognizer, *, progress: bool = True) -> list[Strea
 
 
 def _check_seeds(seeds: list[int], split: str | None = None) -> str:
-    from .seeds import check_split
-
     return check_split(seeds, split)
 
 
@@ -543,14 +546,12 @@ def stream_eval(model=None, *, episodes: int = 200, seed: int | None = None, fal
     straddle splits); ``split`` names the split the seeds must be in, and
     without ``seed`` the episodes start at its first seed (default: test).
     """
-    from tqdm import tqdm
+    from tqdm import tqdm  # heavy: ~30 ms, a seventh of this module's import
 
-    from recognizer.model import ActivityModel
+    from recognizer.model import ActivityModel  # heavy: sklearn, numba
 
-    from .pool import iter_simulated
-    from .seeds import SPLITS
-
-    from .env import MAX_NOISE, check_duration
+    from .env import MAX_NOISE, check_duration  # heavy: MuJoCo, gymnasium, numba
+    from .pool import iter_simulated  # heavy: MuJoCo
 
     if isinstance(episodes, bool) or not 1 <= int(episodes) <= MAX_EPISODES:
         raise ValueError(f"episodes must be >= 1 and at most {MAX_EPISODES:,}, got {episodes!r}")
@@ -605,7 +606,7 @@ def stream_eval(model=None, *, episodes: int = 200, seed: int | None = None, fal
     real = real_data_scores(real_data, rec, progress=progress) if real_data is not None else None
     out = summarize(ep_scores, ff_scores, real)
     la = look_alikes()
-    from .scenario import catalogue
+    from .scenario import catalogue  # heavy: MuJoCo, numba
 
     out["fall_types_missing"] = sorted(set(catalogue().fall) - set(out["falls_per_type"]))
     out["fall_types"] = list(fall_types())
@@ -675,7 +676,7 @@ def format_table(r: dict[str, Any]) -> str:
 
 
 def _colors(names: SequenceABC[str]) -> dict[str, Any]:
-    import matplotlib
+    import matplotlib  # heavy: only for plots
 
     fixed = {"none": (1.0, 1.0, 1.0), "unknown": (0.6, 0.6, 0.6), "transition": (0.35, 0.35, 0.35),
              FALLING: (0.85, 0.1, 0.1)}
@@ -693,11 +694,11 @@ def plot_timeline(labels, track, fps: float, path, *, falls: SequenceABC[FallEve
                   written_by: str | None = None) -> Path:
     """PNG: the true activity and the recognizer's answer as coloured bands over time, the fall
     onset(s), suspected and confirmed fall alarms, the fall detector's armed state."""
-    import matplotlib
+    import matplotlib  # heavy: only for plots
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Patch
+    import matplotlib.pyplot as plt  # heavy: only for plots
+    from matplotlib.patches import Patch  # heavy: only for plots
 
     truth = np.asarray(labels, dtype=object)
     pred = answer_names(track)
@@ -732,7 +733,7 @@ def plot_timeline(labels, track, fps: float, path, *, falls: SequenceABC[FallEve
                 Patch(facecolor=(0.85, 0.1, 0.1), label="fall alarm (confirmed / answer falling)"),
                 Patch(facecolor=(0.3, 0.6, 0.3), label="detector armed")]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False)
-    from recognizer.evaluate import save_figure
+    from recognizer.evaluate import save_figure  # heavy: sklearn, numba; only for plots
 
     return save_figure(fig, path, written_by=written_by)
 
@@ -757,15 +758,11 @@ from the physics onset, clipped at 0; one already on before the segment does not
 
 
 def main_stream_eval(argv: list[str] | None = None) -> int:
-    from recognizer.cli import one_line_warnings
-
     with one_line_warnings("harsim stream-eval"):
         return _main_stream_eval(argv)
 
 
 def _main_stream_eval(argv: list[str] | None = None) -> int:
-    from recognizer.exits import EXIT_OK, bad_input, run_failed
-
     ap = argparse.ArgumentParser(
         prog="harsim stream-eval", epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="The stream benchmark: seeded scenarios scored per frame on the recognizer's current\n"
@@ -801,9 +798,6 @@ def _main_stream_eval(argv: list[str] | None = None) -> int:
     if args.plot is not None and not 0 <= args.plot_episode < args.episodes:
         ap.error(f"--plot-episode must be in 0..{args.episodes - 1}")
     try:
-        from recognizer.files import check_output
-        from recognizer.outputs import json_ours, png_ours
-
         if args.json:
             check_output(args.json, force=args.force, ours=json_ours(WRITTEN_BY, STREAM_EVAL_KEYS),
                          what=WRITTEN_BY)
@@ -827,9 +821,6 @@ def _main_stream_eval(argv: list[str] | None = None) -> int:
         return run_failed("harsim stream-eval", exc)
     print(format_table(result))
     if args.json:
-        from recognizer.files import atomic_write_json, json_safe
-        from recognizer.outputs import marked
-
         atomic_write_json(args.json, marked(json_safe(result), WRITTEN_BY))
         print(f"wrote {args.json}")
     if args.plot and kept is not None:

@@ -80,9 +80,12 @@ from recognizer.forest import DEForestClassifier
 from recognizer.model import LABEL_MODES, ActivityModel, stream_windows_dataset, window_labels
 from recognizer.selection import SelectionConfig, StreamConfig, causal_config
 from recognizer.stream import TRANSITION_CLASS, StreamRecognizer
+from recognizer.validate import MAX_NPZ_BYTES
 
 from .paths import cache_dir, file_lock
+from .pool import scenario_pool
 from .scenario import SIM_VERSION
+from .seeds import check_split, split_seeds
 
 __all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_dataset", "train_stream_model",
            "default_stream_model", "stream_model_path", "frame_scores", "stream_config_of", "CLASS_WEIGHTS", "balanced_resample"]
@@ -169,9 +172,6 @@ def _check_settings(s: dict[str, Any]) -> None:
 
 def training_sims(settings: dict[str, Any] | None = None, *, workers: int | None = None, progress: bool = False):
     """The simulated scenarios `train_stream_model` trains on (from the scenario pool)."""
-    from .pool import scenario_pool
-    from .seeds import check_split, split_seeds
-
     s = {**TRAINING_SETTINGS, **(settings or {})}
     _check_settings(s)
     seeds = split_seeds(s["split"], int(s["n_scenarios"]), int(s["seed_offset"]))
@@ -237,8 +237,6 @@ def default_stream_model(*, directory: str | os.PathLike | None = None, verbose:
                 t0 = time.perf_counter()
                 model = train_stream_model(workers=workers, progress=verbose)
                 model.save(path)
-                from recognizer.validate import MAX_NPZ_BYTES
-
                 if path.stat().st_size > MAX_NPZ_BYTES:     # it could never be read back: retrained every time
                     raise ValueError(f"{path}: the stream model is {path.stat().st_size} bytes, over the "
                                      f"{MAX_NPZ_BYTES} bytes a model file may have; use fewer trees or scenarios")

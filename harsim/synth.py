@@ -76,7 +76,7 @@ def source_motion(job: ClipJob, recipe: Recipe, rng: np.random.Generator, shape:
         duration = recipe.clips.duration_s.sample(rng)
         return motions.play(clip, shape, duration, rng, fps=recipe.fps)
     if job.kind == "cad60":
-        from .retarget import retarget_cached
+        from .retarget import retarget_cached  # heavy: numba IK kernels (~25 ms on every env import), CAD-60 only
 
         path = job.source_path(recipe)
         seq = read_sequence(path, activity=job.activity, subject=job.subject)

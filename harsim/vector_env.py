@@ -69,7 +69,8 @@ from numba import njit
 
 from ._reward_kernels import MISSED_FALL, fall_missed, reward_step
 from .env import ACTIONS, ActivityStreamEnv, AssistiveRobotEnv, check_reset_options
-from .scenario import ScenarioCache
+from .pool import draw_plans, simulated_scenarios
+from .scenario import ScenarioCache, resolve_recipe, scenario_cache_dir
 
 __all__ = ["ActivityStreamVectorEnv", "AssistiveRobotVectorEnv", "PoolCache", "pool_cache"]
 
@@ -175,8 +176,6 @@ class PoolCache(ScenarioCache):
         self.pool = dict(pool)
 
     def get(self, scenario, recipe_or_settings=None, *, noise: float = 1.0):
-        from .scenario import resolve_recipe
-
         sim = self.pool.get(self.key(scenario, resolve_recipe(recipe_or_settings), noise))
         if sim is not None:
             self.hits += 1
@@ -192,9 +191,6 @@ def pool_cache(seeds, *, duration_s: float = 60.0, activities=None, transitions=
     fresh `simulate` to 0.1 micrometre, not bit for bit. Rendering needs the
     humanoid's qpos: pass ``keep_qpos=True`` for envs made with ``render_mode``.
     """
-    from .pool import draw_plans, simulated_scenarios
-    from .scenario import resolve_recipe
-
     rec = resolve_recipe(recipe)
     plans = draw_plans(seeds, duration_s=duration_s, activities=activities, transitions=transitions)
     sims = simulated_scenarios(plans, rec, noise=noise, workers=workers, progress=progress, keep_qpos=keep_qpos)
@@ -276,11 +272,9 @@ class ActivityStreamVectorEnv(VectorEnv):
         self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
         self._max_steps = self.max_episode_steps or 0
         if cache is None:
-            from . import scenario as _scenario
-
             n_sc = kwargs.get("n_scenarios")
             size = max(int(cache_size), 2 * self.num_envs, min(int(n_sc or 0), _MAX_SHARED_CACHE))
-            cache = ScenarioCache(maxsize=size, directory=_scenario.scenario_cache_dir() if disk_cache else None)
+            cache = ScenarioCache(maxsize=size, directory=scenario_cache_dir() if disk_cache else None)
         self.cache = cache
         self.envs = [self._make_single(render_mode=render_mode, cache=cache, **kwargs)
                      for _ in range(self.num_envs)]

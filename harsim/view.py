@@ -31,9 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
+from recognizer.cad60 import read_dataset as read_cad60
 from recognizer.exits import EXIT_OK, bad_input
 from recognizer.files import atomic_path
 from recognizer.skeleton import BONES, JOINTS, Sequence
+
+from .stream_eval import answer_names, default_recognizer, falls_of, make_stream_recognizer
 
 __all__ = ["confidence_colors", "record", "load_sequence", "main_view"]
 
@@ -53,7 +56,7 @@ def confidence_colors(conf: np.ndarray) -> np.ndarray:
 
 def _rerun():
     try:
-        import rerun as rr
+        import rerun as rr  # optional extra: viz
     except ImportError:
         raise ImportError("harsim view needs the Rerun SDK: pip install -e '.[viz]' (rerun-sdk)") from None
     return rr
@@ -130,8 +133,6 @@ def record(seq: Sequence, out: str | Path, *, track=None, key_poses: np.ndarray 
         for f in falls:
             _text_events(rec, rr, "events/falls", np.array([f.onset]), [f"fall onset ({f.type})"], fps, "WARN")
         if track is not None:
-            from .stream_eval import answer_names
-
             idx, names = _change_events(answer_names(track))
             _text_events(rec, rr, "activity/recognized", idx, [f"recognized: {n}" for n in names], fps)
             shares = np.asarray(track.shares, np.float64)
@@ -149,7 +150,7 @@ def record(seq: Sequence, out: str | Path, *, track=None, key_poses: np.ndarray 
 
 def load_sequence(dataset: str | Path, sequence_id: str) -> Sequence:
     """Sequence ``sequence_id`` of a harsim dataset or a CAD-60-layout folder."""
-    from .dataset import is_dataset_folder, read_dataset
+    from .dataset import is_dataset_folder, read_dataset  # heavy: pandas, pyarrow
 
     folder = Path(dataset)
     if not folder.is_dir():
@@ -157,8 +158,6 @@ def load_sequence(dataset: str | Path, sequence_id: str) -> Sequence:
     if is_dataset_folder(folder):
         sequences = read_dataset(folder)
     else:
-        from recognizer.cad60 import read_dataset as read_cad60
-
         sequences = read_cad60(folder, strict=False)
     ids = [str(s.meta.get("id")) for s in sequences]
     if sequence_id not in ids:
@@ -193,8 +192,7 @@ def main_view(argv=None) -> int:
         _rerun()  # fail before any simulation when the SDK is missing
         falls = ()
         if args.scenario is not None:
-            from .pool import scenario_pool
-            from .stream_eval import falls_of
+            from .pool import scenario_pool  # heavy: MuJoCo, numba
 
             seq = scenario_pool([args.scenario], duration_s=args.duration, workers=1)[0].sequence
             falls = falls_of(seq)
@@ -202,17 +200,15 @@ def main_view(argv=None) -> int:
         else:
             seq = load_sequence(args.dataset, args.sequence)
             title = f"{args.dataset}: {args.sequence} ({seq.activity})"
-        from recognizer.selection import SelectionConfig, sequence_windows
+        from recognizer.selection import SelectionConfig, sequence_windows  # heavy: numba, not for --help
 
         key_poses = sequence_windows(seq, SelectionConfig(approach=2)).key_poses
         track = None
         if args.recognizer:
-            from .stream_eval import default_recognizer, make_stream_recognizer
-
             if args.recognizer == "default":
                 model, _ = default_recognizer()
             else:
-                from recognizer.model import ActivityModel
+                from recognizer.model import ActivityModel  # heavy: sklearn, numba
 
                 model = ActivityModel.load(args.recognizer)
             track = make_stream_recognizer(model, fps=seq.fps).run(seq.positions, seq.confidence)

@@ -48,12 +48,18 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from recognizer.forest import DEForestClassifier
 from recognizer.model import ActivityModel
+from recognizer.online import StreamingRecognizer
+from recognizer.selection import SelectionConfig, causal_config
 from recognizer.skeleton import UNKNOWN
 from recognizer.validate import ModelFileError, ModelFileNotFoundError
 
 from .actions import WAIT
+from .generate import discover_sources, plan_jobs
 from .paths import cache_dir, data_path, file_lock
+from .recipe import load_recipe, parse_recipe
+from .synth import synthesize_clip
 
 __all__ = ["RecognizerObservation", "DecisionPoints", "default_model", "resolve_model", "model_dir", "TRAINING_SETTINGS"]
 
@@ -89,13 +95,6 @@ def model_dir() -> Path:
 
 def train_default_model(settings: dict[str, Any] | None = None) -> ActivityModel:
     """Train the default model from the built-in clips (deterministic; ~10 s on one core)."""
-    from recognizer.forest import DEForestClassifier
-    from recognizer.selection import SelectionConfig, causal_config
-
-    from .generate import discover_sources, plan_jobs
-    from .recipe import load_recipe, parse_recipe
-    from .synth import synthesize_clip
-
     s = dict(TRAINING_SETTINGS if settings is None else settings)
     base = load_recipe(data_path(s["recipe"])).to_dict()
     base["subjects"]["count"] = int(s["subjects"])
@@ -195,8 +194,6 @@ class RecognizerObservation(gym.Wrapper):
 
     def __init__(self, env: gym.Env, model=None, *, precompute: bool = True, max_time_s: float = 10.0) -> None:
         super().__init__(env)
-        from recognizer.online import StreamingRecognizer
-
         if not (math.isfinite(max_time_s) and max_time_s > 0):
             raise ValueError(f"max_time_s must be > 0, got {max_time_s!r}")
         self.model, self._model_key = resolve_model(model)
@@ -274,7 +271,6 @@ class RecognizerObservation(gym.Wrapper):
         _, info = self.env.reset(seed=seed, options=options)
         base = self.env.unwrapped
         if base.fps != self.recognizer.fps:                  # velocities and energies are per second
-            from recognizer.online import StreamingRecognizer
 
             self.recognizer = StreamingRecognizer(self.model, fps=base.fps)
         if self.precompute:

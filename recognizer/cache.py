@@ -86,7 +86,7 @@ def first_compile_notice(prog: str) -> str | None:
     """A one-line notice when numba's cache holds no compiled kernel of the two packages yet
     (a first run: numba compiles each kernel when it is first called, a minute or more in all,
     then loads it from the cache), else None. The command lines print it on stderr."""
-    import numba  # noqa: PLC0415  (configured by then: recognizer imports this module first)
+    import numba  # noqa: PLC0415  (heavy; and configured by then: recognizer imports this module before numba)
 
     config = numba.config
     folder = getattr(config, "CACHE_DIR", "") or ""

@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import time
+import warnings
 from pathlib import Path
 
 from . import __version__
 from .cache import first_compile_notice
+from .cad60 import LABEL_FILE, read_dataset, read_labels, read_sequence, with_dropped_frames, write_dataset
 from .exits import EXIT_FAILED, EXIT_OK, bad_input
+from .files import atomic_write_json, check_output
+from .ntu import SPLITS, read_folder
+from .outputs import check_report, marked, npz_ours, png_ours
 
 
 def _e_min(text: str):
@@ -36,7 +43,7 @@ def _positive_float(text: str) -> float:
 def unknown_threshold_arg(text: str):
     """argparse type of ``--unknown-threshold``: ``auto`` (`recognizer.forest.unknown_threshold_for`:
     min(0.45, 2 / n_classes)) or a share in [0, 1)."""
-    from .forest import AUTO
+    from .forest import AUTO  # heavy: recognizer.forest loads sklearn and numba
 
     if text.strip().lower() == AUTO:
         return AUTO
@@ -63,7 +70,7 @@ def _add_selection_args(p: argparse.ArgumentParser) -> None:
 
 
 def _selection(args):
-    from .selection import SelectionConfig
+    from .selection import SelectionConfig  # heavy: numba kernels, not needed for --help
 
     changes = {"approach": args.approach}
     if args.e_min is not None:
@@ -83,7 +90,7 @@ class _Progress:
     def __call__(self, stage: str, done: int, total: int) -> None:
         if not self.enabled:
             return
-        from tqdm import tqdm
+        from tqdm import tqdm  # heavy: ~45 ms, a third of this module's import; only with a bar
 
         bar = self.bars.get(stage)
         if bar is None:
@@ -102,16 +109,11 @@ EVALUATE_KEYS = ("approach", "classifier", "locations", "metric_unit", "overall"
 
 
 def _write_json(obj, path: str, what: str) -> None:
-    from .files import atomic_write_json
-    from .outputs import marked
-
     atomic_write_json(path, marked(obj, what))
 
 
 def check_json_target(path, what: str, force: bool, legacy_keys=(), legacy_without=()) -> None:
     """Refuse (one line) a JSON target that exists and was not written by ``what``, unless ``force``."""
-    from .outputs import check_report
-
     check_report(path, what, force=force, legacy_keys=legacy_keys, legacy_without=legacy_without)
 
 
@@ -120,18 +122,14 @@ def check_plot_targets(folder, files, what: str, force: bool) -> None:
 
     Other files in the folder are left alone, so they do not block the command.
     """
-    from .files import check_output
-    from .outputs import png_ours
-
     check_output(folder, force=True, kind="dir", what=what)
     for f in files:
         check_output(f, force=force, ours=png_ours(what), kind="file", what=what)
 
 
 def cmd_evaluate(args) -> int:
-    from .cad60 import read_dataset, with_dropped_frames
-    from .evaluate import (ALL_ACTIVITIES, SPLIT_FILE, EvalConfig, choose_protocol, confusion_paths,
-                           evaluate_cad60, format_report, plot_confusions, read_split, split_folds)
+    from .evaluate import (ALL_ACTIVITIES, SPLIT_FILE, EvalConfig, choose_protocol,  # heavy: sklearn, numba
+                           confusion_paths, evaluate_cad60, format_report, plot_confusions, read_split, split_folds)
 
     what = "recognizer evaluate"
     if args.json:
@@ -183,11 +181,8 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from .cad60 import read_dataset
-    from .forest import DEForestClassifier
-    from .files import check_output
-    from .model import ActivityModel
-    from .outputs import npz_ours
+    from .forest import DEForestClassifier  # heavy: sklearn, numba
+    from .model import ActivityModel  # heavy: sklearn, numba
 
     check_output(args.out, force=args.force, ours=npz_ours(["model_format_version"]), kind="file",
                  what="recognizer train")
@@ -198,10 +193,9 @@ def cmd_train(args) -> int:
         if missing:
             raise ValueError(f"--activities: not in {args.data}: {sorted(missing)}")
         sequences = [s for s in sequences if s.activity in wanted]
-    import time
 
-    from .evaluate import EvalConfig, warm_up
-    from .model import windows_dataset
+    from .evaluate import EvalConfig, warm_up  # heavy: sklearn, numba
+    from .model import windows_dataset  # heavy: sklearn, numba
 
     config = _selection(args)
     model = ActivityModel(config, DEForestClassifier(random_state=args.seed), normalize=args.normalize,
@@ -234,8 +228,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    from .cad60 import LABEL_FILE, read_dataset, read_labels, read_sequence
-    from .model import ActivityModel
+    from .model import ActivityModel  # heavy: sklearn, numba
 
     if args.json:
         check_json_target(args.json, "recognizer predict", args.force)
@@ -291,10 +284,7 @@ def _action_list(text: str) -> list[int]:
 
 
 def cmd_import_ntu(args) -> int:
-    from .files import check_output
-    from .cad60 import write_dataset
-    from .evaluate import write_split
-    from .ntu import read_folder
+    from .evaluate import write_split  # heavy: sklearn, numba
 
     check_output(args.out, force=args.force, ours=lambda p: (Path(p) / "activities.txt").is_file(), kind="dir",
                  what="recognizer import-ntu")
@@ -376,8 +366,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("src", help="folder of NTU RGB+D / NTU RGB+D 120 .skeleton files")
     p.add_argument("--out", required=True, help="CAD-60-layout folder to write (subject folders P001, ...)")
     p.add_argument("--actions", type=_action_list, help="action numbers to keep, e.g. 1-60 or 8,9,43 (default all)")
-    from .ntu import SPLITS
-
     p.add_argument("--split", choices=SPLITS,
                    help="write split.txt for the standard benchmark, so recognizer evaluate runs it (xview / xset "
                         "group the sequences by camera / setup instead of performer)")
@@ -399,8 +387,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def one_line_warnings(prog: str):
     """A context in which each warning prints as one line ``<prog>: warning: <message>`` on stderr."""
-    import warnings
-
     ctx = warnings.catch_warnings()
 
     class _Ctx:
@@ -429,8 +415,6 @@ def main(argv=None) -> int:
         with one_line_warnings(prog):
             return args.func(args)
     except BrokenPipeError:  # `recognizer predict ... | head`: stop quietly
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_FAILED
     except (ValueError, OSError) as exc:  # a bad argument value, input file or output path

@@ -25,7 +25,9 @@ import numpy as np
 
 from .cad60 import LOCATIONS, SHORT_NAMES
 from .features import MinMaxNormalizer
+from .files import atomic_write
 from .forest import AUTO, DEForestClassifier, resolve_unknown_threshold, seed_random_forest
+from .outputs import png_metadata
 from .seed_results import SEED_N_FEATURES, SEED_TRAIN_EXAMPLES, seed_average, seed_table
 from .selection import SelectionConfig, Windows, n_features, sequence_windows
 from .skeleton import UNKNOWN, Sequence
@@ -179,8 +181,6 @@ def read_split(root) -> tuple[str, ...] | None:
 
 def write_split(root, train_subjects) -> Path:
     """Write ``root/split.txt`` naming the training subjects (`read_split` reads it)."""
-    from .files import atomic_write
-
     names = list(dict.fromkeys(str(s) for s in train_subjects))
     text = "# training subjects of the standard split; every other subject is tested\n" + "".join(
         f"{n}\n" for n in names)
@@ -542,10 +542,10 @@ def plot_confusion(cm: np.ndarray, row_labels, col_labels, path, title: str, *, 
     ``written_by`` marks the PNG (a text chunk, see `recognizer.outputs`).
     """
 
-    import matplotlib
+    import matplotlib  # heavy: only for plots
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # heavy: only for plots
 
     cm = np.asarray(cm, dtype=float)
     big = max(cm.shape) > 6  # many classes: smaller text, empty cells left blank
@@ -599,9 +599,7 @@ def save_figure(fig, path, *, dpi: int = 110, written_by: str | None = None) -> 
     ``written_by`` (a command name) goes into a PNG text chunk, so that the
     command recognises its own figure later (`recognizer.outputs.png_ours`).
     """
-    import matplotlib.pyplot as plt
-
-    from .outputs import png_metadata
+    import matplotlib.pyplot as plt  # heavy: only for plots
 
     fig.tight_layout()
     path = Path(path)

@@ -65,6 +65,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 
 from . import _fall_kernels as _k
+from . import cad60
 from .files import atomic_write_json
 from .skeleton import N_JOINTS, Sequence
 from .validate import ModelFileError, read_json_file
@@ -434,8 +435,6 @@ def real_data_rows(root: str | os.PathLike, params: FallParams | Mapping[str, An
     One dict per recording: ``subject``, ``id``, ``activity``, ``frames``, ``fps``, ``alarms``
     (confirmed-alarm onsets merged within ``merge_s``), ``armed`` (frames armed).
     """
-    from . import cad60  # noqa: PLC0415
-
     det = FallDetector(params)
     rows = []
     for seq in cad60.read_dataset(root):

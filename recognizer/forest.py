@@ -639,7 +639,7 @@ def seed_random_forest(n_features, random_state=None, n_jobs=1):
     sklearn.ensemble.RandomForestClassifier
         Unfitted.
     """
-    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.ensemble import RandomForestClassifier  # heavy: sklearn.ensemble (~0.5 s), only for the baseline
 
     n_features = _check_int("n_features", n_features, 1)
     k = min(n_features, int(np.log2(n_features + 1)) + 1)

@@ -29,6 +29,8 @@ import zipfile
 from pathlib import Path
 from typing import Callable, Iterable
 
+from .files import atomic_write_json, check_output
+
 __all__ = ["WRITTEN_BY", "append_video_marker", "check_report", "json_ours", "marked", "npz_ours",
            "png_metadata", "png_ours", "png_text", "video_ours", "write_report"]
 
@@ -74,16 +76,12 @@ def json_ours(what: str, legacy_keys: Iterable[str] = (), legacy_without: Iterab
 def check_report(path, what: str, *, force: bool = False, legacy_keys: Iterable[str] = (),
                  legacy_without: Iterable[str] = ()) -> Path:
     """`recognizer.files.check_output` for a JSON report written by ``what`` (its marker or ``legacy_keys``)."""
-    from .files import check_output
-
     return check_output(path, force=force, ours=json_ours(what, legacy_keys, legacy_without), kind="file",
                         what=what)
 
 
 def write_report(path, obj: dict, what: str) -> Path:
     """``obj`` marked as written by ``what``, as indented JSON, atomically."""
-    from .files import atomic_write_json
-
     return atomic_write_json(path, marked(obj, what))
 
 

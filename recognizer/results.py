@@ -24,7 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from . import __version__
+from .cad60 import read_dataset
 from .exits import EXIT_FAILED, EXIT_OK, bad_input
+from .files import atomic_write
 
 __all__ = ["ROWS", "SWEEP", "run_rows", "table_markdown", "replace_block", "main"]
 
@@ -59,8 +62,8 @@ SWEEP: tuple[str, ...] = ("a2-de", "a2-de0", "a2-rf")
 
 
 def _config(row: Row, seed: int):
-    from .evaluate import EvalConfig
-    from .selection import SelectionConfig
+    from .evaluate import EvalConfig  # heavy: sklearn, numba (not for --help)
+    from .selection import SelectionConfig  # heavy: numba
 
     sel = {"approach": row.approach}
     if row.e_min is not None:
@@ -71,7 +74,7 @@ def _config(row: Row, seed: int):
 
 def run_rows(sequences, rows=ROWS, seeds=(0,), progress=None) -> dict:
     """{row key: {seed: result summary}} for every row and seed."""
-    from .evaluate import evaluate_cad60
+    from .evaluate import evaluate_cad60  # heavy: sklearn, numba (not for --help)
 
     out: dict[str, dict[int, dict]] = {}
     for row in rows:
@@ -144,9 +147,6 @@ def main(argv=None) -> int:
     p.add_argument("--check", action="store_true", help="compare with the README and write nothing")
     args = p.parse_args(argv)
     try:
-        from .files import atomic_write
-        from .cad60 import read_dataset
-
         if args.seeds < 1:
             raise ValueError("--seeds must be >= 1")
         readme = Path(args.readme)
@@ -175,9 +175,8 @@ def main(argv=None) -> int:
                 "machine": {"python": platform.python_version(), "platform": platform.platform(),
                             "processor": platform.processor() or platform.machine()},
                 "seconds": time.perf_counter() - t0}
-        from . import __version__
-        import numba
-        import sklearn
+        import numba  # heavy: only for the versions in results.json
+        import sklearn  # heavy: only for the versions in results.json
 
         meta["versions"] = {"recognizer": __version__, "numpy": np.__version__, "numba": numba.__version__,
                             "scikit-learn": sklearn.__version__}
