@@ -578,6 +578,12 @@ class Body:
         self._tree = KinematicTree(m, self.site_ids)
         self._mirror_perm, self._mirror_sign = self._mirror_map()
 
+    @property
+    def tree(self) -> KinematicTree:
+        """The body's kinematic tree: the arrays the numba forward kinematics reads (shared by
+        `harsim.occlusion` and `harsim.retarget`, which build on it)."""
+        return self._tree
+
     def __repr__(self) -> str:
         return f"Body({self.shape!r}, scene={self.scene})"
 

@@ -192,7 +192,7 @@ class BodyOcclusion:
     Parameters
     ----------
     body_or_model : Body or mujoco.MjModel
-        The person (its `Body._tree` is reused) or a compiled model with the
+        The person (its `Body.tree` is reused) or a compiled model with the
         15 OpenNI sites (`harsim.body.SITE_NAMES`).
     geoms : sequence of int, optional
         MuJoCo geom ids to cast against. Default: every geom on the bodies of
@@ -217,7 +217,7 @@ class BodyOcclusion:
         if isinstance(body_or_model, Body):
             model = body_or_model.model
             site_ids = np.asarray(body_or_model.site_ids, dtype=np.int64)
-            tree = body_or_model._tree
+            tree = body_or_model.tree
         elif isinstance(body_or_model, mujoco.MjModel):
             model = body_or_model
             site_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, n) for n in SITE_NAMES],

@@ -250,7 +250,7 @@ class IKTree:
 
     ``model`` is the `_ik_kernels.IKModel` every kernel takes, built here and
     only here: ``model.tree`` the forward-kinematics arrays of `harsim.body`'s
-    tree (``Body._tree``) with each joint's velocity address and body,
+    tree (``Body.tree``) with each joint's velocity address and body,
     ``model.sites`` each site's chain of joints to the root, ``model.dofs``
     each dof's qpos address, limits and parent dof (and the limits per qpos),
     ``model.seed`` the index tables of the closed-form seed (checked against
@@ -260,7 +260,7 @@ class IKTree:
 
     def __init__(self, body: Body) -> None:
         m = body.model
-        t = body._tree
+        t = body.tree
         if np.any(t.jnt_type == _fk_kernels.BALL):
             raise ValueError("harsim.retarget does not support ball joints")
         self.body = body
@@ -329,7 +329,7 @@ def _seed_tables(body: Body) -> _ik_kernels.Seed:
     """Index tables of `_ik_kernels.seed_pose`, checked against the axes it assumes."""
     m = body.model
     bodies = sorted(_tree_bodies(m, body.site_ids))       # the numbering of harsim.body's tree
-    if len(bodies) != body._tree.parent.size:
+    if len(bodies) != body.tree.parent.size:
         raise ValueError("harsim.retarget: the kinematic tree of harsim.body has changed its bodies")
     index = {b: k for k, b in enumerate(bodies)}
 
