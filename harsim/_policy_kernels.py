@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._reward_kernels import MISSED_FALL, fall_missed, reward_step
+from ._reward_kernels import episode_return
 from .actions import ALERT, WAIT
 
 # policy parameter slots (harsim.agents.PolicyParams, in this order)
@@ -104,25 +104,14 @@ def population_returns(params, starts, lead, share, unknown, since_s, fall, resp
     P = params.shape[0]
     E = starts.shape[0] - 1
     out = np.zeros((P, E))
-    state = np.empty(STATE_SIZE, np.int64)
-    answered = np.zeros(max(1, n_segments.max()), np.bool_)
     stepped = 0
     for p in range(P):
         for e in range(E):
             a0, a1 = starts[e], starts[e + 1]
-            policy_reset(state)
-            answered[:] = False
-            total = 0.0
-            t = 0
-            while t < a1 - a0 - 1:
-                i = a0 + t
-                a = policy_step(state, lead[i], share[i], unknown[i], since_s[i], fall[i], response, params[p],
-                                fps, alert_gap)
-                total += reward_step(a, resp[i], seg[i], onset[i], t, answered, table, decay[e])
-                t += 1
-                if fall_missed(t, onset[i + 1], seg[i + 1], timeout[e], answered):
-                    total += table[MISSED_FALL]
-                    break
+            actions = policy_run(lead[a0:a1], share[a0:a1], unknown[a0:a1], since_s[a0:a1], fall[a0:a1], response,
+                                 params[p], fps, alert_gap)
+            total, t = episode_return(actions, resp[a0:a1], seg[a0:a1], onset[a0:a1], n_segments[e], timeout[e],
+                                      table, decay[e])
             out[p, e] = total
             stepped += t
     return out, stepped

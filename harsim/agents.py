@@ -623,8 +623,8 @@ def main_train_agent(argv: list[str] | None = None) -> int:
                             progress=not args.quiet)
         if args.algo == "cem":
             env = make_env(args.recognizer, duration_s=args.duration, fall_detector=detector)
-            episodes = policy_episodes(env, sims[:args.episodes] if len(sims) >= args.episodes else
-                                       [sims[k % len(sims)] for k in range(args.episodes)], progress=not args.quiet)
+            episodes = policy_episodes(env, [sims[k % len(sims)] for k in range(args.episodes)],
+                                       progress=not args.quiet)
             agent, info = fit_policy(episodes, env.classes, iterations=args.iterations, population=args.population,
                                      elite=args.elite, seed=args.seed, progress=not args.quiet)
             path = agent.save(out)

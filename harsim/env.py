@@ -217,6 +217,11 @@ class Rewards:
         if not (self.alert_tau_s > 0 and self.fall_timeout_s > 0):
             raise ValueError("Rewards: alert_tau_s and fall_timeout_s must be > 0")
 
+    def table(self) -> np.ndarray:
+        """The numbers as the reward kernels read them (`harsim._reward_kernels`: correct, alert,
+        false alarm, wrong, missed fall)."""
+        return np.array([self.correct, self.alert, self.false_alarm, self.wrong, self.missed_fall], np.float64)
+
 
 _RESET_OPTIONS = frozenset({"scenario", "noise", "duration_s"})
 
@@ -416,11 +421,9 @@ class ActivityStreamEnv(gym.Env):
         """The loaded episode's per-frame truth that the reward reads (right response, segment, fall onset)."""
         if self.scenario is None:
             raise RuntimeError("reward_arrays() before reset()")
-        r = self.rewards
         return RewardArrays(np.asarray(self._resp, np.int64), np.asarray(self._seg, np.int64),
                             np.asarray(self._onset, np.int64), len(self._answered), int(self._timeout),
-                            float(self._decay),
-                            np.array([r.correct, r.alert, r.false_alarm, r.wrong, r.missed_fall], np.float64))
+                            float(self._decay), self.rewards.table())
 
     def replay(self, actions) -> tuple[float, int]:
         """(return, frames stepped) that `step` would pay for ``actions[t]`` at frames 0, 1, ... of the

@@ -42,7 +42,7 @@ from recognizer.validate import ModelFileError, int_scalar, json_scalar, read_np
 
 from . import _policy_kernels as K
 from .actions import ACTIONS, response_for
-from .env import V1Layout
+from .env import ObservationView, V1Layout
 
 __all__ = ["PolicyParams", "PolicyAgent", "PolicyEpisodes", "policy_inputs", "policy_episodes", "fit_policy",
            "POLICY_FORMAT_VERSION", "is_policy_file"]
@@ -155,7 +155,8 @@ class PolicyAgent:
             raise ValueError(f"PolicyAgent: fps and max_time_s must be > 0, got {fps!r}, {max_time_s!r}")
         self.fps, self.max_time_s = float(fps), float(max_time_s)
         self.training = dict(training or {})
-        self.layout = V1Layout(len(self.classes))
+        self._view = ObservationView(len(self.classes))
+        self.layout = self._view.L
         self._response = _responses(self.classes)
         self._p = self.params.array()
         self._gap = int(round(ALERT_GAP_S * self.fps))
@@ -166,10 +167,7 @@ class PolicyAgent:
         K.policy_reset(self._state)
 
     def act(self, obs, info: dict | None = None) -> int:
-        obs = np.asarray(obs)
-        if obs.shape != (self.layout.size,):
-            raise ValueError(f"expected an AssistiveRobot-v1 observation of {self.layout.size} values for "
-                             f"{len(self.classes)} classes, got shape {obs.shape}")
+        obs = self._view.check(obs)
         lead, share, unknown, since, fall = policy_inputs(obs[None], self.layout, self.max_time_s)
         return int(K.policy_step(self._state, lead[0], share[0], unknown[0], since[0], fall[0], self._response,
                                  self._p, self.fps, self._gap))

@@ -285,8 +285,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         self.single_action_space = first.action_space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        rw = self._stream(first).rewards
-        self._table = np.array([rw.correct, rw.alert, rw.false_alarm, rw.wrong, rw.missed_fall], np.float64)
+        self._table = self._stream(first).rewards.table()
 
         self._buf = _Buffers(self.num_envs, self._obs_layout())
         self._rows = self._buf.rows
