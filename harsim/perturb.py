@@ -573,23 +573,30 @@ def mirror(motion: Motion, *, body: Body | None = None) -> Motion:
 
 
 def _feet(b: Body, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ankle positions (T, 2, 3) and the lowest point of each sole box (T, 2) per frame (MuJoCo kinematics)."""
+    """Ankle positions (T, 2, 3) and the lowest point of each sole box (T, 2) per frame (MuJoCo kinematics).
+
+    One ``mj_kinematics`` per frame into MjData views fetched once (the frame loop
+    does nothing else); the sole's lowest corner is then found for all frames at once.
+    """
     m, d = b.model, b.data
-    gids = [m.geom(f"{side}_foot").id for side in "lr"]
-    sids = [m.site(f"{side}_foot").id for side in "lr"]
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
-    local = [signs * m.geom_size[g] for g in gids]                     # (8, 3) corners per foot
-    ankles = np.empty((q.shape[0], 2, 3))
-    low = np.empty((q.shape[0], 2))
-    for k in range(q.shape[0]):
-        d.qpos[:] = q[k]
+    gids = np.array([m.geom(f"{side}_foot").id for side in "lr"])
+    sids = np.array([m.site(f"{side}_foot").id for side in "lr"])
+    T = q.shape[0]
+    gpos, grot, spos = np.empty((T, m.ngeom, 3)), np.empty((T, m.ngeom, 9)), np.empty((T, m.nsite, 3))
+    qpos, xpos, xmat, sxpos = d.qpos, d.geom_xpos, d.geom_xmat, d.site_xpos
+    for k in range(T):
+        qpos[:] = q[k]
         mujoco.mj_kinematics(m, d)
-        for f in range(2):
-            g = gids[f]
-            R = d.geom_xmat[g].reshape(3, 3)
-            low[k, f] = d.geom_xpos[g, 2] + float((local[f] @ R[2]).min())
-            ankles[k, f] = d.site_xpos[sids[f]]
-    return ankles, low
+        gpos[k] = xpos
+        grot[k] = xmat
+        spos[k] = sxpos
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    low = np.empty((T, 2))
+    for f, g in enumerate(gids):
+        Rz = grot[:, g, 6:9]                                         # third row of each geom rotation
+        corners = np.stack([Rz @ c for c in signs * m.geom_size[g]], axis=1)   # (T, 8) z of the corners
+        low[:, f] = gpos[:, g, 2] + corners.min(axis=1)
+    return spos[:, sids], low
 
 
 def _ground(b_in: Body, q_in: np.ndarray, b_out: Body, q: np.ndarray) -> None:
@@ -609,14 +616,20 @@ def _ground(b_in: Body, q_in: np.ndarray, b_out: Body, q: np.ndarray) -> None:
     ratio = b_out.shape.scale / b_in.shape.scale
     q[:, 2] += w * (low_in.min(axis=1) * ratio - low_out.min(axis=1))
     support = np.argmin(low_in, axis=1)
+    if q.shape[0] < 2:
+        return
     rel_out = A_out[:, :, :2] - q[:, None, :2]
-    xy = q[:, :2].copy()
-    for k in range(1, q.shape[0]):
-        f = support[k]
-        locked = (A_in[k, f, :2] - A_in[k - 1, f, :2]) - (rel_out[k, f] - rel_out[k - 1, f])
-        authored = q_in[k, :2] - q_in[k - 1, :2]
-        xy[k] = xy[k - 1] + w[k] * locked + (1.0 - w[k]) * authored
-    q[:, :2] = xy
+    k = np.arange(1, q.shape[0])
+    f = support[1:]
+    locked = (A_in[k, f, :2] - A_in[k - 1, f, :2]) - (rel_out[k, f] - rel_out[k - 1, f])
+    authored = q_in[1:, :2] - q_in[:-1, :2]
+    # xy[k] = (xy[k - 1] + w[k] locked[k]) + (1 - w[k]) authored[k], summed in that order:
+    # one running sum over xy[0], then the two terms of every frame interleaved
+    terms = np.empty((2 * q.shape[0] - 1, 2))
+    terms[0] = q[0, :2]
+    terms[1::2] = w[1:, None] * locked
+    terms[2::2] = (1.0 - w[1:, None]) * authored
+    q[:, :2] = np.cumsum(terms, axis=0)[::2]
 
 
 # --------------------------------------------------------------------------- apply
