@@ -472,16 +472,18 @@ def build_model(shape: BodyShape | None = None, *, scene: bool = False) -> mujoc
 
 # --------------------------------------------------------------------------- kinematics
 class KinematicTree:
-    """Flat arrays of the bodies that carry the 15 sites and their ancestors, for `_fk_kernels`."""
+    """Flat arrays of the bodies that carry the given sites (and ``bodies``) and their ancestors,
+    for `_fk_kernels`. A body's pose depends on its ancestors only, so any tree holding a body
+    gives it bit for bit the same pose."""
 
-    def __init__(self, model: mujoco.MjModel, site_ids: np.ndarray) -> None:
+    def __init__(self, model: mujoco.MjModel, site_ids: np.ndarray, bodies=()) -> None:
         needed: set[int] = set()
-        for sid in site_ids:
-            b = int(model.site_bodyid[sid])
+        for b in [int(model.site_bodyid[sid]) for sid in site_ids] + [int(b) for b in bodies]:
             while b > 0 and b not in needed:
                 needed.add(b)
                 b = int(model.body_parentid[b])
         bodies = sorted(needed)                  # MuJoCo numbers parents before children
+        self.bodies = np.array(bodies, dtype=np.int64)     # MuJoCo body id of each tree index
         index = {b: k for k, b in enumerate(bodies)}
         nb = len(bodies)
         self.parent = np.array([index.get(int(model.body_parentid[b]), -1) for b in bodies], dtype=np.int64)

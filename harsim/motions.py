@@ -845,6 +845,8 @@ class _Geometry:
 
         self.body = body
         self.caster = BodyOcclusion(body, geoms=self.ids)
+        # one foot's geom alone: its forward kinematics runs over the leg's bodies only
+        self.foot_casters = [BodyOcclusion(body, geoms=self.ids[[g]]) for g in self.foot]
 
     def run(self, qpos: np.ndarray, ankles: bool = True):
         """Geom positions (T, G, 3), rotations (T, G, 3, 3) and ankles (T, 2, 3): numba forward kinematics
@@ -860,21 +862,15 @@ class _Geometry:
         which = range(self.ids.size) if only is None else list(only)
         low = np.empty((xpos.shape[0], self.ids.size))
         for g in which:
-            t, sz = self.type[g], self.size[g]
-            if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
-                e = np.abs(Rz[:, g, 2]) * sz[1] + sz[0]
-            elif t == mujoco.mjtGeom.mjGEOM_SPHERE:
-                e = np.full(xpos.shape[0], sz[0])
-            elif t == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
-                e = np.sqrt(((Rz[:, g, :] * sz[:3]) ** 2).sum(axis=1))
-            elif t == mujoco.mjtGeom.mjGEOM_BOX:
-                e = (np.abs(Rz[:, g, :]) * sz[:3]).sum(axis=1)
-            elif t == mujoco.mjtGeom.mjGEOM_CYLINDER:
-                e = np.abs(Rz[:, g, 2]) * sz[1] + np.sqrt(np.maximum(0.0, 1 - Rz[:, g, 2] ** 2)) * sz[0]
-            else:
-                raise ValueError(f"harsim.motions cannot bound geom type {t}")
-            low[:, g] = xpos[:, g, 2] - e
+            low[:, g] = _lowest_z(self.type[g], self.size[g], xpos[:, g], Rz[:, g])
         return low if only is None else low[:, list(only)]
+
+    def foot_lowest(self, qpos: np.ndarray, f: int) -> np.ndarray:
+        """(T,) lowest world z of foot ``f`` (0 left, 1 right): `lowest` of that geom alone, from the
+        forward kinematics of its leg (the same values bit for bit)."""
+        xpos, xmat = self.foot_casters[f].geom_poses(np.ascontiguousarray(qpos, dtype=np.float64))
+        g = self.foot[f]
+        return _lowest_z(self.type[g], self.size[g], xpos[:, 0], xmat[:, 0, 2, :])
 
     def seat_contact(self, xpos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
         """(T,) lowest z of the pelvis and of the hip-end spheres of the thighs."""
@@ -884,6 +880,24 @@ class _Geometry:
             top = xpos[:, g] + axis * self.size[g, 1] * np.sign(axis[:, 2:3] + 1e-12)   # upper end
             low = np.minimum(low, top[:, 2] - self.size[g, 0])
         return low
+
+
+def _lowest_z(geom_type: int, sz: np.ndarray, xpos: np.ndarray, Rz: np.ndarray) -> np.ndarray:
+    """(T,) lowest world z of one geom of type ``geom_type`` and size ``sz`` at positions xpos (T, 3)
+    with rotation third rows Rz (T, 3) (the world z of each local axis)."""
+    if geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        e = np.abs(Rz[:, 2]) * sz[1] + sz[0]
+    elif geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
+        e = np.full(xpos.shape[0], sz[0])
+    elif geom_type == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+        e = np.sqrt(((Rz * sz[:3]) ** 2).sum(axis=1))
+    elif geom_type == mujoco.mjtGeom.mjGEOM_BOX:
+        e = (np.abs(Rz) * sz[:3]).sum(axis=1)
+    elif geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        e = np.abs(Rz[:, 2]) * sz[1] + np.sqrt(np.maximum(0.0, 1 - Rz[:, 2] ** 2)) * sz[0]
+    else:
+        raise ValueError(f"harsim.motions cannot bound geom type {geom_type}")
+    return xpos[:, 2] - e
 
 
 def _yaw_pitch_roll_quat(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
@@ -1269,8 +1283,7 @@ def _seat_legs(body: Body, geo: _Geometry, q: np.ndarray, sit: np.ndarray, dz: n
                 qq[:, knee] = np.clip(qq[:, knee] + dlt, lo[knee], hi[knee])
             else:           # plantar flexion: the toes go down
                 qq[:, ankle] = np.clip(qq[:, ankle] - dlt, lo[ankle], hi[ankle])
-            xpos, xmat, _ = geo.run(qq, ankles=False)
-            return geo.lowest(xpos, xmat, (geo.foot[f],))[:, 0]
+            return geo.foot_lowest(qq, f)
 
         for raise_knee, mask, top in ((True, foot[:, f] < 0.0, math.radians(45)),
                                       (False, foot[:, f] > 0.005, math.radians(40))):

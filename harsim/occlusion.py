@@ -266,6 +266,12 @@ class BodyOcclusion:
             self._geom_mat[k] = mat.reshape(3, 3)
         self._geom_size = np.ascontiguousarray(model.geom_size[ids].reshape(-1, 3), dtype=np.float64)
         self._geom_rbound = np.array([_rbound(int(t), s) for t, s in zip(self.geom_types, self._geom_size)])
+        # `geom_poses` runs the forward kinematics of the cast geoms' bodies and their ancestors only
+        # (the same poses bit for bit: a body's pose depends on its ancestors alone)
+        self._pose_tree = KinematicTree(model, np.zeros(0, dtype=np.int64),
+                                        bodies=[int(model.geom_bodyid[g]) for g in ids])
+        pose_index = {int(b): k for k, b in enumerate(self._pose_tree.bodies)}
+        self._pose_geom_body = np.array([pose_index[int(model.geom_bodyid[g])] for g in ids], dtype=np.int64)
         self._own = self._own_limbs_mask()      # fixed by the tree: computed once, not per clip
         self._no_own = np.zeros((0, len(ids)), dtype=np.bool_)
 
@@ -423,7 +429,10 @@ class BodyOcclusion:
         G = self.geom_ids.size
         gpos = np.empty((q.shape[0], G, 3))
         gmat = np.empty((q.shape[0], G, 3, 3))
-        _k.geom_poses(q, *self._tree_args(), self._geom_body, self._geom_pos, self._geom_mat, gpos, gmat)
+        t = self._pose_tree
+        _k.geom_poses(q, t.parent, t.body_pos, t.body_mat, t.jnt_start, t.jnt_count, t.jnt_type, t.jnt_axis,
+                      t.jnt_pos, t.jnt_qadr, t.qpos0, self._pose_geom_body, self._geom_pos, self._geom_mat, gpos,
+                      gmat)
         return (gpos[0], gmat[0]) if single else (gpos, gmat)
 
 
