@@ -832,7 +832,7 @@ class _Geometry:
 
     def __init__(self, body: Body) -> None:
         m = body.model
-        self.m, self.d = m, mujoco.MjData(m)
+        self.m = m
         root = m.body("pelvis").id
         self.ids = np.array([g for g in range(m.ngeom) if m.body_rootid[m.geom_bodyid[g]] == root])
         self.type = m.geom_type[self.ids]
@@ -845,8 +845,7 @@ class _Geometry:
 
         self.body = body
         self.caster = BodyOcclusion(body, geoms=self.ids)
-        # one foot's geom alone: its forward kinematics runs over the leg's bodies only
-        self.foot_casters = [BodyOcclusion(body, geoms=self.ids[[g]]) for g in self.foot]
+        self._foot_casters: list[BodyOcclusion] = []    # built by `foot_lowest` when first needed
 
     def run(self, qpos: np.ndarray, ankles: bool = True):
         """Geom positions (T, G, 3), rotations (T, G, 3, 3) and ankles (T, 2, 3): numba forward kinematics
@@ -868,7 +867,9 @@ class _Geometry:
     def foot_lowest(self, qpos: np.ndarray, f: int) -> np.ndarray:
         """(T,) lowest world z of foot ``f`` (0 left, 1 right): `lowest` of that geom alone, from the
         forward kinematics of its leg (the same values bit for bit)."""
-        xpos, xmat = self.foot_casters[f].geom_poses(np.ascontiguousarray(qpos, dtype=np.float64))
+        if not self._foot_casters:    # one foot's geom alone: its kinematics runs over the leg's bodies only
+            self._foot_casters = [BodyOcclusion(self.body, geoms=self.ids[[g]]) for g in self.foot]
+        xpos, xmat = self._foot_casters[f].geom_poses(np.ascontiguousarray(qpos, dtype=np.float64))
         g = self.foot[f]
         return _lowest_z(self.type[g], self.size[g], xpos[:, 0], xmat[:, 0, 2, :])
 

@@ -334,7 +334,7 @@ class BodyOcclusion:
             pb = int(parent[b])
             if pb >= 0 and pb not in trunk:
                 bodies.add(pb)
-            own[j] = np.isin(self._geom_body, list(bodies))
+            own[j] = [int(g) in bodies for g in self._geom_body]
         return own
 
     def _run(self, qpos, camera_pos_world, joints_world, margin, contain_tol, want_joints: bool, static=None,
