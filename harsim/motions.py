@@ -765,9 +765,11 @@ def _se2_inv(a: np.ndarray) -> np.ndarray:
 
 def _track_curve(clip: Clip, times: np.ndarray, values: np.ndarray, t: np.ndarray, n_cycles: int,
                  first_cycle: int) -> np.ndarray:
-    """One channel evaluated at clip times t, its loop (if any) repeated additively."""
+    """Channels sharing the key times ``times`` (K,), values (K, C), evaluated at clip times t (N,) -> (N, C),
+    their loop (if any) repeated additively. Every channel is computed on its own (column-wise arithmetic
+    only), so batching channels changes no value."""
     if clip.loop is None:
-        return _interpolate(times, values[:, None], t, clip.interpolation)[:, 0]
+        return _interpolate(times, values, t, clip.interpolation)
     s, e = clip.loop
     cyc = e - s
     intro = times < s - 1e-9
@@ -780,8 +782,8 @@ def _track_curve(clip: Clip, times: np.ndarray, values: np.ndarray, t: np.ndarra
         kt.append(times[inside] + k * cyc)
         kv.append(values[inside] + k * adv)
     kt.append(np.array([s + (n_cycles + 1) * cyc]))
-    kv.append(np.array([v_s + (n_cycles + 1) * adv]))
-    return _interpolate(np.concatenate(kt), np.concatenate(kv)[:, None], t, clip.interpolation)[:, 0]
+    kv.append((v_s + (n_cycles + 1) * adv)[None])
+    return _interpolate(np.concatenate(kt), np.concatenate(kv), t, clip.interpolation)
 
 
 def _compose_planar(clip: Clip, tracks: Mapping[str, tuple[np.ndarray, np.ndarray]], tc: np.ndarray,
@@ -1111,11 +1113,16 @@ def _channel_curves(clip: Clip, tracks: Mapping[str, tuple[np.ndarray, np.ndarra
         first_cycle = -1 if clip.loop[0] <= 0 else 0
     tc_frames = t_out * speed + shift                                # clip time of each frame
     curves = np.empty((t_out.size, len(clip.channels)))
+    groups: dict[tuple[bytes, float], list[int]] = {}     # channels with the same key times and lag
     for j, c in enumerate(clip.channels):
-        tq = tc_frames + lag[j]
+        groups.setdefault((tracks[c][0].tobytes(), float(lag[j])), []).append(j)
+    for (_, lag_j), cols in groups.items():
+        tq = tc_frames + lag_j
         if first_cycle == 0:
             tq = np.maximum(tq, 0.0)
-        curves[:, j] = _track_curve(clip, *tracks[c], tq, n_cycles, first_cycle)
+        times = tracks[clip.channels[cols[0]]][0]
+        values = np.stack([tracks[clip.channels[j]][1] for j in cols], axis=1)
+        curves[:, cols] = _track_curve(clip, times, values, tq, n_cycles, first_cycle)
     if clip.loop is not None:
         ch = {c: i for i, c in enumerate(clip.channels)}
         curves[:, ch["dx"]], curves[:, ch["dy"]] = _compose_planar(
