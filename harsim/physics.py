@@ -250,6 +250,22 @@ def _quat_mat(q: np.ndarray) -> np.ndarray:
     ])
 
 
+def _quat_mats(q: np.ndarray) -> np.ndarray:
+    """`_quat_mat` of every row of q (T, 4) -> (T, 3, 3), the same formulas (the same values bit for bit)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty((q.shape[0], 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    return out
+
+
+def _quat_up(q: np.ndarray) -> tuple[float, float, float]:
+    """The third column of `_quat_mat` (q): the world direction of the local z axis (the same values)."""
+    w, x, y, z = q.tolist()
+    return 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
+
+
 def _nlerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
     """Normalised linear interpolation of quaternion rows (shortest arc)."""
     sign = np.where(np.einsum("ij,ij->i", q0, q1) < 0, -1.0, 1.0)[:, None]
@@ -761,11 +777,19 @@ class _Simulation:
         self.f_sq_sum, self.f_peak, self.f_count = 0.0, 0.0, 0
         self.noise = np.zeros(m.nu)
         self.ctrl = np.empty(m.nu)
+        self._err = np.zeros(3)
         self.still_steps = 0
         self.rest_steps = None if s.rest_stop_s is None else max(1, int(math.ceil(float(s.rest_stop_s) / self.dt)))
         self.rest_from: int | None = None
         self.out = np.empty_like(frames)         # the simulated frames (``frames``: the reference's)
         self.torso_z = np.empty(frames.shape[0])
+        # per reference step, computed once (the same numbers the step functions computed from the
+        # reference one step at a time): its rotation's z axis and its angular velocity in the world
+        ref_R = _quat_mats(ref.quat)
+        self.ref_up = ref_R[:, :, 2].copy()
+        self.ref_omega_world = np.matmul(ref_R, ref.omega[:, :, None])[:, :, 0]
+        self.comp_dofs = ids.act_dadr[ids.upper]
+        self.comp_kp = servos.kp_safe[ids.upper]
         self._start()
 
     def _start(self) -> None:
@@ -831,8 +855,7 @@ class _Simulation:
             np.multiply(self.servos.ff_vel, self.ref.hinge_vel[i], out=ctrl)
             ctrl += self.ref.hinge[i]
             if self.s.gravity_comp:
-                upper = ids.upper
-                ctrl[upper] += d.qfrc_bias[ids.act_dadr[upper]] / self.servos.kp_safe[upper]
+                ctrl[ids.upper] += d.qfrc_bias[self.comp_dofs] / self.comp_kp
         d.ctrl[:] = ctrl
         d.qfrc_applied[:] = 0.0
         if self.s.motor_noise_nm > 0:
@@ -845,18 +868,20 @@ class _Simulation:
         if not (self.assisted and not self.fallen):
             return
         h, ref = self.harness, self.ref
-        quat = d.qpos[3:7]
+        qpos, qvel = d.qpos, d.qvel
+        quat = qpos[3:7]
         R = _quat_mat(quat)
-        Rref = _quat_mat(ref.quat[i])
-        F = h.kp_pos * (ref.pos[i] - d.qpos[:3]) + h.kd_pos * (ref.vel[i] - d.qvel[:3])
-        fn = float(np.linalg.norm(F))
+        F = h.kp_pos * (ref.pos[i] - qpos[:3]) + h.kd_pos * (ref.vel[i] - qvel[:3])
+        f0, f1, f2 = F.tolist()
+        fn = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)     # = np.linalg.norm, bit for bit
         if fn > h.f_max:
             F *= h.f_max / fn
             fn = h.f_max
-        err = np.zeros(3)
+        err = self._err
         mujoco.mju_subQuat(err, ref.quat[i], quat)        # local frame of the current pose
-        tau = h.kp_rot * (R @ err) + h.kd_rot * (Rref @ ref.omega[i] - R @ d.qvel[3:6])
-        tn = float(np.linalg.norm(tau))
+        tau = h.kp_rot * (R @ err) + h.kd_rot * (self.ref_omega_world[i] - R @ qvel[3:6])
+        t0, t1, t2 = tau.tolist()
+        tn = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
         if tn > h.t_max:
             tau *= h.t_max / tn
         pelvis = self.ids.pelvis
@@ -885,10 +910,11 @@ class _Simulation:
             xcom_err = 0.0
         self.com_prev[:] = com
         if not self.fallen and self.s.detect_falls:
-            e = ref.pos[i + 1] - d.qpos[:3]
-            Rn = _quat_mat(d.qpos[3:7])
-            tilt_cos = float(Rn[:, 2] @ _quat_mat(ref.quat[i + 1])[:, 2])
-            if xcom_err > det.xcom_tol or math.hypot(e[0], e[1]) > det.pos_tol or e[2] > det.drop_tol or \
+            e0, e1, e2 = (ref.pos[i + 1] - d.qpos[:3]).tolist()
+            u0, u1, u2 = _quat_up(d.qpos[3:7])
+            r0, r1, r2 = self.ref_up[i + 1].tolist()
+            tilt_cos = u0 * r0 + u1 * r1 + u2 * r2        # = the dot product of the two axes, bit for bit
+            if xcom_err > det.xcom_tol or math.hypot(e0, e1) > det.pos_tol or e2 > det.drop_tol or \
                     tilt_cos < det.cos_tilt:
                 recent = self.schedule.recent(i + 1, 0.5 / self.dt)
                 self._fall_now(i + 1, "push" if recent else "lost_balance", "detector")
@@ -896,8 +922,7 @@ class _Simulation:
     def _measure_penetration(self) -> None:
         d = self.d
         if d.ncon:
-            dist = d.contact.dist[:d.ncon]
-            self.max_pen = max(self.max_pen, -float(dist.min()))
+            self.max_pen = max(self.max_pen, -min(d.contact.dist[:d.ncon].tolist()))
 
     def _record_frame(self, i: int) -> None:
         """At a frame end: check the state (`PhysicsError`) and keep it."""
