@@ -89,7 +89,7 @@ import numpy as np
 from .body import FACTORS, Body, BodyShape
 from .physics import Push
 from .recipe import Camera, Perturb, Range, Subjects, parse_recipe
-from .sensor import CameraPose
+from .camera import CameraPose
 from .trajectory import Motion
 
 __all__ = [
@@ -741,7 +741,7 @@ def _place(q: np.ndarray, p: Perturbation, camera_xy, camera_yaw: float) -> np.n
 
 # --------------------------------------------------------------------------- camera, pushes
 def camera_pose(p: Perturbation, *, camera_xy=(0.0, 0.0), camera_yaw: float = 0.0, look_at=None, **kwargs):
-    """The drawn `harsim.sensor.CameraPose` (convention in the module docstring).
+    """The drawn `harsim.camera.CameraPose` (convention in the module docstring).
 
     ``look_at`` (a world point, e.g. the person's mean torso position) aims
     the optical axis exactly at it from the same position, replacing the

@@ -38,7 +38,7 @@ from recognizer.skeleton import Sequence
 from .paths import cache_dir
 from .scenario import (Scenario, ScenarioCache, SimulatedScenario, Transitions, resolve_recipe, draw_scenario,
                        json_default, simulate)
-from .sensor import CameraPose
+from .camera import CameraPose
 
 __all__ = ["scenario_pool", "iter_scenario_pool", "simulated_scenarios", "iter_simulated", "pool_dir",
            "draw_plans"]

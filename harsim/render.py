@@ -1,7 +1,7 @@
 """Previews of a sequence: the humanoid seen from the Kinect with the noisy skeleton drawn over it.
 
 `Renderer` draws the room of models/scene.xml with the humanoid of one
-`BodyShape` from a `harsim.sensor.CameraPose`, through MuJoCo's offscreen
+`BodyShape` from a `harsim.camera.CameraPose`, through MuJoCo's offscreen
 renderer (``mujoco.Renderer``; headless: ``MUJOCO_GL=egl`` or ``osmesa``).
 `Renderer.render_frames` yields BGR images with the skeleton of a
 `recognizer.skeleton.Sequence` drawn over them by OpenCV (bones as lines,
@@ -77,7 +77,8 @@ from recognizer.skeleton import BONES, JOINTS, Sequence
 
 from .body import BodyShape, build_model
 from .recipe import RecipeError, load_recipe
-from .sensor import INFERRED, TRACKED, CameraPose
+from .camera import CameraPose
+from .sensor import INFERRED, TRACKED
 
 __all__ = [
     "text_box",

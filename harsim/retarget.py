@@ -77,7 +77,7 @@ from . import _fk_kernels, _ik_kernels
 from .body import Body, BodyShape
 from .trajectory import Motion
 from .paths import cache_dir
-from .sensor import CameraPose
+from .camera import CameraPose
 
 __all__ = [
     "RETARGET_VERSION", "DEFAULT_CAMERA_HEIGHT", "BoneMeasurement", "RetargetResult", "RetargetWarning",

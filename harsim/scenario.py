@@ -135,7 +135,7 @@ from .trajectory import Motion
 from .occlusion import StaticGeoms
 from .paths import cache_dir, data_path
 from .recipe import Recipe, load_recipe, parse_recipe
-from .sensor import CameraPose
+from .camera import CameraPose
 
 __all__ = [
     "resolve_recipe", "json_default",

@@ -42,7 +42,8 @@ from .jobs import ClipJob
 from .trajectory import Motion
 from .recipe import Recipe
 from .occlusion import BodyOcclusion, StaticGeoms
-from .sensor import CameraPose, KinectConfig, KinectSensor
+from .camera import CameraPose
+from .sensor import KinectConfig, KinectSensor
 
 @functools.lru_cache(maxsize=16)
 def body_for(shape: BodyShape) -> Body:

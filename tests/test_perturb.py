@@ -266,7 +266,7 @@ def test_style_noise_is_smooth_bounded_and_seeded(body):
 
 # --------------------------------------------------------------------------- placement, camera
 def test_placement_and_camera(body):
-    from harsim.sensor import CameraPose
+    from harsim.camera import CameraPose
 
     mo = _wave(body)
     for seed in range(5):

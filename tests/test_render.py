@@ -18,7 +18,7 @@ from harsim import dataset, render
 from harsim.body import Body, BodyShape
 from harsim.recipe import load_recipe
 from harsim.render import Renderer, RenderError, write_video
-from harsim.sensor import CameraPose
+from harsim.camera import CameraPose
 from recognizer.skeleton import BONES, J, N_JOINTS, Sequence
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -9,7 +9,7 @@ import pytest
 
 from harsim import retarget as rt
 from harsim.body import Body, BodyShape
-from harsim.sensor import CameraPose
+from harsim.camera import CameraPose
 from recognizer.cad60 import LOCATIONS, read_dataset
 from recognizer.skeleton import BONES, JOINTS, J, N_JOINTS, Sequence
 
