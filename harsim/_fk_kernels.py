@@ -2,7 +2,8 @@
 
 `fk_bodies` computes the world poses of the tree's bodies over a range of
 frames: the one tree walk, which `fk_sites` (site positions, for
-`Body.joints_batch`) and `harsim._occlusion_kernels` (geom poses) build on.
+`Body.joints_batch`), `geom_poses` (geom poses, for `harsim.body.GeomPoses`)
+and `harsim._occlusion_kernels` build on.
 
 The kinematic tree is passed as flat arrays extracted from a compiled
 `mujoco.MjModel` (see `harsim.body.KinematicTree`); the arithmetic follows
@@ -181,3 +182,32 @@ def fk_sites(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, j
                 for i in range(3):
                     out[t, s, i] = (xpos[k, b, i] + xmat[k, b, i, 0] * site_pos[s, 0]
                                     + xmat[k, b, i, 1] * site_pos[s, 1] + xmat[k, b, i, 2] * site_pos[s, 2])
+
+
+@njit(cache=True)
+def geoms_world(xpos, xmat, geom_body, geom_pos, geom_mat, gpos, gmat):
+    """World poses of the geoms from their bodies' poses (one frame)."""
+    for g in range(geom_body.shape[0]):
+        b = geom_body[g]
+        for i in range(3):
+            gpos[g, i] = (xpos[b, i] + xmat[b, i, 0] * geom_pos[g, 0] + xmat[b, i, 1] * geom_pos[g, 1]
+                          + xmat[b, i, 2] * geom_pos[g, 2])
+            for k in range(3):
+                gmat[g, i, k] = (xmat[b, i, 0] * geom_mat[g, 0, k] + xmat[b, i, 1] * geom_mat[g, 1, k]
+                                 + xmat[b, i, 2] * geom_mat[g, 2, k])
+
+
+@njit(cache=True)
+def geom_poses(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos, jnt_qadr,
+               qpos0, geom_body, geom_pos, geom_mat, gpos_out, gmat_out):
+    """World poses of the geoms for every frame: gpos_out (T, G, 3), gmat_out (T, G, 3, 3), in place."""
+    T = qpos.shape[0]
+    nb = parent.shape[0]
+    xpos = np.empty((CHUNK, nb, 3))
+    xmat = np.empty((CHUNK, nb, 3, 3))
+    for t0 in range(0, T, CHUNK):
+        t1 = min(T, t0 + CHUNK)
+        fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
+                  jnt_qadr, qpos0, xpos, xmat)
+        for t in range(t0, t1):
+            geoms_world(xpos[t - t0], xmat[t - t0], geom_body, geom_pos, geom_mat, gpos_out[t], gmat_out[t])

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ._fk_kernels import CHUNK, fk_bodies
+from ._fk_kernels import CHUNK, fk_bodies, geoms_world
 
 # mjtGeom values.
 SPHERE = 2
@@ -155,19 +155,6 @@ def contains(gtype, s0, s1, s2, px, py, pz, vx, vy, vz, tol):
     return bwd >= 0.0
 
 
-@njit(cache=True)
-def _geoms_world(xpos, xmat, geom_body, geom_pos, geom_mat, gpos, gmat):
-    """World poses of the geoms from their bodies' poses (one frame)."""
-    for g in range(geom_body.shape[0]):
-        b = geom_body[g]
-        for i in range(3):
-            gpos[g, i] = (xpos[b, i] + xmat[b, i, 0] * geom_pos[g, 0] + xmat[b, i, 1] * geom_pos[g, 1]
-                          + xmat[b, i, 2] * geom_pos[g, 2])
-            for k in range(3):
-                gmat[g, i, k] = (xmat[b, i, 0] * geom_mat[g, 0, k] + xmat[b, i, 1] * geom_mat[g, 1, k]
-                                 + xmat[b, i, 2] * geom_mat[g, 2, k])
-
-
 @njit(cache=True, inline="always")
 def _prepare(gpos, gmat, cx, cy, cz, w, w2, lp):
     """Per geom: centre - camera (w), its squared length (w2) and the camera in the geom's frame (lp)."""
@@ -267,7 +254,7 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
             if write_joints:
                 for i in range(3):
                     out_joints[t, s, i] = J[s, i]
-        _geoms_world(xpos[k], xmat[k], geom_body, geom_pos, geom_mat, gpos, gmat)
+        geoms_world(xpos[k], xmat[k], geom_body, geom_pos, geom_mat, gpos, gmat)
         _prepare(gpos, gmat, cx, cy, cz, w, w2, lp)
         if nst > 0 and (t == t0 or cams.shape[0] > 1):
             _prepare(st_pos, st_mat, cx, cy, cz, sw, sw2, slp)
@@ -319,19 +306,3 @@ def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_t
                      jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
                      geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
                      contain_tol, own, out, out_joints)
-
-
-@njit(cache=True)
-def geom_poses(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos, jnt_qadr,
-               qpos0, geom_body, geom_pos, geom_mat, gpos_out, gmat_out):
-    """World poses of the geoms for every frame: gpos_out (T, G, 3), gmat_out (T, G, 3, 3), in place."""
-    T = qpos.shape[0]
-    nb = parent.shape[0]
-    xpos = np.empty((CHUNK, nb, 3))
-    xmat = np.empty((CHUNK, nb, 3, 3))
-    for t0 in range(0, T, CHUNK):
-        t1 = min(T, t0 + CHUNK)
-        fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                  jnt_qadr, qpos0, xpos, xmat)
-        for t in range(t0, t1):
-            _geoms_world(xpos[t - t0], xmat[t - t0], geom_body, geom_pos, geom_mat, gpos_out[t], gmat_out[t])

@@ -517,6 +517,45 @@ class KinematicTree:
         return out
 
 
+class GeomPoses:
+    """World poses of some geoms of a model over a batch of qpos: numba forward kinematics of the
+    geoms' bodies and their ancestors only (`KinematicTree` with ``bodies``), equal to MuJoCo's
+    ``data.geom_xpos[geom_ids]`` / ``geom_xmat`` after ``mj_kinematics``.
+
+    Holds only arrays copied from the model: cheap to build, safe to share between threads.
+    """
+
+    def __init__(self, model: mujoco.MjModel, geom_ids) -> None:
+        ids = [int(g) for g in geom_ids]
+        for g in ids:
+            if not 0 <= g < model.ngeom:
+                raise ValueError(f"GeomPoses: geom id {g} is out of range (ngeom={model.ngeom})")
+        self.geom_ids = np.array(ids, dtype=np.int64)
+        self.nq = int(model.nq)
+        self.tree = KinematicTree(model, np.zeros(0, dtype=np.int64), bodies=[int(model.geom_bodyid[g]) for g in ids])
+        index = {int(b): k for k, b in enumerate(self.tree.bodies)}
+        self.geom_body = np.array([index[int(model.geom_bodyid[g])] for g in ids], dtype=np.int64)
+        self.geom_pos = np.ascontiguousarray(model.geom_pos[ids].reshape(-1, 3), dtype=np.float64)
+        self.geom_mat = np.zeros((len(ids), 3, 3))
+        for k, g in enumerate(ids):
+            mat = np.zeros(9)
+            mujoco.mju_quat2Mat(mat, model.geom_quat[g])
+            self.geom_mat[k] = mat.reshape(3, 3)
+
+    def __call__(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (T, G, 3) and rotation matrices (T, G, 3, 3) for qpos (T, nq) (float64, contiguous)."""
+        q = np.ascontiguousarray(qpos, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != self.nq:
+            raise ValueError(f"GeomPoses: qpos must have shape (T, nq) with nq={self.nq}, got {np.shape(qpos)}")
+        t = self.tree
+        gpos = np.empty((q.shape[0], self.geom_ids.size, 3))
+        gmat = np.empty((q.shape[0], self.geom_ids.size, 3, 3))
+        _fk_kernels.geom_poses(q, t.parent, t.body_pos, t.body_mat, t.jnt_start, t.jnt_count, t.jnt_type,
+                               t.jnt_axis, t.jnt_pos, t.jnt_qadr, t.qpos0, self.geom_body, self.geom_pos,
+                               self.geom_mat, gpos, gmat)
+        return gpos, gmat
+
+
 _CENTRAL_MIRROR_AXES = np.array([-1.0, 1.0, -1.0])   # a -> -M a for the mirror y -> -y
 
 

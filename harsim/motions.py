@@ -51,8 +51,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from .body import Body, BodyShape, build_model
-from .occlusion import BodyOcclusion
+from .body import Body, BodyShape, GeomPoses, build_model
 from .trajectory import Motion
 from .paths import CLIPS_DIR
 
@@ -846,14 +845,14 @@ class _Geometry:
         self.foot_site = [body.site_ids[13], body.site_ids[14]]   # L_FOOT, R_FOOT (ankles)
 
         self.body = body
-        self.caster = BodyOcclusion(body, geoms=self.ids)
-        self._foot_casters: list[BodyOcclusion] = []    # built by `foot_lowest` when first needed
+        self.poses = GeomPoses(m, self.ids)
+        self._foot_poses: list[GeomPoses] = []    # built by `foot_lowest` when first needed
 
     def run(self, qpos: np.ndarray, ankles: bool = True):
         """Geom positions (T, G, 3), rotations (T, G, 3, 3) and ankles (T, 2, 3): numba forward kinematics
-        (`harsim.occlusion.BodyOcclusion.geom_poses`, equal to MuJoCo's ``geom_xpos`` / ``geom_xmat``)."""
+        (`harsim.body.GeomPoses`, equal to MuJoCo's ``geom_xpos`` / ``geom_xmat``)."""
         q = np.ascontiguousarray(qpos, dtype=np.float64)
-        xpos, xmat = self.caster.geom_poses(q)
+        xpos, xmat = self.poses(q)
         ank = self.body.joints_batch(q)[:, 13:15] if ankles else None   # L_FOOT, R_FOOT (ankles)
         return xpos, xmat, ank
 
@@ -869,9 +868,9 @@ class _Geometry:
     def foot_lowest(self, qpos: np.ndarray, f: int) -> np.ndarray:
         """(T,) lowest world z of foot ``f`` (0 left, 1 right): `lowest` of that geom alone, from the
         forward kinematics of its leg (the same values bit for bit)."""
-        if not self._foot_casters:    # one foot's geom alone: its kinematics runs over the leg's bodies only
-            self._foot_casters = [BodyOcclusion(self.body, geoms=self.ids[[g]]) for g in self.foot]
-        xpos, xmat = self._foot_casters[f].geom_poses(np.ascontiguousarray(qpos, dtype=np.float64))
+        if not self._foot_poses:    # one foot's geom alone: its kinematics runs over the leg's bodies only
+            self._foot_poses = [GeomPoses(self.m, self.ids[[g]]) for g in self.foot]
+        xpos, xmat = self._foot_poses[f](qpos)
         g = self.foot[f]
         return _lowest_z(self.type[g], self.size[g], xpos[:, 0], xmat[:, 0, 2, :])
 

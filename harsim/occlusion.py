@@ -47,7 +47,7 @@ import mujoco
 import numpy as np
 
 from . import _occlusion_kernels as _k
-from .body import SITE_NAMES, Body, KinematicTree
+from .body import SITE_NAMES, Body, GeomPoses, KinematicTree
 from .physics import furniture_geoms
 
 __all__ = ["BodyOcclusion", "StaticGeoms", "body_geomgroups", "BODY_CONTYPE", "CONTAIN_TOL", "SUPPORTED_GEOMS"]
@@ -258,20 +258,10 @@ class BodyOcclusion:
         self.geom_names = tuple(model.geom(int(g)).name for g in ids)
         self.geom_types = np.array([int(model.geom_type[g]) for g in ids], dtype=np.int64)
         self._geom_body = np.array([index[int(model.geom_bodyid[g])] for g in ids], dtype=np.int64)
-        self._geom_pos = np.ascontiguousarray(model.geom_pos[ids].reshape(-1, 3), dtype=np.float64)
-        self._geom_mat = np.zeros((len(ids), 3, 3))
-        for k, g in enumerate(ids):
-            mat = np.zeros(9)
-            mujoco.mju_quat2Mat(mat, model.geom_quat[g])
-            self._geom_mat[k] = mat.reshape(3, 3)
+        self._poses = GeomPoses(model, ids)     # `geom_poses`: the kinematics of the cast geoms' bodies only
+        self._geom_pos, self._geom_mat = self._poses.geom_pos, self._poses.geom_mat   # in the body frame
         self._geom_size = np.ascontiguousarray(model.geom_size[ids].reshape(-1, 3), dtype=np.float64)
         self._geom_rbound = np.array([_rbound(int(t), s) for t, s in zip(self.geom_types, self._geom_size)])
-        # `geom_poses` runs the forward kinematics of the cast geoms' bodies and their ancestors only
-        # (the same poses bit for bit: a body's pose depends on its ancestors alone)
-        self._pose_tree = KinematicTree(model, np.zeros(0, dtype=np.int64),
-                                        bodies=[int(model.geom_bodyid[g]) for g in ids])
-        pose_index = {int(b): k for k, b in enumerate(self._pose_tree.bodies)}
-        self._pose_geom_body = np.array([pose_index[int(model.geom_bodyid[g])] for g in ids], dtype=np.int64)
         self._own = self._own_limbs_mask()      # fixed by the tree: computed once, not per clip
         self._no_own = np.zeros((0, len(ids)), dtype=np.bool_)
 
@@ -426,13 +416,7 @@ class BodyOcclusion:
         They match MuJoCo's ``data.geom_xpos[geom_ids]`` / ``geom_xmat`` after ``mj_kinematics``.
         """
         q, single = self._check_qpos(qpos)
-        G = self.geom_ids.size
-        gpos = np.empty((q.shape[0], G, 3))
-        gmat = np.empty((q.shape[0], G, 3, 3))
-        t = self._pose_tree
-        _k.geom_poses(q, t.parent, t.body_pos, t.body_mat, t.jnt_start, t.jnt_count, t.jnt_type, t.jnt_axis,
-                      t.jnt_pos, t.jnt_qadr, t.qpos0, self._pose_geom_body, self._geom_pos, self._geom_mat, gpos,
-                      gmat)
+        gpos, gmat = self._poses(q)
         return (gpos[0], gmat[0]) if single else (gpos, gmat)
 
 
