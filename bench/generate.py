@@ -59,7 +59,7 @@ import mujoco  # noqa: E402
 import numba  # noqa: E402
 
 from recognizer.outputs import check_report, write_report  # noqa: E402
-from harsim import motions, perturb  # noqa: E402
+from harsim import motions, perturb, variation  # noqa: E402
 from harsim.body import Body  # noqa: E402
 from harsim.occlusion import CONTAIN_TOL, BodyOcclusion, body_geomgroups  # noqa: E402
 from harsim.sensor import (  # noqa: E402
@@ -84,7 +84,7 @@ def build_replay(body: Body, n_frames: int, seed: int = 0) -> np.ndarray:
         k += 1
         g_play, g_pert = rng.spawn(2)
         m = motions.play(name, body, seg_s, g_play, fps=FPS)
-        p = perturb.draw(rng=g_pert, shape=body.shape).replace(pushes=())
+        p = variation.draw(rng=g_pert, shape=body.shape).replace(pushes=())
         out = perturb.apply(m, p, body=body, reshape=False)
         parts.append(out.qpos)
         total += len(out)

@@ -130,7 +130,7 @@ import numpy as np
 
 from recognizer.skeleton import Sequence
 
-from . import motions, perturb, physics, synth
+from . import motions, perturb, physics, synth, variation
 from .trajectory import Motion
 from .occlusion import StaticGeoms
 from .paths import cache_dir, data_path
@@ -1069,7 +1069,7 @@ def _segment_motion(seg: Segment, scenario: Scenario, recipe: Recipe, body, p0: 
     n = seg.n_frames
     g_play, g_pert, g_misc, g_phys = g.spawn(4)
     shape = body.shape
-    p = perturb.draw(recipe.perturb, recipe.subjects, recipe.camera, g_pert, shape=shape)
+    p = variation.draw(recipe.perturb, recipe.subjects, recipe.camera, g_pert, shape=shape)
     p = p.replace(mirror=p0.mirror, start_phase=0.0, pushes=())   # one handedness; continuity places it
     is_fall = clip.physics == "fall"
     lead_s = float(g_misc.uniform(*_FALL_LEAD_S))
@@ -1180,8 +1180,8 @@ def simulate(scenario: Scenario, recipe_or_settings=None, rng: np.random.Generat
     if rng is None:
         rng = np.random.default_rng([scenario.seed, _SIM_STREAM])
     g_body, g_person, g_segs, g_sensor = rng.spawn(4)
-    base = perturb.draw_shape(recipe.subjects, rng=g_body)
-    p0 = perturb.draw(recipe.perturb, recipe.subjects, recipe.camera, g_person, shape=base)
+    base = variation.draw_shape(recipe.subjects, rng=g_body)
+    p0 = variation.draw(recipe.perturb, recipe.subjects, recipe.camera, g_person, shape=base)
     shape = perturb.body_shape(p0)
     body = synth.body_for(shape)
     camera = perturb.camera_pose(p0)

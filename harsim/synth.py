@@ -36,7 +36,7 @@ import numpy as np
 from recognizer.cad60 import read_sequence
 from recognizer.skeleton import Sequence
 
-from . import motions, perturb, physics
+from . import motions, perturb, physics, variation
 from .body import Body, BodyShape
 from .jobs import ClipJob
 from .trajectory import Motion
@@ -166,10 +166,10 @@ def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPos
     rng = np.random.default_rng(job.seed)
     g_motion, g_perturb, g_physics, g_sensor = rng.spawn(4)
 
-    base_shape = perturb.draw_shape(recipe.subjects, seed=job.subject_seed)
+    base_shape = variation.draw_shape(recipe.subjects, seed=job.subject_seed)
     motion = source_motion(job, recipe, g_motion, base_shape)
     # the activity's view (recipe [views]) replaces the recipe's heading / distance / camera ranges
-    p = perturb.draw(recipe.perturb_for(job.activity), recipe.subjects, recipe.camera_for(job.activity), g_perturb,
+    p = variation.draw(recipe.perturb_for(job.activity), recipe.subjects, recipe.camera_for(job.activity), g_perturb,
                      shape=base_shape)
     if (motion.meta.get("physics") or {}).get("mode") == "fall":
         p = p.replace(start_phase=0.0)    # a fall clip starts standing (or seated): its push time must hold

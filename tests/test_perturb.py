@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from harsim import perturb as P
+from harsim import variation as V
 from harsim.body import FACTORS, Body, BodyShape
 from harsim.trajectory import Motion
 from harsim.recipe import Camera, Perturb, Range, RecipeError, Subjects, load_recipe
@@ -48,15 +49,15 @@ def _wave(body: Body, T: int = 150, labels=None, xy=(0.3, -0.2), yaw=0.4) -> Mot
 
 # --------------------------------------------------------------------------- draw
 def test_same_rng_same_perturbation(recipe):
-    a = P.draw(recipe.perturb, recipe.subjects, recipe.camera, np.random.default_rng(7))
-    b = P.draw(recipe.perturb, recipe.subjects, recipe.camera, np.random.default_rng(7))
-    c = P.draw(recipe.perturb, recipe.subjects, recipe.camera, np.random.default_rng(8))
+    a = V.draw(recipe.perturb, recipe.subjects, recipe.camera, np.random.default_rng(7))
+    b = V.draw(recipe.perturb, recipe.subjects, recipe.camera, np.random.default_rng(7))
+    c = V.draw(recipe.perturb, recipe.subjects, recipe.camera, np.random.default_rng(8))
     assert a == b and hash(a) == hash(b)
     assert a != c
     d = a.to_dict()
     assert json.loads(json.dumps(d)) == d
     assert P.Perturbation.from_dict(json.loads(json.dumps(d))) == a
-    pushed = P.draw({"push_probability": 1.0, "push_force_n": [100, 200]}, None, None, np.random.default_rng(1))
+    pushed = V.draw({"push_probability": 1.0, "push_force_n": [100, 200]}, None, None, np.random.default_rng(1))
     assert P.Perturbation.from_dict(json.loads(json.dumps(pushed.to_dict()))) == pushed
     assert set(d) >= {"height", "proportions", "speed", "warp_amplitudes", "style_seed", "mirror",
                       "start_phase", "distance_m", "lateral_m", "heading_deg", "camera_height_m",
@@ -66,15 +67,15 @@ def test_same_rng_same_perturbation(recipe):
 def test_fixing_one_range_does_not_change_the_others(recipe):
     fixed = Perturb(**{**{k: getattr(recipe.perturb, k) for k in recipe.perturb.__dataclass_fields__},
                        "speed": Range(1.0, 1.0)})
-    a = P.draw(recipe.perturb, recipe.subjects, recipe.camera, np.random.default_rng(3))
-    b = P.draw(fixed, recipe.subjects, recipe.camera, np.random.default_rng(3))
+    a = V.draw(recipe.perturb, recipe.subjects, recipe.camera, np.random.default_rng(3))
+    b = V.draw(fixed, recipe.subjects, recipe.camera, np.random.default_rng(3))
     assert b.speed == 1.0 and a.speed != 1.0
     assert a.replace(speed=1.0) == b
 
 
 def test_ranges_respected(recipe):
     pr, su, ca = recipe.perturb, recipe.subjects, recipe.camera
-    draws = [P.draw(pr, su, ca, np.random.default_rng(s)) for s in range(200)]
+    draws = [V.draw(pr, su, ca, np.random.default_rng(s)) for s in range(200)]
 
     def inside(values, r):
         return min(values) >= r.lo and max(values) <= r.hi
@@ -107,7 +108,7 @@ def test_ranges_respected(recipe):
 def test_pushes_drawn_with_their_probability():
     pr = {"push_probability": 1.0, "push_force_n": [300.0, 500.0]}
     for s in range(20):
-        p = P.draw(pr, None, None, np.random.default_rng(s))
+        p = V.draw(pr, None, None, np.random.default_rng(s))
         (push,) = p.pushes
         assert 300.0 <= push.force_n <= 500.0
         assert P.PUSH_T_FRAC[0] <= push.t_frac <= P.PUSH_T_FRAC[1]
@@ -116,35 +117,35 @@ def test_pushes_drawn_with_their_probability():
 
 
 def test_dicts_are_accepted_and_validated(recipe):
-    a = P.draw({"speed": [0.8, 1.25], "mirror_probability": 0.5}, {"height_m": [1.6, 1.7]},
+    a = V.draw({"speed": [0.8, 1.25], "mirror_probability": 0.5}, {"height_m": [1.6, 1.7]},
                {"height_m": [1.2, 1.2]}, np.random.default_rng(0))
     assert 0.8 <= a.speed <= 1.25 and 1.6 <= a.height <= 1.7 and a.camera_height_m == 1.2
-    b = P.draw(Perturb(speed=Range(0.8, 1.25), mirror_probability=0.5), Subjects(height_m=Range(1.6, 1.7)),
+    b = V.draw(Perturb(speed=Range(0.8, 1.25), mirror_probability=0.5), Subjects(height_m=Range(1.6, 1.7)),
                Camera(height_m=Range(1.2, 1.2)), np.random.default_rng(0))
     assert a == b
     with pytest.raises(RecipeError, match="perturb.sped"):
-        P.draw({"sped": [1, 2]}, None, None, np.random.default_rng(0))
+        V.draw({"sped": [1, 2]}, None, None, np.random.default_rng(0))
     with pytest.raises(RecipeError, match="empty range"):
-        P.draw({"speed": [1.2, 0.8]}, None, None, np.random.default_rng(0))
+        V.draw({"speed": [1.2, 0.8]}, None, None, np.random.default_rng(0))
     with pytest.raises(TypeError, match="rng"):
-        P.draw(None, None, None, 0)
+        V.draw(None, None, None, 0)
 
 
 def test_body_shape_and_fixed_shape():
     shape = BodyShape(height=1.8, thigh=1.05, forearm=0.97)
-    p = P.draw(None, None, None, np.random.default_rng(0), shape=shape)
+    p = V.draw(None, None, None, np.random.default_rng(0), shape=shape)
     got = P.body_shape(p)
     assert got.standing_height == pytest.approx(shape.standing_height, abs=1e-9)
     assert got.factors() == pytest.approx(shape.factors())
-    s1 = P.draw_shape(Subjects(), seed=5)
-    assert s1 == P.draw_shape(Subjects(), seed=5) and s1 != P.draw_shape(Subjects(), seed=6)
+    s1 = V.draw_shape(Subjects(), seed=5)
+    assert s1 == V.draw_shape(Subjects(), seed=5) and s1 != V.draw_shape(Subjects(), seed=6)
 
 
 # --------------------------------------------------------------------------- time
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("loop", [False, True])
 def test_time_warp_monotonic_and_duration(seed, loop):
-    p = P.draw({"speed": [0.7, 1.5], "time_warp": 0.6}, None, None, np.random.default_rng(seed))
+    p = V.draw({"speed": [0.7, 1.5], "time_warp": 0.6}, None, None, np.random.default_rng(seed))
     T = 240
     x = P.time_map(p, T, FPS, loop=loop)
     d = np.diff(x)
@@ -161,7 +162,7 @@ def test_time_warp_monotonic_and_duration(seed, loop):
 def test_output_duration_and_labels_follow_the_time_map(body):
     mo = _wave(body)
     for seed in range(5):
-        p = P.draw({"speed": [0.8, 1.25], "time_warp": 0.3}, None, None, np.random.default_rng(seed))
+        p = V.draw({"speed": [0.8, 1.25], "time_warp": 0.3}, None, None, np.random.default_rng(seed))
         out = P.apply(mo, p, body=Body(P.body_shape(p)))
         assert len(out) == len(out.labels) == out.qpos.shape[0]
         assert abs(out.duration - mo.duration / p.speed) <= 1.0 / FPS + 1e-9
@@ -248,7 +249,7 @@ def test_amplitude_scales_around_the_mean_and_keeps_the_feet(body):
 def test_style_noise_is_smooth_bounded_and_seeded(body):
     mo = _wave(body)
     mo.qpos[:, body.joint_qpos_adr] = np.clip(mo.qpos[:, body.joint_qpos_adr], *body.joint_ranges.T)
-    p = P.draw({"style_noise_deg": 5.0}, None, None, np.random.default_rng(2))
+    p = V.draw({"style_noise_deg": 5.0}, None, None, np.random.default_rng(2))
     p = P.Perturbation.neutral(style_noise_deg=5.0, style_seed=p.style_seed)
     a = P.apply(mo, p, place=False)
     assert np.array_equal(a.qpos, P.apply(mo, p, place=False).qpos)
@@ -270,7 +271,7 @@ def test_placement_and_camera(body):
 
     mo = _wave(body)
     for seed in range(5):
-        p = P.draw({"distance_m": [1.8, 3.2], "heading_deg": [-35, 35], "lateral_m": [-0.4, 0.4]},
+        p = V.draw({"distance_m": [1.8, 3.2], "heading_deg": [-35, 35], "lateral_m": [-0.4, 0.4]},
                    None, {"height_m": [0.9, 1.6], "tilt_deg": [-5, 15], "distance_jitter_m": 0.1},
                    np.random.default_rng(seed))
         out = P.apply(mo, p)
