@@ -20,11 +20,11 @@ sequence (no agent cost), resets included:
   environment steps (2 per vector step). Async uses the platform's default
   start method (fork on Linux): `harsim` selects numba's fork-safe threading
   layer on import;
-- the native batched vector env (`harsim.vector_env`, what ``make_vec(id, n)``
+- the native batched vector env (`harsim.envs.vector_env`, what ``make_vec(id, n)``
   gives by default): ``vector_native_sps`` for ``--native-envs`` (64)
   ActivityStream streams and ``assistive_vector_native_sps`` for AssistiveRobot,
   on a pool of ``--native-scenarios`` (64) distinct 60 s scenarios
-  (`harsim.vector_env.pool_cache`: `harsim.pool.scenario_pool` on disk, seeds
+  (`harsim.envs.vector_env.pool_cache`: `harsim.envs.pool.scenario_pool` on disk, seeds
   0-63 of the training split), every scenario loaded once before the clock
   starts; ``--native-steps`` env steps, autoresets included;
 - ``async_fork_ok``: ``make_vec(ActivityStream, 2, vectorization_mode="async")``
@@ -74,7 +74,7 @@ import mujoco  # noqa: E402
 from gymnasium.vector import AutoresetMode  # noqa: E402
 
 from recognizer.outputs import check_report, write_report  # noqa: E402
-from harsim.envs_registry import ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID, register_envs  # noqa: E402
+from harsim.envs.registry import ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID, register_envs  # noqa: E402
 
 TARGETS = {"activity_stream_sps": 20_000, "assistive_robot_sps": 5_000, "vector_native_sps": 1_000_000}
 AUTORESET = AutoresetMode.NEXT_STEP
@@ -151,8 +151,8 @@ def humanoid_raw(steps: int, frame_skip: int = 5) -> float:
 
 def fresh_costs(duration_s: float, seeds=(101, 102, 103)) -> dict[str, float]:
     """Seconds to simulate a new scenario and for the recognizer to pass over its stream."""
-    from harsim.scenario import draw_scenario, simulate
-    from harsim.wrappers import default_model
+    from harsim.envs.scenario import draw_scenario, simulate
+    from harsim.envs.wrappers import default_model
     from recognizer.online import StreamingRecognizer
 
     sim_s, rec_s, frames = [], [], []
@@ -175,8 +175,8 @@ def fresh_costs(duration_s: float, seeds=(101, 102, 103)) -> dict[str, float]:
 def fresh_resets(duration_s: float, per_kind: int = 3, first_seed: int = 900_000) -> dict:
     """Milliseconds of ``ActivityStream.reset`` on a scenario seed never simulated (no cache: a new
     env per reset, seeds of the training split above the pools'), with and without a fall."""
-    from harsim.env import ActivityStreamEnv
-    from harsim.scenario import FALLING, draw_scenario
+    from harsim.envs.env import ActivityStreamEnv
+    from harsim.envs.scenario import FALLING, draw_scenario
 
     times: dict[str, list[float]] = {"fall": [], "no_fall": []}
     seed = first_seed
@@ -197,7 +197,7 @@ def fresh_resets(duration_s: float, per_kind: int = 3, first_seed: int = 900_000
 
 def time_native(env_id: str, n_envs: int, n_scenarios: int, duration_s: float, steps: int) -> dict:
     """Env-steps/s of the native vector env on a pool of ``n_scenarios`` cached scenarios (resets included)."""
-    from harsim.vector_env import pool_cache
+    from harsim.envs.vector_env import pool_cache
 
     t0 = time.perf_counter()
     cache = pool_cache(range(n_scenarios), duration_s=duration_s, progress=True)
@@ -257,7 +257,7 @@ def main(argv=None) -> int:
                  "num_envs": NUM_ENVS, "autoreset_mode": AUTORESET.name, "async_context": "default"}
 
     t0 = time.perf_counter()
-    from harsim.wrappers import default_model
+    from harsim.envs.wrappers import default_model
     default_model()
     out["default_model_s"] = time.perf_counter() - t0       # training on the first run, then a load
     out.update(fresh_costs(args.duration_s))

@@ -111,8 +111,8 @@ def load_timings(de, repeats: int) -> dict:
         out["forest_nodes"] = int(de.tree_offsets_[-1])
         out["forest_file_bytes"] = path.stat().st_size
     try:
-        from harsim.stream_model import stream_model_path
-        from harsim.wrappers import MODEL_DIR, TRAINING_SETTINGS, _settings_key
+        from harsim.envs.stream_model import stream_model_path
+        from harsim.envs.wrappers import MODEL_DIR, TRAINING_SETTINGS, _settings_key
     except ImportError:
         return out
     for name, p in (("default_model", MODEL_DIR / f"default-{_settings_key(TRAINING_SETTINGS)}.npz"),

@@ -5,18 +5,18 @@ process is pinned to one CPU (``--no-pin`` leaves the affinity alone).
 
     python bench/generate.py [--frames 30000] [--loop-frames N] [--json FILE]
 
-The replay: built-in clips (`harsim.motions.play`) on the reference body,
-each perturbed by `harsim.perturb` (speed, time warp, amplitude, style noise,
+The replay: built-in clips (`harsim.motion.motions.play`) on the reference body,
+each perturbed by `harsim.motion.perturb` (speed, time warp, amplitude, style noise,
 mirror, placement in front of the nominal camera; the body is kept), joined
 to ``--frames`` frames at 30 fps and observed by one camera.
 
 Two implementations of the same steps, on the same frames:
 
 - vectorised: `Body.joints_batch` (numba FK over the whole replay) ->
-  `harsim.occlusion.BodyOcclusion.mask` (numba FK of the geoms + analytic
+  `harsim.sensing.occlusion.BodyOcclusion.mask` (numba FK of the geoms + analytic
   ray-primitive tests) -> `KinectSensor.observe`;
 - loop (the peer): per frame ``data.qpos = q``, ``mj_kinematics``, read
-  ``site_xpos``; `harsim.sensor.ray_occlusion` for that frame (one
+  ``site_xpos``; `harsim.sensing.sensor.ray_occlusion` for that frame (one
   ``mj_multiRay``, ``mj_ray`` walks past the joint's own geoms); the Kinect
   effects of that frame with numpy (camera transform, view test, bias,
   AR(1) depth noise, outliers, latency, drops, quantisation).
@@ -28,7 +28,7 @@ loop_frames_per_second, ratio_vs_loop, the per-stage rates of both, n_frames,
 occluded_share and the agreement of the two occlusion masks.
 
 End to end (issue 11): ``end_to_end_frames_per_second`` is the real
-``harsim generate`` path (`harsim.generate.generate`: plan, clip playback,
+``harsim generate`` path (`harsim.datasets.generate.generate`: plan, clip playback,
 perturbation, physics for falls and pushes, forward kinematics, occlusion,
 Kinect model, Parquet parts, manifest) on ``--e2e-recipe`` (daily-living: 24
 activities, falls included), one worker, in a fresh temporary folder, after a
@@ -59,10 +59,11 @@ import mujoco  # noqa: E402
 import numba  # noqa: E402
 
 from recognizer.outputs import check_report, write_report  # noqa: E402
-from harsim import motions, perturb, variation  # noqa: E402
-from harsim.body import Body  # noqa: E402
-from harsim.occlusion import CONTAIN_TOL, BodyOcclusion, body_geomgroups  # noqa: E402
-from harsim.sensor import (  # noqa: E402
+from harsim.motion import motions, perturb  # noqa: E402
+from harsim.datasets import variation
+from harsim.world.body import Body  # noqa: E402
+from harsim.sensing.occlusion import CONTAIN_TOL, BodyOcclusion, body_geomgroups  # noqa: E402
+from harsim.sensing.sensor import (  # noqa: E402
     INFERRED, NOT_TRACKED, TRACKED, CameraPose, KinectConfig, KinectSensor, ray_occlusion,
 )
 from recognizer.skeleton import N_JOINTS  # noqa: E402
@@ -200,8 +201,8 @@ def end_to_end(recipe_name: str) -> dict:
     """The real ``harsim generate`` path, one worker, timed after a warm-up run of the smoke recipe."""
     import tempfile
 
-    from harsim.generate import DEFAULT_SYNTHESIZER, generate
-    from harsim.recipe import load_recipe
+    from harsim.datasets.generate import DEFAULT_SYNTHESIZER, generate
+    from harsim.datasets.recipe import load_recipe
 
     recipe = load_recipe(recipe_name)
     with tempfile.TemporaryDirectory(prefix="harsim-bench-") as tmp:

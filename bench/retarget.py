@@ -1,4 +1,4 @@
-"""Replay of CAD-60 on the humanoid (harsim.retarget): residuals and throughput on one core.
+"""Replay of CAD-60 on the humanoid (harsim.motion.retarget): residuals and throughput on one core.
 
 Prints, never asserts. Retargets every CAD-60 sequence (shape fit, camera
 estimate and the numba Levenberg-Marquardt solver, numba limited to one
@@ -36,8 +36,8 @@ import mujoco  # noqa: E402
 import numba  # noqa: E402
 
 from recognizer.outputs import check_report, write_report  # noqa: E402
-from harsim.body import Body  # noqa: E402
-from harsim.retarget import SolverSettings, estimate_camera, fit_shape, retarget  # noqa: E402
+from harsim.world.body import Body  # noqa: E402
+from harsim.motion.retarget import SolverSettings, estimate_camera, fit_shape, retarget  # noqa: E402
 from recognizer.cad60 import default_data_dir, read_dataset  # noqa: E402
 from recognizer.skeleton import JOINTS, Sequence  # noqa: E402
 

@@ -40,6 +40,6 @@ _use_forksafe_numba_threads()
 
 import recognizer as _recognizer  # noqa: E402,F401  (points numba's cache at the user cache: recognizer.cache)
 
-from .envs_registry import register_envs as _register_envs  # noqa: E402
+from harsim.envs.registry import register_envs as _register_envs  # noqa: E402
 
 _register_envs()  # harsim/ActivityStream-v0, harsim/AssistiveRobot-v0 (v0: native vector entry points)

@@ -9,29 +9,29 @@ import sys
 from recognizer.cache import first_compile_notice
 from recognizer.exits import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 
-from . import __version__
+from harsim import __version__
 
-#: name -> (module, entry function, one-line help): the one table the usage text and the dispatch read.
+#: name -> (module under harsim, entry function, one-line help): the one table the usage text and the dispatch read.
 COMMANDS: dict[str, tuple[str, str, str]] = {
-    "generate": ("generate", "main_generate",
+    "generate": ("datasets.generate", "main_generate",
                  "synthesise a dataset from a recipe (a file, or a built-in one by name: smoke, daily-living, ...)"),
-    "export": ("dataset", "main_export", "export a generated dataset to CAD-60 text files or the PySKL pickle layout"),
-    "render": ("render", "main_render", "write a preview (MP4 or PNG frames) of a sequence seen from the Kinect camera"),
-    "evaluate": ("augment", "main_evaluate",
+    "export": ("datasets.dataset", "main_export", "export a generated dataset to CAD-60 text files or the PySKL pickle layout"),
+    "render": ("envs.render", "main_render", "write a preview (MP4 or PNG frames) of a sequence seen from the Kinect camera"),
+    "evaluate": ("datasets.augment", "main_evaluate",
                  "the recognizer's CAD-60 protocol with synthetic variants added to each training fold"),
-    "train-agent": ("agents", "main_train_agent", "train an agent on harsim/AssistiveRobot-v1: policy search (cem, "
+    "train-agent": ("agents.agents", "main_train_agent", "train an agent on harsim/AssistiveRobot-v1: policy search (cem, "
                     "the default), tabular Q-learning, or PPO / DQN (stable-baselines3, extra rl)"),
-    "evaluate-agent": ("agents", "main_evaluate_agent", "oracle, reactive, learned or SB3 agent: return, fall "
+    "evaluate-agent": ("agents.agents", "main_evaluate_agent", "oracle, reactive, learned or SB3 agent: return, fall "
                        "detection and delay, false alarms over test episodes"),
-    "demo": ("demo", "main_demo",
+    "demo": ("studies.demo", "main_demo",
              "generate the default dataset, train the recognizer on it and report (what `make run` does)"),
-    "robustness": ("robustness", "main_robustness",
+    "robustness": ("studies.robustness", "main_robustness",
                    "precision / recall of recognizers against a level of noise, occlusion, drops or viewpoint"),
-    "stream-eval": ("stream_eval", "main_stream_eval",
+    "stream-eval": ("studies.stream_eval", "main_stream_eval",
                     "the stream benchmark: per-frame answers, falls and false fall alarms over seeded scenarios"),
-    "sim2real": ("sim2real", "main_sim2real", "synthetic-only vs real-trained recognizer on CAD-60 subjects 3-4, "
+    "sim2real": ("studies.sim2real", "main_sim2real", "synthetic-only vs real-trained recognizer on CAD-60 subjects 3-4, "
                  "and a real-vs-synthetic discriminator"),
-    "view": ("view", "main_view", "a sequence or a scenario as a Rerun recording (.rrd: 3D skeleton, true / "
+    "view": ("studies.view", "main_view", "a sequence or a scenario as a Rerun recording (.rrd: 3D skeleton, true / "
              "recognised activity, shares, alarms)"),
 }
 

@@ -1,5 +1,5 @@
 """The exit codes of every command-line tool of the project (``recognizer ...``, ``harsim ...``,
-``python -m recognizer.results``, ``python -m harsim.fall_fit``), defined here once.
+``python -m recognizer.results``, ``python -m harsim.studies.fall_fit``), defined here once.
 
 * `EXIT_OK` (0): success.
 * `EXIT_FAILED` (1): the run itself failed: a job or worker failed, some outputs could not be

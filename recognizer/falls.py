@@ -108,13 +108,13 @@ class FallParams:
     """The detector's thresholds (see the module docstring for what each does).
 
     The decision thresholds were fitted on simulated TRAINING people
-    (SIM_VERSION 2) in two stages of ``python -m harsim.fall_fit``: the
+    (SIM_VERSION 2) in two stages of ``python -m harsim.studies.fall_fit``: the
     lying rule (down_height_m .. head_impact_speed_mps) on 120 fall streams
-    and 1.5 h of fall-free streams with look-alikes (`harsim.fall_fit.GRID_STAGE1`),
+    and 1.5 h of fall-free streams with look-alikes (`harsim.studies.fall_fit.GRID_STAGE1`),
     then the slumped rule (slump_trunk_m .. tilt_trunk_speed_mps, and
-    confirm_s again) by ``python -m harsim.fall_fit --json out/fall-fit.json
+    confirm_s again) by ``python -m harsim.studies.fall_fit --json out/fall-fit.json
     --workers 2`` on those 120 plus 400 balanced 60 s fall episodes and 3 h
-    of fall-free streams (`harsim.fall_fit.GRID`; no candidate reached the
+    of fall-free streams (`harsim.studies.fall_fit.GRID`; no candidate reached the
     0.99 training recall, so the fallback rule chose: 9 misses of 520, no
     false alarm). On VALIDATION people (200 balanced episodes as
     ``harsim stream-eval`` draws them, 200 random-type streams, 2 h
@@ -395,7 +395,7 @@ def estimate_signals(params: FallParams | np.ndarray, positions: np.ndarray, con
     """The detector's estimation over a whole stream, from a reset state: the per-frame signals
     (T, `N_SIGNALS`) and armed flags (T,) that its decision reads. With `decide_states` this is
     `FallDetector.run` in two halves, so that a fit of the decision thresholds replays cached
-    signals (`harsim.fall_fit`). Input is checked as `FallDetector.run` checks it."""
+    signals (`harsim.studies.fall_fit`). Input is checked as `FallDetector.run` checks it."""
     P = _param_vector(params)
     pos, conf, fps = _checked_stream(positions, confidence, fps, "estimate_signals")
     S = _k.new_state()

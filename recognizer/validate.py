@@ -2,7 +2,7 @@
 
 Every loader of the project's own formats (`recognizer.forest.DEForestClassifier.load`
 / ``from_arrays``, `recognizer.model.ActivityModel.load`,
-`recognizer.falls.FallParams.load`, `harsim.agents.TabularAgent.load`) raises one
+`recognizer.falls.FallParams.load`, `harsim.agents.agents.TabularAgent.load`) raises one
 error type, `ModelFileError` (a ValueError), whose one-line message names the file
 (and the key or field) and says what is wrong. A missing file raises
 `ModelFileNotFoundError`, a subclass of both `ModelFileError` and FileNotFoundError,

@@ -27,10 +27,10 @@ def _no_default_stream_training(monkeypatch):
     """The default stream recognizer simulates 640 scenarios and trains for minutes on a fresh
     machine (CI): a test that reaches it (AssistiveRobot-v1 or stream-eval without a recognizer)
     fails at once, naming the fix, instead of making the suite take twice as long."""
-    import harsim.stream_model as sm
+    import harsim.envs.stream_model as sm
 
     def refuse(*args, **kwargs):
-        raise AssertionError("a test reached harsim.stream_model.default_stream_model (minutes on a fresh "
+        raise AssertionError("a test reached harsim.envs.stream_model.default_stream_model (minutes on a fresh "
                              "machine): pass a small recognizer (model=... / --recognizer ...)")
 
     monkeypatch.setattr(sm, "default_stream_model", refuse)

@@ -1,4 +1,4 @@
-"""Test scaffolding for harsim.generate: tiny deterministic synthesizers (no simulation)
+"""Test scaffolding for harsim.datasets.generate: tiny deterministic synthesizers (no simulation)
 and a fake CAD-60 folder (label files and empty sequence files) for source discovery.
 
 They are top-level functions of an importable module, as the runner requires,
@@ -15,7 +15,7 @@ import numpy as np
 
 from recognizer.skeleton import N_JOINTS, Sequence
 
-# activity -> built-in clip names, standing in for harsim.motions.list_clips()
+# activity -> built-in clip names, standing in for harsim.motion.motions.list_clips()
 AVAILABLE = {
     "drinking water": ["builtin:drink-a", "builtin:drink-b"],
     "brushing teeth": ["builtin:brush-a"],

@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from harsim.agents import (OracleAgent, ReactiveAgent, TabularAgent, evaluate_agent, main_evaluate_agent,
+from harsim.agents.agents import (OracleAgent, ReactiveAgent, TabularAgent, evaluate_agent, main_evaluate_agent,
                            main_train_agent, make_env, train)
-from harsim.env import ACTIONS, ALERT, RESPONSE_ACTIONS, WAIT, V1Layout, response_for
-from harsim.scenario import Scenario, Segment
+from harsim.envs.env import ACTIONS, ALERT, RESPONSE_ACTIONS, WAIT, V1Layout, response_for
+from harsim.envs.scenario import Scenario, Segment
 
 CLASSES = ["falling", "waving with arm", "still"]
 L = V1Layout(len(CLASSES))
@@ -91,7 +91,7 @@ def test_tabular_update_is_a_sample_average_with_the_prior_counted():
 def small_model_path():
     """The built-in key-pose recognizer's file (trained in seconds; the agents work with any
     recognizer, the default stream recognizer takes a minute to train on a fresh machine)."""
-    from harsim.wrappers import TRAINING_SETTINGS, _settings_key, default_model, model_dir
+    from harsim.envs.wrappers import TRAINING_SETTINGS, _settings_key, default_model, model_dir
 
     default_model()
     return str(model_dir() / f"default-{_settings_key(TRAINING_SETTINGS)}.npz")
@@ -140,7 +140,7 @@ class _AlertAt:
 
 
 def test_fall_detection_counts_from_the_start_of_the_falling_segment(env):
-    from harsim.pool import simulated_scenarios
+    from harsim.envs.pool import simulated_scenarios
 
     sims = simulated_scenarios([PLAN], workers=1, progress=False)
     onset = sims[0].sequence.meta["fall_onset_frame"]
@@ -156,7 +156,7 @@ def test_fall_detection_counts_from_the_start_of_the_falling_segment(env):
 
 
 def test_training_is_deterministic_and_learns_from_reward(env):
-    from harsim.pool import scenario_pool
+    from harsim.envs.pool import scenario_pool
 
     sims = scenario_pool([3, 4], duration_s=20.0, workers=1, progress=False)
     a, b = TabularAgent(env.classes, seed=0), TabularAgent(env.classes, seed=0)
@@ -199,8 +199,8 @@ def test_train_agent_keeps_the_old_model_spelling_for_the_recognizer(tmp_path, m
 
 def test_sb3_agent_trains_for_a_frame_budget_and_loads(tmp_path, env):
     pytest.importorskip("stable_baselines3")
-    from harsim.pool import scenario_pool
-    from harsim.sb3 import load_sb3, train_sb3
+    from harsim.envs.pool import scenario_pool
+    from harsim.agents.sb3 import load_sb3, train_sb3
 
     sims = scenario_pool([3], duration_s=20.0, workers=1, progress=False)
     path, frames = train_sb3("ppo", 700, sims=sims, recognizer=small_model_path(), out=tmp_path / "ppo", seed=0,
@@ -235,8 +235,8 @@ class _CountingModel:
 
 def test_sb3_agent_decides_where_its_decision_point_wrapper_does(env):
     """Without stable-baselines3: the agent's decision frames equal `DecisionPoints`' (max_wait_s too)."""
-    from harsim.sb3 import SB3Agent
-    from harsim.wrappers import DecisionPoints
+    from harsim.agents.sb3 import SB3Agent
+    from harsim.envs.wrappers import DecisionPoints
 
     for wait in (None, 0.3):
         wrapped = DecisionPoints(env, max_wait_s=wait)

@@ -1,4 +1,4 @@
-"""harsim.body and models/: the humanoid, the scene, body shapes and forward kinematics."""
+"""harsim.world.body and models/: the humanoid, the scene, body shapes and forward kinematics."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from harsim.body import (
+from harsim.world.body import (
     FACTORS, HUMANOID_XML, SCENE_XML, SITE_NAMES, Body, BodyShape, build_model, mirror_points,
 )
 from recognizer.skeleton import BONES, JOINTS, J, N_JOINTS

@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from harsim import dataset as D
+from harsim.datasets import dataset as D
 from recognizer import cad60
 from recognizer.skeleton import JOINTS, Sequence
 

@@ -10,9 +10,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
-from harsim.env import ACTIONS, RESPONSES, ActivityStreamEnv, AssistiveRobotEnv, Rewards
-from harsim.envs_registry import ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID, MAX_EPISODE_STEPS, register_envs
-from harsim.scenario import Scenario, Segment, simulate
+from harsim.envs.env import ACTIONS, RESPONSES, ActivityStreamEnv, AssistiveRobotEnv, Rewards
+from harsim.envs.registry import ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID, MAX_EPISODE_STEPS, register_envs
+from harsim.envs.scenario import Scenario, Segment, simulate
 
 register_envs()
 WAIT, GREET, FOLLOW, ASSIST, ALERT = (ACTIONS.index(a) for a in ("wait", "greet", "follow", "assist", "alert"))
@@ -213,7 +213,7 @@ V1_ID = "harsim/AssistiveRobot-v1"
 def small_model():
     """The built-in key-pose recognizer (trained in seconds; v1 works with any model, the stream
     recognizer that v1 uses by default takes a minute to train on a fresh machine)."""
-    from harsim.wrappers import default_model
+    from harsim.envs.wrappers import default_model
 
     return default_model()
 
@@ -226,7 +226,7 @@ def small_model_for(env_id: str) -> dict:
 
 @pytest.fixture(scope="module")
 def v1():
-    from harsim.env import AssistiveRobotV1Env
+    from harsim.envs.env import AssistiveRobotV1Env
 
     e = AssistiveRobotV1Env(model=small_model(), duration_s=15.0)
     yield e
@@ -245,7 +245,7 @@ def test_v1_check_env_passes_without_warnings():
 
 
 def test_v1_observation_follows_the_track_and_the_last_action(v1):
-    from harsim.env import RESPONSE_ACTIONS, V1Layout
+    from harsim.envs.env import RESPONSE_ACTIONS, V1Layout
     from recognizer.stream import StreamRecognizer
 
     L = v1.layout
@@ -295,8 +295,8 @@ def test_v1_rewards_and_fall_onset_info_are_the_streams(v1):
 
 
 def test_v1_seeds_pools_and_errors():
-    from harsim.env import AssistiveRobotV1Env
-    from harsim.pool import simulated_scenarios
+    from harsim.envs.env import AssistiveRobotV1Env
+    from harsim.envs.pool import simulated_scenarios
 
     env = AssistiveRobotV1Env(model=small_model(), duration_s=5.0, split="validation")
     env.reset(seed=2_000_003)
@@ -318,7 +318,7 @@ def test_v1_seeds_pools_and_errors():
 
 
 def test_decision_points_sum_rewards_and_count_frames(v1):
-    from harsim.wrappers import DecisionPoints
+    from harsim.envs.wrappers import DecisionPoints
 
     env = DecisionPoints(v1)
     obs, info = env.reset(options={"scenario": PLAN})

@@ -396,9 +396,9 @@ def test_recognizer_falls_imports_no_simulator():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-# --------------------------------------------------------------------------- harsim.fall_fit scoring and fitting
+# --------------------------------------------------------------------------- harsim.studies.fall_fit scoring and fitting
 def _fit_streams():
-    from harsim.fall_fit import Stream
+    from harsim.studies.fall_fit import Stream
 
     falls = []
     for seed in range(3):
@@ -412,7 +412,7 @@ def _fit_streams():
 
 
 def test_fall_fit_score_matches_the_detector():
-    from harsim import fall_fit
+    from harsim.studies import fall_fit
 
     falls, free = _fit_streams()
     p = FallParams()
@@ -434,7 +434,7 @@ def test_fall_fit_score_matches_the_detector():
 
 
 def test_fall_fit_grid_search_keeps_a_margin():
-    from harsim import fall_fit
+    from harsim.studies import fall_fit
 
     falls, free = _fit_streams()
     grid = {"down_height_m": (0.3, 0.6), "confirm_s": (0.5, 1.0)}

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 import gen_support
-from harsim import dataset as D
-from harsim.generate import (
+from harsim.datasets import dataset as D
+from harsim.datasets.generate import (
     ClipJob, GenerateError, generate, job_seed, main_generate, plan_jobs, subject_seed,
 )
-from harsim.recipe import RecipeError, load_recipe, parse_recipe
+from harsim.datasets.recipe import RecipeError, load_recipe, parse_recipe
 
 SMOKE = Path(__file__).resolve().parents[1] / "datasets" / "smoke.toml"
 
@@ -82,7 +82,7 @@ def test_cad60_jobs_are_variants_per_recording(tmp_path):
     r = parse_recipe({"name": "c", "seed": 3, "sources": {"builtin": False, "cad60": str(cad),
                                                            "cad60_subjects": ["data1", "data3"]},
                       "clips": {"per_activity": 2}})
-    from harsim.generate import discover_sources
+    from harsim.datasets.generate import discover_sources
 
     jobs = plan_jobs(r, discover_sources(r))
     assert [j.sequence_id for j in jobs] == [
@@ -173,7 +173,7 @@ def test_bad_synthesizers_fail_before_any_work(smoke, tmp_path):
 
 
 def test_wrong_return_is_a_job_failure_and_no_empty_dataset_is_written(smoke, tmp_path):
-    from harsim.generate import NoSequencesError
+    from harsim.datasets.generate import NoSequencesError
 
     with pytest.raises(NoSequencesError, match="every one of the 6 jobs failed") as err:
         run(smoke, tmp_path / "out", "builtins:dict")
@@ -296,7 +296,7 @@ def test_size_is_checked_from_the_counts_before_any_folder_is_made(smoke, tmp_pa
 
 
 def test_cad60_recordings_are_sized_from_their_files(tmp_path):
-    from harsim.generate import discover_sources, estimate_run
+    from harsim.datasets.generate import discover_sources, estimate_run
 
     cad = gen_support.fake_cad60(tmp_path / "cad")
     (cad / "data1" / "0512164500.txt").write_bytes(b"x" * 1600 * 300)
@@ -305,3 +305,28 @@ def test_cad60_recordings_are_sized_from_their_files(tmp_path):
     est = estimate_run(r, discover_sources(r))
     assert (est.jobs, est.frames_per_job) == (8, 601) and est.frames == 2 * (601 + 3 * 1)
     assert est.job_memory_bytes == 601 * 32 * 1024
+
+
+def test_a_former_synthesizer_name_still_resumes_its_dataset(smoke, tmp_path, monkeypatch):
+    """run.json of an earlier version names the synthesizer by its old module path: the run resumes."""
+    from harsim.datasets import generate as G
+    import importlib
+
+    target = G.FORMER_SYNTHESIZERS["harsim.synth:synthesize_clip"]
+    module, _, function = target.partition(":")
+    assert target == G.DEFAULT_SYNTHESIZER and callable(getattr(importlib.import_module(module), function))
+    monkeypatch.setitem(G.FORMER_SYNTHESIZERS, "old_flat_module:synthesize", "gen_support:synthesize")
+    out = tmp_path / "out"
+    first = run(smoke, out, "gen_support:synthesize")
+    claim = json.loads((out / G.RUN_FILE).read_text())
+    claim["synthesizer"] = "old_flat_module:synthesize"          # as the earlier version wrote it
+    (out / G.RUN_FILE).write_text(json.dumps(claim, indent=2) + "\n")
+    (out / D.FRAMES_FILE).unlink()
+    (out / D.MANIFEST_FILE).unlink()
+    again = run(smoke, out, "gen_support:synthesize")
+    assert again["frames_sha256"] == first["frames_sha256"]
+    assert run(smoke, out, "old_flat_module:synthesize")["synthesizer"] == "gen_support:synthesize"
+    claim["synthesizer"] = "another_module:synthesize"             # a different synthesizer is still refused
+    (out / G.RUN_FILE).write_text(json.dumps(claim, indent=2) + "\n")
+    with pytest.raises(GenerateError, match="another recipe, seed or synthesizer"):
+        run(smoke, out, "gen_support:synthesize")

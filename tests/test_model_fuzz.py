@@ -7,8 +7,8 @@ as valid .npz files (indices out of range, negative, self- and back-links,
 cycles, NaN / inf, wrong dtypes and shapes, inconsistent counts, missing and
 extra keys, bad JSON). A SUBPROCESS (this file run as a script) passes each
 through every loader: `DEForestClassifier.load` / ``from_arrays``,
-`ActivityModel.load`, `harsim.wrappers.resolve_model` (the env's ``model=``),
-`TabularAgent.load`, `harsim.agents.load_agent`, `FallParams.load`. Each
+`ActivityModel.load`, `harsim.envs.wrappers.resolve_model` (the env's ``model=``),
+`TabularAgent.load`, `harsim.agents.agents.load_agent`, `FallParams.load`. Each
 answer must be a one-line `recognizer.ModelFileError` naming the file, or a
 model whose predictions equal a plain-Python traversal of the same arrays;
 a segfault ends the subprocess, which fails the test. The subprocess also
@@ -84,7 +84,7 @@ def normalized(arrays, X):
 def base(tmp_path_factory):
     from synthetic import make_dataset
 
-    from harsim.agents import TabularAgent
+    from harsim.agents.agents import TabularAgent
     from recognizer.falls import FallParams
     from recognizer.forest import DEForestClassifier
     from recognizer.model import ActivityModel, windows_dataset
@@ -549,8 +549,8 @@ def _check_forest(est, arrays, X, prefix="", transform=None) -> str:
 
 
 def run_case(case: dict, loader: str, rows: dict, classes: list[str]) -> str:
-    from harsim.agents import TabularAgent, load_agent
-    from harsim.wrappers import resolve_model
+    from harsim.agents.agents import TabularAgent, load_agent
+    from harsim.envs.wrappers import resolve_model
     from recognizer.falls import FallParams
     from recognizer.forest import DEForestClassifier
     from recognizer.model import ActivityModel
@@ -796,7 +796,7 @@ def test_evaluate_agent_refuses_bad_recognizers_and_agents(base, tmp_path):
 
 
 def test_missing_files_keep_file_not_found_semantics(tmp_path):
-    from harsim.agents import TabularAgent
+    from harsim.agents.agents import TabularAgent
     from recognizer import ModelFileError, ModelFileNotFoundError
     from recognizer.falls import FallParams
     from recognizer.forest import DEForestClassifier
@@ -811,7 +811,7 @@ def test_missing_files_keep_file_not_found_semantics(tmp_path):
 
 def test_sb3_files_say_they_are_pickles(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
-    from harsim.sb3 import load_sb3
+    from harsim.agents.sb3 import load_sb3
     from recognizer import ModelFileError
 
     z = tmp_path / "p.zip"

@@ -1,4 +1,4 @@
-"""harsim.motions and datasets/motions: the authored clip library, its validation and `play`."""
+"""harsim.motion.motions and datasets/motions: the authored clip library, its validation and `play`."""
 
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from harsim import motions as M
-from harsim.body import Body, BodyShape
-from harsim.trajectory import Motion
+from harsim.motion import motions as M
+from harsim.world.body import Body, BodyShape
+from harsim.motion.trajectory import Motion
 from recognizer.cad60 import ACTIVITIES
 from recognizer.skeleton import JOINTS
 

@@ -227,8 +227,8 @@ def test_import_ntu_actions_and_split_errors(tmp_path, capsys):
 
 def test_an_ntu_import_is_a_source_of_real_motion_for_harsim(tmp_path):
     # harsim robustness --data / recipes' sources.cad60 read the folder's own activity set (activities.txt)
-    from harsim.generate import discover_sources
-    from harsim.recipe import load_recipe
+    from harsim.datasets.generate import discover_sources
+    from harsim.datasets.recipe import load_recipe
 
     src = _ntu_folder(tmp_path / "ntu", subjects=(1, 2))
     out = tmp_path / "cad60"

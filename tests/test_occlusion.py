@@ -1,4 +1,4 @@
-"""harsim.occlusion: the numba self-occlusion caster against MuJoCo's rays (harsim.sensor.ray_occlusion)."""
+"""harsim.sensing.occlusion: the numba self-occlusion caster against MuJoCo's rays (harsim.sensing.sensor.ray_occlusion)."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import numba
 import numpy as np
 import pytest
 
-from harsim import _fk_kernels
-from harsim.body import SITE_NAMES, Body, BodyShape
-from harsim.occlusion import CONTAIN_TOL, BodyOcclusion, body_geomgroups
-from harsim.sensor import ray_occlusion
+from harsim.world import _fk_kernels
+from harsim.world.body import SITE_NAMES, Body, BodyShape
+from harsim.sensing.occlusion import CONTAIN_TOL, BodyOcclusion, body_geomgroups
+from harsim.sensing.sensor import ray_occlusion
 from recognizer.skeleton import JOINTS, J, N_JOINTS
 
 # The joints that models/humanoid.xml puts exactly on a geom surface (chest top; shin end, foot top).
@@ -239,9 +239,9 @@ def test_furniture_agrees_with_mujoco_rays_on_a_moved_layout(body, caster):
     """StaticGeoms.from_layout = ray_occlusion(flg_static=True) on the scene with the furniture moved there."""
     import copy
 
-    from harsim import physics
-    from harsim.body import build_model
-    from harsim.occlusion import StaticGeoms
+    from harsim.motion import physics
+    from harsim.world.body import build_model
+    from harsim.sensing.occlusion import StaticGeoms
 
     layout = {"chair": (2.2, 0.3, 150.0), "table": (1.6, 0.2, 30.0), "couch": (2.8, -0.6, 200.0)}
     static = StaticGeoms.from_layout(layout)
@@ -271,7 +271,7 @@ def test_furniture_agrees_with_mujoco_rays_on_a_moved_layout(body, caster):
 
 
 def test_a_couch_in_front_hides_the_legs_not_the_head_and_a_table_hides_little(body, caster):
-    from harsim.occlusion import StaticGeoms
+    from harsim.sensing.occlusion import StaticGeoms
 
     q = body.set_root(body.qpos0, (2.9, 0.0), np.pi)              # standing at 2.9 m facing the camera
     cam = np.array([0.0, 0.0, 0.8])

@@ -88,7 +88,7 @@ def test_npz_keys_are_read_from_the_zip_directory(tmp_path):
 
 @pytest.mark.parametrize("suffix", [".mp4", ".avi"])
 def test_video_marker_keeps_the_video_readable(tmp_path, suffix):
-    from harsim.render import check_video_target, write_video
+    from harsim.envs.render import check_video_target, write_video
 
     frames = [np.full((32, 48, 3), 40 * i, np.uint8) for i in range(4)]
     path = write_video(frames, tmp_path / f"clip{suffix}", fps=10)
@@ -107,7 +107,7 @@ def test_video_marker_keeps_the_video_readable(tmp_path, suffix):
 
 
 def test_png_frame_folders(tmp_path):
-    from harsim.render import check_video_target, frames_folder_ours, write_video
+    from harsim.envs.render import check_video_target, frames_folder_ours, write_video
 
     frames = [np.full((16, 16, 3), 9, np.uint8)] * 3
     out = write_video(frames, str(tmp_path / "frames") + "/")
@@ -122,7 +122,7 @@ def test_png_frame_folders(tmp_path):
 
 
 def test_robustness_targets(tmp_path):
-    from harsim.robustness import check_targets, write_csv
+    from harsim.studies.robustness import check_targets, write_csv
 
     out = tmp_path / "rob"
     write_csv([], out / "robustness.csv")
@@ -137,7 +137,7 @@ def test_robustness_targets(tmp_path):
 
 
 def test_agent_targets(tmp_path):
-    from harsim.agents import TabularAgent, check_agent_target
+    from harsim.agents.agents import TabularAgent, check_agent_target
 
     agent = TabularAgent(["a", "b"], seed=0)
     path = agent.save(tmp_path / "agent.npz")
@@ -216,12 +216,12 @@ def test_evaluate_explains_missing_activities_instead_of_nan(folder, tmp_path, c
 
 # --------------------------------------------------------------------------- harsim commands (refused up front)
 def test_harsim_commands_refuse_foreign_targets_before_the_work(tmp_path, capsys, monkeypatch):
-    from harsim.agents import main_evaluate_agent, main_train_agent
-    from harsim.augment import main_evaluate
-    from harsim.demo import main_demo
-    from harsim.fall_fit import main as fall_fit_main
-    from harsim.robustness import main_robustness
-    from harsim.stream_eval import main_stream_eval
+    from harsim.agents.agents import main_evaluate_agent, main_train_agent
+    from harsim.datasets.augment import main_evaluate
+    from harsim.studies.demo import main_demo
+    from harsim.studies.fall_fit import main as fall_fit_main
+    from harsim.studies.robustness import main_robustness
+    from harsim.studies.stream_eval import main_stream_eval
 
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
     bad = foreign(tmp_path / "r.json")
@@ -244,8 +244,8 @@ def test_harsim_commands_refuse_foreign_targets_before_the_work(tmp_path, capsys
 
 
 def test_harsim_render_refuses_before_simulating(tmp_path, capsys):
-    from harsim.recipe import load_recipe
-    from harsim.render import _jobs, main_render
+    from harsim.datasets.recipe import load_recipe
+    from harsim.envs.render import _jobs, main_render
 
     seq_id = _jobs(load_recipe(SMOKE))[0].sequence_id
     bad = foreign(tmp_path / "clip.mp4")
@@ -292,7 +292,7 @@ def test_legacy_keys_tell_recognizer_evaluate_from_harsim_evaluate(tmp_path):
 def test_demo_rewrites_its_own_outputs_and_nothing_else(tmp_path):
     from recognizer.evaluate import plot_confusion
 
-    from harsim.demo import WRITTEN_BY, check_targets, targets
+    from harsim.studies.demo import WRITTEN_BY, check_targets, targets
 
     out = tmp_path / "out"
     t = targets(out, "smoke")
@@ -325,7 +325,7 @@ def test_demo_rewrites_its_own_outputs_and_nothing_else(tmp_path):
     (["--noise", "nan"], "noise"),
 ])
 def test_stream_eval_refuses_sizes_before_planning(tmp_path, capsys, monkeypatch, argv, words):
-    from harsim.stream_eval import main_stream_eval
+    from harsim.studies.stream_eval import main_stream_eval
 
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
     assert main_stream_eval(argv + ["--quiet"]) == 2
@@ -335,8 +335,8 @@ def test_stream_eval_refuses_sizes_before_planning(tmp_path, capsys, monkeypatch
 
 
 def test_agent_commands_and_fall_fit_refuse_bad_arguments_in_one_line(tmp_path, capsys, monkeypatch):
-    from harsim.agents import main_evaluate_agent, main_train_agent
-    from harsim.fall_fit import main as fall_fit_main
+    from harsim.agents.agents import main_evaluate_agent, main_train_agent
+    from harsim.studies.fall_fit import main as fall_fit_main
 
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "cache"))
     for main, argv in ((main_train_agent, ["--episodes", "1", "--duration", "nan", "--out", str(tmp_path / "a.npz")]),

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from harsim import paths
-from harsim.recipe import RecipeError, load_recipe
+from harsim.datasets.recipe import RecipeError, load_recipe
 from recognizer.numba_cache import package_subpath
 
 REPO = Path(__file__).resolve().parent.parent
@@ -51,9 +51,9 @@ def test_cache_root_is_harsim_cache_else_the_user_cache(tmp_path, monkeypatch):
         with pytest.raises(ValueError, match="plain folder name"):
             paths.cache_dir(bad)
     # the modules' caches follow it
-    from harsim.retarget import default_cache_dir
-    from harsim.scenario import scenario_cache_dir
-    from harsim.wrappers import model_dir
+    from harsim.motion.retarget import default_cache_dir
+    from harsim.envs.scenario import scenario_cache_dir
+    from harsim.envs.wrappers import model_dir
 
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "c"))
     assert default_cache_dir() == tmp_path / "c" / "retarget"

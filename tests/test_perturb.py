@@ -1,4 +1,4 @@
-"""harsim.perturb: per-clip draws from the recipe and their application to a Motion."""
+"""harsim.motion.perturb: per-clip draws from the recipe and their application to a Motion."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harsim import perturb as P
-from harsim import variation as V
-from harsim.body import FACTORS, Body, BodyShape
-from harsim.trajectory import Motion
-from harsim.recipe import Camera, Perturb, Range, RecipeError, Subjects, load_recipe
+from harsim.motion import perturb as P
+from harsim.datasets import variation as V
+from harsim.world.body import FACTORS, Body, BodyShape
+from harsim.motion.trajectory import Motion
+from harsim.datasets.recipe import Camera, Perturb, Range, RecipeError, Subjects, load_recipe
 
 ROOT = Path(__file__).resolve().parent.parent
 FPS = 30.0
@@ -267,7 +267,7 @@ def test_style_noise_is_smooth_bounded_and_seeded(body):
 
 # --------------------------------------------------------------------------- placement, camera
 def test_placement_and_camera(body):
-    from harsim.camera import CameraPose
+    from harsim.world.camera import CameraPose
 
     mo = _wave(body)
     for seed in range(5):

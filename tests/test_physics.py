@@ -1,4 +1,4 @@
-"""harsim.physics: PD tracking in MuJoCo, the root harness, pushes and falls."""
+"""harsim.motion.physics: PD tracking in MuJoCo, the root harness, pushes and falls."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from harsim import physics as ph
-from harsim.body import Body, BodyShape
-from harsim.trajectory import Motion
+from harsim.motion import physics as ph
+from harsim.world.body import Body, BodyShape
+from harsim.motion.trajectory import Motion
 
 FPS = 30.0
 
@@ -214,7 +214,7 @@ def test_place_furniture_moves_the_pieces_and_removes_the_rest():
 
     import mujoco
 
-    from harsim.body import build_model
+    from harsim.world.body import build_model
 
     m = copy.copy(build_model(BodyShape(), scene=True))
     ph.place_furniture(m, {"chair": (1.0, 2.0, 90.0)})
@@ -241,7 +241,7 @@ def test_place_furniture_moves_the_pieces_and_removes_the_rest():
 
 
 def test_a_seated_person_is_carried_by_the_chair_of_a_layout():
-    from harsim import motions
+    from harsim.motion import motions
 
     body = Body()
     seated = motions.play("drinking-water-sitting", body, 2.0, np.random.default_rng(0), variation=0.0)

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from harsim.agents import load_agent, main_evaluate_agent, main_train_agent, make_env
-from harsim.env import ACTIONS, ALERT, WAIT, V1Layout
-from harsim.policy import (PolicyAgent, PolicyParams, fit_policy, is_policy_file, policy_episodes,
+from harsim.agents.agents import load_agent, main_evaluate_agent, main_train_agent, make_env
+from harsim.envs.env import ACTIONS, ALERT, WAIT, V1Layout
+from harsim.agents.policy import (PolicyAgent, PolicyParams, fit_policy, is_policy_file, policy_episodes,
                            population_returns)
 
 CLASSES = ["falling", "waving with arm", "still", "sitting down", "standing up"]
@@ -111,7 +111,7 @@ def test_files_are_validated_and_kept_apart_from_tabular_ones(tmp_path):
 
 @pytest.fixture(scope="module")
 def setup():
-    from harsim.pool import scenario_pool
+    from harsim.envs.pool import scenario_pool
 
     from test_agents import small_model_path
 

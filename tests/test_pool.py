@@ -1,12 +1,12 @@
-"""harsim.seeds and harsim.pool: seed splits, the on-disk scenario pool (cache folders: test_paths.py)."""
+"""harsim.envs.seeds and harsim.envs.pool: seed splits, the on-disk scenario pool (cache folders: test_paths.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from harsim import pool, seeds
-from harsim.scenario import Transitions, draw_scenario, simulate
+from harsim.envs import pool, seeds
+from harsim.envs.scenario import Transitions, draw_scenario, simulate
 
 
 def test_splits_are_disjoint_and_checked():

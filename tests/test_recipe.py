@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from gen_support import fake_cad60
-from harsim.recipe import Range, Recipe, RecipeError, load_recipe, parse_recipe
+from harsim.datasets.recipe import Range, Recipe, RecipeError, load_recipe, parse_recipe
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 
@@ -178,9 +178,9 @@ class _FakeKinectConfig:
 
 
 def test_sensor_keys_checked_against_kinect_config(monkeypatch):
-    fake = types.ModuleType("harsim.sensor")
+    fake = types.ModuleType("harsim.sensing.sensor")
     fake.KinectConfig = _FakeKinectConfig
-    monkeypatch.setitem(sys.modules, "harsim.sensor", fake)
+    monkeypatch.setitem(sys.modules, "harsim.sensing.sensor", fake)
     r = parse_recipe(minimal(sensor={"noise": 0.5, "latency_frames": 3, "drops": False}))
     assert r.sensor.config_kwargs() == {"noise": 0.5, "drops": False, "latency_frames": 3}
     assert parse_recipe(r.to_dict()) == r
@@ -198,10 +198,10 @@ def test_sensor_keys_checked_against_kinect_config(monkeypatch):
 
 
 def test_sensor_extra_keys_need_the_sensor_module(monkeypatch):
-    monkeypatch.setitem(sys.modules, "harsim.sensor", None)  # import fails
+    monkeypatch.setitem(sys.modules, "harsim.sensing.sensor", None)  # import fails
     assert parse_recipe(minimal(sensor={"noise": 0.0})).sensor.noise == 0.0
     with pytest.raises(RecipeError, match=r"sensor\.p_drop: cannot check this sensor option: "
-                                          r"harsim\.sensor\.KinectConfig is not importable"):
+                                          r"harsim\.sensing\.sensor\.KinectConfig is not importable"):
         parse_recipe(minimal(sensor={"p_drop": 0.1}))
 
 

@@ -1,4 +1,4 @@
-"""harsim.render: previews from the Kinect camera, the skeleton overlay, depth, video/PNG output, the CLI.
+"""harsim.envs.render: previews from the Kinect camera, the skeleton overlay, depth, video/PNG output, the CLI.
 
 Tests that need an OpenGL context (MuJoCo offscreen rendering) are skipped with
 the reason when none can be made (headless: run with MUJOCO_GL=egl or osmesa).
@@ -14,11 +14,12 @@ import cv2
 import numpy as np
 import pytest
 
-from harsim import dataset, render
-from harsim.body import Body, BodyShape
-from harsim.recipe import load_recipe
-from harsim.render import Renderer, RenderError, write_video
-from harsim.camera import CameraPose
+from harsim.datasets import dataset
+from harsim.envs import render
+from harsim.world.body import Body, BodyShape
+from harsim.datasets.recipe import load_recipe
+from harsim.envs.render import Renderer, RenderError, write_video
+from harsim.world.camera import CameraPose
 from recognizer.skeleton import BONES, J, N_JOINTS, Sequence
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -44,7 +45,7 @@ def gl():
 @pytest.fixture(scope="module")
 def clip():
     """The smoke recipe's waving clip: (motion, body, camera, sequence) from simulate_clip."""
-    from harsim.synth import simulate_clip
+    from harsim.datasets.synth import simulate_clip
 
     recipe = load_recipe(SMOKE)
     job = next(j for j in render._jobs(recipe) if j.sequence_id == WAVE_ID)
@@ -81,7 +82,7 @@ def test_set_camera_puts_the_mujoco_camera_at_the_pose(cam):
 
 
 def test_renderer_is_lazy_and_leaves_the_cached_model_alone():
-    from harsim.body import build_model
+    from harsim.world.body import build_model
 
     shared = build_model(BodyShape(), scene=True)
     samples = shared.vis.quality.offsamples
@@ -250,7 +251,7 @@ def test_write_video_errors(tmp_path):
 
 # --------------------------------------------------------------------------- synth and CLI
 def test_simulate_clip_is_synthesize_clip(clip):
-    from harsim.synth import synthesize_clip
+    from harsim.datasets.synth import synthesize_clip
 
     recipe = load_recipe(SMOKE)
     job = next(j for j in render._jobs(recipe) if j.sequence_id == WAVE_ID)
@@ -259,7 +260,7 @@ def test_simulate_clip_is_synthesize_clip(clip):
     ids = dict(id=job.sequence_id, subject=job.subject, source=job.source, seed=job.seed)
     seq2 = Sequence(positions=seq2.positions, confidence=seq2.confidence, fps=seq2.fps, labels=seq2.labels,
                     meta={**seq2.meta, **ids})
-    seq.meta.update(ids)                           # as harsim.generate.run_job does
+    seq.meta.update(ids)                           # as harsim.datasets.generate.run_job does
     assert dataset.part_bytes(seq) == dataset.part_bytes(seq2)
     assert motion.qpos.shape[0] == seq.n_frames
     np.testing.assert_allclose(camera.world_to_sensor(body.joints_batch(motion.qpos))[:, J["TORSO"]],

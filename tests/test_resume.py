@@ -26,9 +26,9 @@ import numpy as np
 import pytest
 
 import gen_support
-from harsim import dataset as D
-from harsim.generate import generate, plan_jobs
-from harsim.recipe import load_recipe
+from harsim.datasets import dataset as D
+from harsim.datasets.generate import generate, plan_jobs
+from harsim.datasets.recipe import load_recipe
 
 TESTS = Path(__file__).resolve().parent
 SMOKE = TESTS.parent / "datasets" / "smoke.toml"
@@ -51,7 +51,7 @@ def hook(owner, name):
 
 import pyarrow.parquet as pq
 hook(os, "fsync"); hook(os, "replace"); hook(pq.ParquetWriter, "write_table")
-from harsim.generate import main_generate
+from harsim.datasets.generate import main_generate
 print("ready", flush=True)
 status = main_generate(sys.argv[3:])
 print(json.dumps(counts), flush=True)
@@ -314,7 +314,7 @@ FUZZ_UNVERIFIED = r"""
 import json, sys
 from pathlib import Path
 import numpy as np
-from harsim import dataset as D
+from harsim.datasets import dataset as D
 folder = Path(sys.argv[1]); path = folder / "frames.parquet"
 original = path.read_bytes()
 rng = np.random.default_rng(3)

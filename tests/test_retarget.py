@@ -1,4 +1,4 @@
-"""harsim.retarget: shape fit, camera estimate, numba inverse kinematics, cache, CAD-60 replay."""
+"""harsim.motion.retarget: shape fit, camera estimate, numba inverse kinematics, cache, CAD-60 replay."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from harsim import retarget as rt
-from harsim.body import Body, BodyShape
-from harsim.camera import CameraPose
+from harsim.motion import retarget as rt
+from harsim.world.body import Body, BodyShape
+from harsim.world.camera import CameraPose
 from recognizer.cad60 import LOCATIONS, read_dataset
 from recognizer.skeleton import BONES, JOINTS, J, N_JOINTS, Sequence
 
@@ -72,7 +72,7 @@ def test_analytic_jacobian_matches_mj_jacsite(shape):
 def test_kernel_integration_matches_mj_integratepos(body):
     import mujoco
 
-    from harsim import _ik_kernels
+    from harsim.motion import _ik_kernels
 
     tree = rt.IKTree(body)
     rng = np.random.default_rng(1)
@@ -91,7 +91,7 @@ def test_kernel_integration_matches_mj_integratepos(body):
 
 def test_seed_pose_recovers_limb_angles(body):
     """The closed-form start reproduces the swing/lift/bend of every limb and the neck's bend/side."""
-    from harsim import _ik_kernels
+    from harsim.motion import _ik_kernels
 
     tree = rt.IKTree(body)
     rng = np.random.default_rng(2)

@@ -1,4 +1,4 @@
-"""harsim.robustness: factor functions, identical jobs across levels, a small end-to-end run."""
+"""harsim.studies.robustness: factor functions, identical jobs across levels, a small end-to-end run."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harsim import robustness as R
-from harsim.generate import discover_sources, plan_jobs
-from harsim.motions import list_clips
-from harsim.recipe import Range, load_recipe
-from harsim.sensor import KinectConfig
+from harsim.studies import robustness as R
+from harsim.datasets.generate import discover_sources, plan_jobs
+from harsim.motion.motions import list_clips
+from harsim.datasets.recipe import Range, load_recipe
+from harsim.sensing.sensor import KinectConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 SMOKE = ROOT / "datasets" / "smoke.toml"
@@ -102,7 +102,7 @@ def test_same_jobs_and_seeds_at_every_level(smoke, factor):
 
 
 def test_noise_changes_the_stream_only_through_the_noise(smoke):
-    from harsim.synth import simulate_clip
+    from harsim.datasets.synth import simulate_clip
 
     job = plan_jobs(smoke, discover_sources(smoke))[3]
     m0, b0, cam0, s0 = simulate_clip(job, R.level_recipe(smoke, "noise", 0.0))
@@ -173,7 +173,7 @@ def test_rerun_reuses_the_cached_datasets(smoke_run):
 
 
 def test_saved_model_and_random_forest(smoke_run, smoke):
-    from harsim.dataset import read_dataset
+    from harsim.datasets.dataset import read_dataset
     from recognizer.forest import DEForestClassifier
     from recognizer.model import ActivityModel
     from recognizer.selection import SelectionConfig
@@ -218,7 +218,7 @@ def real_motion_run(tmp_path_factory):
 
 
 def test_real_motion_replays_every_recording_once(real_motion_run):
-    from harsim.dataset import read_dataset
+    from harsim.datasets.dataset import read_dataset
     from recognizer.cad60 import read_dataset as read_cad60
 
     root, folder = real_motion_run

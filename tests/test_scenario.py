@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from harsim.body import Body, BodyShape
-from harsim import motions
-from harsim.scenario import (
+from harsim.world.body import Body, BodyShape
+from harsim.motion import motions
+from harsim.envs.scenario import (
     FALLING, GETTING_UP, LOOK_ALIKES, LYING_DOWN, SEATS, SITTING_DOWN, STANDING_UP, WALKING, Furniture, Scenario,
     ScenarioCache, Segment, Transitions, catalogue, draw_scenario, simulate,
 )
@@ -353,7 +353,7 @@ def desk():
 
 def test_furniture_occludes_joints_in_the_stream(desk):
     """The desk in front of the chair hides the knees of the person at it (camera above the desk top)."""
-    from harsim.occlusion import BodyOcclusion, StaticGeoms
+    from harsim.sensing.occlusion import BodyOcclusion, StaticGeoms
 
     sc, sim = desk
     body = Body(BodyShape(**sim.sequence.meta["body_shape"]))
@@ -370,8 +370,8 @@ def test_furniture_occludes_joints_in_the_stream(desk):
 
 def test_a_chair_fall_without_planned_furniture_gets_a_chair_under_her():
     """Transitions(furniture=False): no furniture in the plan, yet sliding off a chair needs one (synth.seat_under)."""
-    from harsim import synth
-    from harsim.trajectory import Motion
+    from harsim.datasets import synth
+    from harsim.motion.trajectory import Motion
 
     cat = catalogue()
     tr = Transitions(furniture=False, fall_probability=1.0, get_up_probability=0.0,

@@ -1,4 +1,4 @@
-"""Tests of the Kinect v1 sensor model (harsim.sensor)."""
+"""Tests of the Kinect v1 sensor model (harsim.sensing.sensor)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from harsim import _sensor_kernels as K
-from harsim.camera import CameraPose
-from harsim.sensor import INFERRED, KinectConfig, KinectSensor, ray_occlusion
+from harsim.sensing import _sensor_kernels as K
+from harsim.world.camera import CameraPose
+from harsim.sensing.sensor import INFERRED, KinectConfig, KinectSensor, ray_occlusion
 from recognizer.skeleton import J, N_JOINTS
 
 LAG_BOUND = 0.005  # m, steady state of a 0.75 m/s ramp with the SDK defaults
@@ -107,7 +107,7 @@ def test_from_mujoco_camera_matches_mujoco_convention():
 RENDER_SCRIPT = textwrap.dedent("""
     import json, sys, numpy as np, mujoco
     sys.path.insert(0, sys.argv[1])
-    from harsim.camera import CameraPose
+    from harsim.world.camera import CameraPose
     xml = '''<mujoco><visual><headlight ambient="1 1 1" diffuse="0 0 0" specular="0 0 0"/></visual>
     <worldbody>
       <camera name="kinect" pos="0.3 -2.5 1.2" xyaxes="0.98 0.2 0 -0.02 0.1 0.99" fovy="43"/>

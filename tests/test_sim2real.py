@@ -11,8 +11,8 @@ import json
 import numpy as np
 import pytest
 
-from harsim.recipe import load_recipe, parse_recipe
-from harsim.sim2real import (body_frame, check_recipe, discriminator, macro_recall, main_sim2real, motion_gap,
+from harsim.datasets.recipe import load_recipe, parse_recipe
+from harsim.studies.sim2real import (body_frame, check_recipe, discriminator, macro_recall, main_sim2real, motion_gap,
                              ratio, run_sim2real, sequence_labels, split_real)
 from recognizer.cad60 import ACTIVITIES, write_dataset
 from synthetic import make_dataset

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import harsim.stream_model as sm  # before any numba parallel kernel (harsim checks the threading layer)
+import harsim.envs.stream_model as sm  # before any numba parallel kernel (harsim checks the threading layer)
 
 from recognizer.forest import DEForestClassifier
 from recognizer.model import ActivityModel
@@ -204,7 +204,7 @@ def test_stream_model_save_load(steady_model, tmp_path):
         ActivityModel(dataclasses.replace(causal_config(), approach=1), stream=StreamConfig())
 
 
-# --- harsim.stream_model ---------------------------------------------------------------
+# --- harsim.envs.stream_model ---------------------------------------------------------------
 
 def test_train_stream_model_classes_from_data_and_scores():
     train = [_labelled_stream(s, acts=("wave", "stir", "drink")) for s in (0, 7)]

@@ -2,7 +2,7 @@
 
 Read from the sources with `ast` (every import statement, also inside functions,
 plus ``importlib.import_module("...")`` calls and ``"package.module:function"``
-strings, the names that `harsim.generate` and the CLI load), so a cycle hidden
+strings, the names that `harsim.datasets.generate` and the CLI load), so a cycle hidden
 behind a function-local or a string import is found too.
 """
 
@@ -121,7 +121,7 @@ def test_no_import_cycles_even_through_function_local_or_string_imports():
 
 def test_the_checker_finds_a_cycle():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
-    assert _SPEC.match("harsim.synth:synthesize_clip").group(1) == "harsim.synth"
+    assert _SPEC.match("harsim.datasets.synth:synthesize_clip").group(1) == "harsim.datasets.synth"
 
 
 def test_no_private_name_crosses_a_module():
@@ -140,3 +140,40 @@ def test_no_private_name_crosses_a_module():
             elif alias and full == target and alias.startswith("_") and not alias.startswith("__"):
                 bad.append(f"{name}:{line} imports the private name {target}.{alias}")
     assert not bad, "\n".join(bad)
+
+
+#: harsim's folders in data-flow order: each imports only the folders before it (and itself).
+LAYERS = ("world", "motion", "sensing", "datasets", "envs", "agents", "studies")
+#: modules any folder may import
+SHARED = {"harsim.paths", "harsim.checks"}
+
+
+def _layer(module: str) -> int | None:
+    parts = module.split(".")
+    return LAYERS.index(parts[1]) if len(parts) > 2 and parts[0] == "harsim" and parts[1] in LAYERS else None
+
+
+def test_each_harsim_folder_imports_only_the_folders_before_it():
+    mods = _modules()
+    graph = _graph(mods)
+    bad = []
+    for name, deps in sorted(graph.items()):
+        mine = _layer(name)
+        if mine is None:
+            continue
+        for dep in sorted(deps):
+            if dep.startswith("recognizer") or dep in SHARED:
+                continue
+            theirs = _layer(dep)
+            if theirs is None or theirs > mine:
+                bad.append(f"{name} -> {dep}")
+    assert not bad, "imports against the data flow (see LAYERS):\n" + "\n".join(bad)
+    # the check sees the real edges across folders (it is not vacuous)
+    assert "harsim.motion.physics" in graph["harsim.envs.scenario"]
+    assert "harsim.world.body" in graph["harsim.motion.motions"]
+
+
+def test_every_harsim_module_lives_in_a_folder():
+    top = sorted(m for m in _modules() if m.count(".") == 1 and m.startswith("harsim.")
+                 and m.split(".")[1] not in LAYERS)
+    assert top == ["harsim.__main__", "harsim.checks", "harsim.cli", "harsim.paths"], top

@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harsim import demo
-from harsim.augment import variants
-from harsim.dataset import read_dataset
-from harsim.generate import discover_sources, generate, plan_jobs
-from harsim.motions import list_clips
-from harsim.recipe import load_recipe, parse_recipe
-from harsim.synth import synthesize_clip
+from harsim.studies import demo
+from harsim.datasets.augment import variants
+from harsim.datasets.dataset import read_dataset
+from harsim.datasets.generate import discover_sources, generate, plan_jobs
+from harsim.motion.motions import list_clips
+from harsim.datasets.recipe import load_recipe, parse_recipe
+from harsim.datasets.synth import synthesize_clip
 from recognizer.skeleton import J
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,8 +66,8 @@ def _sha(path):
 def test_dataset_identical_whatever_the_workers(smoke, tmp_path):
     recipe = parse_recipe({**smoke.to_dict(), "sources": {"builtin": True, "activities":
                            ["drinking water", "walking", "falling", "sitting down"]}})
-    m1 = generate(recipe, tmp_path / "w1", "harsim.synth:synthesize_clip", workers=1, progress=False)
-    m2 = generate(recipe, tmp_path / "w2", "harsim.synth:synthesize_clip", workers=2, progress=False)
+    m1 = generate(recipe, tmp_path / "w1", "harsim.datasets.synth:synthesize_clip", workers=1, progress=False)
+    m2 = generate(recipe, tmp_path / "w2", "harsim.datasets.synth:synthesize_clip", workers=2, progress=False)
     assert m1["counts"]["failures"] == 0 and m1["counts"]["sequences"] == 8
     assert _sha(tmp_path / "w1" / "frames.parquet") == _sha(tmp_path / "w2" / "frames.parquet")
     assert _sha(tmp_path / "w1" / "manifest.json") == _sha(tmp_path / "w2" / "manifest.json")
@@ -119,7 +119,7 @@ def test_clip_furniture_is_placed_where_the_person_is_and_occludes():
     hide joints in the ray casts (the hips behind the desk), and the motion itself is unchanged."""
     import dataclasses
 
-    from harsim.synth import simulate_clip
+    from harsim.datasets.synth import simulate_clip
 
     base = load_recipe(ROOT / "datasets" / "sim2real.toml")
     off = dataclasses.replace(base, clips=dataclasses.replace(base.clips, furniture=False))

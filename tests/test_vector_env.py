@@ -1,4 +1,4 @@
-"""Native vector envs (harsim.vector_env): the default of make_vec, equal to N single envs, autoreset modes,
+"""Native vector envs (harsim.envs.vector_env): the default of make_vec, equal to N single envs, autoreset modes,
 and the async (fork) vector env after kernels ran in the parent."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import harsim  # noqa: F401 - registers the envs, selects the fork-safe numba layer
-from harsim.envs_registry import ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID
-from harsim.scenario import Transitions
-from harsim.vector_env import ActivityStreamVectorEnv, AssistiveRobotVectorEnv, pool_cache
+from harsim.envs.registry import ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID
+from harsim.envs.scenario import Transitions
+from harsim.envs.vector_env import ActivityStreamVectorEnv, AssistiveRobotVectorEnv, pool_cache
 
 IDS = (ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID)
 # gym.make of a v0 id warns that v1 exists: not what these tests look at
@@ -173,7 +173,7 @@ def test_async_fork_after_kernels_in_the_parent(cache):
     """make_vec(id, 2, "async") with no extra argument after check_env, a simulation and a forest fit here."""
     import multiprocessing
 
-    from harsim.scenario import draw_scenario, simulate
+    from harsim.envs.scenario import draw_scenario, simulate
     from recognizer.forest import DEForestClassifier
 
     if multiprocessing.get_start_method(allow_none=False) != "fork":

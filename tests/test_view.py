@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harsim.view import _change_events, confidence_colors, main_view
+from harsim.studies.view import _change_events, confidence_colors, main_view
 from recognizer.stream import Track
 from tests.synthetic import make_sequence, write_cad60_like
 
@@ -39,8 +39,8 @@ def _print(exe, path) -> str:
 
 def test_record_holds_skeleton_answers_shares_and_alarms(tmp_path):
     exe = _rerun_cli()
-    from harsim.stream_eval import FallEvent
-    from harsim.view import record
+    from harsim.studies.stream_eval import FallEvent
+    from harsim.studies.view import record
 
     seq = make_sequence("wave", "s1", seed=0, n_frames=90)
     seq.labels[45:] = "still"

@@ -1,0 +1,1 @@
+"""Agents that react to the recognised activities: oracle, reactive, tabular, policy search, stable-baselines3."""

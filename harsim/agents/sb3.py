@@ -1,0 +1,260 @@
+"""stable-baselines3 agents on ``harsim/AssistiveRobot-v1`` (the optional extra ``rl``).
+
+``pip install -e '.[rl]'`` brings stable-baselines3 and a CPU torch; nothing
+else in harsim imports this module, so the rest works (and tests) without it.
+
+`train_sb3` trains PPO or DQN (``MlpPolicy``) on
+`harsim.envs.env.AssistiveRobotV1Env` over a pool of training scenarios, by
+default behind `harsim.envs.wrappers.DecisionPoints` (one step per recognizer
+answer). The budget counts 30 Hz frames whatever the wrapper (`FrameBudget`
+reads the wrapper's ``info["frames"]``). `load_sb3` gives an `SB3Agent` for
+`harsim.agents.agents.evaluate_agent`; at evaluation the agent acts at the same
+decision points it was trained on and waits in between.
+
+Files: the policy is SB3's ``.zip`` (``model.save``) and a small JSON beside it
+(``<file>.json``: algorithm, classes, decision points, frames trained). **An
+SB3 .zip holds pickled Python objects (cloudpickle) that are unpickled on
+load: load only agent files you trust.** The project's own formats (.npz
+models and agents) are read with ``allow_pickle=False``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from recognizer.files import atomic_write_json
+from recognizer.validate import ModelFileError, ModelFileNotFoundError, read_json_file
+
+from harsim.envs.env import ACTIONS, WAIT, AssistiveRobotV1Env, ObservationView, V1Layout
+
+__all__ = ["SB3Agent", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE", "META_FORMAT",
+           "sb3_meta_path", "sb3_zip_path"]
+
+ALGOS = ("ppo", "dqn")
+META_FORMAT = 1
+
+
+def require_sb3():
+    """The stable_baselines3 module, or ImportError saying how to install the extra."""
+    try:
+        import stable_baselines3  # optional extra: rl
+    except ImportError as exc:
+        raise ImportError("stable-baselines3 is not installed: pip install -e '.[rl]' (the optional extra "
+                          f"'rl': stable-baselines3 with a CPU torch) ({exc})") from None
+    return stable_baselines3
+
+
+def sb3_meta_path(path: Path) -> Path:
+    """The JSON description written beside an SB3 agent file (``agent.zip.json``)."""
+    return path.with_name(path.name + ".json")
+
+
+def sb3_zip_path(path) -> Path:
+    """The file SB3 writes for ``path`` (it appends ``.zip`` when missing)."""
+    p = Path(path)
+    return p if p.suffix == ".zip" else p.with_name(p.name + ".zip")
+
+
+class SB3Agent:
+    """A trained SB3 policy as a harsim agent (``reset`` / ``act(obs, info)``)."""
+
+    name = "sb3"
+
+    def __init__(self, model, classes, *, decision_points: bool = True, algo: str = "ppo",
+                 max_wait_s: float | None = None, fps: float = 30.0):
+        self.model, self.classes = model, [str(c) for c in classes]
+        self.decision_points, self.algo = bool(decision_points), str(algo)
+        self.max_wait_s = max_wait_s
+        self._limit = math.inf if max_wait_s is None else float(max_wait_s) * fps
+        self._view = ObservationView(len(self.classes))
+        self._waited = 0
+
+    def reset(self) -> None:
+        self._view.reset()
+        self._waited = 0
+
+    def act(self, obs, info=None) -> int:
+        """The policy's action at the decision points of `harsim.envs.wrappers.DecisionPoints` (the same
+        ``max_wait_s``) it was trained with, ``wait`` in between."""
+        obs = self._view.check(obs)
+        if self.decision_points:
+            self._waited += 1
+            point = self._view.decision(obs) or self._waited >= self._limit
+            if not point:
+                return 0
+            self._waited = 0
+        action, _ = self.model.predict(obs, deterministic=True)
+        return int(action)
+
+
+
+def FrameBudget(frames: int, progress: bool = False):
+    """An SB3 callback that stops training once ``frames`` 30 Hz frames were played (summed over
+    the vectorised envs; a `DecisionPoints` step counts its ``info["frames"]``, a plain step 1)."""
+    from stable_baselines3.common.callbacks import BaseCallback  # optional extra: rl
+
+    class _Budget(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.frames = 0
+            self.budget = int(frames)
+            self._bar = None
+
+        def _on_training_start(self) -> None:
+            if progress:
+                self._bar = tqdm(total=self.budget, desc="train-agent", unit="frame", file=sys.stderr)
+
+        def _on_step(self) -> bool:
+            n = sum(int(i.get("frames", 1)) for i in self.locals["infos"])
+            self.frames += n
+            if self._bar is not None:
+                self._bar.update(n)
+            return self.frames < self.budget
+
+        def _on_training_end(self) -> None:
+            if self._bar is not None:
+                self._bar.close()
+
+    return _Budget()
+
+
+def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s: float, seed: int,
+              max_wait_s: float | None = None):
+    from harsim.envs.wrappers import DecisionPoints  # heavy: sklearn, pandas (recognizer.model, harsim.datasets.generate)
+
+    env = AssistiveRobotV1Env(model=recognizer, duration_s=duration_s, fall_detector=fall_detector, scenarios=sims)
+    if decision_points:
+        env = DecisionPoints(env, max_wait_s=max_wait_s)
+    env.reset(seed=seed)
+    return env
+
+
+def frames_per_step(env, sims, n: int = 4) -> float:
+    """Mean 30 Hz frames per `DecisionPoints` step over the first ``n`` scenarios of the pool
+    (waiting at every decision point: the recognizer's answers do not depend on the actions)."""
+    frames = steps = 0
+    for sim in list(sims)[:n]:
+        env.reset(options={"simulated": sim})
+        done = False
+        while not done:
+            _, _, te, tr, info = env.step(WAIT)
+            frames += info["frames"]
+            steps += 1
+            done = te or tr
+    return frames / max(steps, 1)
+
+
+def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-ppo.zip", seed: int = 0,
+              fall_detector="default", decision_points: bool = True, duration_s: float = 60.0, n_envs: int = 4,
+              progress: bool = True, hyper: dict | None = None, max_wait_s: float | None = None) -> tuple[Path, int]:
+    """Train PPO or DQN for ``frames`` 30 Hz frames over the pool ``sims``; returns (file, frames used).
+
+    ``n_envs`` copies of the env (each drawing scenarios of ``sims`` from its
+    own seeded generator) step in one process (SB3's DummyVecEnv). ``hyper``
+    overrides the algorithm's keyword arguments. ``max_wait_s`` (decision points only) adds a
+    decision point after that many seconds without one (`harsim.envs.wrappers.DecisionPoints`).
+    """
+    sb3 = require_sb3()
+    from stable_baselines3.common.env_util import make_vec_env  # optional extra: rl
+
+    algo = algo.lower()
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    if frames < 1:
+        raise ValueError(f"frames must be >= 1, got {frames}")
+    import torch  # optional extra: rl
+
+    torch.set_num_threads(1)
+    if max_wait_s is not None and not decision_points:
+        raise ValueError("max_wait_s applies to decision points only")
+    venv = make_vec_env(lambda: _make_env(sims, recognizer, fall_detector, decision_points, duration_s, seed,
+                                          max_wait_s),
+                        n_envs=n_envs if algo == "ppo" else 1, seed=seed)
+    if algo == "ppo":
+        kw = dict(n_steps=256, batch_size=256, n_epochs=8, gamma=0.9 if decision_points else 0.99,
+                  learning_rate=3e-4, ent_coef=0.01, gae_lambda=0.9)
+        cls = sb3.PPO
+    else:
+        # chosen on 100 VALIDATION episodes (seeds 1,000,000-1,000,099, 278 training scenarios, 500k
+        # frames): mean return 1.894 / 2.047 (training seeds 0 / 1) against 1.325 for the earlier
+        # lr 5e-4, gamma 0.9, 100k buffer, 500 warm-up steps, target every 500, eps 0.5 -> 0.05, one
+        # gradient step; lr 1e-3 + [128, 128] 0.702, gamma 0.9 + 4 gradient steps 1.185, lr 1e-4 +
+        # [256, 256] 1.662 (reactive 2.208, oracle 2.960 on the same episodes)
+        kw = dict(learning_rate=2e-4, buffer_size=200_000, learning_starts=2000, batch_size=64,
+                  gamma=0.7 if decision_points else 0.99, train_freq=1, gradient_steps=2,
+                  target_update_interval=250, exploration_fraction=0.3, exploration_final_eps=0.01)
+        cls = sb3.DQN
+    kw.update(hyper or {})
+    model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **kw)
+    budget = FrameBudget(frames, progress=progress)
+    # total_timesteps (which DQN's exploration schedule is relative to) is the expected number of
+    # steps in the frame budget; the budget callback stops training at the frame budget itself
+    fps_step = frames_per_step(venv.envs[0], sims) if decision_points else 1.0
+    model.learn(total_timesteps=int(frames / fps_step * 1.5) + 1000, callback=budget)
+    path = sb3_zip_path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    env0 = venv.envs[0].unwrapped
+    meta = {"format": META_FORMAT, "algo": algo, "classes": [str(c) for c in env0.classes],
+            "decision_points": bool(decision_points), "max_wait_s": max_wait_s, "frames": int(budget.frames), "seed": int(seed),
+            "scenarios": len(sims), "env": "harsim/AssistiveRobot-v1", "hyper": {k: v for k, v in kw.items()}}
+    atomic_write_json(sb3_meta_path(path), meta)
+    venv.close()
+    return path, int(budget.frames)
+
+
+#: The one-line notice `load_sb3` prints to stderr before stable-baselines3 unpickles a file.
+PICKLE_NOTICE = ("harsim: {path} is a stable-baselines3 file: it holds pickled Python objects that are "
+                 "unpickled now; load only agent files you trust")
+
+
+def load_sb3(path, *, notice: bool = True) -> SB3Agent:
+    """An `SB3Agent` from ``train_sb3``'s files.
+
+    **The .zip is unpickled by stable-baselines3 (cloudpickle): load only files you trust.**
+    Unpickling can run arbitrary code, so no validation of the .zip makes a hostile file safe;
+    this path is kept apart from the project's own formats (.npz, read without pickle by
+    `recognizer.validate`). With ``notice`` (the default) one line saying so goes to stderr
+    before the unpickling. The JSON description beside it is validated first; a missing or bad
+    file raises `recognizer.ModelFileError` (a ValueError) naming it.
+    """
+    sb3 = require_sb3()
+    path = sb3_zip_path(path)
+    meta_path = sb3_meta_path(path)
+    if not path.is_file():
+        raise ModelFileNotFoundError(path, "no such SB3 agent file")
+    meta = read_json_file(meta_path, what="SB3 agent description")
+    if not isinstance(meta, dict) or meta.get("format") != META_FORMAT or meta.get("algo") not in ALGOS:
+        raise ModelFileError(meta_path, f"not a harsim SB3 agent description (format {META_FORMAT}, "
+                                        f"algo one of {ALGOS})")
+    classes = meta.get("classes")
+    if not (isinstance(classes, list) and classes and all(isinstance(c, str) for c in classes)
+            and len(set(classes)) == len(classes)):
+        raise ModelFileError(meta_path, "classes must be a non-empty list of distinct class names")
+    if not isinstance(meta.get("decision_points"), bool):
+        raise ModelFileError(meta_path, "decision_points must be true or false")
+    wait = meta.get("max_wait_s")
+    if wait is not None and (isinstance(wait, bool) or not isinstance(wait, (int, float))
+                             or not (math.isfinite(wait) and 0 < wait <= 3600)):
+        raise ModelFileError(meta_path, f"max_wait_s must be null or a number of seconds in (0, 3600], got {wait!r}")
+    if notice:
+        print(PICKLE_NOTICE.format(path=path), file=sys.stderr)
+    cls = sb3.PPO if meta["algo"] == "ppo" else sb3.DQN
+    try:
+        model = cls.load(path, device="cpu")
+    except Exception as exc:  # noqa: BLE001 - SB3 raises many kinds on a bad zip
+        text = " ".join(str(exc).split())[:160]
+        raise ModelFileError(path, f"cannot load the {meta['algo']} policy ({type(exc).__name__}: {text})") from None
+    n = len(classes)
+    if getattr(model.observation_space, "shape", None) != (V1Layout(n).size,):
+        raise ModelFileError(path, f"policy observation shape {getattr(model.observation_space, 'shape', None)} "
+                                   f"does not fit {n} classes")
+    if getattr(model.action_space, "n", None) != len(ACTIONS):
+        raise ModelFileError(path, f"policy action space {model.action_space} is not the {len(ACTIONS)} actions "
+                                   f"of AssistiveRobot-v1")
+    return SB3Agent(model, classes, decision_points=meta["decision_points"], algo=meta["algo"],
+                    max_wait_s=None if wait is None else float(wait))

@@ -1,0 +1,1340 @@
+"""Scenarios: one person performs a labelled sequence of activities with natural transitions.
+
+A `Scenario` is the plan: segments (activity, clip, first and end frame, place)
+at 30 Hz, the places of the room the person uses (world xy, the Kinect at the
+origin looking along +x, as in `harsim.motion.perturb`), the furniture (`Furniture`:
+a chair or a couch at the seat, a table where it is used) and a seed.
+`draw_scenario` draws a plausible plan; `simulate` performs it with the same
+clips, perturbations, physics and sensor model as the datasets (`harsim.datasets.synth`)
+and returns the Kinect `Sequence` with per-frame labels, the humanoid's qpos
+and the camera. `ScenarioCache` keeps simulated scenarios (LRU in memory,
+optionally on disk under `scenario_cache_dir`) so that repeated environment
+resets are cheap.
+
+Ordering rules (`draw_scenario`)
+--------------------------------
+* The person starts standing at a place, or (``walk_in_probability``) walks
+  in from outside the field of view to the first place.
+* ``walking`` always moves the person from one place to another (straight,
+  the built-in ``walking`` clip); the places are drawn in the Kinect's view
+  (1.8 - 3.4 m away, the whole body inside the horizontal field of view),
+  at least 0.9 m apart.
+* Seated activities (clips with ``posture = "sitting"``) only happen between
+  ``sitting down`` and ``standing up``, at the seat place; when the person is
+  elsewhere, a walk to the seat comes first. A seated run holds
+  ``seated_run`` activities (1-2 by default). ``lying down`` (onto the couch)
+  also starts standing at the seat place; the person lies there for
+  ``segment_s`` and then stands up, or stays to the end of the stream.
+* A fall (with ``fall_probability``; its type is the clip, drawn among the
+  fall clips by ``clip_weights``: forward, backward, sideways, a faint, or
+  sliding off a chair) starts standing, or for ``falling-from-chair`` seated
+  on the chair (a seated run that ends in the fall instead of standing up).
+  A standing fall happens at a place no furniture serves when there is one
+  (the person walks to the one farthest from the furniture first). Physics takes over
+  (`harsim.motion.physics.simulate_fall`) and every frame of the fall and of lying on
+  the floor is labelled ``falling``. Then either (``get_up_probability``)
+  after 2-4 s on the floor (``fall_lying_s``) a ``getting up`` segment (the
+  kinematic ``getting-up`` clip, blended from wherever physics left the body)
+  and more activities follow (the fall starts at ``fall_at`` of the stream),
+  or the person lies still until the end (``fall_s``: 7-10 s in all, up to
+  3.5 s more when the walk away from the furniture was not needed; so that
+  an unanswered fall can time out in `harsim.envs.env`).
+* No activity follows itself (an only choice goes on instead); looping
+  activities last ``segment_s`` (4-10 s), one-shot clips (sitting down,
+  standing up, getting up) their authored length at a drawn speed.
+* `LOOK_ALIKES` (lying down on the couch, sitting down, among whose clips is
+  ``sitting-down-hard``, picking up an object, tying a shoe, jumping) are
+  ordinary activities; ``Transitions(weights={a: w for a in LOOK_ALIKES})``
+  makes them common (``clip_weights`` favours a clip, e.g. the hard sit).
+
+Listing ``activities`` restricts what may be chosen; sitting down and standing
+up are added whenever a seated activity is allowed (they are how one gets
+there; standing up also for lying down), and dropped when none is. Without
+``walking`` there is one place, which is also the seat; without any standing
+activity, ``still`` fills the time before a fall.
+
+Furniture (``Transitions(furniture=True)``, the default)
+--------------------------------------------------------
+The seat is a chair or a couch, drawn by the weights of what the plan may do
+on each (chair: drinking water, working on computer; couch: relaxing,
+talking, phoning, lying down); seated activities use the clips made for that
+seat (sitting down and standing up serve both). It stands so that its
+sitting spot is 0.33 m behind the seat place (where sitting down starts),
+facing the camera within +-35 deg. A desk (the table, 0.7 m in front of the
+chair, as in models/scene.xml) comes with a chair when working on computer is
+possible; otherwise clips performed at a table (cooking) happen only at a
+table place of their own, the person facing the table and the camera (+-30
+deg). Places the furniture does not serve keep 0.35 m from it. Pieces the
+stream never uses are left out. ``furniture=False`` plans none: the person
+sits on an invisible seat and falls on the bare floor (`SIM_VERSION` 1).
+Walks go straight and may cross furniture (kinematics does not collide).
+
+Simulation (`simulate`)
+-----------------------
+One body (drawn from the recipe's ``[subjects]``) and one camera and
+handedness (one `harsim.motion.perturb.Perturbation` drawn for the scenario) for the
+whole stream. Per segment a `Perturbation` is drawn as for a dataset clip
+(speed, time warp, amplitude, style noise, heading); its placement is replaced
+by continuity: `harsim.motion.motions.play` -> `harsim.motion.perturb.apply` (``place=False``)
+-> a rigid move: a clip made for a piece of furniture the plan has (seat
+clips, table clips) is put in that piece's frame (`Furniture.anchor`: the
+sitting spot, the standing spot at the table); otherwise the clip starts where
+the last one ended (position exactly, heading facing the camera plus the
+drawn heading, or the previous heading for seated activities and falls, or
+toward the destination for walks, or for getting up along the body left on
+the floor) -> an offset blend: the difference between the previous clip's
+last pose and this clip's first pose (hinges, root height, root orientation)
+decays to zero with a minimum-jerk profile over 0.4 s, longer when a joint has
+far to go (at 0.8 m/s on average, at most 1.5 s; `blend_frames`), so that the
+stream has no jump at a boundary.
+Walks are stretched (within x0.6 - x1.6) to end at their destination.
+Falls are handed over to physics as in `harsim.datasets.synth`
+(`harsim.motion.physics.simulate_fall`; ``mode="faint"`` for the faint) in the room
+with the plan's furniture and walls (`harsim.motion.physics.place_furniture`), so a
+person sliding off a chair is on the chair until she slips, and a fall may
+hit a piece; physics stops once the person has lain still for 0.5 s (the
+rest holds that pose). Then forward kinematics, occlusion by ray casts
+against the body and the plan's furniture (`harsim.sensing.occlusion.StaticGeoms`)
+and the Kinect model, as `harsim.datasets.synth.observe` does.
+
+Seat clips keep their authored seat height (sitting down and standing up are
+authored on the 0.46 m chair, so on the 0.42 m couch the pelvis is up to 4 cm
+off during them). Previews (`harsim.envs.env`, `harsim.envs.render.Renderer`) draw the
+scene's own furniture only when asked; `harsim.motion.physics.place_furniture(
+renderer.model, scenario.layout)` moves it to the plan.
+
+Drawn pushes of the recipe (``push_probability``) are not applied in
+scenarios: a push that fells the person mid-scenario would cut the plan
+short (daily-living has none).
+
+Everything is deterministic: the same scenario, recipe and noise give the same
+stream bit for bit (``rng=None`` derives the generator from ``scenario.seed``).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import os
+import threading
+from collections.abc import Mapping, Sequence as SequenceABC
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from recognizer.skeleton import Sequence
+
+from harsim.motion import motions, perturb, physics
+from harsim.datasets import synth, variation
+from harsim.motion.trajectory import Motion
+from harsim.sensing.occlusion import StaticGeoms
+from harsim.paths import cache_dir, data_path
+from harsim.datasets.recipe import Recipe, load_recipe, parse_recipe
+from harsim.world.camera import CameraPose
+
+__all__ = [
+    "resolve_recipe", "json_default",
+    "Segment", "Scenario", "Furniture", "Transitions", "SimulatedScenario", "ScenarioCache", "draw_scenario",
+    "simulate", "simulate_cached", "catalogue", "blend_frames", "DEFAULT_RECIPE", "scenario_cache_dir", "WALKING",
+    "FALLING", "SITTING_DOWN", "STANDING_UP", "LYING_DOWN", "GETTING_UP", "LOOK_ALIKES", "SEATS", "SIM_VERSION",
+]
+
+#: The settings a scenario is simulated with by default.
+DEFAULT_RECIPE = data_path("datasets/daily-living.toml")
+#: Bumped whenever `simulate` changes what it produces (invalidates disk caches).
+#: 2: furniture in the plan (physics, ray casts), more falls, getting up, look-alikes.
+SIM_VERSION = 2
+
+WALKING = "walking"
+FALLING = "falling"
+SITTING_DOWN = "sitting down"
+STANDING_UP = "standing up"
+LYING_DOWN = "lying down"
+GETTING_UP = "getting up"
+#: Everyday activities that fool fall detectors (issue 7): lying down on the couch, sitting down
+#: (hard: the ``sitting-down-hard`` clip), bending to pick something up, kneeling to tie a shoe, jumping.
+LOOK_ALIKES: tuple[str, ...] = (LYING_DOWN, SITTING_DOWN, "picking up object", "tying shoe", "jumping")
+#: The clip that carries the person between places (straight walk).
+WALK_CLIP = "walking"
+#: Furniture a person sits on (`Furniture.kind`); the table is the third piece.
+SEATS = ("chair", "couch")
+#: Seated activities done at a table in front of the chair (a desk).
+DESK_ACTIVITIES = synth.DESK_ACTIVITIES
+
+_PLACE_DISTANCE_M = (1.8, 3.4)       # from the camera, inside the Kinect's 0.8-4 m
+_PLACE_MARGIN_M = 0.5                # body half-width + slack inside the field of view
+_PLACE_SPACING_M = 0.9
+_ENTRANCE_OUTSIDE_M = 0.8            # how far outside the field of view a walk-in starts
+_FOVX = 2.0 * math.atan(640 / 480 * math.tan(math.radians(43.0) / 2.0))  # CameraPose defaults
+_FALL_LEAD_S = (0.3, 0.7)            # standing time of the fall segment before the push
+_FALL_TO_FLOOR_S = 1.8               # planned: fall segment start to the floor (lead + onset to floor)
+_SIM_STREAM = 0x5CE7A210             # derives simulate's generator from the scenario seed
+_REST_STOP_S = 0.5                   # physics stops once the fallen person has lain still this long
+_SEAT_HEADING_DEG = 35.0             # a seat faces the camera within +- this
+_TABLE_HEADING_DEG = 30.0            # the person at the (kitchen) table faces the camera within +- this
+_SEAT_FRONT_M = 0.33                 # the seat place: this far in front of the sitting spot (sitting-down's start)
+_FOOTPRINT_MARGIN_M = 0.35           # a place keeps this far from furniture it does not serve
+
+
+# --------------------------------------------------------------------------- the plan
+@dataclass(frozen=True)
+class Segment:
+    """One activity of a scenario: frames ``start`` (inclusive) to ``end`` (exclusive).
+
+    ``place`` indexes `Scenario.places`: where the activity happens, or for a
+    walk its destination.
+    """
+
+    activity: str
+    clip: str
+    start: int
+    end: int
+    place: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("start", "end", "place"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise TypeError(f"Segment.{name} must be an int, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        if not 0 <= self.start < self.end:
+            raise ValueError(f"Segment {self.activity!r}: needs 0 <= start < end, got {self.start}, {self.end}")
+
+    @property
+    def n_frames(self) -> int:
+        return self.end - self.start
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class Furniture:
+    """A piece of the room's furniture where the plan puts it.
+
+    ``kind`` is one of `harsim.motion.physics.FURNITURE_BODIES` (chair, table,
+    couch: the geometry of models/scene.xml); ``x``, ``y`` (m) and ``yaw_deg``
+    the world pose of its body frame (yaw 0 = as in the scene, where chair and
+    couch face -x); ``place`` the index of the place it serves (the seat
+    place, the table place).
+    """
+
+    kind: str
+    x: float
+    y: float
+    yaw_deg: float = 0.0
+    place: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in physics.FURNITURE_BODIES:
+            raise ValueError(f"Furniture.kind must be one of {physics.FURNITURE_BODIES}, got {self.kind!r}")
+        for name in ("x", "y", "yaw_deg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not math.isfinite(float(v)):
+                raise ValueError(f"Furniture.{name} must be a finite number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if isinstance(self.place, bool) or not isinstance(self.place, (int, np.integer)):
+            raise TypeError(f"Furniture.place must be an int, got {self.place!r}")
+        object.__setattr__(self, "place", int(self.place))
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """(x, y, yaw_deg): the layout entry `harsim.motion.physics.place_furniture` takes."""
+        return (self.x, self.y, self.yaw_deg)
+
+    def anchor(self) -> tuple[np.ndarray, float, float | None]:
+        """The clip frame of this piece: origin (x, y), yaw (rad), seat height (m) or None (`motions.FURNITURE`)."""
+        return motions.furniture_anchor_at(self.kind, self.pose)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A planned stream: contiguous segments from frame 0, the places used, the furniture, the fps and a seed.
+
+    Parameters
+    ----------
+    segments : tuple of Segment
+        Contiguous, starting at frame 0.
+    fps : float, default=30.0
+    seed : int
+        Seeds `simulate` (the body, the perturbations, the physics, the sensor).
+    places : tuple of (x, y)
+        World positions (m) of the places; the Kinect is at the origin looking along +x.
+    start_place : int
+        Where the person stands at frame 0.
+    seat : int
+        The place where the person sits (stands before sitting down).
+    furniture : tuple of Furniture, default ()
+        The pieces in the room, at most one of each kind (none: the person
+        sits on an invisible seat and falls on the bare floor, as before
+        `SIM_VERSION` 2).
+    """
+
+    segments: tuple[Segment, ...]
+    fps: float = 30.0
+    seed: int = 0
+    places: tuple[tuple[float, float], ...] = ((2.5, 0.0),)
+    start_place: int = 0
+    seat: int = 0
+    furniture: tuple[Furniture, ...] = ()
+
+    def __post_init__(self) -> None:
+        segs = tuple(s if isinstance(s, Segment) else Segment(**s) for s in self.segments)
+        if not segs:
+            raise ValueError("Scenario: needs at least one segment")
+        t = 0
+        for i, s in enumerate(segs):
+            if s.start != t:
+                raise ValueError(f"Scenario: segment {i} ({s.activity!r}) starts at frame {s.start}, expected {t}")
+            t = s.end
+        places = tuple((float(x), float(y)) for x, y in self.places)
+        for name in ("start_place", "seat"):
+            if not 0 <= getattr(self, name) < len(places):
+                raise ValueError(f"Scenario.{name}={getattr(self, name)} is not a place index (0..{len(places) - 1})")
+        for i, s in enumerate(segs):
+            if not 0 <= s.place < len(places):
+                raise ValueError(f"Scenario: segment {i} has place {s.place}, there are {len(places)} places")
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"Scenario.fps must be positive, got {self.fps!r}")
+        furn = tuple(f if isinstance(f, Furniture) else Furniture(**f) for f in self.furniture)
+        kinds = [f.kind for f in furn]
+        if len(set(kinds)) != len(kinds):
+            raise ValueError(f"Scenario.furniture: at most one piece of each kind, got {kinds}")
+        for f in furn:
+            if not 0 <= f.place < len(places):
+                raise ValueError(f"Scenario.furniture: the {f.kind} serves place {f.place}, "
+                                 f"there are {len(places)} places")
+        object.__setattr__(self, "segments", segs)
+        object.__setattr__(self, "places", places)
+        object.__setattr__(self, "furniture", furn)
+        object.__setattr__(self, "fps", float(self.fps))
+        object.__setattr__(self, "seed", int(self.seed))
+
+    @property
+    def n_frames(self) -> int:
+        return self.segments[-1].end
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_frames / self.fps
+
+    @property
+    def activities(self) -> tuple[str, ...]:
+        return tuple(s.activity for s in self.segments)
+
+    @property
+    def layout(self) -> dict[str, tuple[float, float, float]]:
+        """The furniture as a layout: kind -> (x, y, yaw_deg) (`harsim.motion.physics.place_furniture`)."""
+        return {f.kind: f.pose for f in self.furniture}
+
+    def piece(self, kind: str) -> Furniture | None:
+        """The piece of furniture of ``kind``, or None."""
+        return next((f for f in self.furniture if f.kind == kind), None)
+
+    def labels(self) -> np.ndarray:
+        """(T,) object array: the activity of each frame."""
+        return np.repeat(np.array(self.activities, dtype=object), [s.n_frames for s in self.segments])
+
+    def segment_index(self) -> np.ndarray:
+        """(T,) int array: the segment of each frame."""
+        return np.repeat(np.arange(len(self.segments)), [s.n_frames for s in self.segments])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"segments": [s.to_dict() for s in self.segments], "fps": self.fps, "seed": self.seed,
+                "places": [list(p) for p in self.places], "start_place": self.start_place, "seat": self.seat,
+                "furniture": [f.to_dict() for f in self.furniture]}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "Scenario":
+        d = dict(data)
+        d["segments"] = tuple(Segment(**s) for s in d["segments"])
+        d["places"] = tuple(tuple(p) for p in d.get("places", ((2.5, 0.0),)))
+        d["furniture"] = tuple(Furniture(**f) for f in d.get("furniture", ()))
+        return cls(**d)
+
+    @functools.cached_property
+    def key(self) -> str:
+        """Digest of the whole plan (what caches are keyed by)."""
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode("utf-8")).hexdigest()[:20]
+
+
+@dataclass(frozen=True)
+class Transitions:
+    """The knobs of `draw_scenario` (the ordering rules themselves are fixed, see the module docstring).
+
+    weights : activity -> relative chance of being chosen next (default 1;
+        `DEFAULT_WEIGHTS` for walking, sitting down, standing up, still); 0 = never chosen.
+        Raising the `LOOK_ALIKES` (e.g. ``{a: 5.0 for a in LOOK_ALIKES}``) makes them common.
+    clip_weights : clip name -> relative chance among its activity's clips (default 1), e.g.
+        ``{"sitting-down-hard": 3}`` or, over the fall clips, the mix of fall types.
+    fall_probability : chance that the scenario holds a fall.
+    get_up_probability : chance that a fall is followed by getting up (else the person lies
+        still to the end of the stream).
+    walk_in_probability : chance that the person walks in from outside the view.
+    segment_s : length range of looping activities (s), and of lying on the couch.
+    fall_s : length of a fall segment that ends the stream, fall and lying still (s).
+    fall_lying_s : time on the floor before getting up (s).
+    fall_at : where in the stream a fall followed by getting up starts (share of the duration).
+    seated_run : how many seated activities between sitting down and standing up.
+    n_places : places in the room (1 without walking).
+    walk_speed_mps : planned walking speed (walks are stretched to it, see `simulate`).
+    one_shot_speed : speed range of one-shot clips (sitting down, standing up, getting up).
+    furniture : put a chair or couch at the seat and a table where it is used (default);
+        False = the invisible seat and the bare floor of `SIM_VERSION` 1.
+    """
+
+    weights: Mapping[str, float] = field(default_factory=dict)
+    fall_probability: float = 0.5
+    walk_in_probability: float = 0.3
+    segment_s: tuple[float, float] = (4.0, 10.0)
+    fall_s: tuple[float, float] = (7.0, 10.0)
+    seated_run: tuple[int, int] = (1, 2)
+    n_places: int = 3
+    walk_speed_mps: float = 0.8
+    one_shot_speed: tuple[float, float] = (0.85, 1.15)
+    clip_weights: Mapping[str, float] = field(default_factory=dict)
+    get_up_probability: float = 0.5
+    fall_lying_s: tuple[float, float] = (2.0, 4.0)
+    fall_at: tuple[float, float] = (0.2, 0.6)
+    furniture: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("fall_probability", "walk_in_probability", "get_up_probability"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"Transitions.{name} must be in [0, 1], got {getattr(self, name)!r}")
+        for name in ("segment_s", "fall_s", "one_shot_speed", "fall_lying_s"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"Transitions.{name} must be (lo, hi) with 0 < lo <= hi, got {(lo, hi)}")
+        lo, hi = self.fall_at
+        if not 0 <= lo <= hi <= 1:
+            raise ValueError(f"Transitions.fall_at must be (lo, hi) with 0 <= lo <= hi <= 1, got {(lo, hi)}")
+        lo, hi = self.seated_run
+        if not 1 <= lo <= hi:
+            raise ValueError(f"Transitions.seated_run must be (lo, hi) with 1 <= lo <= hi, got {(lo, hi)}")
+        if self.n_places < 1 or self.walk_speed_mps <= 0:
+            raise ValueError("Transitions: n_places must be >= 1 and walk_speed_mps > 0")
+        if any(w < 0 for w in self.weights.values()):
+            raise ValueError("Transitions.weights must be >= 0")
+        if any(w < 0 for w in self.clip_weights.values()):
+            raise ValueError("Transitions.clip_weights must be >= 0")
+
+    def weight(self, activity: str) -> float:
+        return float(self.weights.get(activity, DEFAULT_WEIGHTS.get(activity, 1.0)))
+
+    def clip_weight(self, clip: str) -> float:
+        return float(self.clip_weights.get(clip, 1.0))
+
+
+#: Choice weights that differ from 1: moving about and sitting are common, standing still less so.
+DEFAULT_WEIGHTS: dict[str, float] = {WALKING: 2.0, SITTING_DOWN: 1.5, STANDING_UP: 1.0, "still": 0.5}
+
+
+@dataclass(frozen=True)
+class Catalogue:
+    """The clip library sorted by what a scenario can do with it (see `catalogue`)."""
+
+    standing: dict[str, tuple[str, ...]]   # activity -> clips performed standing in place
+    seated: dict[str, tuple[str, ...]]     # activity -> clips performed seated
+    sit_down: tuple[str, ...]
+    stand_up: tuple[str, ...]
+    walk: tuple[str, ...]
+    fall: tuple[str, ...]                  # every fall clip (the fall types)
+    get_up: tuple[str, ...] = ()           # getting up from the floor after a fall
+    lie_down: tuple[str, ...] = ()         # lying down on the couch
+    seat_fall: tuple[str, ...] = ()        # the fall clips that start seated (sliding off a chair)
+
+    @property
+    def activities(self) -> tuple[str, ...]:
+        names = set(self.standing) | set(self.seated)
+        names |= {a for a, c in ((SITTING_DOWN, self.sit_down), (STANDING_UP, self.stand_up),
+                                 (WALKING, self.walk), (FALLING, self.fall), (GETTING_UP, self.get_up),
+                                 (LYING_DOWN, self.lie_down)) if c}
+        return tuple(sorted(names))
+
+
+@functools.lru_cache(maxsize=1)
+def catalogue() -> Catalogue:
+    """Sort the built-in clips (`harsim.motion.motions.list_clips`): standing, seated, transitions, walks, falls."""
+    standing: dict[str, list[str]] = {}
+    seated: dict[str, list[str]] = {}
+    sit_down, stand_up, walk, fall, get_up, lie_down, seat_fall = [], [], [], [], [], [], []
+    for activity, names in motions.list_clips().items():
+        for name in names:
+            clip = motions.get_clip(name)
+            if clip.physics == "fall":
+                fall.append(name)
+                if clip.posture == "sitting":
+                    seat_fall.append(name)
+            elif activity == SITTING_DOWN:
+                sit_down.append(name)
+            elif activity == STANDING_UP:
+                stand_up.append(name)
+            elif activity == GETTING_UP:
+                get_up.append(name)
+            elif activity == LYING_DOWN:
+                lie_down.append(name)
+            elif activity == WALKING:
+                if name == WALK_CLIP:
+                    walk.append(name)      # walking-circle does not go from place to place
+            elif clip.posture == "sitting":
+                seated.setdefault(activity, []).append(name)
+            else:
+                standing.setdefault(activity, []).append(name)
+    return Catalogue({a: tuple(v) for a, v in standing.items()}, {a: tuple(v) for a, v in seated.items()},
+                     tuple(sit_down), tuple(stand_up), tuple(walk), tuple(fall), tuple(get_up),
+                     tuple(lie_down), tuple(seat_fall))
+
+
+def _draw_places(rng: np.random.Generator, n: int) -> list[tuple[float, float]]:
+    """``n`` places in the view, ``_PLACE_SPACING_M`` apart (restarts when stuck)."""
+    for _ in range(200):
+        places: list[tuple[float, float]] = []
+        for _ in range(300):
+            d = float(rng.uniform(*_PLACE_DISTANCE_M))
+            half = d * math.tan(_FOVX / 2.0) - _PLACE_MARGIN_M
+            y = float(rng.uniform(-half, half))
+            if all(math.dist((d, y), p) >= _PLACE_SPACING_M for p in places):
+                places.append((d, y))
+                if len(places) == n:
+                    return places
+    raise RuntimeError(f"draw_scenario: could not draw {n} places {_PLACE_SPACING_M} m apart")  # pragma: no cover
+
+
+def _draw_entrance(rng: np.random.Generator) -> tuple[float, float]:
+    """A spot outside the horizontal field of view, to one side, where a walk-in starts."""
+    d = float(rng.uniform(2.2, 3.2))
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    return d, side * (d * math.tan(_FOVX / 2.0) + _ENTRANCE_OUTSIDE_M)
+
+
+def _seed_and_rng(rng) -> tuple[int, np.random.Generator]:
+    if isinstance(rng, np.random.Generator):
+        seed = int(rng.integers(0, 2 ** 63))
+        return seed, np.random.default_rng(seed)
+    if isinstance(rng, bool) or not isinstance(rng, (int, np.integer)) or rng < 0:
+        raise TypeError(f"draw_scenario: rng must be a numpy Generator or a seed int >= 0, got {rng!r}")
+    return int(rng), np.random.default_rng(int(rng))
+
+
+# --------------------------------------------------------------------------- furniture placement
+def _piece_at_anchor(kind: str, origin, yaw: float, place: int) -> Furniture:
+    """The piece whose clip frame (`motions.furniture_anchor`) is at ``origin`` facing ``yaw`` (rad)."""
+    o0, yaw0, _ = motions.furniture_anchor(kind)
+    (bx, by), byaw = motions.furniture_body(kind)
+    turn = yaw - yaw0
+    c, s = math.cos(turn), math.sin(turn)
+    rx, ry = float(o0[0]) - bx, float(o0[1]) - by
+    x = float(origin[0]) - (c * rx - s * ry)
+    y = float(origin[1]) - (s * rx + c * ry)
+    return Furniture(kind, x, y, math.degrees(byaw + turn), place)
+
+
+def _desk_for(chair: Furniture) -> Furniture:
+    """A table in front of the chair, as models/scene.xml has them (the sitter's hands on its top)."""
+    x, y, yaw = motions.desk_pose(chair.pose)
+    return Furniture("table", x, y, yaw, chair.place)
+
+
+@functools.lru_cache(maxsize=None)
+def _footprint_local(kind: str) -> tuple[float, float, float, float]:
+    """Bounding rectangle (xmin, xmax, ymin, ymax) of a piece's geoms in its body frame (m)."""
+    g = physics.furniture_geoms({kind: (0.0, 0.0, 0.0)})
+    ext = np.einsum("gij,gj->gi", np.abs(g["mat"]), g["size"])        # half extents along x, y, z
+    lo = (g["pos"] - ext)[:, :2].min(axis=0)
+    hi = (g["pos"] + ext)[:, :2].max(axis=0)
+    return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
+
+
+def _local(f: Furniture, p) -> tuple[float, float]:
+    c, s = math.cos(math.radians(f.yaw_deg)), math.sin(math.radians(f.yaw_deg))
+    dx, dy = float(p[0]) - f.x, float(p[1]) - f.y
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def _rect_distance(f: Furniture, p) -> float:
+    """Distance from point ``p`` to the piece's footprint (0 inside)."""
+    x0, x1, y0, y1 = _footprint_local(f.kind)
+    lx, ly = _local(f, p)
+    return math.hypot(max(x0 - lx, 0.0, lx - x1), max(y0 - ly, 0.0, ly - y1))
+
+
+def _corners(f: Furniture) -> np.ndarray:
+    x0, x1, y0, y1 = _footprint_local(f.kind)
+    u = np.linspace(0.0, 1.0, 5)
+    loc = np.concatenate([np.c_[x0 + (x1 - x0) * u, np.full(5, y0)], np.c_[x0 + (x1 - x0) * u, np.full(5, y1)],
+                          np.c_[np.full(5, x0), y0 + (y1 - y0) * u], np.c_[np.full(5, x1), y0 + (y1 - y0) * u]])
+    c, s = math.cos(math.radians(f.yaw_deg)), math.sin(math.radians(f.yaw_deg))
+    return np.c_[f.x + c * loc[:, 0] - s * loc[:, 1], f.y + s * loc[:, 0] + c * loc[:, 1]]
+
+
+def _layout_ok(pieces: SequenceABC[Furniture], places: SequenceABC[tuple[float, float]], desk: bool) -> bool:
+    """Places clear of the furniture they do not serve, pieces clear of each other (a desk may abut its chair)."""
+    for f in pieces:
+        for i, p in enumerate(places):
+            if i != f.place and _rect_distance(f, p) < _FOOTPRINT_MARGIN_M:
+                return False
+        if math.hypot(f.x, f.y) < 1.2:                           # nothing right at the camera
+            return False
+    for a_i, a in enumerate(pieces):
+        for b in pieces[a_i + 1:]:
+            if desk and {a.kind, b.kind} == {"chair", "table"}:
+                continue
+            if any(_rect_distance(b, c) < 0.1 for c in _corners(a)) or \
+                    any(_rect_distance(a, c) < 0.1 for c in _corners(b)):
+                return False
+    return True
+
+
+def draw_scenario(rng, *, duration_s: float = 60.0, activities: SequenceABC[str] | None = None,
+                  transitions: Transitions | None = None, fps: float = 30.0) -> Scenario:
+    """Draw a plausible scenario (the ordering rules are in the module docstring).
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator or int
+        A seed int becomes `Scenario.seed` (``draw_scenario(7)`` is always the
+        same plan); from a Generator one seed is drawn.
+    duration_s : float, default=60
+        Length of the scenario (the last segment is cut or stretched to it).
+    activities : sequence of str, optional
+        The activities that may be chosen (default: every built-in one).
+    transitions : Transitions, optional
+        Weights, probabilities and durations (default `Transitions()`).
+    fps : float, default=30
+
+    Returns
+    -------
+    Scenario
+    """
+    seed, g = _seed_and_rng(rng)
+    tr = Transitions() if transitions is None else transitions
+    cat = catalogue()
+    known = set(cat.activities)
+    allowed = set(known if activities is None else activities)
+    unknown = sorted(allowed - known)
+    if unknown:
+        raise ValueError(f"draw_scenario: unknown activities {unknown}; known: {', '.join(sorted(known))}")
+    furn_on = bool(tr.furniture)
+
+    kinds_seen: dict[str, str] = {}
+
+    def kind_of(clip_name: str) -> str:
+        if clip_name not in kinds_seen:
+            kinds_seen[clip_name] = motions.get_clip(clip_name).furniture
+        return kinds_seen[clip_name]
+
+    seated_all = [a for a in sorted(cat.seated) if a in allowed and tr.weight(a) > 0]
+    lie_ok = bool(cat.lie_down) and LYING_DOWN in allowed and tr.weight(LYING_DOWN) > 0
+    if seated_all or lie_ok:
+        allowed |= {STANDING_UP}
+    else:
+        allowed -= {STANDING_UP}
+    if seated_all:
+        allowed |= {SITTING_DOWN}
+    else:
+        allowed -= {SITTING_DOWN}
+    if not cat.stand_up:
+        lie_ok = False
+    can_walk = WALKING in allowed and tr.weight(WALKING) > 0 and tr.n_places > 1
+    if not allowed:
+        raise ValueError("draw_scenario: no activity to choose")
+    fps = float(fps)
+    T = int(round(duration_s * fps))
+    if T < 1:
+        raise ValueError(f"draw_scenario: duration_s must give at least one frame, got {duration_s!r}")
+    sec = lambda s: max(1, int(round(s * fps)))  # noqa: E731
+    min_seg = sec(2.0)
+
+    def clip_for(options: SequenceABC[str]) -> str:
+        options = list(options)
+        return str(options[_weighted(g, [tr.clip_weight(c) for c in options])])
+
+    def one_shot(clip_name: str) -> int:
+        return sec(motions.get_clip(clip_name).duration / g.uniform(*tr.one_shot_speed))
+
+    # ---- the fall first: it fixes how much time the rest has
+    fall_clip, get_up, gu_clip = None, False, None
+    if FALLING in allowed and cat.fall and g.random() < tr.fall_probability:
+        chair_seated = [a for a in seated_all if any(kind_of(c) == "chair" for c in cat.seated[a])]
+        options = [c for c in cat.fall if c not in cat.seat_fall or
+                   (chair_seated and tr.weight(SITTING_DOWN) > 0 and (not furn_on or kind_of(c) == "chair"))]
+        if options:
+            fall_clip = clip_for(options)
+            get_up = bool(cat.get_up) and GETTING_UP in allowed and g.random() < tr.get_up_probability
+    seat_fall = fall_clip in cat.seat_fall
+
+    # ---- the seat: chair or couch, by the weights of what is done on each
+    seat_kind = None
+    if furn_on and (seated_all or lie_ok):
+        if seat_fall:
+            seat_kind = "chair"
+        else:
+            w = {k: 0.0 for k in SEATS}
+            for a in seated_all:
+                ks = {kind_of(c) for c in cat.seated[a]} & set(SEATS)
+                for k in ks:
+                    w[k] += tr.weight(a) / len(ks)
+            if lie_ok:
+                w["couch"] += tr.weight(LYING_DOWN)
+            kinds = [k for k in SEATS if w[k] > 0]
+            seat_kind = kinds[_weighted(g, [w[k] for k in kinds])] if kinds else None
+
+    def seat_clips(activity: str) -> tuple[str, ...]:
+        cs = cat.seated[activity]
+        return tuple(c for c in cs if kind_of(c) == seat_kind) if seat_kind else cs
+
+    seated_ok = [a for a in seated_all if seat_clips(a)]
+    lie_here = lie_ok and seat_kind in (None, "couch")
+    if seat_fall and not seated_ok:             # pragma: no cover - the fall options guarantee one
+        seat_fall = False
+
+    # ---- a table: a desk in front of the chair, or a kitchen table at a place of its own
+    standing_all = [a for a in sorted(cat.standing) if a in allowed and tr.weight(a) > 0]
+    cook = [a for a in standing_all if any(kind_of(c) == "table" for c in cat.standing[a])]
+    desk_ok = furn_on and seat_kind == "chair" and any(a in DESK_ACTIVITIES for a in seated_ok)
+    use_desk = desk_ok and (not cook or g.random() < 0.5)
+    if furn_on and desk_ok and not use_desk:
+        seated_ok = [a for a in seated_ok if a not in DESK_ACTIVITIES] or seated_ok
+
+    n_places = tr.n_places if can_walk else 1
+    uses_seat = bool(seated_ok or lie_here)
+    for _attempt in range(100):
+        places = _draw_places(g, n_places)
+        seat = int(g.integers(n_places))
+        table_place = None
+        if furn_on and cook and not use_desk:
+            free = [i for i in range(n_places) if not (uses_seat and i == seat)]
+            table_place = free[int(g.integers(len(free)))] if free else None
+        start_place = 0
+        walk_in = can_walk and g.random() < tr.walk_in_probability
+        if walk_in:
+            places.append(_draw_entrance(g))
+            start_place = len(places) - 1
+        pieces: dict[str, Furniture] = {}
+        if seat_kind is not None and uses_seat:
+            sx, sy = places[seat]
+            yaw = _facing_camera(np.array([sx, sy]), float(g.uniform(-_SEAT_HEADING_DEG, _SEAT_HEADING_DEG)))
+            anchor = (sx - _SEAT_FRONT_M * math.cos(yaw), sy - _SEAT_FRONT_M * math.sin(yaw))
+            pieces[seat_kind] = _piece_at_anchor(seat_kind, anchor, yaw, seat)
+            if use_desk:
+                pieces["table"] = _desk_for(pieces[seat_kind])
+        if table_place is not None:
+            tp = np.asarray(places[table_place])
+            yaw = _facing_camera(tp, float(g.uniform(-_TABLE_HEADING_DEG, _TABLE_HEADING_DEG)))
+            pieces["table"] = _piece_at_anchor("table", tp, yaw, table_place)
+        if _layout_ok(list(pieces.values()), places, use_desk):
+            break
+    else:                                       # pragma: no cover - a crowded room: go without furniture
+        pieces, table_place = {}, None
+
+    def standing_clips(activity: str, where: int) -> tuple[str, ...]:
+        cs = cat.standing[activity]
+        if not furn_on:
+            return cs
+        return tuple(c for c in cs if kind_of(c) != "table" or where == table_place)
+
+    def fillers_at(where: int) -> list[str]:
+        return [a for a in standing_all if standing_clips(a, where)] or ["still"]
+
+    def walk_frames(a: int, b: int) -> int:
+        return sec(math.dist(places[a], places[b]) / tr.walk_speed_mps)
+
+    def longest(clips: SequenceABC[str]) -> int:
+        return sec(max(motions.get_clip(c).duration for c in clips) / tr.one_shot_speed[0]) if clips else 0
+
+    stand_up_frames = longest(cat.stand_up)
+    sit_down_frames = longest(cat.sit_down)
+    lie_frames = longest(cat.lie_down)
+
+    # ---- where the fall goes
+    n_fall = n_gu = 0
+    if fall_clip is not None:
+        if get_up:
+            n_fall = sec(_FALL_TO_FLOOR_S + g.uniform(*tr.fall_lying_s))
+            gu_clip = clip_for(cat.get_up)
+            n_gu = one_shot(gu_clip)
+            if T - n_fall - n_gu < sec(6.0):
+                get_up = False
+        if not get_up:
+            n_fall = min(sec(g.uniform(*tr.fall_s)), T - sec(2.0))
+            if n_fall < sec(min(tr.fall_s[0], 6.0)):
+                fall_clip = None                    # too short a scenario for a fall
+    if fall_clip is not None and seat_fall:
+        need = sit_down_frames + min_seg + max((walk_frames(start_place, seat) if can_walk else 0), 0) + sec(2.0)
+        if (T - n_fall - n_gu) < need:
+            standing = [c for c in cat.fall if c not in cat.seat_fall]
+            fall_clip = clip_for(standing) if standing else None
+            seat_fall = False
+    if fall_clip is None:
+        get_up, n_fall, n_gu = False, 0, 0
+    if get_up:
+        t_fall = int(round(g.uniform(*tr.fall_at) * T))
+        t_fall = min(max(t_fall, sec(4.0)), T - n_fall - n_gu)
+        if T - (t_fall + n_fall + n_gu) < min_seg:
+            n_gu = T - t_fall - n_fall                # the person stands to the end
+    else:
+        t_fall = T - n_fall
+
+    # ---- fill the time around it
+    segs: list[Segment] = []
+    st = {"t": 0, "place": start_place, "posture": "standing", "prev": None, "left": 0, "pending": None}
+
+    def add(activity: str, clip: str, n: int, where: int) -> None:
+        segs.append(Segment(activity, clip, st["t"], st["t"] + n, where))
+        st["t"] += n
+        st["prev"] = activity
+
+    def extend_last(t_end: int) -> None:
+        s = segs[-1]
+        segs[-1] = Segment(s.activity, s.clip, s.start, t_end, s.place)
+        st["t"] = t_end
+
+    def looping(options: SequenceABC[str], clips_of, cap: int, t_end: int, stretch: bool = True) -> None:
+        choices = [a for a in options if a != st["prev"]]
+        n = min(sec(g.uniform(*tr.segment_s)), max(cap, 1))
+        if stretch and t_end - st["t"] - n < min_seg:
+            n = t_end - st["t"]
+        if not choices and segs and segs[-1].activity in options:  # the only choice: it goes on
+            extend_last(st["t"] + n)
+            return
+        choices = choices or list(options)
+        a = choices[_weighted(g, [tr.weight(c) for c in choices])]
+        add(a, clip_for(clips_of(a)), n, st["place"])
+
+    def fill(t_end: int, final: str) -> None:
+        """Segments up to ``t_end``, ending standing (``final="standing"``), seated or anyhow ("any")."""
+        while st["t"] < t_end:
+            t, place, posture = st["t"], st["place"], st["posture"]
+            remaining = t_end - t
+            if posture == "seated" and final == "seated":          # stays seated until the fall
+                looping(seated_ok, seat_clips, remaining, t_end)
+                continue
+            if posture in ("seated", "lying"):
+                cap = remaining - (stand_up_frames + sec(1.0) if final == "standing" else 0)
+                stand = posture == "lying" or st["left"] <= 0 or cap < min_seg
+                if stand and (final != "any" or remaining >= stand_up_frames + min_seg):
+                    clip = clip_for(cat.stand_up)
+                    add(STANDING_UP, clip, min(one_shot(clip), remaining), place)
+                    st["posture"] = "standing"
+                elif posture == "lying":                          # stays on the couch to the end
+                    extend_last(t_end)
+                else:                                             # at the end of the stream one may stay seated
+                    looping(seated_ok, seat_clips, remaining if stand else cap, t_end)
+                    st["left"] -= 1
+                continue
+            after = stand_up_frames + sec(3.0) if final == "standing" else 0
+            if final == "seated":
+                need = (walk_frames(place, seat) if place != seat else 0) + sit_down_frames + min_seg
+                if remaining <= need + 2 * min_seg:               # time to go and sit down
+                    if place != seat:
+                        add(WALKING, clip_for(cat.walk), min(walk_frames(place, seat), remaining), seat)
+                        st["place"] = seat
+                        continue
+                    clip = clip_for(cat.sit_down)
+                    add(SITTING_DOWN, clip, min(one_shot(clip), remaining), place)
+                    st["posture"], st["pending"] = "seated", None
+                    continue
+                budget = remaining - need - min_seg
+            else:
+                budget = remaining
+            pending = st["pending"]
+            if pending and place == seat:
+                st["pending"] = None
+                if pending == "sit" and remaining >= sit_down_frames + min_seg + after:
+                    clip = clip_for(cat.sit_down)
+                    add(SITTING_DOWN, clip, one_shot(clip), place)
+                    st["posture"] = "seated"
+                    st["left"] = int(g.integers(tr.seated_run[0], tr.seated_run[1] + 1))
+                    continue
+                if pending == "lie" and remaining >= lie_frames + min_seg + after:
+                    clip = clip_for(cat.lie_down)
+                    n = min(one_shot(clip) + sec(g.uniform(*tr.segment_s)), remaining - after)
+                    if final == "any" and remaining - n < stand_up_frames + min_seg:
+                        n = remaining                             # lies on the couch to the end
+                    add(LYING_DOWN, clip, n, place)
+                    st["posture"] = "lying"
+                    continue
+            fillers = fillers_at(place)
+            cand = [a for a in fillers if a != st["prev"]]
+            reach = st["prev"] != STANDING_UP and (place == seat or st["prev"] != WALKING)
+            if seated_ok and reach and tr.weight(SITTING_DOWN) > 0 and \
+                    remaining >= sit_down_frames + min_seg + after:
+                cand.append(SITTING_DOWN)
+            if lie_here and reach and final != "seated" and remaining >= lie_frames + min_seg + after:
+                cand.append(LYING_DOWN)
+            if can_walk and st["prev"] != WALKING and budget > sec(4.0):
+                cand.append(WALKING)
+            a = cand[_weighted(g, [tr.weight(c) for c in cand])] if cand else fillers[0]
+            if a in (SITTING_DOWN, LYING_DOWN):
+                st["pending"] = "sit" if a == SITTING_DOWN else "lie"
+                if place == seat:
+                    continue
+                a = WALKING
+            if a == WALKING:
+                if st["pending"]:
+                    dest = seat
+                else:
+                    others = [i for i in range(n_places) if i != place]
+                    dest = others[int(g.integers(len(others)))]
+                n = walk_frames(place, dest)
+                back = 0
+                if final == "seated" and dest != seat:
+                    back = walk_frames(dest, seat) + sit_down_frames + 3 * min_seg
+                if n + back <= budget or (final != "seated" and n <= remaining):
+                    add(WALKING, clip_for(cat.walk), n, dest)
+                    st["place"] = dest
+                    continue
+                st["pending"] = None                      # no time to get there: stay
+            if final == "seated":
+                looping(fillers, lambda act: standing_clips(act, place), max(budget, 1), t_end, stretch=False)
+            else:
+                looping(fillers, lambda act: standing_clips(act, place), remaining, t_end)
+
+    if walk_in:
+        add(WALKING, clip_for(cat.walk), min(walk_frames(start_place, 0), max(t_fall, 1)), 0)
+        st["place"] = 0
+    if fall_clip is None:
+        fill(T, "any")
+    else:
+        served = {f.place for f in pieces.values()}
+        free = [i for i in range(n_places) if i not in served]
+        away = not seat_fall and can_walk and bool(free) and bool(pieces)
+        reserve = sec(3.5) if away else 0                 # time to walk away from the furniture first
+        if t_fall - reserve > st["t"]:
+            fill(t_fall - reserve, "seated" if seat_fall else "standing")
+        if away and st["place"] in served:                # fall away from the furniture
+            dest = max(free, key=lambda i: min(_rect_distance(f, places[i]) for f in pieces.values()))
+            n = walk_frames(st["place"], dest)
+            if T - st["t"] - n >= (n_fall + n_gu if get_up else sec(min(tr.fall_s[0], 6.0))):
+                add(WALKING, clip_for(cat.walk), n, dest)
+                st["place"] = dest
+        t_fall = st["t"]
+        n_fall = T - t_fall if not get_up else min(n_fall, T - t_fall)
+        add(FALLING, fall_clip, n_fall, st["place"])
+        st["posture"] = "down"
+        if get_up and st["t"] < T:
+            add(GETTING_UP, gu_clip, min(n_gu, T - st["t"]), st["place"])
+            st["posture"] = "standing"
+            fill(T, "any")
+    used = {s.activity for s in segs}
+    keep = []
+    for kind, f in pieces.items():
+        if kind in SEATS and (used & {SITTING_DOWN, LYING_DOWN} or seat_fall):
+            keep.append(f)
+        elif kind == "table" and use_desk and any(k in SEATS for k in pieces) and \
+                (used & {SITTING_DOWN} or seat_fall):
+            keep.append(f)
+        elif kind == "table" and not use_desk and any(
+                s.place == table_place and kind_of(s.clip) == "table" for s in segs):
+            keep.append(f)
+    keep.sort(key=lambda f: physics.FURNITURE_BODIES.index(f.kind))
+    return Scenario(tuple(segs), fps=fps, seed=seed, places=tuple(places), start_place=start_place, seat=seat,
+                    furniture=tuple(keep))
+
+
+def _weighted(g: np.random.Generator, weights: SequenceABC[float]) -> int:
+    w = np.asarray(weights, dtype=float)
+    if w.sum() <= 0:
+        return int(g.integers(len(w)))
+    return int(np.searchsorted(np.cumsum(w) / w.sum(), g.random(), side="right").clip(0, len(w) - 1))
+
+
+# --------------------------------------------------------------------------- simulation
+class SimulatedScenario(NamedTuple):
+    """What `simulate` returns: the Kinect stream, the humanoid's qpos (T, nq) and the camera."""
+
+    sequence: Sequence
+    qpos: np.ndarray
+    camera: CameraPose
+
+
+def resolve_recipe(recipe_or_settings) -> Recipe:
+    """A `Recipe` from a Recipe, a recipe path, a dict of recipe sections or None (datasets/daily-living.toml)."""
+    if recipe_or_settings is None:
+        return _default_recipe()
+    if isinstance(recipe_or_settings, Recipe):
+        return recipe_or_settings
+    if isinstance(recipe_or_settings, (str, os.PathLike)):
+        return _load_recipe_cached(str(Path(recipe_or_settings).resolve()))
+    if isinstance(recipe_or_settings, Mapping):
+        data = {"name": "scenario", "seed": 0, **recipe_or_settings}
+        return parse_recipe(data, source="scenario settings")
+    raise TypeError(f"expected a Recipe, a recipe path, a settings dict or None, got {type(recipe_or_settings).__name__}")
+
+
+@functools.lru_cache(maxsize=8)
+def _load_recipe_cached(path: str) -> Recipe:
+    return load_recipe(path)
+
+
+def _default_recipe() -> Recipe:
+    return _load_recipe_cached(str(DEFAULT_RECIPE))
+
+
+def _yaw(quat: np.ndarray) -> float:
+    f = perturb._forward_xy(np.asarray(quat, dtype=float))
+    return math.atan2(float(f[1]), float(f[0]))
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (..., 4) wxyz quaternions."""
+    w1, v1 = a[..., :1], a[..., 1:]
+    w2, v2 = b[..., :1], b[..., 1:]
+    return np.concatenate([w1 * w2 - np.sum(v1 * v2, axis=-1, keepdims=True),
+                           w1 * v2 + w2 * v1 + np.cross(v1, v2)], axis=-1)
+
+
+def _min_jerk(u: np.ndarray) -> np.ndarray:
+    return u ** 3 * (10.0 - 15.0 * u + 6.0 * u * u)
+
+
+def blend_frames(body, prev: np.ndarray, first: np.ndarray, fps: float, *, base_s: float = 0.4,
+                 max_s: float = 1.5, speed_mps: float = 0.8) -> int:
+    """Frames over which the offset between two poses decays.
+
+    0.4 s, or longer when a joint has far to go: the largest distance between
+    the 15 joints of ``prev`` and ``first`` (turns included) covered at
+    ``speed_mps`` on average (the min-jerk peak is 1.9 times that); at most ``max_s``.
+    """
+    dist = float(np.linalg.norm(body.joints(prev) - body.joints(first), axis=1).max())
+    s = min(max(base_s, dist / speed_mps), max_s)
+    return max(1, int(round(s * fps)))
+
+
+def _blend(prev: np.ndarray, q: np.ndarray, n_blend: int) -> np.ndarray:
+    """``q`` with the offset (prev - q[0]) added and decayed to 0 over ``n_blend`` frames (min-jerk).
+
+    Hinges and the root position take a linear offset; the root orientation a
+    world-frame rotation offset (axis-angle scaled), so the pose starts exactly
+    one smooth step away from ``prev``.
+    """
+    out = q.copy()
+    nb = min(n_blend, len(q))
+    r = 1.0 - _min_jerk((np.arange(nb) + 1.0) / (n_blend + 1.0))       # remaining share of the offset
+    lin = np.r_[0, 1, 2, np.arange(7, q.shape[1])]
+    out[:nb, lin] += r[:, None] * (prev[lin] - q[0, lin])
+    d = _quat_mul(prev[3:7], q[0, 3:7] * np.array([1.0, -1.0, -1.0, -1.0]))
+    if d[0] < 0:
+        d = -d
+    s = float(np.linalg.norm(d[1:]))
+    if s > 1e-12:
+        axis = d[1:] / s
+        half = math.atan2(s, float(d[0])) * r                          # half-angles per frame
+        rot = np.concatenate([np.cos(half)[:, None], np.sin(half)[:, None] * axis[None, :]], axis=1)
+        quat = _quat_mul(rot, out[:nb, 3:7])
+        out[:nb, 3:7] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    return out
+
+
+def _facing_camera(xy: np.ndarray, heading_deg: float) -> float:
+    """Yaw of a person at ``xy`` facing the nominal camera (at the origin), turned by ``heading_deg``."""
+    return math.atan2(-float(xy[1]), -float(xy[0])) + math.radians(heading_deg)
+
+
+def _piece_for(clip: motions.Clip, scenario: Scenario) -> Furniture | None:
+    """The piece of the plan a furniture clip is performed at (a seat clip on the other seat if need be)."""
+    if clip.furniture in SEATS:
+        return scenario.piece(clip.furniture) or next((f for f in scenario.furniture if f.kind in SEATS), None)
+    if clip.furniture == "table":
+        return scenario.piece("table")
+    return None
+
+
+def _body_axis(body, q: np.ndarray) -> float:
+    """Heading (rad) in the floor plane of the hips -> neck direction of one pose (for a person lying down)."""
+    X = body.joints(q)
+    v = X[1, :2] - 0.5 * (X[7, :2] + X[9, :2])       # NECK - mid-hip
+    if float(np.hypot(*v)) < 1e-6:
+        return _yaw(q[3:7])
+    return math.atan2(float(v[1]), float(v[0]))
+
+
+def _segment_motion(seg: Segment, scenario: Scenario, recipe: Recipe, body, p0: perturb.Perturbation,
+                    g: np.random.Generator, prev: np.ndarray | None, xy: np.ndarray, yaw_prev: float | None
+                    ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """qpos (n, nq), labels (n,) and facts of one segment, continuing from ``prev`` (the last pose)."""
+    fps = scenario.fps
+    clip = motions.get_clip(seg.clip)
+    n = seg.n_frames
+    g_play, g_pert, g_misc, g_phys = g.spawn(4)
+    shape = body.shape
+    p = variation.draw(recipe.perturb, recipe.subjects, recipe.camera, g_pert, shape=shape)
+    p = p.replace(mirror=p0.mirror, start_phase=0.0, pushes=())   # one handedness; continuity places it
+    is_fall = clip.physics == "fall"
+    lead_s = float(g_misc.uniform(*_FALL_LEAD_S))
+    if not clip.looping and not is_fall:                            # one-shot: always completed
+        p = p.replace(speed=max(p.speed, clip.duration * fps / n))
+    extra = clip.duration if is_fall else 0.0
+    mo = motions.play(clip, body, (n + 2) * p.speed / fps + extra + 0.1, g_play, fps=fps)
+    mo = perturb.apply(mo, p, body=body, loop=False, reshape=False, place=False)
+    q = mo.qpos
+    if is_fall:                                                     # keep lead_s of standing before the push
+        push_frame = float((mo.meta.get("physics") or {}).get("push_time_s", clip.push_time)) / p.speed * fps
+        q = q[max(0, int(round(push_frame - lead_s * fps))):]
+    if len(q) < n:
+        q = np.concatenate([q, np.repeat(q[-1:], n - len(q), axis=0)])
+    q = q[:n].copy()
+
+    # rigid move: at the furniture the clip uses, else start where the last segment ended, heading by the rules
+    piece = _piece_for(clip, scenario)
+    dest = np.asarray(scenario.places[seg.place], dtype=float)
+    if piece is not None:                                           # the clip's frame is the piece's anchor
+        origin, yaw_a, _ = piece.anchor()
+        q = perturb._rigid(q, np.zeros(2), yaw_a, origin)
+    elif seg.activity == WALKING and clip.name == WALK_CLIP:
+        disp = q[-1, :2] - q[0, :2]
+        travel = math.atan2(float(disp[1]), float(disp[0])) if np.linalg.norm(disp) > 1e-6 else _yaw(q[0, 3:7])
+        target = math.atan2(float(dest[1] - xy[1]), float(dest[0] - xy[0]))
+        q = perturb._rigid(q, q[0, :2], target - travel, xy)
+        walked = float(np.linalg.norm(q[-1, :2] - xy))
+        if walked > 1e-6:
+            ratio = float(np.clip(np.linalg.norm(dest - xy) / walked, 0.6, 1.6))
+            q[:, :2] = xy + (q[:, :2] - xy) * ratio
+    elif seg.activity == GETTING_UP and prev is not None:           # lie along the body left on the floor
+        q = perturb._rigid(q, q[0, :2], _body_axis(body, prev) - _body_axis(body, q[0]), xy)
+    else:
+        keep = yaw_prev is not None and (clip.posture == "sitting" or is_fall)
+        target = yaw_prev if keep else _facing_camera(xy, p.heading_deg)
+        q = perturb._rigid(q, q[0, :2], target - _yaw(q[0, 3:7]), xy)
+    n_blend = 0
+    if prev is not None:
+        n_blend = min(blend_frames(body, prev, q[0], fps), max(1, n // 2))
+        q = _blend(prev, q, n_blend)
+    q = body.clip(q)
+    labels = np.full(n, seg.activity, dtype=object)
+    facts: dict[str, Any] = {"blend_frames": int(n_blend), "speed": float(p.speed),
+                             "heading_deg": float(p.heading_deg)}
+    if piece is not None:
+        facts["furniture"] = piece.kind
+    if is_fall:
+        fall_in = Motion(q, fps, shape=shape, labels=labels, activity=FALLING,
+                         meta={"physics": {"mode": "fall", "push_time_s": lead_s,
+                                           "push_direction_deg": clip.push_direction_deg}})
+        layout = scenario.layout
+        if clip.posture == "sitting" and not any(k in SEATS for k in layout):
+            layout = {**layout, **synth.seat_under(fall_in, clip.furniture)}  # no seat in the plan: one under her
+        sim = _fall(fall_in, clip, g_phys, layout)
+        q, labels = sim.qpos, np.asarray(sim.labels, dtype=object)
+        info = sim.meta["simulation"]
+        facts.update({"fall_type": clip.name, "fall_mode": clip.fall_mode,
+                      "fall_onset_frame": info["fall_onset_frame"], "fall_onset_s": info["fall_onset_s"],
+                      "on_floor": bool(info["on_floor"]), "time_to_floor_s": info["time_to_floor_s"],
+                      "fall_cause": info["fall_cause"]})
+    return q, labels, facts
+
+
+def _fall(motion: Motion, clip: motions.Clip, rng: np.random.Generator, layout) -> Motion:
+    """The hand-over to physics (as `harsim.datasets.synth`): the push at the clip's time and direction (+- 30 deg; a
+    faint topples to any side), in the room with the plan's furniture (bare floor and walls when it has none)."""
+    spread = 180.0 if clip.fall_mode == "faint" else 30.0
+    direction = clip.push_direction_deg + float(rng.uniform(-spread, spread))
+    t_push = float(motion.meta["physics"]["push_time_s"])
+    return physics.simulate_fall(motion, rng, direction_deg=direction, t_push=t_push, mode=clip.fall_mode,
+                                 duration_s=motion.duration, fps=motion.fps,
+                                 furniture=dict(layout) if layout else False, rest_stop_s=_REST_STOP_S)
+
+
+def simulate(scenario: Scenario, recipe_or_settings=None, rng: np.random.Generator | None = None, *,
+             noise: float = 1.0) -> SimulatedScenario:
+    """Perform a scenario and observe it with the Kinect model (see the module docstring).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    recipe_or_settings : Recipe, path to a recipe TOML, dict of recipe sections, or None
+        Subjects, perturbations, camera and sensor settings (default
+        datasets/daily-living.toml); a dict is parsed as a recipe's sections.
+    rng : numpy.random.Generator, optional
+        Default: derived from ``scenario.seed`` (what `ScenarioCache` relies on).
+    noise : float, default=1.0
+        Factor on the recipe's sensor ``noise`` (0 = exact joint positions;
+        visibility, latency and drops are unchanged). The body, the motion and
+        the random draws do not depend on it.
+
+    Returns
+    -------
+    SimulatedScenario
+        ``sequence``: T frames at ``scenario.fps`` with per-frame labels and
+        ``meta["segments"]`` (each segment with its frames, clip, place, blend
+        and, for a fall, the physics outcome: ``fall_onset_frame`` in stream
+        frames, ``on_floor``), ``meta["fall_onset_frame"]`` (or None),
+        ``meta["body_shape"]``, ``meta["scenario"]``, ``meta["sensor"]``;
+        ``qpos`` (T, nq); ``camera``.
+    """
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"simulate: expected a Scenario, got {type(scenario).__name__}")
+    if not (math.isfinite(noise) and noise >= 0):
+        raise ValueError(f"simulate: noise must be >= 0, got {noise!r}")
+    recipe = resolve_recipe(recipe_or_settings)
+    if rng is None:
+        rng = np.random.default_rng([scenario.seed, _SIM_STREAM])
+    g_body, g_person, g_segs, g_sensor = rng.spawn(4)
+    base = variation.draw_shape(recipe.subjects, rng=g_body)
+    p0 = variation.draw(recipe.perturb, recipe.subjects, recipe.camera, g_person, shape=base)
+    shape = perturb.body_shape(p0)
+    body = synth.body_for(shape)
+    camera = perturb.camera_pose(p0)
+
+    xy = np.asarray(scenario.places[scenario.start_place], dtype=float)
+    prev: np.ndarray | None = None
+    yaw_prev: float | None = None
+    parts, label_parts, seg_meta = [], [], []
+    fall_onset = None
+    for seg, g in zip(scenario.segments, g_segs.spawn(len(scenario.segments))):
+        q, labels, facts = _segment_motion(seg, scenario, recipe, body, p0, g, prev, xy, yaw_prev)
+        if facts.get("fall_onset_frame") is not None:
+            facts["fall_onset_frame"] = seg.start + int(facts["fall_onset_frame"])
+            if fall_onset is None:
+                fall_onset = facts["fall_onset_frame"]
+        seg_meta.append({**seg.to_dict(), "xy_start": [float(v) for v in q[0, :2]],
+                         "xy_end": [float(v) for v in q[-1, :2]], **facts})
+        parts.append(q)
+        label_parts.append(labels)
+        prev, xy, yaw_prev = q[-1], q[-1, :2].copy(), _yaw(q[-1, 3:7])
+    qpos = np.concatenate(parts)
+    labels = np.concatenate(label_parts)
+
+    # forward kinematics -> self-occlusion -> Kinect, as for dataset clips
+    config = recipe.sensor.kinect_config(noise_factor=noise)
+    meta = {"scenario": scenario.to_dict(), "segments": seg_meta, "fall_onset_frame": fall_onset,
+            "body_shape": dataclasses.asdict(shape), "mirrored": bool(p0.mirror), "noise": float(noise),
+            "recipe": recipe.name}
+    static = StaticGeoms.from_layout(scenario.layout) if scenario.furniture else None
+    seq = synth.observe(body, qpos, camera, config, g_sensor, labels=labels, fps=scenario.fps, meta=meta,
+                        static=static)
+    return SimulatedScenario(seq, qpos, camera)
+
+
+# --------------------------------------------------------------------------- cache
+def _freeze(sim: SimulatedScenario) -> SimulatedScenario:
+    for a in (sim.sequence.positions, sim.sequence.confidence, sim.sequence.labels, sim.qpos):
+        a.setflags(write=False)
+    return sim
+
+
+def json_default(v):
+    """``json.dumps(default=...)`` for numpy scalars and arrays (scenario metadata)."""
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    raise TypeError(f"not JSON-able: {type(v).__name__}")
+
+
+class ScenarioCache:
+    """Simulated scenarios keyed by (scenario, noise, settings): LRU in memory, optionally on disk.
+
+    Parameters
+    ----------
+    maxsize : int, default=16
+        Scenarios kept in memory (a 60 s scenario is about 1.2 MB).
+    directory : path, optional
+        Also keep them as .npz files there (e.g. `scenario_cache_dir`); a file is
+        written atomically and read back when the memory misses. The key holds
+        `SIM_VERSION`, so files of an older simulation are never used.
+
+    The arrays of a cached result are read-only: they are shared by every get.
+    """
+
+    def __init__(self, maxsize: int = 16, directory: str | os.PathLike | None = None) -> None:
+        if maxsize < 1:
+            raise ValueError(f"ScenarioCache: maxsize must be >= 1, got {maxsize!r}")
+        self.maxsize = int(maxsize)
+        self.directory = None if directory is None else Path(directory)
+        self._items: collections.OrderedDict[str, SimulatedScenario] = collections.OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+    @staticmethod
+    def key(scenario: Scenario, recipe: Recipe, noise: float) -> str:
+        text = json.dumps([scenario.key, float(noise), recipe.fingerprint(), SIM_VERSION])
+        return hashlib.sha256(text.encode("utf-8")).hexdigest()[:24]
+
+    def get(self, scenario: Scenario, recipe_or_settings=None, *, noise: float = 1.0) -> SimulatedScenario:
+        """The simulated scenario (`simulate` with ``rng=None``), from the cache when it has it."""
+        recipe = resolve_recipe(recipe_or_settings)
+        k = self.key(scenario, recipe, noise)
+        with self._lock:
+            if k in self._items:
+                self._items.move_to_end(k)
+                self.hits += 1
+                return self._items[k]
+        sim = self._read(k) if self.directory is not None else None
+        if sim is None:
+            self.misses += 1
+            sim = simulate(scenario, recipe, noise=noise)
+            if self.directory is not None:
+                self._write(k, sim)
+        else:
+            self.hits += 1
+        sim = _freeze(sim)
+        with self._lock:
+            self._items[k] = sim
+            self._items.move_to_end(k)
+            while len(self._items) > self.maxsize:
+                self._items.popitem(last=False)
+        return sim
+
+    def _path(self, k: str) -> Path:
+        return self.directory / f"{k}.npz"
+
+    def _write(self, k: str, sim: SimulatedScenario) -> None:
+        seq = sim.sequence
+        self.directory.mkdir(parents=True, exist_ok=True)
+        tmp = self.directory / f".{k}.{os.getpid()}.{threading.get_ident()}.tmp.npz"
+        np.savez(tmp, positions=seq.positions, confidence=seq.confidence, labels=seq.labels.astype(str),
+                 qpos=sim.qpos, fps=np.array(seq.fps), camera=np.array(json.dumps(sim.camera.to_dict())),
+                 meta=np.array(json.dumps(seq.meta, default=json_default)))
+        os.replace(tmp, self._path(k))
+
+    def _read(self, k: str) -> SimulatedScenario | None:
+        path = self._path(k)
+        if not path.is_file():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                seq = Sequence(positions=f["positions"], confidence=f["confidence"], fps=float(f["fps"]),
+                               labels=f["labels"].astype(object), meta=json.loads(str(f["meta"])))
+                return SimulatedScenario(seq, np.array(f["qpos"]), CameraPose.from_dict(json.loads(str(f["camera"]))))
+        except (OSError, ValueError, KeyError):
+            return None                   # a damaged file is simulated again (and rewritten)
+
+
+#: The process-wide cache `simulate_cached` uses (memory only unless ``disk=True``).
+_CACHE = ScenarioCache()
+_DISK_CACHE: ScenarioCache | None = None
+
+
+def scenario_cache_dir() -> Path:
+    """Where `ScenarioCache` keeps simulated scenarios on disk when asked to: ``harsim.paths.cache_dir("scenarios")``."""
+    return cache_dir("scenarios")
+
+
+def simulate_cached(scenario: Scenario, recipe_or_settings=None, *, noise: float = 1.0,
+                    disk: bool = False) -> SimulatedScenario:
+    """`simulate` through the process-wide `ScenarioCache` (and `scenario_cache_dir` with ``disk=True``)."""
+    global _DISK_CACHE
+    if disk:
+        if _DISK_CACHE is None:
+            _DISK_CACHE = ScenarioCache(directory=scenario_cache_dir())
+        return _DISK_CACHE.get(scenario, recipe_or_settings, noise=noise)
+    return _CACHE.get(scenario, recipe_or_settings, noise=noise)

@@ -1,0 +1,276 @@
+"""The default stream recognizer: trained on what a stream shows, cached on disk.
+
+`train_stream_model` cuts steady-rate windows (`recognizer.selection.StreamConfig`:
+the last ``window`` frames, one every ``train_hop`` frames) out of simulated
+scenarios of the TRAINING seed range (`harsim.envs.seeds`), transitions included,
+each labelled by the activity that holds most of its frames (``labels =
+"majority"``) or ``transition`` when none holds ``transition_share`` of them
+(``labels = "transition"``), adds their mirrored copies, and fits the DE
+forest on them (argmax answers: an ``unknown`` answer only counts as wrong in
+a stream). The classes are whatever the scenarios hold, i.e. whatever the clip
+library offers. Optionally the key-pose windows of the same streams are added
+(``keypose_windows``), which a model answering at key poses too needs.
+
+`default_stream_model` trains it once with `TRAINING_SETTINGS` and keeps it
+under ``harsim.paths.cache_dir("models")``, keyed by the settings and
+`harsim.envs.scenario.SIM_VERSION`; other processes load that file.
+
+Choices (per-frame scores of `frame_scores` on 20 VALIDATION scenarios,
+seeds 1,000,000-1,000,019, 36,000 frames; accuracy / macro-F1; the clip library
+changed between some of these runs, so only rows of one run compare exactly):
+
+* run A (40 training scenarios, train_hop 5, 264 features): window 30 / 60 / 90
+  frames 0.749 / 0.710 / 0.639 (window 45: 0.735); smoothing the shares over
+  the last 3 / 6 answers or an EMA costs 1-3 points (0.739, 0.722, 0.730 at
+  window 30): answering late costs more than a noisy answer.
+* run B: labels of the last frame instead of the majority 0.745 vs 0.749;
+  min-max normalisation 0.756 (the DE forest's oblique splits see scales).
+* run C (same data): the 12 global features 0.770 vs 0.755 without.
+* run D (80 scenarios, train_hop 10): 0.769 / 0.705 at hop 5, 0.778 / 0.715
+  at hop 3 (chosen); last-frame labels 0.779 / 0.713; window 20 + last-frame
+  labels 0.781 / 0.713; without the mirrored copies 0.762 / 0.692. Answering
+  every frame (hop 1) 0.782 / 0.720 at 3x the cost per frame.
+* run E (second pass; window 30, hop 3, train_hop 10; scored offline from
+  `ActivityModel.predict_steady`, the latest window's argmax at each frame,
+  which is what `frame_scores` computes without a fall detector): 80 scenarios
+  0.778 / 0.715; multi-scale context (`StreamConfig.context`, max/min of the 72
+  dynamic features + 6 torso-motion features over the last 2-3 s) 0.758 / 0.710
+  at 60 frames, 0.761 / 0.717 at 90; context 60 + last-frame labels
+  0.765 / 0.704; last-frame labels alone 0.779 / 0.713; class-balanced
+  resampling (``class_weight="balanced"``) 0.762 / 0.724. 160 scenarios
+  0.795 / 0.752; + the 6 torso-motion context features only over 90 frames
+  (``context_mode="global"``) 0.799 / 0.760; + the full context over 90
+  frames 0.770 / 0.730 (the 144 dynamic context features cost accuracy near
+  activity changes, which are 44% of the frames); global context over 150
+  frames 0.796 / 0.754; global context 90 + balanced 0.786 / 0.750.
+  Chosen then: 160 scenarios, ``context=90``, ``context_mode="global"`` (training
+  53 s from the cached pool, 2 workers); ``train_hop`` 5 on top of it gives
+  0.804 / 0.764 but trains in 121 s, so 10 is kept. `frame_scores` of the
+  default model on the same 20 scenarios: 0.799 / 0.760 (the offline figure);
+  ``harsim stream-eval --split validation --episodes 30 --fall-free-hours 1``:
+  frame accuracy 0.792, macro-F1 0.741.
+
+* run F (more training scenarios, everything else as chosen in run E): 160
+  scenarios 0.799 / 0.760, 320 0.814 / 0.781, 640 0.827 / 0.793 (about +1.4
+  points of accuracy per doubling). 640 scenarios give 230,000 windows with
+  their mirrored copies, and 100 trees on them a 1.13 GB model file (1.2 GB in
+  memory, over `recognizer.validate.MAX_NPZ_BYTES`), in every process that
+  loads it; 50 trees: 0.822 / 0.787 at half the size. Chosen: 640 scenarios,
+  50 trees.
+
+`frame_scores` is the small per-frame scoring used to choose the settings on
+VALIDATION seeds (share of frames whose current answer is the true label,
+macro-F1 over the activities present, coverage); `harsim.studies.stream_eval` is the
+full benchmark.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recognizer.forest import DEForestClassifier
+from recognizer.model import LABEL_MODES, ActivityModel, stream_windows_dataset, window_labels
+from recognizer.selection import SelectionConfig, StreamConfig, causal_config
+from recognizer.stream import TRANSITION_CLASS, StreamRecognizer
+from recognizer.validate import MAX_NPZ_BYTES
+
+from harsim.paths import cache_dir, file_lock
+from harsim.envs.pool import scenario_pool
+from harsim.envs.scenario import SIM_VERSION
+from harsim.envs.seeds import check_split, split_seeds
+
+__all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_dataset", "train_stream_model",
+           "default_stream_model", "stream_model_path", "frame_scores", "stream_config_of", "CLASS_WEIGHTS", "balanced_resample"]
+
+#: How `default_stream_model` trains (chosen on validation seeds; see the README).
+TRAINING_SETTINGS: dict[str, Any] = {
+    "split": "train",
+    "n_scenarios": 640,
+    "seed_offset": 0,
+    "duration_s": 60.0,
+    "noise": 1.0,
+    "window": 30,
+    "hop": 3,
+    "train_hop": 10,
+    "keypose": False,
+    "keypose_windows": False,
+    "global_features": True,
+    "smooth": 1,
+    "smooth_mode": "mean",
+    "labels": "majority",
+    "transition_share": 0.6,
+    "transition_answers": True,
+    "mirror": True,
+    "context": 90,
+    "context_mode": "global",
+    "class_weight": "none",
+    "normalize": True,
+    "n_estimators": 50,
+    "unknown_threshold": 0.0,
+    "random_state": 20261216,
+    "version": 1,
+}
+
+
+#: ``class_weight`` settings: "none" (every window once) or "balanced" (as many windows
+#: per class, the same total: `balanced_resample`).
+CLASS_WEIGHTS = ("none", "balanced")
+
+
+def balanced_resample(y: np.ndarray, seed: int) -> np.ndarray:
+    """Row indices drawing round(n / C) windows of each of the C classes of ``y``
+    (without replacement where a class has that many, with replacement otherwise),
+    in increasing order; deterministic given ``seed``."""
+    y = np.asarray(y)
+    classes = np.unique(y)
+    k = int(round(len(y) / len(classes)))
+    rng = np.random.default_rng(seed)
+    idx = []
+    for c in classes:
+        rows = np.flatnonzero(y == c)
+        idx.append(rng.choice(rows, size=k, replace=len(rows) < k))
+    return np.sort(np.concatenate(idx))
+
+
+_MEMO: dict[str, ActivityModel] = {}
+_MEMO_LOCK = threading.Lock()
+
+
+def stream_config_of(settings: dict[str, Any]) -> StreamConfig:
+    """The `StreamConfig` a settings dict describes."""
+    return StreamConfig(window=int(settings["window"]), hop=int(settings["hop"]),
+                        keypose=bool(settings["keypose"]), global_features=bool(settings["global_features"]),
+                        smooth=int(settings["smooth"]), transition_answers=bool(settings["transition_answers"]),
+                        smooth_mode=str(settings["smooth_mode"]), train_hop=int(settings["train_hop"]),
+                        context=int(settings.get("context", 0)),
+                        context_mode=str(settings.get("context_mode", "dynamic")))
+
+
+def _check_settings(s: dict[str, Any]) -> None:
+    unknown = set(s) - set(TRAINING_SETTINGS)
+    if unknown:
+        raise ValueError(f"stream model settings: unknown key(s) {sorted(unknown)}; known: {sorted(TRAINING_SETTINGS)}")
+    if s["labels"] not in LABEL_MODES:
+        raise ValueError(f"stream model settings: labels must be one of {LABEL_MODES}, got {s['labels']!r}")
+    if s["split"] not in ("train", "validation"):
+        raise ValueError(f"stream model settings: split must be 'train' or 'validation' (never test), "
+                         f"got {s['split']!r}")
+    if s["class_weight"] not in CLASS_WEIGHTS:
+        raise ValueError(f"stream model settings: class_weight must be one of {CLASS_WEIGHTS}, "
+                         f"got {s['class_weight']!r}")
+    if int(s["n_scenarios"]) < 1:
+        raise ValueError(f"stream model settings: n_scenarios must be >= 1, got {s['n_scenarios']!r}")
+
+
+def training_sims(settings: dict[str, Any] | None = None, *, workers: int | None = None, progress: bool = False):
+    """The simulated scenarios `train_stream_model` trains on (from the scenario pool)."""
+    s = {**TRAINING_SETTINGS, **(settings or {})}
+    _check_settings(s)
+    seeds = split_seeds(s["split"], int(s["n_scenarios"]), int(s["seed_offset"]))
+    check_split(seeds, s["split"])
+    return scenario_pool(seeds, duration_s=float(s["duration_s"]), noise=float(s["noise"]), workers=workers,
+                         progress=progress)
+
+
+def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, workers: int | None = None,
+                       progress: bool = False) -> ActivityModel:
+    """Train a stream recognizer (deterministic given the settings).
+
+    ``settings`` override `TRAINING_SETTINGS` key by key. ``sims`` (simulated
+    scenarios or Sequences with per-frame labels) replaces the pool draw of
+    ``n_scenarios`` training seeds.
+    """
+    s = {**TRAINING_SETTINGS, **(settings or {})}
+    _check_settings(s)
+    if sims is None:
+        sims = training_sims(s, workers=workers, progress=progress)
+    sequences = [getattr(x, "sequence", x) for x in sims]
+    config = causal_config(SelectionConfig(approach=2))
+    stream = stream_config_of(s)
+    X, y = stream_windows_dataset(sequences, config, stream, mirror=bool(s["mirror"]), labels=s["labels"],
+                                  transition_share=float(s["transition_share"]),
+                                  keypose_windows=bool(s["keypose_windows"]))
+    if s["class_weight"] == "balanced":
+        keep = balanced_resample(y, int(s["random_state"]))
+        X, y = X[keep], y[keep]
+    forest = DEForestClassifier(n_estimators=int(s["n_estimators"]), unknown_threshold=float(s["unknown_threshold"]),
+                                random_state=int(s["random_state"]), n_jobs=workers)
+    return ActivityModel(config, forest, normalize=bool(s["normalize"]), stream=stream).fit_windows(X, y)
+
+
+def stream_model_path(settings: dict[str, Any] | None = None, directory: str | os.PathLike | None = None) -> Path:
+    """Where the model of ``settings`` is cached (key: settings + SIM_VERSION)."""
+    s = {**TRAINING_SETTINGS, **(settings or {})}
+    key = hashlib.sha256(json.dumps([s, SIM_VERSION], sort_keys=True).encode()).hexdigest()[:16]
+    folder = cache_dir("models") if directory is None else Path(directory)
+    return folder / f"stream-{key}.npz"
+
+
+
+
+def default_stream_model(*, directory: str | os.PathLike | None = None, verbose: bool = False,
+                         workers: int | None = None) -> ActivityModel:
+    """The stream recognizer of `TRAINING_SETTINGS`, trained once and cached on disk
+    (``cache_dir("models")/stream-<key>.npz``; a damaged file is retrained)."""
+    path = stream_model_path(None, directory)
+    key = str(path)
+    with _MEMO_LOCK:
+        if key in _MEMO:
+            return _MEMO[key]
+        with file_lock(path.parent / ".stream-model.lock"):
+            model = None
+            if path.is_file():
+                try:
+                    model = ActivityModel.load(path)
+                except ValueError as exc:
+                    if verbose:
+                        print(f"harsim: {exc}; retraining")
+            if model is None:
+                t0 = time.perf_counter()
+                model = train_stream_model(workers=workers, progress=verbose)
+                model.save(path)
+                if path.stat().st_size > MAX_NPZ_BYTES:     # it could never be read back: retrained every time
+                    raise ValueError(f"{path}: the stream model is {path.stat().st_size} bytes, over the "
+                                     f"{MAX_NPZ_BYTES} bytes a model file may have; use fewer trees or scenarios")
+                if verbose:
+                    print(f"harsim: trained the stream recognizer in {time.perf_counter() - t0:.1f} s -> {path}")
+        _MEMO[key] = model
+        return model
+
+
+def frame_scores(model, sims, *, fall_detector=None) -> dict[str, Any]:
+    """Per-frame scores of the current answer of `StreamRecognizer` over labelled streams:
+    ``frame_accuracy`` (none / unknown / transition count as wrong), ``frame_macro_f1``
+    (over the activities present), ``coverage`` (share of frames with an activity
+    answer), ``frames`` and per-activity ``recall``."""
+    rec = StreamRecognizer(model, fall_detector=fall_detector)
+    truth, pred = [], []
+    for x in sims:
+        seq = getattr(x, "sequence", x)
+        rec.reset()
+        track = rec.run(seq.positions, seq.confidence)
+        truth.append(np.asarray(seq.labels).astype(str))
+        pred.append(np.asarray(track.activities(), dtype=str))
+    truth = np.concatenate(truth)
+    pred = np.concatenate(pred)
+    present = sorted(set(truth.tolist()))
+    f1s, recall = [], {}
+    for c in present:
+        tp = int(np.sum((truth == c) & (pred == c)))
+        n_true = int(np.sum(truth == c))
+        n_pred = int(np.sum(pred == c))
+        r = tp / n_true
+        p = tp / n_pred if n_pred else 0.0
+        recall[c] = r
+        f1s.append(0.0 if p + r == 0 else 2 * p * r / (p + r))
+    coverage = float(np.mean(~np.isin(pred, ["none", "unknown", TRANSITION_CLASS])))
+    return {"frame_accuracy": float(np.mean(truth == pred)), "frame_macro_f1": float(np.mean(f1s)),
+            "coverage": coverage, "frames": int(len(truth)), "recall": recall}
