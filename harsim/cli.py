@@ -15,7 +15,7 @@ from harsim import __version__
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "generate": ("datasets.generate", "main_generate",
                  "synthesise a dataset from a recipe (a file, or a built-in one by name: smoke, daily-living, ...)"),
-    "export": ("datasets.dataset", "main_export", "export a generated dataset to CAD-60 text files or the PySKL pickle layout"),
+    "export": ("datasets.export", "main_export", "export a generated dataset to CAD-60 text files or the PySKL pickle layout"),
     "render": ("envs.render", "main_render", "write a preview (MP4 or PNG frames) of a sequence seen from the Kinect camera"),
     "evaluate": ("datasets.augment", "main_evaluate",
                  "the recognizer's CAD-60 protocol with synthetic variants added to each training fold"),

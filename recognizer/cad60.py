@@ -439,7 +439,7 @@ def read_dataset(root: str | os.PathLike, *, subjects: Iterable[str | int] | Non
         raise FileNotFoundError(f"CAD-60 folder not found: {root}")
     folders = sorted((d for d in root.iterdir()
                       if d.is_dir() and (_SUBJECT_RE.fullmatch(d.name) or (d / LABEL_FILE).is_file())),
-                     key=lambda d: _natural_key(d.name))
+                     key=lambda d: natural_key(d.name))
     if not folders:
         raise FileNotFoundError(f"{root}: no subject folder (data1, data2, ... holding {LABEL_FILE})")
     if subjects is not None:
@@ -473,7 +473,7 @@ def read_dataset(root: str | os.PathLike, *, subjects: Iterable[str | int] | Non
                           f"frames ({MIN_FRAMES / FPS:g} s), kept: {_few(short)}", Cad60Warning, stacklevel=2)
         if progress:
             print(f"{folder}: {len(labels)} sequences, {n_frames} frames", file=sys.stderr)
-    sequences.sort(key=lambda s: (_natural_key(s.meta["subject"]), s.meta["id"]))
+    sequences.sort(key=lambda s: (natural_key(s.meta["subject"]), s.meta["id"]))
     return sequences
 
 
@@ -485,7 +485,7 @@ def _locations_of(activity: str) -> tuple[str, ...]:
     return tuple(loc for loc, acts in LOCATIONS.items() if activity in acts)
 
 
-def _natural_key(name: str) -> tuple:
+def natural_key(name: str) -> tuple:
     # "data2" before "data10"
     return tuple(int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name))
 
@@ -607,7 +607,7 @@ def write_dataset(sequences: Iterable[Sequence], root: str | os.PathLike, *,
         by_subject[subject][seq_id] = seq
 
     written = []
-    for subject in sorted(by_subject, key=_natural_key):
+    for subject in sorted(by_subject, key=natural_key):
         folder = root / subject
         folder.mkdir(parents=True, exist_ok=True)
         ids = sorted(by_subject[subject])

@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from harsim.datasets import dataset as D
+from harsim.datasets import export as E
 from recognizer import cad60
 from recognizer.skeleton import JOINTS, Sequence
 
@@ -180,11 +181,11 @@ def test_export_cad60_reads_back(tmp_path):
     seqs = [make_seq(0, "drinking water", "s02"), make_seq(1, "brushing teeth", "s01"),
             make_seq(2, "cooking (chopping)", "s02")]
     build(tmp_path / "ds", seqs)
-    written = D.export_cad60(tmp_path / "ds", tmp_path / "cad")  # from a folder
+    written = E.export_cad60(tmp_path / "ds", tmp_path / "cad")  # from a folder
     assert [p.relative_to(tmp_path / "cad").as_posix() for p in written] == \
         ["data1/0000000002.txt", "data2/0000000001.txt", "data2/0000000003.txt"]
     back = {s.meta["id"]: s for s in cad60.read_dataset(tmp_path / "cad")}
-    rows = (tmp_path / "cad" / D.ID_MAP_FILE).read_text().splitlines()
+    rows = (tmp_path / "cad" / E.ID_MAP_FILE).read_text().splitlines()
     assert rows[0] == "cad60_subject,cad60_id,subject,sequence_id,activity"
     assert rows[1] == "data2,0000000001,s02,seq-00,drinking water"
     for i, seq in enumerate(seqs, start=1):
@@ -192,7 +193,7 @@ def test_export_cad60_reads_back(tmp_path):
         assert b.activity == seq.activity and b.n_frames == seq.n_frames
         np.testing.assert_allclose(b.positions, seq.positions.astype(np.float32), atol=6e-5)
         np.testing.assert_allclose(b.confidence, seq.confidence)
-    again = D.export_cad60(seqs[:2], tmp_path / "cad")  # its own export: rewritten, the extra file gone
+    again = E.export_cad60(seqs[:2], tmp_path / "cad")  # its own export: rewritten, the extra file gone
     assert [p.relative_to(tmp_path / "cad").as_posix() for p in again] == \
         ["data1/0000000002.txt", "data2/0000000001.txt"]
     assert sorted(s.meta["id"] for s in cad60.read_dataset(tmp_path / "cad")) == ["0000000001", "0000000002"]
@@ -200,7 +201,7 @@ def test_export_cad60_reads_back(tmp_path):
 
 
 def test_export_cad60_keeps_other_activity_names(tmp_path):
-    D.export_cad60([make_seq(0), make_seq(1, "waving with arm")], tmp_path / "cad")
+    E.export_cad60([make_seq(0), make_seq(1, "waving with arm")], tmp_path / "cad")
     names = sorted([make_seq(0).activity, "waving with arm"])
     # the export declares its activity set: the strict reader checks the labels against it
     assert sorted(cad60.read_activity_set(tmp_path / "cad")) == names
@@ -211,31 +212,31 @@ def test_export_cad60_keeps_other_activity_names(tmp_path):
     back = cad60.read_dataset(tmp_path / "cad", strict=False)
     assert sorted(s.activity for s in back) == names
     # a new export into the folder replaces the declaration, it does not add to a stale one
-    D.export_cad60([make_seq(0)], tmp_path / "cad")
+    E.export_cad60([make_seq(0)], tmp_path / "cad")
     assert cad60.read_activity_set(tmp_path / "cad") == (make_seq(0).activity,)
 
 
 def test_export_cli(tmp_path, capsys):
     build(tmp_path / "ds", [make_seq(0, "drinking water", "s01"), make_seq(1, "falling", "s02")])
-    assert D.main_export([str(tmp_path / "ds"), "--to", "pyskl", "--out", str(tmp_path / "a.pkl")]) == 0
-    assert D.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "cad")]) == 0
-    assert D.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "cad")]) == 0
-    assert D.main_export([str(tmp_path / "ds"), "--to", "pyskl", "--out", str(tmp_path / "a.pkl")]) == 0
+    assert E.main_export([str(tmp_path / "ds"), "--to", "pyskl", "--out", str(tmp_path / "a.pkl")]) == 0
+    assert E.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "cad")]) == 0
+    assert E.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "cad")]) == 0
+    assert E.main_export([str(tmp_path / "ds"), "--to", "pyskl", "--out", str(tmp_path / "a.pkl")]) == 0
     capsys.readouterr()
     (tmp_path / "foreign").mkdir()
     (tmp_path / "foreign" / "notes.txt").write_text("mine")
     (tmp_path / "other.pkl").write_bytes(pickle.dumps({"split": {}, "annotations": []}))
     for target, to in (("foreign", "cad60"), ("other.pkl", "pyskl"), ("ds/manifest.json", "cad60"),
                        ("foreign", "pyskl")):
-        assert D.main_export([str(tmp_path / "ds"), "--to", to, "--out", str(tmp_path / target)]) == 2
+        assert E.main_export([str(tmp_path / "ds"), "--to", to, "--out", str(tmp_path / target)]) == 2
         err = capsys.readouterr().err
         assert err.startswith("harsim export: error: ") and err.count("\n") == 1 and target in err
     assert (tmp_path / "foreign" / "notes.txt").read_text() == "mine"
-    assert D.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "foreign"),
+    assert E.main_export([str(tmp_path / "ds"), "--to", "cad60", "--out", str(tmp_path / "foreign"),
                           "--force"]) == 0
     assert (tmp_path / "foreign" / "notes.txt").read_text() == "mine"
     assert len(cad60.read_dataset(tmp_path / "foreign", strict=False)) == 2
-    assert D.main_export([str(tmp_path / "ds"), "--to", "pyskl", "--out", str(tmp_path / "other.pkl"),
+    assert E.main_export([str(tmp_path / "ds"), "--to", "pyskl", "--out", str(tmp_path / "other.pkl"),
                           "--force"]) == 0
 
 
@@ -243,7 +244,7 @@ def test_export_pyskl_layout_and_splits(tmp_path):
     seqs = [make_seq(i, a, s) for i, (a, s) in enumerate(
         [("drinking water", "s01"), ("waving", "s02"), ("drinking water", "s10"), ("waving", "s10")])]
     out = tmp_path / "ds.pkl"
-    D.export_pyskl(seqs, out)
+    E.export_pyskl(seqs, out)
     with open(out, "rb") as f:
         data = pickle.load(f)
     assert data["label_names"] == ["drinking water", "waving"]
@@ -267,17 +268,17 @@ def test_export_pyskl_layout_and_splits(tmp_path):
         while k != g["center"]:
             k, hops = parent[k], hops + 1
             assert hops < 15
-    with_scores = D.export_pyskl(seqs, out, scores=True)
+    with_scores = E.export_pyskl(seqs, out, scores=True)
     for ann, seq in zip(with_scores["annotations"], seqs):
         assert ann["keypoint_score"].shape == (1, seq.n_frames, 15) and ann["keypoint_score"].dtype == np.float32
-    custom = D.export_pyskl(seqs, out, {"a": ["seq-01"], "b": ["seq-00", "seq-02"]},
+    custom = E.export_pyskl(seqs, out, {"a": ["seq-01"], "b": ["seq-00", "seq-02"]},
                             label_names=["waving", "drinking water", "other"])
     assert custom["split"] == {"a": ["seq-01"], "b": ["seq-00", "seq-02"]}
     assert [a["label"] for a in custom["annotations"]] == [1, 0, 1, 0]
     with pytest.raises(D.DatasetError, match=r"split 'a' names unknown sequences \['nope'\]"):
-        D.export_pyskl(seqs, out, {"a": ["nope"]})
+        E.export_pyskl(seqs, out, {"a": ["nope"]})
     with pytest.raises(D.DatasetError, match=r"activities \['waving'\] are not in label_names"):
-        D.export_pyskl(seqs, out, label_names=["drinking water"])
+        E.export_pyskl(seqs, out, label_names=["drinking water"])
 
 
 def test_manifest_is_plain_json(tmp_path):
@@ -288,32 +289,32 @@ def test_manifest_is_plain_json(tmp_path):
 
 def test_an_interrupted_cad60_export_is_recognised_and_redone(tmp_path, monkeypatch):
     seqs = [make_seq(0, "drinking water", "s01"), make_seq(1, "falling", "s02")]
-    real = D.cad60.write_dataset
+    real = E.cad60.write_dataset
 
     def dies(*args, **kwargs):  # killed after the id map, before any sequence file
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(D.cad60, "write_dataset", dies)
+    monkeypatch.setattr(E.cad60, "write_dataset", dies)
     with pytest.raises(KeyboardInterrupt):
-        D.export_cad60(seqs, tmp_path / "cad")
-    assert [p.name for p in (tmp_path / "cad").iterdir()] == [D.ID_MAP_FILE]
-    monkeypatch.setattr(D.cad60, "write_dataset", real)
+        E.export_cad60(seqs, tmp_path / "cad")
+    assert [p.name for p in (tmp_path / "cad").iterdir()] == [E.ID_MAP_FILE]
+    monkeypatch.setattr(E.cad60, "write_dataset", real)
     (tmp_path / "cad" / "data1").mkdir()
     (tmp_path / "cad" / "data1" / "mine.txt").write_text("kept")  # not the export's: left alone
-    assert len(D.export_cad60(seqs, tmp_path / "cad")) == 2
+    assert len(E.export_cad60(seqs, tmp_path / "cad")) == 2
     assert (tmp_path / "cad" / "data1" / "mine.txt").read_text() == "kept"
     assert len(cad60.read_dataset(tmp_path / "cad", strict=False)) == 2
 
 
 def test_pyskl_export_is_recognised_without_unpickling(tmp_path):
     out = tmp_path / "a.pkl"
-    D.export_pyskl([make_seq(0)], out)
+    E.export_pyskl([make_seq(0)], out)
     with open(out, "rb") as f:
         assert next(iter(pickle.load(f))) == "harsim"
-    assert D._is_pyskl_export(out)
+    assert E._is_pyskl_export(out)
     for data in (b"", b"garbage", pickle.dumps({"split": {}, "harsim": "pyskl-export"}),
                  pickle.dumps({"harsim": "other"}), pickle.dumps(["harsim", "pyskl-export"])):
         out.write_bytes(data)
-        assert not D._is_pyskl_export(out)
-        with pytest.raises(D.OutputExistsError, match="pass --force"):
-            D.export_pyskl([make_seq(0)], out)
+        assert not E._is_pyskl_export(out)
+        with pytest.raises(E.OutputExistsError, match="pass --force"):
+            E.export_pyskl([make_seq(0)], out)

@@ -177,3 +177,40 @@ def test_every_harsim_module_lives_in_a_folder():
     top = sorted(m for m in _modules() if m.count(".") == 1 and m.startswith("harsim.")
                  and m.split(".")[1] not in LAYERS)
     assert top == ["harsim.__main__", "harsim.checks", "harsim.cli", "harsim.paths"], top
+
+
+def _private_attribute_uses(mods, name: str):
+    """(line, module, attribute) of every ``mod._name`` where ``mod`` is a module of ours imported by ``name``
+    (``from harsim.motion import perturb`` then ``perturb._rigid``)."""
+    tree = ast.parse(mods[name].read_text(encoding="utf-8"))
+    bound: dict[str, str] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            target = _target(mods, name, node)
+            for alias in node.names:
+                full = f"{target}.{alias.name}"
+                if full in mods:
+                    bound[alias.asname or alias.name] = full
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name in mods and alias.asname:
+                    bound[alias.asname] = alias.name
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in bound
+                and node.attr.startswith("_") and not node.attr.startswith("__")):
+            yield node.lineno, bound[node.value.id], node.attr
+
+
+def test_no_private_attribute_of_another_module_is_used():
+    """``perturb._rigid`` from another module is a private name crossing a module too."""
+    mods = _modules()
+    bad = [f"{name}:{line} uses {module}.{attr}" for name in mods for line, module, attr in
+           _private_attribute_uses(mods, name) if module != name]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_attribute_checker_sees_a_private_use(tmp_path):
+    mods = {"pkg.a": tmp_path / "a.py", "pkg.b": tmp_path / "b.py"}
+    mods["pkg.a"].write_text("def _f():\n    pass\n")
+    mods["pkg.b"].write_text("from pkg import a\n\n\ndef g():\n    return a._f()\n")
+    assert list(_private_attribute_uses(mods, "pkg.b")) == [(5, "pkg.a", "_f")]

@@ -6,7 +6,7 @@
     /tmp/mmenv/bin/pip install --no-deps mmaction2==1.2.0   # + mmaction/models/localizers/drn from its repo
     /tmp/mmenv/bin/python docs/examples/train_gcn_mmaction2.py out/daily-living.pkl
 
-The export's ``graph`` (harsim.dataset.OPENNI15_GRAPH) is the layout; the 3D pipeline is MMAction2's.
+The export's ``graph`` (harsim.datasets.export.OPENNI15_GRAPH) is the layout; the 3D pipeline is MMAction2's.
 """
 import pickle, sys, time
 import numpy as np

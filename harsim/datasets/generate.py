@@ -165,7 +165,7 @@ def discover_sources(recipe: Recipe) -> dict[str, list[str]]:
         root = recipe.sources.cad60
         folders = sorted((d for d in root.iterdir() if d.is_dir() and (
             re.fullmatch(r"data\d+", d.name) or (d / cad60.LABEL_FILE).is_file())),
-            key=lambda d: cad60._natural_key(d.name))
+            key=lambda d: cad60.natural_key(d.name))
         try:
             declared = cad60.read_activity_set(root)    # a folder's own activity set (activities.txt)
         except (OSError, ValueError) as exc:
@@ -546,7 +546,7 @@ def _remove_temporaries(out: Path) -> int:
         if not folder.is_dir():
             continue
         for entry in folder.iterdir():
-            if dataset._is_temp_name(entry.name) and entry.is_file():
+            if dataset.is_temp_name(entry.name) and entry.is_file():
                 entry.unlink(missing_ok=True)
                 n += 1
     return n

@@ -97,7 +97,7 @@ def seat_under(motion: Motion, furniture: str) -> dict[str, tuple[float, float, 
     origin, site_yaw, _ = motions.furniture_anchor(furniture)
     body_xy, body_yaw = motions.furniture_body(furniture)
     q0 = motion.qpos[0]
-    f = perturb._forward_xy(q0[3:7])
+    f = perturb.forward_xy(q0[3:7])
     turn = float(np.arctan2(f[1], f[0])) - site_yaw
     c, s = np.cos(turn), np.sin(turn)
     rel = np.asarray(body_xy) - np.asarray(origin)                  # body relative to the site, scene frame

@@ -304,7 +304,9 @@ class ActivityStreamEnv(gym.Env):
         self._T = 0
 
     # ----------------------------------------------------------------- episode
-    def _scenario(self, choice, duration_s: float) -> Scenario:
+    def resolve_scenario(self, choice, duration_s: float) -> Scenario:
+        """The scenario of a reset option: a `Scenario` as it is, a seed (int >= 0) drawn (memoised), None a
+        seed from the env's generator (below ``n_scenarios`` when set)."""
         if isinstance(choice, Scenario):
             return choice
         if choice is None:
@@ -327,12 +329,14 @@ class ActivityStreamEnv(gym.Env):
         super().reset(seed=seed)
         noise = options.get("noise", self.noise)
         duration_s = options.get("duration_s", self.duration_s)
-        scenario = self._scenario(options.get("scenario"), duration_s)
+        scenario = self.resolve_scenario(options.get("scenario"), duration_s)
         sim = self.cache.get(scenario, self.recipe, noise=noise)
-        self._load(scenario, sim, noise)
+        self.load_scenario(scenario, sim, noise)
         return self._obs(0), self._info(0)
 
-    def _load(self, scenario: Scenario, sim, noise: float) -> None:
+    def load_scenario(self, scenario: Scenario, sim, noise: float) -> None:
+        """Make ``scenario`` with its simulation ``sim`` (at ``noise``) the current episode (what `reset` does
+        after the simulation; the vector envs call it with pooled simulations)."""
         seq = sim.sequence
         if seq.n_frames != scenario.n_frames:
             raise ValueError(f"the sensor gives {seq.n_frames} frames for a {scenario.n_frames}-frame "
@@ -898,7 +902,7 @@ class AssistiveRobotV1Env(gym.Env):
                 raise ValueError(f"reset: options {unknown} do not apply to a simulated scenario")
             scenario = Scenario.from_dict(sim.sequence.meta["scenario"])
             noise = float(sim.sequence.meta.get("noise", options.get("noise", base.noise)))
-            base._load(scenario, sim, noise)
+            base.load_scenario(scenario, sim, noise)
             info = base._info(0)
         else:
             _, info = base.reset(seed=int(self.np_random.integers(0, 2 ** 63)), options=options)

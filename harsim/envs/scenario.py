@@ -984,7 +984,7 @@ def _default_recipe() -> Recipe:
 
 
 def _yaw(quat: np.ndarray) -> float:
-    f = perturb._forward_xy(np.asarray(quat, dtype=float))
+    f = perturb.forward_xy(np.asarray(quat, dtype=float))
     return math.atan2(float(f[1]), float(f[0]))
 
 
@@ -1092,22 +1092,22 @@ def _segment_motion(seg: Segment, scenario: Scenario, recipe: Recipe, body, p0: 
     dest = np.asarray(scenario.places[seg.place], dtype=float)
     if piece is not None:                                           # the clip's frame is the piece's anchor
         origin, yaw_a, _ = piece.anchor()
-        q = perturb._rigid(q, np.zeros(2), yaw_a, origin)
+        q = perturb.rigid(q, np.zeros(2), yaw_a, origin)
     elif seg.activity == WALKING and clip.name == WALK_CLIP:
         disp = q[-1, :2] - q[0, :2]
         travel = math.atan2(float(disp[1]), float(disp[0])) if np.linalg.norm(disp) > 1e-6 else _yaw(q[0, 3:7])
         target = math.atan2(float(dest[1] - xy[1]), float(dest[0] - xy[0]))
-        q = perturb._rigid(q, q[0, :2], target - travel, xy)
+        q = perturb.rigid(q, q[0, :2], target - travel, xy)
         walked = float(np.linalg.norm(q[-1, :2] - xy))
         if walked > 1e-6:
             ratio = float(np.clip(np.linalg.norm(dest - xy) / walked, 0.6, 1.6))
             q[:, :2] = xy + (q[:, :2] - xy) * ratio
     elif seg.activity == GETTING_UP and prev is not None:           # lie along the body left on the floor
-        q = perturb._rigid(q, q[0, :2], _body_axis(body, prev) - _body_axis(body, q[0]), xy)
+        q = perturb.rigid(q, q[0, :2], _body_axis(body, prev) - _body_axis(body, q[0]), xy)
     else:
         keep = yaw_prev is not None and (clip.posture == "sitting" or is_fall)
         target = yaw_prev if keep else _facing_camera(xy, p.heading_deg)
-        q = perturb._rigid(q, q[0, :2], target - _yaw(q[0, 3:7]), xy)
+        q = perturb.rigid(q, q[0, :2], target - _yaw(q[0, 3:7]), xy)
     n_blend = 0
     if prev is not None:
         n_blend = min(blend_frames(body, prev, q[0], fps), max(1, n // 2))

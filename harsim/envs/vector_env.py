@@ -403,7 +403,7 @@ class ActivityStreamVectorEnv(VectorEnv):
     def _draw(self, env, s, seed, opts, noise: float, duration_s: float) -> _Episode:
         gym.Env.reset(s, seed=seed)
         state = s.np_random.bit_generator.state
-        key = (s._scenario(opts.get("scenario"), duration_s).key, noise)
+        key = (s.resolve_scenario(opts.get("scenario"), duration_s).key, noise)
         ep = self._recall(key)
         if ep is None:
             s.np_random.bit_generator.state = state            # the single env's reset draws it again
@@ -537,7 +537,7 @@ class ActivityStreamVectorEnv(VectorEnv):
         s = self._stream(self.envs[i])
         ep = self._slot[i]
         if s.scenario is not ep.scenario or s.stream_key != ep.stream_key:
-            s._load(ep.scenario, ep.sim, ep.noise)
+            s.load_scenario(ep.scenario, ep.sim, ep.noise)
         s._t = int(self._t[i])
         s._answered = self._buf.answered[i, :len(s._answered)].tolist()
 
@@ -587,7 +587,7 @@ class AssistiveRobotVectorEnv(ActivityStreamVectorEnv):
         gym.Env.reset(env, seed=seed)
         draw = int(env.np_random.integers(0, 2 ** 63))          # as AssistiveRobotEnv.reset
         gym.Env.reset(s, seed=draw)
-        key = (s._scenario(opts.get("scenario"), duration_s).key, noise)
+        key = (s.resolve_scenario(opts.get("scenario"), duration_s).key, noise)
         ep = self._recall(key)
         if ep is None:
             env._env.reset(seed=draw, options=opts or None)     # the wrapper: stream reset + recognizer track

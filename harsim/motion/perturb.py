@@ -83,7 +83,7 @@ from harsim.motion.trajectory import Motion
 
 __all__ = [
     "Perturbation", "PushSpec", "body_shape", "shape_with_height", "apply", "mirror", "time_map",
-    "camera_pose", "pushes_for", "WARP_SINES", "WARP_BAND_HZ", "STYLE_SINES", "STYLE_JOINTS", "PUSH_T_FRAC",
+    "camera_pose", "pushes_for", "forward_xy", "rigid", "WARP_SINES", "WARP_BAND_HZ", "STYLE_SINES", "STYLE_JOINTS", "PUSH_T_FRAC",
     "PUSH_DURATION_S",
 ]
 
@@ -394,21 +394,22 @@ def _labels(labels: np.ndarray, x: np.ndarray, loop: bool) -> tuple[np.ndarray, 
 
 
 # --------------------------------------------------------------------------- root geometry
-def _forward_xy(quat: np.ndarray) -> np.ndarray:
+def forward_xy(quat: np.ndarray) -> np.ndarray:
+    """The horizontal facing direction (..., 2) of root quaternions (..., 4) (w, x, y, z): the local x axis in xy."""
     w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
     return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z)], axis=-1)
 
 
 def _mean_frame(q: np.ndarray) -> tuple[np.ndarray, float]:
     """Mean pelvis xy and mean facing (yaw, rad) of a trajectory."""
-    f = _forward_xy(q[:, 3:7])
+    f = forward_xy(q[:, 3:7])
     n = np.linalg.norm(f, axis=1, keepdims=True)
     f = np.where(n > 1e-9, f / np.maximum(n, 1e-12), 0.0).mean(axis=0)
     yaw = math.atan2(float(f[1]), float(f[0])) if np.linalg.norm(f) > 1e-9 else 0.0
     return q[:, :2].mean(axis=0), yaw
 
 
-def _rigid(q: np.ndarray, centre: np.ndarray, theta: float, new_centre: np.ndarray) -> np.ndarray:
+def rigid(q: np.ndarray, centre: np.ndarray, theta: float, new_centre: np.ndarray) -> np.ndarray:
     """Rotate the root trajectory by theta about world z around ``centre`` and move ``centre`` to ``new_centre``."""
     out = q.copy()
     c, s = math.cos(theta), math.sin(theta)
@@ -439,9 +440,9 @@ def mirror(motion: Motion, *, body: Body | None = None) -> Motion:
     """
     b = _body_for(motion.shape, body)
     centre, yaw = _mean_frame(motion.qpos)
-    q = _rigid(motion.qpos, centre, -yaw, np.zeros(2))
+    q = rigid(motion.qpos, centre, -yaw, np.zeros(2))
     q = b.mirror_qpos(q)
-    q = _rigid(q, np.zeros(2), yaw, centre)
+    q = rigid(q, np.zeros(2), yaw, centre)
     meta = dict(motion.meta)
     meta["mirrored"] = not bool(meta.get("mirrored", False))
     return Motion(q, motion.fps, shape=motion.shape, labels=motion.labels.copy(), activity=motion.activity,
@@ -612,7 +613,7 @@ def _place(q: np.ndarray, p: Perturbation, camera_xy, camera_yaw: float) -> np.n
     to_cam = cam - target
     facing = math.atan2(to_cam[1], to_cam[0]) + math.radians(p.heading_deg)
     centre, yaw = _mean_frame(q)
-    return _rigid(q, centre, facing - yaw, target)
+    return rigid(q, centre, facing - yaw, target)
 
 
 # --------------------------------------------------------------------------- camera, pushes
@@ -643,7 +644,7 @@ def pushes_for(p: Perturbation, motion: Motion) -> tuple:
     for s in p.pushes:
         t = s.t_frac * motion.duration
         k = min(int(round(t * motion.fps)), len(motion) - 1)
-        f = _forward_xy(motion.qpos[k, 3:7])
+        f = forward_xy(motion.qpos[k, 3:7])
         ang = math.atan2(float(f[1]), float(f[0])) + math.radians(s.direction_deg)
         force = (s.force_n * math.cos(ang), s.force_n * math.sin(ang), 0.0)
         out.append(Push(t=t, body=s.body, force_n=force, duration_s=s.duration_s))
