@@ -15,7 +15,7 @@ import numpy as np
 
 from recognizer.skeleton import N_JOINTS, Sequence
 
-# activity -> built-in clip names, standing in for harsim.motion.motions.list_clips()
+# activity -> built-in clip names, standing in for harsim.motion.clips.list_clips()
 AVAILABLE = {
     "drinking water": ["builtin:drink-a", "builtin:drink-b"],
     "brushing teeth": ["builtin:brush-a"],

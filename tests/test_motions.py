@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from harsim.motion import motions as M
+from harsim.motion import clips as C
 from harsim.world.body import Body, BodyShape
 from harsim.motion.trajectory import Motion
 from recognizer.cad60 import ACTIVITIES
@@ -25,7 +26,7 @@ SEED_ACTIVITIES = ("falling", "waving with arm", "follow me", "walking", "jumpin
 #: Activities of the fall work (issue 7): getting up after a fall and the fall look-alikes.
 FALL_WORK_ACTIVITIES = ("getting up", "lying down", "picking up object", "tying shoe")
 FPS = 30.0
-ALL_CLIPS = sorted(M.load_all())
+ALL_CLIPS = sorted(C.load_all())
 
 
 class J:
@@ -47,7 +48,7 @@ def tall() -> Body:
 
 
 def play(name, body, seconds=5.0, seed=0, **kw) -> Motion:
-    return M.play(M.get_clip(name), body, seconds, np.random.default_rng(seed), fps=FPS, **kw)
+    return M.play(C.get_clip(name), body, seconds, np.random.default_rng(seed), fps=FPS, **kw)
 
 
 def sole_z(body: Body, qpos: np.ndarray) -> np.ndarray:
@@ -74,7 +75,7 @@ def body_frame(motion: Motion, points: np.ndarray) -> np.ndarray:
     return out
 
 
-def is_standing(clip: M.Clip) -> bool:
+def is_standing(clip: C.Clip) -> bool:
     """On the feet throughout (getting up starts lying on the floor)."""
     return (clip.posture == "standing" and not clip.flight and clip.physics == "none"
             and clip.activity != "getting up"
@@ -83,7 +84,7 @@ def is_standing(clip: M.Clip) -> bool:
 
 # --------------------------------------------------------------------------- library
 def test_library_covers_every_activity_with_exact_names():
-    clips = M.list_clips()
+    clips = C.list_clips()
     assert set(ACTIVITIES) <= set(clips), set(ACTIVITIES) - set(clips)
     assert set(SEED_ACTIVITIES) <= set(clips), set(SEED_ACTIVITIES) - set(clips)
     assert set(FALL_WORK_ACTIVITIES) <= set(clips), set(FALL_WORK_ACTIVITIES) - set(clips)
@@ -96,20 +97,20 @@ def test_library_covers_every_activity_with_exact_names():
 def test_list_clips_on_another_folder(tmp_path):
     (tmp_path / "a.toml").write_text('activity = "x"\n[[keyframes]]\nt = 0\n')
     (tmp_path / "b.toml").write_text('activity = "x"\n[[keyframes]]\nt = 0\n')
-    assert M.list_clips(tmp_path) == {"x": ["a", "b"]}
-    assert M.get_clip("a", tmp_path).activity == "x"
+    assert C.list_clips(tmp_path) == {"x": ["a", "b"]}
+    assert C.get_clip("a", tmp_path).activity == "x"
 
 
 def test_get_clip_accepts_the_builtin_prefix_and_names_unknown_clips():
-    assert M.get_clip("builtin:still").name == "still"
+    assert C.get_clip("builtin:still").name == "still"
     with pytest.raises(KeyError, match="brushing-teeth"):
-        M.get_clip("brushing-teeht")
+        C.get_clip("brushing-teeht")
 
 
 @pytest.mark.parametrize("name", ALL_CLIPS)
 def test_every_clip_plays_finite_within_limits(name, body):
     motion = play(name, body, 5.0)
-    clip = M.get_clip(name)
+    clip = C.get_clip(name)
     assert motion.qpos.shape == (150, body.nq)
     assert np.isfinite(motion.qpos).all()
     hinges = motion.qpos[:, body.joint_qpos_adr]
@@ -147,7 +148,7 @@ def test_one_shot_clips_hold_their_last_pose(body):
 
 
 def test_loop_repeats_with_the_cycle_period(body):
-    clip = M.get_clip("waving-with-arm")
+    clip = C.get_clip("waving-with-arm")
     motion = play("waving-with-arm", body, 6.0, variation=0.0)
     n = int(round(clip.cycle * FPS))                      # 0.7 s = 21 frames
     h = motion.qpos[:, body.joint_qpos_adr]
@@ -168,7 +169,7 @@ def test_variation_zero_plays_the_keyframes_as_authored(body):
 def test_speed_variation_changes_the_tempo(body):
     slow = [play("cooking-chopping", body, 6.0, seed=s) for s in range(8)]
     speeds = [m.meta["variation"]["speed"] for m in slow]
-    lo, hi = M.get_clip("cooking-chopping").variation.speed
+    lo, hi = C.get_clip("cooking-chopping").variation.speed
     assert all(lo <= s <= hi for s in speeds) and np.ptp(speeds) > 0.1
 
     def chops(m):   # knife strokes per second: sign changes of the elbow velocity / 2
@@ -180,7 +181,7 @@ def test_speed_variation_changes_the_tempo(body):
 
 
 # --------------------------------------------------------------------------- placement
-@pytest.mark.parametrize("name", [n for n in ALL_CLIPS if is_standing(M.get_clip(n))])
+@pytest.mark.parametrize("name", [n for n in ALL_CLIPS if is_standing(C.get_clip(n))])
 def test_standing_clips_keep_the_lowest_foot_on_the_floor(name, body, tall):
     for b in (body, tall):
         z = sole_z(b, play(name, b, 5.0).qpos[::3])
@@ -189,10 +190,10 @@ def test_standing_clips_keep_the_lowest_foot_on_the_floor(name, body, tall):
 
 def test_sitting_clips_put_the_hips_at_seat_height(body, tall):
     for name in ALL_CLIPS:
-        clip = M.get_clip(name)
+        clip = C.get_clip(name)
         if clip.posture != "sitting" or clip.tracks["sit"].values.min() < 1.0:
             continue
-        _, _, seat = M.furniture_anchor(clip.furniture)
+        _, _, seat = C.furniture_anchor(clip.furniture)
         for b in (body, tall):
             p = b.joints_batch(play(name, b, 5.0).qpos)
             hips = p[:, [J.L_HIP, J.R_HIP], 2]
@@ -202,7 +203,7 @@ def test_sitting_clips_put_the_hips_at_seat_height(body, tall):
 
 
 def test_sitting_down_and_standing_up_move_between_floor_and_seat(body):
-    _, _, seat = M.furniture_anchor("chair")
+    _, _, seat = C.furniture_anchor("chair")
     down = body.joints_batch(play("sitting-down", body, 4.0).qpos)
     up = body.joints_batch(play("standing-up", body, 4.0).qpos)
     standing_hip = body.joints(body.qpos0)[J.L_HIP, 2]
@@ -218,7 +219,7 @@ def test_sitting_down_and_standing_up_move_between_floor_and_seat(body):
 
 def test_at_furniture_places_the_clip_on_the_scene_seat(body):
     motion = play("working-on-computer", body, 2.0, at_furniture=True)
-    origin, yaw, seat = M.furniture_anchor("chair")
+    origin, yaw, seat = C.furniture_anchor("chair")
     assert np.allclose(motion.qpos[:, :2], origin, atol=1e-6)
     heading = 2.0 * np.arctan2(motion.qpos[:, 6], motion.qpos[:, 3])
     assert np.allclose(np.cos(heading - yaw), 1.0)
@@ -232,13 +233,13 @@ def hand_head(motion, body, hand=J.R_HAND):
 
 
 def test_drinking_brings_the_hand_to_the_mouth(body):
-    for name in M.list_clips()["drinking water"]:
+    for name in C.list_clips()["drinking water"]:
         d = hand_head(play(name, body, 8.0, seed=1), body)
         assert d.min() < 0.17 and d.max() > 0.4          # to the mouth and back down
 
 
 def test_talking_on_the_phone_holds_the_hand_at_the_ear(body):
-    for name in M.list_clips()["talking on the phone"]:
+    for name in C.list_clips()["talking on the phone"]:
         d = hand_head(play(name, body, 10.0, seed=2), body)
         assert np.median(d) < 0.16 and np.mean(d[45:] < 0.2) > 0.95
 
@@ -262,7 +263,7 @@ def test_contact_lenses_bring_both_hands_to_the_eyes(body):
 
 @pytest.mark.parametrize("name", ["cooking-chopping", "cooking-stirring"])
 def test_cooking_hands_stay_at_table_height_in_front(name, body):
-    table = M.table_height()
+    table = C.table_height()
     motion = play(name, body, 6.0, seed=4)
     world = body.joints_batch(motion.qpos)[45:]
     local = body_frame(Motion(motion.qpos[45:], FPS, body.shape), world)
@@ -293,7 +294,7 @@ def test_pill_container_and_whiteboard_hands(body):
 def test_working_on_computer_types_at_the_table(body):
     m = play("working-on-computer", body, 6.0, at_furniture=True)
     p = body.joints_batch(m.qpos)
-    table = M.table_height()
+    table = C.table_height()
     for hand in (J.R_HAND, J.L_HAND):
         assert (np.abs(p[:, hand, 2] - (table + 0.05)) < 0.1).all()
         assert (p[:, hand, 0] < 2.6 + 0.02).all()                     # over the table top (x <= 2.6)
@@ -301,7 +302,7 @@ def test_working_on_computer_types_at_the_table(body):
 
 
 def test_walking_moves_the_root_without_sliding_feet(body):
-    for name in M.list_clips()["walking"]:
+    for name in C.list_clips()["walking"]:
         m = play(name, body, 5.0, seed=5)
         assert np.linalg.norm(m.qpos[-1, :2] - m.qpos[0, :2]) > 0.5 * (1 if name == "walking" else 0.6)
         assert np.linalg.norm(np.diff(m.qpos[:, :2], axis=0), axis=1).sum() > 3.0
@@ -338,15 +339,15 @@ def test_still_barely_moves(body):
 
 
 def test_falling_hands_over_to_physics_and_ends_on_the_floor(body):
-    for name in M.list_clips()["falling"]:
-        clip = M.get_clip(name)
+    for name in C.list_clips()["falling"]:
+        clip = C.get_clip(name)
         m = play(name, body, 5.0, seed=6)
         phys = m.meta["physics"]
         assert phys["mode"] == "fall" == clip.physics
         speed = m.meta["variation"]["speed"]
         assert phys["push_time_s"] == pytest.approx(clip.push_time / speed)
         assert phys["push_frame"] == round(clip.push_time / speed * FPS)
-        assert phys["fall_mode"] == clip.fall_mode in M.FALL_MODES
+        assert phys["fall_mode"] == clip.fall_mode in C.FALL_MODES
         p = body.joints_batch(m.qpos)
         push = phys["push_frame"]
         upright = 1.0 if clip.posture == "sitting" else 1.4            # seated (sliding off a chair) or standing
@@ -366,7 +367,7 @@ def test_activities_are_distinct_in_joint_space(body):
     names = list(desc)
     for i, a in enumerate(names):
         for b in names[i + 1:]:
-            if M.get_clip(a).activity == M.get_clip(b).activity:
+            if C.get_clip(a).activity == C.get_clip(b).activity:
                 continue
             assert np.linalg.norm(desc[a] - desc[b]) > 0.15, (a, b)
 
@@ -396,7 +397,7 @@ def write(tmp_path, text, name="clip") -> Path:
 
 
 def test_a_good_clip_loads(tmp_path):
-    clip = M.load_clip(write(tmp_path, GOOD))
+    clip = C.load_clip(write(tmp_path, GOOD))
     assert clip.name == "clip" and clip.looping and clip.cycle == pytest.approx(1.0)
     assert clip.keyframes[1].values == {"r_elbow": 60.0}
     assert math.degrees(clip.tracks["l_elbow"].values[0]) == pytest.approx(10.0)
@@ -428,10 +429,10 @@ def test_a_good_clip_loads(tmp_path):
 def test_validation_errors_name_the_file_and_the_key(tmp_path, edit, key, message):
     path = write(tmp_path, edit(GOOD))
     if key is None:
-        M.load_clip(path)
+        C.load_clip(path)
         return
-    with pytest.raises(M.ClipError) as info:
-        M.load_clip(path)
+    with pytest.raises(C.ClipError) as info:
+        C.load_clip(path)
     text = str(info.value)
     assert str(path) in text
     assert f": {key}: " in text, text
@@ -440,20 +441,20 @@ def test_validation_errors_name_the_file_and_the_key(tmp_path, edit, key, messag
 
 
 def test_invalid_toml_and_a_missing_file_are_clip_errors(tmp_path):
-    with pytest.raises(M.ClipError, match=r"bad\.toml: invalid TOML"):
-        M.load_clip(write(tmp_path, "activity = \n", "bad"))
-    with pytest.raises(M.ClipError, match="cannot read"):
-        M.load_clip(tmp_path / "missing.toml")
+    with pytest.raises(C.ClipError, match=r"bad\.toml: invalid TOML"):
+        C.load_clip(write(tmp_path, "activity = \n", "bad"))
+    with pytest.raises(C.ClipError, match="cannot read"):
+        C.load_clip(tmp_path / "missing.toml")
 
 
 def test_planted_clips_may_not_key_dx_while_standing(tmp_path):
     text = 'activity = "x"\nfeet = "planted"\n[[keyframes]]\nt = 0\ndx = 0.1\n[[keyframes]]\nt = 1\ndx = 0.5\n'
-    with pytest.raises(M.ClipError, match=r"keyframes\[1\]: with feet = 'planted'"):
-        M.load_clip(write(tmp_path, text))
+    with pytest.raises(C.ClipError, match=r"keyframes\[1\]: with feet = 'planted'"):
+        C.load_clip(write(tmp_path, text))
 
 
 def test_play_rejects_bad_arguments(body):
-    clip = M.get_clip("still")
+    clip = C.get_clip("still")
     with pytest.raises(ValueError, match="duration_s"):
         M.play(clip, body, 0.0, np.random.default_rng(0))
     with pytest.raises(TypeError, match="Generator"):

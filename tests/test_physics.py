@@ -242,12 +242,13 @@ def test_place_furniture_moves_the_pieces_and_removes_the_rest():
 
 def test_a_seated_person_is_carried_by_the_chair_of_a_layout():
     from harsim.motion import motions
+    from harsim.motion import clips
 
     body = Body()
     seated = motions.play("drinking-water-sitting", body, 2.0, np.random.default_rng(0), variation=0.0)
     # the clip in its chair's frame; put a chair there, at an arbitrary spot and turn
     x, y, yaw = 1.2, -0.5, 30.0
-    anchor, a_yaw, _ = motions.furniture_anchor_at("chair", (x, y, yaw))
+    anchor, a_yaw, _ = clips.furniture_anchor_at("chair", (x, y, yaw))
     c, s = math.cos(a_yaw), math.sin(a_yaw)
     q = seated.qpos.copy()
     q[:, 0], q[:, 1] = anchor[0] + c * seated.qpos[:, 0] - s * seated.qpos[:, 1], \

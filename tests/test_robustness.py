@@ -13,7 +13,7 @@ import pytest
 
 from harsim.studies import robustness as R
 from harsim.datasets.generate import discover_sources, plan_jobs
-from harsim.motion.motions import list_clips
+from harsim.motion.clips import list_clips
 from harsim.datasets.recipe import Range, load_recipe
 from harsim.sensing.sensor import KinectConfig
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from harsim.world.body import Body, BodyShape
-from harsim.motion import motions
+from harsim.motion import clips
 from harsim.envs.scenario import (
     FALLING, GETTING_UP, LOOK_ALIKES, LYING_DOWN, SEATS, SITTING_DOWN, STANDING_UP, WALKING, Furniture, Scenario,
     ScenarioCache, Segment, Transitions, catalogue, draw_scenario, simulate,
@@ -105,13 +105,13 @@ def check_furniture(sc: Scenario) -> None:
     if acts & {SITTING_DOWN, LYING_DOWN}:
         assert len(seats) == 1 and seats[0].place == sc.seat
         for s in sc.segments:
-            use = motions.get_clip(s.clip).furniture
+            use = clips.get_clip(s.clip).furniture
             if use in SEATS and s.activity not in (SITTING_DOWN, STANDING_UP):
                 assert use == seats[0].kind, (s.clip, seats[0].kind)
     else:
         assert not seats
     for s in sc.segments:
-        if motions.get_clip(s.clip).furniture == "table" and s.activity != "working on computer":
+        if clips.get_clip(s.clip).furniture == "table" and s.activity != "working on computer":
             assert "table" in kinds and sc.piece("table").place == s.place
     for f in sc.furniture:                                  # places it does not serve keep clear of it
         for i, p in enumerate(sc.places):
@@ -168,9 +168,9 @@ def test_look_alikes_are_activities_and_weights_raise_them():
     assert sum(raised) > 1.5 * count(plain)
     hard = Transitions(fall_probability=0.0, weights={SITTING_DOWN: 6.0},
                        clip_weights={"sitting-down": 0.0})
-    clips = {s.clip for seed in range(10) for s in draw_scenario(seed, transitions=hard).segments
+    drawn = {s.clip for seed in range(10) for s in draw_scenario(seed, transitions=hard).segments
              if s.activity == SITTING_DOWN}
-    assert clips == {"sitting-down-hard"}
+    assert drawn == {"sitting-down-hard"}
 
 
 def test_furniture_can_be_switched_off():
@@ -383,5 +383,5 @@ def test_a_chair_fall_without_planned_furniture_gets_a_chair_under_her():
     meta = sim.sequence.meta["segments"][sc.activities.index(FALLING)]
     assert meta["fall_type"] in cat.seat_fall and meta["on_floor"]
     layout = synth.seat_under(Motion(sim.qpos[seg.start:seg.end], 30.0), "chair")
-    origin, _, _ = motions.furniture_anchor_at("chair", layout["chair"])
+    origin, _, _ = clips.furniture_anchor_at("chair", layout["chair"])
     np.testing.assert_allclose(origin, sim.qpos[seg.start, :2], atol=1e-9)   # its sitting spot under the pelvis

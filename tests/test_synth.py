@@ -11,7 +11,7 @@ from harsim.studies import demo
 from harsim.datasets.augment import variants
 from harsim.datasets.dataset import read_dataset
 from harsim.datasets.generate import discover_sources, generate, plan_jobs
-from harsim.motion.motions import list_clips
+from harsim.motion.clips import list_clips
 from harsim.datasets.recipe import load_recipe, parse_recipe
 from harsim.datasets.synth import synthesize_clip
 from recognizer.skeleton import J

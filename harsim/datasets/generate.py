@@ -89,7 +89,7 @@ DEFAULT_SYNTHESIZER = "harsim.datasets.synth:synthesize_clip"
 #: run.json and manifests, read as today's names so that their unfinished datasets still resume.
 FORMER_SYNTHESIZERS = {"harsim.synth:synthesize_clip": DEFAULT_SYNTHESIZER}
 # The built-in clip catalogue: a function returning {activity: [clip name, ...]}.
-BUILTIN_CLIPS = "harsim.motion.motions:list_clips"
+BUILTIN_CLIPS = "harsim.motion.clips:list_clips"
 RUN_FILE = "run.json"
 LOCK_FILE = ".harsim.lock"
 
@@ -138,7 +138,7 @@ def slug(name: str) -> str:
 def discover_sources(recipe: Recipe) -> dict[str, list[str]]:
     """The source refs each enabled source offers, per activity.
 
-    Built-in clips come from ``harsim.motion.motions.list_clips()`` (``{activity: [clip
+    Built-in clips come from ``harsim.motion.clips.list_clips()`` (``{activity: [clip
     name, ...]}``, imported lazily); CAD-60 recordings from the label files of
     ``recipe.sources.cad60`` (every subject folder, sorted naturally).
 

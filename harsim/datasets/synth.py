@@ -37,6 +37,8 @@ from recognizer.cad60 import read_sequence
 from recognizer.skeleton import Sequence
 
 from harsim.motion import motions, perturb, physics
+
+from harsim.motion import clips
 from harsim.datasets import variation
 from harsim.world.body import Body, BodyShape
 from harsim.datasets.jobs import ClipJob
@@ -74,7 +76,7 @@ def observe(body: Body, qpos: np.ndarray, camera: CameraPose, config: KinectConf
 def source_motion(job: ClipJob, recipe: Recipe, rng: np.random.Generator, shape: BodyShape) -> Motion:
     """The unperturbed motion of a job."""
     if job.kind == "builtin":
-        clip = motions.get_clip(job.source_name)
+        clip = clips.get_clip(job.source_name)
         duration = recipe.clips.duration_s.sample(rng)
         return motions.play(clip, shape, duration, rng, fps=recipe.fps)
     if job.kind == "cad60":
@@ -90,12 +92,12 @@ def seat_under(motion: Motion, furniture: str) -> dict[str, tuple[float, float, 
     """The furniture layout that puts ``furniture``'s seat under a seated motion's first frame.
 
     The piece's sitting site goes to the pelvis position of frame 0, turned
-    with the person (`harsim.motion.motions.furniture_anchor` gives the site in the
+    with the person (`harsim.motion.clips.furniture_anchor` gives the site in the
     scene; the layout is the pose of the piece's body, as
     `harsim.motion.physics.place_furniture` takes it).
     """
-    origin, site_yaw, _ = motions.furniture_anchor(furniture)
-    body_xy, body_yaw = motions.furniture_body(furniture)
+    origin, site_yaw, _ = clips.furniture_anchor(furniture)
+    body_xy, body_yaw = clips.furniture_body(furniture)
     q0 = motion.qpos[0]
     f = perturb.forward_xy(q0[3:7])
     turn = float(np.arctan2(f[1], f[0])) - site_yaw
@@ -113,14 +115,14 @@ DESK_ACTIVITIES = ("working on computer",)
 def clip_furniture(motion: Motion) -> dict[str, tuple[float, float, float]]:
     """The furniture a placed built-in clip is performed at (``recipe.clips.furniture``): its seat
     under a seated clip (`seat_under`), plus a desk in front of the chair for `DESK_ACTIVITIES`
-    (`harsim.motion.motions.desk_pose`), or the table in front of a clip made for the table (cooking); {} for
+    (`harsim.motion.clips.desk_pose`), or the table in front of a clip made for the table (cooking); {} for
     a clip without furniture. The layout only occludes (kinematic clips do not collide)."""
     kind = motion.meta.get("furniture", "none")
-    if kind not in motions.FURNITURE or kind == "none":
+    if kind not in clips.FURNITURE or kind == "none":
         return {}
     layout = seat_under(motion, kind)
     if kind == "chair" and motion.activity in DESK_ACTIVITIES:
-        layout["table"] = motions.desk_pose(layout["chair"])
+        layout["table"] = clips.desk_pose(layout["chair"])
     return layout
 
 
@@ -142,7 +144,7 @@ def _fall(motion: Motion, p: perturb.Perturbation, rng: np.random.Generator) -> 
     spread = 180.0 if mode == "faint" else 30.0
     direction = float(req.get("push_direction_deg", 0.0)) + float(rng.uniform(-spread, spread))
     seat = req.get("furniture", "none")
-    furniture = seat_under(motion, seat) if motions.FURNITURE.get(seat, {}).get("seat") and \
+    furniture = seat_under(motion, seat) if clips.FURNITURE.get(seat, {}).get("seat") and \
         motion.meta.get("posture") == "sitting" else False
     return physics.simulate_fall(motion, rng, direction_deg=direction, t_push=t_push, mode=mode,
                                  duration_s=motion.duration, fps=motion.fps, furniture=furniture)

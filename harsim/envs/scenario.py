@@ -131,6 +131,8 @@ import numpy as np
 from recognizer.skeleton import Sequence
 
 from harsim.motion import motions, perturb, physics
+
+from harsim.motion import clips
 from harsim.datasets import synth, variation
 from harsim.motion.trajectory import Motion
 from harsim.sensing.occlusion import StaticGeoms
@@ -250,8 +252,8 @@ class Furniture:
         return (self.x, self.y, self.yaw_deg)
 
     def anchor(self) -> tuple[np.ndarray, float, float | None]:
-        """The clip frame of this piece: origin (x, y), yaw (rad), seat height (m) or None (`motions.FURNITURE`)."""
-        return motions.furniture_anchor_at(self.kind, self.pose)
+        """The clip frame of this piece: origin (x, y), yaw (rad), seat height (m) or None (`clips.FURNITURE`)."""
+        return clips.furniture_anchor_at(self.kind, self.pose)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -466,13 +468,13 @@ class Catalogue:
 
 @functools.lru_cache(maxsize=1)
 def catalogue() -> Catalogue:
-    """Sort the built-in clips (`harsim.motion.motions.list_clips`): standing, seated, transitions, walks, falls."""
+    """Sort the built-in clips (`harsim.motion.clips.list_clips`): standing, seated, transitions, walks, falls."""
     standing: dict[str, list[str]] = {}
     seated: dict[str, list[str]] = {}
     sit_down, stand_up, walk, fall, get_up, lie_down, seat_fall = [], [], [], [], [], [], []
-    for activity, names in motions.list_clips().items():
+    for activity, names in clips.list_clips().items():
         for name in names:
-            clip = motions.get_clip(name)
+            clip = clips.get_clip(name)
             if clip.physics == "fall":
                 fall.append(name)
                 if clip.posture == "sitting":
@@ -530,9 +532,9 @@ def _seed_and_rng(rng) -> tuple[int, np.random.Generator]:
 
 # --------------------------------------------------------------------------- furniture placement
 def _piece_at_anchor(kind: str, origin, yaw: float, place: int) -> Furniture:
-    """The piece whose clip frame (`motions.furniture_anchor`) is at ``origin`` facing ``yaw`` (rad)."""
-    o0, yaw0, _ = motions.furniture_anchor(kind)
-    (bx, by), byaw = motions.furniture_body(kind)
+    """The piece whose clip frame (`clips.furniture_anchor`) is at ``origin`` facing ``yaw`` (rad)."""
+    o0, yaw0, _ = clips.furniture_anchor(kind)
+    (bx, by), byaw = clips.furniture_body(kind)
     turn = yaw - yaw0
     c, s = math.cos(turn), math.sin(turn)
     rx, ry = float(o0[0]) - bx, float(o0[1]) - by
@@ -543,7 +545,7 @@ def _piece_at_anchor(kind: str, origin, yaw: float, place: int) -> Furniture:
 
 def _desk_for(chair: Furniture) -> Furniture:
     """A table in front of the chair, as models/scene.xml has them (the sitter's hands on its top)."""
-    x, y, yaw = motions.desk_pose(chair.pose)
+    x, y, yaw = clips.desk_pose(chair.pose)
     return Furniture("table", x, y, yaw, chair.place)
 
 
@@ -632,7 +634,7 @@ def draw_scenario(rng, *, duration_s: float = 60.0, activities: SequenceABC[str]
 
     def kind_of(clip_name: str) -> str:
         if clip_name not in kinds_seen:
-            kinds_seen[clip_name] = motions.get_clip(clip_name).furniture
+            kinds_seen[clip_name] = clips.get_clip(clip_name).furniture
         return kinds_seen[clip_name]
 
     seated_all = [a for a in sorted(cat.seated) if a in allowed and tr.weight(a) > 0]
@@ -662,7 +664,7 @@ def draw_scenario(rng, *, duration_s: float = 60.0, activities: SequenceABC[str]
         return str(options[_weighted(g, [tr.clip_weight(c) for c in options])])
 
     def one_shot(clip_name: str) -> int:
-        return sec(motions.get_clip(clip_name).duration / g.uniform(*tr.one_shot_speed))
+        return sec(clips.get_clip(clip_name).duration / g.uniform(*tr.one_shot_speed))
 
     # ---- the fall first: it fixes how much time the rest has
     fall_clip, get_up, gu_clip = None, False, None
@@ -751,8 +753,8 @@ def draw_scenario(rng, *, duration_s: float = 60.0, activities: SequenceABC[str]
     def walk_frames(a: int, b: int) -> int:
         return sec(math.dist(places[a], places[b]) / tr.walk_speed_mps)
 
-    def longest(clips: SequenceABC[str]) -> int:
-        return sec(max(motions.get_clip(c).duration for c in clips) / tr.one_shot_speed[0]) if clips else 0
+    def longest(names: SequenceABC[str]) -> int:
+        return sec(max(clips.get_clip(c).duration for c in names) / tr.one_shot_speed[0]) if names else 0
 
     stand_up_frames = longest(cat.stand_up)
     sit_down_frames = longest(cat.sit_down)
@@ -1043,7 +1045,7 @@ def _facing_camera(xy: np.ndarray, heading_deg: float) -> float:
     return math.atan2(-float(xy[1]), -float(xy[0])) + math.radians(heading_deg)
 
 
-def _piece_for(clip: motions.Clip, scenario: Scenario) -> Furniture | None:
+def _piece_for(clip: clips.Clip, scenario: Scenario) -> Furniture | None:
     """The piece of the plan a furniture clip is performed at (a seat clip on the other seat if need be)."""
     if clip.furniture in SEATS:
         return scenario.piece(clip.furniture) or next((f for f in scenario.furniture if f.kind in SEATS), None)
@@ -1066,7 +1068,7 @@ def _segment_motion(seg: Segment, scenario: Scenario, recipe: Recipe, body, p0: 
                     ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """qpos (n, nq), labels (n,) and facts of one segment, continuing from ``prev`` (the last pose)."""
     fps = scenario.fps
-    clip = motions.get_clip(seg.clip)
+    clip = clips.get_clip(seg.clip)
     n = seg.n_frames
     g_play, g_pert, g_misc, g_phys = g.spawn(4)
     shape = body.shape
@@ -1135,7 +1137,7 @@ def _segment_motion(seg: Segment, scenario: Scenario, recipe: Recipe, body, p0: 
     return q, labels, facts
 
 
-def _fall(motion: Motion, clip: motions.Clip, rng: np.random.Generator, layout) -> Motion:
+def _fall(motion: Motion, clip: clips.Clip, rng: np.random.Generator, layout) -> Motion:
     """The hand-over to physics (as `harsim.datasets.synth`): the push at the clip's time and direction (+- 30 deg; a
     faint topples to any side), in the room with the plan's furniture (bare floor and walls when it has none)."""
     spread = 180.0 if clip.fall_mode == "faint" else 30.0
