@@ -16,7 +16,7 @@ Two implementations of the same steps, on the same frames:
   `harsim.sensing.occlusion.BodyOcclusion.mask` (numba FK of the geoms + analytic
   ray-primitive tests) -> `KinectSensor.observe`;
 - loop (the peer): per frame ``data.qpos = q``, ``mj_kinematics``, read
-  ``site_xpos``; `harsim.sensing.sensor.ray_occlusion` for that frame (one
+  ``site_xpos``; `harsim.sensing.raycast.ray_occlusion` for that frame (one
   ``mj_multiRay``, ``mj_ray`` walks past the joint's own geoms); the Kinect
   effects of that frame with numpy (camera transform, view test, bias,
   AR(1) depth noise, outliers, latency, drops, quantisation).
@@ -63,9 +63,9 @@ from harsim.motion import motions, perturb  # noqa: E402
 from harsim.datasets import variation
 from harsim.world.body import Body  # noqa: E402
 from harsim.sensing.occlusion import CONTAIN_TOL, BodyOcclusion, body_geomgroups  # noqa: E402
-from harsim.sensing.sensor import (  # noqa: E402
-    INFERRED, NOT_TRACKED, TRACKED, CameraPose, KinectConfig, KinectSensor, ray_occlusion,
-)
+from harsim.sensing.raycast import ray_occlusion  # noqa: E402
+from harsim.sensing.sensor import INFERRED, NOT_TRACKED, TRACKED, KinectConfig, KinectSensor  # noqa: E402
+from harsim.world.camera import CameraPose  # noqa: E402
 from recognizer.skeleton import N_JOINTS  # noqa: E402
 
 TARGET_FPS = 20_000

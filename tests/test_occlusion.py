@@ -1,4 +1,4 @@
-"""harsim.sensing.occlusion: the numba self-occlusion caster against MuJoCo's rays (harsim.sensing.sensor.ray_occlusion)."""
+"""harsim.sensing.occlusion: the numba self-occlusion caster against MuJoCo's rays (harsim.sensing.raycast.ray_occlusion)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import pytest
 from harsim.world import _fk_kernels
 from harsim.world.body import SITE_NAMES, Body, BodyShape
 from harsim.sensing.occlusion import CONTAIN_TOL, BodyOcclusion, body_geomgroups
-from harsim.sensing.sensor import ray_occlusion
+from harsim.sensing.raycast import ray_occlusion
 from recognizer.skeleton import JOINTS, J, N_JOINTS
 
 # The joints that models/humanoid.xml puts exactly on a geom surface (chest top; shin end, foot top).

@@ -15,7 +15,8 @@ import pytest
 
 from harsim.sensing import _sensor_kernels as K
 from harsim.world.camera import CameraPose
-from harsim.sensing.sensor import INFERRED, KinectConfig, KinectSensor, ray_occlusion
+from harsim.sensing.raycast import ray_occlusion
+from harsim.sensing.sensor import INFERRED, KinectConfig, KinectSensor
 from recognizer.skeleton import J, N_JOINTS
 
 LAG_BOUND = 0.005  # m, steady state of a 0.75 m/s ramp with the SDK defaults

@@ -9,7 +9,7 @@ local frame), after a bounding-sphere cull against the segment. Static geoms
 (furniture, world poses fixed for all frames) are tested the same way after
 the body's own geoms.
 
-The rule is that of `harsim.sensing.sensor.ray_occlusion`: a joint at distance d is
+The rule is that of `harsim.sensing.raycast.ray_occlusion`: a joint at distance d is
 occluded when the ray from the camera crosses the surface of a geom at a
 distance < d - margin, geoms that contain the joint (``auto_self``) being
 ignored. Small free functions with explicit loops, ``cache=True``.

@@ -1,6 +1,6 @@
 """Self-occlusion of the 15 joints by the humanoid's own geoms, vectorised over frames.
 
-`BodyOcclusion` answers the question `harsim.sensing.sensor.ray_occlusion` answers
+`BodyOcclusion` answers the question `harsim.sensing.raycast.ray_occlusion` answers
 with MuJoCo rays (``geomgroup=body_geomgroups(model), flg_static=False``:
 self-occlusion only), for a whole clip at once and without `mujoco.MjData`:
 
