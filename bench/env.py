@@ -151,7 +151,8 @@ def humanoid_raw(steps: int, frame_skip: int = 5) -> float:
 
 def fresh_costs(duration_s: float, seeds=(101, 102, 103)) -> dict[str, float]:
     """Seconds to simulate a new scenario and for the recognizer to pass over its stream."""
-    from harsim.envs.scenario import draw_scenario, simulate
+    from harsim.envs.scenario import draw_scenario
+    from harsim.envs.simulation import simulate
     from harsim.envs.wrappers import default_model
     from recognizer.online import StreamingRecognizer
 

@@ -12,7 +12,8 @@ from gymnasium.vector import AutoresetMode
 
 from harsim.envs.env import ACTIONS, RESPONSES, ActivityStreamEnv, AssistiveRobotEnv, Rewards
 from harsim.envs.registry import ACTIVITY_STREAM_ID, ASSISTIVE_ROBOT_ID, MAX_EPISODE_STEPS, register_envs
-from harsim.envs.scenario import Scenario, Segment, simulate
+from harsim.envs.scenario import Scenario, Segment
+from harsim.envs.simulation import simulate
 
 register_envs()
 WAIT, GREET, FOLLOW, ASSIST, ALERT = (ACTIONS.index(a) for a in ("wait", "greet", "follow", "assist", "alert"))

@@ -52,7 +52,7 @@ def test_cache_root_is_harsim_cache_else_the_user_cache(tmp_path, monkeypatch):
             paths.cache_dir(bad)
     # the modules' caches follow it
     from harsim.motion.retarget import default_cache_dir
-    from harsim.envs.scenario import scenario_cache_dir
+    from harsim.envs.simulation import scenario_cache_dir
     from harsim.envs.wrappers import model_dir
 
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "c"))

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from harsim.envs import pool, seeds
-from harsim.envs.scenario import Transitions, draw_scenario, simulate
+from harsim.envs.scenario import Transitions, draw_scenario
+from harsim.envs.simulation import simulate
 
 
 def test_splits_are_disjoint_and_checked():

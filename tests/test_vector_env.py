@@ -173,7 +173,8 @@ def test_async_fork_after_kernels_in_the_parent(cache):
     """make_vec(id, 2, "async") with no extra argument after check_env, a simulation and a forest fit here."""
     import multiprocessing
 
-    from harsim.envs.scenario import draw_scenario, simulate
+    from harsim.envs.scenario import draw_scenario
+    from harsim.envs.simulation import simulate
     from recognizer.forest import DEForestClassifier
 
     if multiprocessing.get_start_method(allow_none=False) != "fork":

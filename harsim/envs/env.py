@@ -91,7 +91,7 @@ Vector forms
     EGL: pass ``vector_kwargs={"context": "spawn"}`` for that.
 
 A simulated 60 s scenario takes about 0.3-0.6 s (physics falls included);
-`harsim.envs.scenario.ScenarioCache` keeps the last ones, so a repeated scenario
+`harsim.envs.simulation.ScenarioCache` keeps the last ones, so a repeated scenario
 resets in microseconds and a step costs a few microseconds.
 """
 
@@ -116,8 +116,8 @@ from harsim.envs.actions import (ACTIONS, ALERT, ASSIST, FOLLOW, GREET, RESPONSE
                       check_action, response_for)
 from harsim.world.body import BodyShape
 from harsim.motion.physics import place_furniture
-from harsim.envs.scenario import (FALLING, Scenario, ScenarioCache, SimulatedScenario, Transitions, draw_scenario,
-                       resolve_recipe, scenario_cache_dir)
+from harsim.envs.scenario import FALLING, Scenario, Transitions, draw_scenario
+from harsim.envs.simulation import ScenarioCache, SimulatedScenario, resolve_recipe, scenario_cache_dir
 from harsim.envs.seeds import SPLITS
 
 __all__ = ["ActivityStreamEnv", "AssistiveRobotEnv", "AssistiveRobotV1Env", "V1Layout", "ObservationView", "ACTIONS", "RESPONSES",
@@ -260,7 +260,7 @@ class ActivityStreamEnv(gym.Env):
     rewards : Rewards, optional
     cache : ScenarioCache, optional
         Default: one per environment (``cache_size`` scenarios in memory;
-        with ``disk_cache=True`` also on disk under `harsim.envs.scenario.scenario_cache_dir`).
+        with ``disk_cache=True`` also on disk under `harsim.envs.simulation.scenario_cache_dir`).
     render_width, render_height : int, default 640 x 480
     """
 
@@ -766,7 +766,7 @@ class AssistiveRobotV1Env(gym.Env):
         transitions, rewards, cache, render sizes, ...).
 
     reset options: those of `ActivityStreamEnv` plus ``simulated`` (a
-    `harsim.envs.scenario.SimulatedScenario` to play as it is).
+    `harsim.envs.simulation.SimulatedScenario` to play as it is).
     """
 
     metadata = ActivityStreamEnv.metadata
@@ -885,8 +885,8 @@ class AssistiveRobotV1Env(gym.Env):
         options = check_reset_options(options, _RESET_OPTIONS | {"simulated"})
         sim = options.pop("simulated", None)
         if sim is not None and not (isinstance(sim, SimulatedScenario) and "scenario" in sim.sequence.meta):
-            raise ValueError(f"options['simulated'] must be a harsim.envs.scenario.SimulatedScenario (from "
-                             f"harsim.envs.scenario.simulate or a pool), got {type(sim).__name__}")
+            raise ValueError(f"options['simulated'] must be a harsim.envs.simulation.SimulatedScenario (from "
+                             f"harsim.envs.simulation.simulate or a pool), got {type(sim).__name__}")
         super().reset(seed=seed)
         base = self.stream
         if sim is None and "scenario" not in options:

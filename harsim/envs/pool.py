@@ -8,8 +8,8 @@ once. `scenario_pool(seeds, ...)` draws ``harsim.envs.scenario.draw_scenario(see
 count) and keeps each as one ``.npz`` under ``harsim.paths.cache_dir("scenarios")
 / "pool"``. `simulated_scenarios(plans, ...)` does the same for explicit plans.
 
-Files are keyed like `harsim.envs.scenario.ScenarioCache` (the plan, the recipe's
-fingerprint, the noise factor and `harsim.envs.scenario.SIM_VERSION`), written
+Files are keyed like `harsim.envs.simulation.ScenarioCache` (the plan, the recipe's
+fingerprint, the noise factor and `harsim.envs.simulation.SIM_VERSION`), written
 atomically, and read back with ``allow_pickle=False``; a damaged or foreign
 file is simulated again. Joint positions and qpos are stored as float32 (0.1
 micrometre at 4 m) and every result, fresh or loaded, goes through that
@@ -36,8 +36,8 @@ from recognizer.files import atomic_savez
 from recognizer.skeleton import Sequence
 
 from harsim.paths import cache_dir
-from harsim.envs.scenario import (Scenario, ScenarioCache, SimulatedScenario, Transitions, resolve_recipe, draw_scenario,
-                       json_default, simulate)
+from harsim.envs.scenario import Scenario, Transitions, draw_scenario
+from harsim.envs.simulation import ScenarioCache, SimulatedScenario, resolve_recipe, json_default, simulate
 from harsim.world.camera import CameraPose
 
 __all__ = ["scenario_pool", "iter_scenario_pool", "simulated_scenarios", "iter_simulated", "pool_dir",

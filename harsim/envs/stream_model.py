@@ -13,7 +13,7 @@ library offers. Optionally the key-pose windows of the same streams are added
 
 `default_stream_model` trains it once with `TRAINING_SETTINGS` and keeps it
 under ``harsim.paths.cache_dir("models")``, keyed by the settings and
-`harsim.envs.scenario.SIM_VERSION`; other processes load that file.
+`harsim.envs.simulation.SIM_VERSION`; other processes load that file.
 
 Choices (per-frame scores of `frame_scores` on 20 VALIDATION scenarios,
 seeds 1,000,000-1,000,019, 36,000 frames; accuracy / macro-F1; the clip library
@@ -84,7 +84,7 @@ from recognizer.validate import MAX_NPZ_BYTES
 
 from harsim.paths import cache_dir, file_lock
 from harsim.envs.pool import scenario_pool
-from harsim.envs.scenario import SIM_VERSION
+from harsim.envs.simulation import SIM_VERSION
 from harsim.envs.seeds import check_split, split_seeds
 
 __all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_dataset", "train_stream_model",

@@ -70,7 +70,7 @@ from numba import njit
 from harsim.envs._reward_kernels import MISSED_FALL, fall_missed, reward_step
 from harsim.envs.env import ACTIONS, ActivityStreamEnv, AssistiveRobotEnv, check_reset_options
 from harsim.envs.pool import draw_plans, simulated_scenarios
-from harsim.envs.scenario import ScenarioCache, resolve_recipe, scenario_cache_dir
+from harsim.envs.simulation import ScenarioCache, resolve_recipe, scenario_cache_dir
 
 __all__ = ["ActivityStreamVectorEnv", "AssistiveRobotVectorEnv", "PoolCache", "pool_cache"]
 
