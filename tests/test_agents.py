@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from harsim.agents.agents import (OracleAgent, ReactiveAgent, TabularAgent, evaluate_agent, main_evaluate_agent,
-                           main_train_agent, make_env, train)
+                                  main_train_agent, make_env, train)
 from harsim.envs.env import ACTIONS, ALERT, RESPONSE_ACTIONS, WAIT, V1Layout, response_for
 from harsim.envs.scenario import Scenario, Segment
 

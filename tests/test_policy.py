@@ -8,7 +8,7 @@ import pytest
 from harsim.agents.agents import load_agent, main_evaluate_agent, main_train_agent, make_env
 from harsim.envs.env import ACTIONS, ALERT, WAIT, V1Layout
 from harsim.agents.policy import (PolicyAgent, PolicyParams, fit_policy, is_policy_file, policy_episodes,
-                           population_returns)
+                                  population_returns)
 
 CLASSES = ["falling", "waving with arm", "still", "sitting down", "standing up"]
 L = V1Layout(len(CLASSES))

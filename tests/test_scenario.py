@@ -7,7 +7,10 @@ import pytest
 
 from harsim.world.body import Body, BodyShape
 from harsim.motion import clips
-from harsim.envs.scenario import (FALLING, GETTING_UP, LOOK_ALIKES, LYING_DOWN, SEATS, SITTING_DOWN, STANDING_UP, WALKING, Furniture, Scenario, Segment, Transitions, catalogue, draw_scenario)
+from harsim.envs.scenario import (
+    FALLING, GETTING_UP, LOOK_ALIKES, LYING_DOWN, SEATS, SITTING_DOWN, STANDING_UP, WALKING, Furniture, Scenario,
+    Segment, Transitions, catalogue, draw_scenario,
+)
 from harsim.envs.simulation import ScenarioCache, simulate
 from recognizer.skeleton import J
 

@@ -13,7 +13,7 @@ import pytest
 
 from harsim.datasets.recipe import load_recipe, parse_recipe
 from harsim.studies.sim2real import (body_frame, check_recipe, discriminator, macro_recall, main_sim2real, motion_gap,
-                             ratio, run_sim2real, sequence_labels, split_real)
+                                     ratio, run_sim2real, sequence_labels, split_real)
 from recognizer.cad60 import ACTIVITIES, write_dataset
 from synthetic import make_dataset
 

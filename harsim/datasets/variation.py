@@ -26,7 +26,7 @@ import numpy as np
 
 from harsim.world.body import FACTORS, BodyShape
 from harsim.motion.perturb import (PUSH_DURATION_S, PUSH_T_FRAC, WARP_BAND_HZ, WARP_SINES, Perturbation, PushSpec,
-                      shape_with_height)
+                                   shape_with_height)
 from harsim.datasets.recipe import Camera, Perturb, Range, Subjects, parse_recipe
 
 __all__ = ["draw", "draw_shape"]

@@ -113,7 +113,7 @@ from recognizer.stream import StreamRecognizer, code_name
 
 from harsim.envs._reward_kernels import episode_return
 from harsim.envs.actions import (ACTIONS, ALERT, ASSIST, FOLLOW, GREET, RESPONSE_ACTIONS, RESPONSES, WAIT,  # noqa: F401
-                      check_action, response_for)
+                                 check_action, response_for)
 from harsim.world.body import BodyShape
 from harsim.motion.physics import place_furniture
 from harsim.envs.scenario import FALLING, Scenario, Transitions, draw_scenario
