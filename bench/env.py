@@ -153,7 +153,7 @@ def fresh_costs(duration_s: float, seeds=(101, 102, 103)) -> dict[str, float]:
     """Seconds to simulate a new scenario and for the recognizer to pass over its stream."""
     from harsim.envs.scenario import draw_scenario
     from harsim.envs.simulation import simulate
-    from harsim.envs.wrappers import default_model
+    from harsim.envs.keypose_model import default_model
     from recognizer.online import StreamingRecognizer
 
     sim_s, rec_s, frames = [], [], []
@@ -258,7 +258,7 @@ def main(argv=None) -> int:
                  "num_envs": NUM_ENVS, "autoreset_mode": AUTORESET.name, "async_context": "default"}
 
     t0 = time.perf_counter()
-    from harsim.envs.wrappers import default_model
+    from harsim.envs.keypose_model import default_model
     default_model()
     out["default_model_s"] = time.perf_counter() - t0       # training on the first run, then a load
     out.update(fresh_costs(args.duration_s))

@@ -112,10 +112,10 @@ def load_timings(de, repeats: int) -> dict:
         out["forest_file_bytes"] = path.stat().st_size
     try:
         from harsim.envs.stream_model import stream_model_path
-        from harsim.envs.wrappers import MODEL_DIR, TRAINING_SETTINGS, _settings_key
+        from harsim.envs.keypose_model import TRAINING_SETTINGS, model_dir, settings_key
     except ImportError:
         return out
-    for name, p in (("default_model", MODEL_DIR / f"default-{_settings_key(TRAINING_SETTINGS)}.npz"),
+    for name, p in (("default_model", model_dir() / f"default-{settings_key(TRAINING_SETTINGS)}.npz"),
                     ("default_stream_model", stream_model_path())):
         if p.is_file():
             ActivityModel.load(p)

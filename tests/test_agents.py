@@ -91,10 +91,10 @@ def test_tabular_update_is_a_sample_average_with_the_prior_counted():
 def small_model_path():
     """The built-in key-pose recognizer's file (trained in seconds; the agents work with any
     recognizer, the default stream recognizer takes a minute to train on a fresh machine)."""
-    from harsim.envs.wrappers import TRAINING_SETTINGS, _settings_key, default_model, model_dir
+    from harsim.envs.keypose_model import TRAINING_SETTINGS, settings_key, default_model, model_dir
 
     default_model()
-    return str(model_dir() / f"default-{_settings_key(TRAINING_SETTINGS)}.npz")
+    return str(model_dir() / f"default-{settings_key(TRAINING_SETTINGS)}.npz")
 
 
 @pytest.fixture(scope="module")

@@ -214,7 +214,7 @@ V1_ID = "harsim/AssistiveRobot-v1"
 def small_model():
     """The built-in key-pose recognizer (trained in seconds; v1 works with any model, the stream
     recognizer that v1 uses by default takes a minute to train on a fresh machine)."""
-    from harsim.envs.wrappers import default_model
+    from harsim.envs.keypose_model import default_model
 
     return default_model()
 

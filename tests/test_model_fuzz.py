@@ -7,7 +7,7 @@ as valid .npz files (indices out of range, negative, self- and back-links,
 cycles, NaN / inf, wrong dtypes and shapes, inconsistent counts, missing and
 extra keys, bad JSON). A SUBPROCESS (this file run as a script) passes each
 through every loader: `DEForestClassifier.load` / ``from_arrays``,
-`ActivityModel.load`, `harsim.envs.wrappers.resolve_model` (the env's ``model=``),
+`ActivityModel.load`, `harsim.envs.keypose_model.resolve_model` (the env's ``model=``),
 `TabularAgent.load`, `harsim.agents.agents.load_agent`, `FallParams.load`. Each
 answer must be a one-line `recognizer.ModelFileError` naming the file, or a
 model whose predictions equal a plain-Python traversal of the same arrays;
@@ -550,7 +550,7 @@ def _check_forest(est, arrays, X, prefix="", transform=None) -> str:
 
 def run_case(case: dict, loader: str, rows: dict, classes: list[str]) -> str:
     from harsim.agents.agents import TabularAgent, load_agent
-    from harsim.envs.wrappers import resolve_model
+    from harsim.envs.keypose_model import resolve_model
     from recognizer.falls import FallParams
     from recognizer.forest import DEForestClassifier
     from recognizer.model import ActivityModel

@@ -53,7 +53,7 @@ def test_cache_root_is_harsim_cache_else_the_user_cache(tmp_path, monkeypatch):
     # the modules' caches follow it
     from harsim.motion.retarget import default_cache_dir
     from harsim.envs.simulation import scenario_cache_dir
-    from harsim.envs.wrappers import model_dir
+    from harsim.envs.keypose_model import model_dir
 
     monkeypatch.setenv("HARSIM_CACHE", str(tmp_path / "c"))
     assert default_cache_dir() == tmp_path / "c" / "retarget"

@@ -255,7 +255,7 @@ def test_help_documents_the_three_seed_ranges(capsys):
 
 @pytest.fixture(scope="module")
 def small_model_path(tmp_path_factory):
-    from harsim.envs.wrappers import default_model
+    from harsim.envs.keypose_model import default_model
 
     path = tmp_path_factory.mktemp("model") / "model.npz"
     default_model().save(path)

@@ -65,7 +65,7 @@ def test_wheel_holds_the_package_data(wheel):
 def test_wheel_runs_in_a_fresh_environment(wheel, tmp_path):
     import numba
 
-    from harsim.envs.wrappers import model_dir
+    from harsim.envs.keypose_model import model_dir
 
     venv = tmp_path / "venv"
     _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], cwd=tmp_path, env=dict(os.environ))

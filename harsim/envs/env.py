@@ -494,7 +494,7 @@ class AssistiveRobotEnv(gym.Env):
     the latest class shares, the unknown flag, the seconds since the last key
     pose); actions, rewards, episode ends and info are the stream's, info
     also carries the recognizer's latest answer. Parameters: ``model``
-    (an `ActivityModel` or a path; default `harsim.envs.wrappers.default_model`),
+    (an `ActivityModel` or a path; default `harsim.envs.keypose_model.default_model`),
     ``precompute`` and ``max_time_s`` go to the wrapper, everything else to
     `ActivityStreamEnv`. Being an `Env` rather than a wrapper, its
     ``unwrapped`` is itself (so `gymnasium.utils.env_checker.check_env` checks

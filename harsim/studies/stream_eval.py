@@ -495,13 +495,13 @@ def _load_fall_detector(kind: str, params: str | None):
 
 def default_recognizer():
     """The default stream recognizer (`harsim.envs.stream_model.default_stream_model` when there),
-    else the built-in key-pose one (`harsim.envs.wrappers.default_model`)."""
+    else the built-in key-pose one (`harsim.envs.keypose_model.default_model`)."""
     try:
         from harsim.envs.stream_model import default_stream_model  # optional by design; heavy: sklearn; tests patch it
     except ImportError:
-        from harsim.envs.wrappers import default_model  # heavy: sklearn, pandas
+        from harsim.envs.keypose_model import default_model  # heavy: sklearn, pandas
 
-        return default_model(), "default (harsim.envs.wrappers.default_model)"
+        return default_model(), "default (harsim.envs.keypose_model.default_model)"
     return default_stream_model(), "default (harsim.envs.stream_model.default_stream_model)"
 
 
