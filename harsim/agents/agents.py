@@ -616,7 +616,7 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     try:
         check_agent_target(out, args.algo, force=args.force)
         if args.recognizer is not None:     # a bad model file is refused before any scenario is simulated
-            from harsim.envs.wrappers import resolve_model  # heavy: sklearn and pandas (recognizer.model, harsim.datasets.generate)
+            from harsim.envs.keypose_model import resolve_model  # heavy: sklearn and pandas (recognizer.model, harsim.datasets.generate)
 
             resolve_model(args.recognizer)
         sims = episode_pool(range(args.seed, args.seed + n_pool), duration_s=args.duration,

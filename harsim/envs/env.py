@@ -774,7 +774,7 @@ class AssistiveRobotV1Env(gym.Env):
     def __init__(self, render_mode: str | None = None, *, model=None, fall_detector="default",
                  scenarios: SequenceABC | None = None, split: str = "train", max_time_s: float = 10.0,
                  track_cache: int = 512, **stream_kwargs) -> None:
-        from harsim.envs.wrappers import resolve_model  # heavy: sklearn, pandas (recognizer.model, harsim.datasets.generate)
+        from harsim.envs.keypose_model import resolve_model  # heavy: sklearn, pandas (recognizer.model, harsim.datasets.generate)
 
         if not (math.isfinite(max_time_s) and max_time_s > 0):
             raise ValueError(f"max_time_s must be > 0, got {max_time_s!r}")
