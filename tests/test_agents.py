@@ -261,3 +261,48 @@ def test_sb3_agent_decides_where_its_decision_point_wrapper_does(env):
         assert decided == points[:len(decided)] and len(decided) >= len(points) - 1
         if wait is not None:
             assert max(np.diff(decided)) <= 9                          # 0.3 s at 30 Hz
+
+
+def test_checkpoint_selection_keeps_the_best_scored_policy():
+    """CheckpointSelector scores every N frames and at the end, and puts back the best weights."""
+    pytest.importorskip("stable_baselines3")
+    from harsim.agents.sb3 import CheckpointSelector
+
+    class Policy:
+        def __init__(self):
+            self.w = 0
+        def state_dict(self):
+            return {"w": self.w}
+        def load_state_dict(self, state):
+            self.w = state["w"]
+
+    class Model:
+        policy = Policy()
+
+    class Budget:
+        frames = 0
+
+    budget, model = Budget(), Model()
+    scores = {1: 0.5, 2: 2.0, 3: 1.0, 4: -1.0}    # weights -> score; the weights 2 fall between two checks
+    cb = CheckpointSelector(budget, 100, lambda m: scores[m.policy.w])
+    cb.model = model
+    for frames, w in ((50, 1), (100, 1), (160, 2), (210, 3), (330, 4), (350, 4)):
+        budget.frames, model.policy.w = frames, w
+        assert cb._on_step()
+    cb._on_training_end()
+    assert [f for f, _ in cb.history] == [100, 210, 330, 350]   # every 100 frames, then the end
+    assert cb.best == 1.0 and cb.best_frames == 210 and model.policy.w == 3
+    with pytest.raises(ValueError, match="every_frames"):
+        CheckpointSelector(budget, 0, lambda m: 0.0)
+
+
+def test_checkpoint_selection_is_refused_where_it_does_not_apply(tmp_path, capsys):
+    from harsim.agents.agents import main_train_agent
+
+    with pytest.raises(SystemExit):
+        main_train_agent(["--algo", "cem", "--select-episodes", "3", "--out", str(tmp_path / "a.npz")])
+    assert "applies to --algo ppo and dqn" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main_train_agent(["--algo", "dqn", "--select-episodes", "3", "--select-seed", "2000000",
+                          "--out", str(tmp_path / "a.zip")])
+    assert "validation" in capsys.readouterr().err

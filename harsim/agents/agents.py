@@ -67,8 +67,8 @@ from recognizer.validate import ModelFileError, int_scalar, json_scalar, read_np
 from harsim.envs.env import ACTIONS, ALERT, WAIT, AssistiveRobotV1Env, ObservationView, check_duration, response_for
 from harsim.agents.policy import PolicyAgent, fit_policy, is_policy_file, policy_episodes
 from harsim.envs.pool import scenario_pool
-from harsim.agents.sb3 import META_FORMAT, load_sb3, sb3_meta_path, sb3_zip_path, train_sb3
-from harsim.envs.seeds import TEST, TRAIN, check_split
+from harsim.agents.sb3 import META_FORMAT, SB3Agent, load_sb3, sb3_meta_path, sb3_zip_path, train_sb3
+from harsim.envs.seeds import TEST, TRAIN, VALIDATION, check_split
 
 AGENT_FORMAT_VERSION = 2
 SHARE_BINS = (0.15, 0.3, 0.5)  # share bin edges of the tabular state (0.15: the reactive threshold)
@@ -561,6 +561,27 @@ EVAL_WRITTEN_BY = "harsim evaluate-agent"  # the marker of its --json report
 EVAL_KEYS = ("agent", "episodes", "mean_return", "fall_detection_rate", "correct_response_share")
 
 
+#: First validation seed of ``train-agent --select-episodes`` (apart from the 1,000,000... episodes the
+#: README's validation figures use).
+SELECT_SEED = VALIDATION.start + 500_000
+
+
+def _validation_score(args, detector):
+    """``score(model)`` for `harsim.agents.sb3.CheckpointSelector`: the mean return of the policy (as
+    `SB3Agent` plays it) on ``args.select_episodes`` validation episodes from ``args.select_seed``."""
+    sims = episode_pool(range(args.select_seed, args.select_seed + args.select_episodes),
+                        duration_s=args.duration, progress=not args.quiet)
+    env = make_env(args.recognizer, duration_s=args.duration, fall_detector=detector, split="validation")
+
+    def score(model) -> float:
+        agent = SB3Agent(model, env.classes, decision_points=args.decision_points == "on", algo=args.algo,
+                         max_wait_s=args.max_wait)
+        return evaluate_agent(env, agent, len(sims), seed=args.select_seed, sims=sims,
+                              progress=False)["mean_return"]
+
+    return score
+
+
 def main_train_agent(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="harsim train-agent", description=TRAIN_HELP,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -581,6 +602,14 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-wait", type=float, default=None, metavar="S",
                     help="ppo/dqn with decision points: also decide after S seconds without a decision point "
                          "(default: 0.3 for dqn, chosen on validation episodes; none for ppo)")
+    sel = ap.add_argument_group("ppo/dqn checkpoint selection (on validation episodes, never test)")
+    sel.add_argument("--select-episodes", type=int, default=0, metavar="N",
+                     help="keep the policy with the best mean return on N validation episodes, scored every "
+                          "--select-every frames and at the end (default 0: keep the last policy)")
+    sel.add_argument("--select-seed", type=int, default=SELECT_SEED,
+                     help=f"first validation seed of those episodes (default {SELECT_SEED:,})")
+    sel.add_argument("--select-every", type=int, default=50_000, metavar="FRAMES",
+                     help="frames between two checks (default 50000)")
     cem = ap.add_argument_group("cem")
     cem.add_argument("--iterations", type=int, default=12, help="cem: iterations (default 12)")
     cem.add_argument("--population", type=int, default=32, help="cem: candidates per iteration (default 32)")
@@ -598,6 +627,12 @@ def main_train_agent(argv: list[str] | None = None) -> int:
         if not (args.iterations >= 1 and args.population >= 2 and 1 <= args.elite <= args.population):
             ap.error("--iterations must be >= 1, --population >= 2 and --elite in 1..population")
     _duration_or_error(ap, args.duration)
+    if args.select_episodes < 0 or args.select_every < 1:
+        ap.error("--select-episodes must be >= 0 and --select-every >= 1")
+    if args.select_episodes and args.algo not in ("ppo", "dqn"):
+        ap.error("--select-episodes applies to --algo ppo and dqn")
+    if args.select_episodes:
+        _seeds_or_error(ap, args.select_seed, args.select_episodes, ("validation",), "checkpoint selection")
     if args.max_wait is None and args.algo == "dqn" and args.decision_points == "on":
         args.max_wait = DQN_MAX_WAIT_S
     fpe = int(round(args.duration * 30))
@@ -644,10 +679,13 @@ def main_train_agent(argv: list[str] | None = None) -> int:
                   f"last {k} {np.mean(returns[-k:]):.3f}; wrote {path}")
         else:
             frames = args.steps if args.steps is not None else args.episodes * fpe
+            select = None
+            if args.select_episodes:
+                select = (args.select_every, _validation_score(args, detector))
             path, used = train_sb3(args.algo, frames, sims=sims, recognizer=args.recognizer, out=out,
                                    seed=args.seed, fall_detector=detector,
                                    decision_points=args.decision_points == "on", duration_s=args.duration,
-                                   progress=not args.quiet, max_wait_s=args.max_wait)
+                                   progress=not args.quiet, max_wait_s=args.max_wait, select=select)
             print(f"trained {args.algo} for {used} frames over {n_pool} scenarios; wrote {path}")
     except (ValueError, OSError, ImportError) as exc:  # a bad model or output path, an extra not installed
         return bad_input("harsim train-agent", exc)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -122,6 +123,47 @@ def FrameBudget(frames: int, progress: bool = False):
     return _Budget()
 
 
+def CheckpointSelector(budget, every_frames: int, score):
+    """An SB3 callback that keeps the best policy seen: every ``every_frames`` frames of ``budget`` (a
+    `FrameBudget`) and at the end of training it scores the current policy (``score(model) -> float``,
+    e.g. the mean return on validation episodes) and, when training ends, puts back the weights of
+    the best score. ``history`` holds (frames, score) of every check."""
+    import copy
+
+    from stable_baselines3.common.callbacks import BaseCallback  # optional extra: rl
+
+    if every_frames < 1:
+        raise ValueError(f"every_frames must be >= 1, got {every_frames}")
+
+    class _Select(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.next = int(every_frames)
+            self.best, self.best_frames, self.state = -math.inf, 0, None
+            self.history: list[tuple[int, float]] = []
+
+        def _check(self) -> None:
+            r = float(score(self.model))
+            self.history.append((int(budget.frames), r))
+            if r > self.best:
+                self.best, self.best_frames = r, int(budget.frames)
+                self.state = copy.deepcopy(self.model.policy.state_dict())
+
+        def _on_step(self) -> bool:
+            if budget.frames >= self.next:
+                self.next += int(every_frames)
+                self._check()
+            return True
+
+        def _on_training_end(self) -> None:
+            if not self.history or self.history[-1][0] != budget.frames:
+                self._check()
+            if self.state is not None:
+                self.model.policy.load_state_dict(self.state)
+
+    return _Select()
+
+
 def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s: float, seed: int,
               max_wait_s: float | None = None):
     from harsim.envs.wrappers import DecisionPoints  # heavy: sklearn, pandas (recognizer.model, harsim.datasets.generate)
@@ -150,8 +192,13 @@ def frames_per_step(env, sims, n: int = 4) -> float:
 
 def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-ppo.zip", seed: int = 0,
               fall_detector="default", decision_points: bool = True, duration_s: float = 60.0, n_envs: int = 4,
-              progress: bool = True, hyper: dict | None = None, max_wait_s: float | None = None) -> tuple[Path, int]:
+              progress: bool = True, hyper: dict | None = None, max_wait_s: float | None = None,
+              select: tuple[int, Any] | None = None) -> tuple[Path, int]:
     """Train PPO or DQN for ``frames`` 30 Hz frames over the pool ``sims``; returns (file, frames used).
+
+    ``select = (every_frames, score)``: checkpoint selection (`CheckpointSelector`); the saved policy
+    is the one of the best ``score(model)`` (scored every ``every_frames`` frames and at the end)
+    instead of the last one. The training itself is the same (at most ``frames`` frames).
 
     ``n_envs`` copies of the env (each drawing scenarios of ``sims`` from its
     own seeded generator) step in one process (SB3's DummyVecEnv). ``hyper``
@@ -191,10 +238,17 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
     kw.update(hyper or {})
     model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **kw)
     budget = FrameBudget(frames, progress=progress)
+    callbacks = [budget]
+    selector = None
+    if select is not None:
+        selector = CheckpointSelector(budget, int(select[0]), select[1])
+        callbacks.append(selector)
     # total_timesteps (which DQN's exploration schedule is relative to) is the expected number of
     # steps in the frame budget; the budget callback stops training at the frame budget itself
     fps_step = frames_per_step(venv.envs[0], sims) if decision_points else 1.0
-    model.learn(total_timesteps=int(frames / fps_step * 1.5) + 1000, callback=budget)
+    from stable_baselines3.common.callbacks import CallbackList  # optional extra: rl
+
+    model.learn(total_timesteps=int(frames / fps_step * 1.5) + 1000, callback=CallbackList(callbacks))
     path = sb3_zip_path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
@@ -202,6 +256,10 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
     meta = {"format": META_FORMAT, "algo": algo, "classes": [str(c) for c in env0.classes],
             "decision_points": bool(decision_points), "max_wait_s": max_wait_s, "frames": int(budget.frames), "seed": int(seed),
             "scenarios": len(sims), "env": "harsim/AssistiveRobot-v1", "hyper": {k: v for k, v in kw.items()}}
+    if selector is not None:
+        meta["selection"] = {"every_frames": int(select[0]), "best_score": selector.best,
+                             "best_frames": selector.best_frames,
+                             "history": [[f, r] for f, r in selector.history]}
     atomic_write_json(sb3_meta_path(path), meta)
     venv.close()
     return path, int(budget.frames)
