@@ -83,8 +83,8 @@ from harsim.motion.trajectory import Motion
 
 __all__ = [
     "Perturbation", "PushSpec", "body_shape", "shape_with_height", "apply", "mirror", "time_map",
-    "camera_pose", "pushes_for", "forward_xy", "rigid", "WARP_SINES", "WARP_BAND_HZ", "STYLE_SINES", "STYLE_JOINTS", "PUSH_T_FRAC",
-    "PUSH_DURATION_S",
+    "camera_pose", "pushes_for", "forward_xy", "rigid", "WARP_SINES", "WARP_BAND_HZ", "STYLE_SINES",
+    "STYLE_JOINTS", "PUSH_T_FRAC", "PUSH_DURATION_S",
 ]
 
 #: Number of sines of the time warp and their frequency band (Hz).

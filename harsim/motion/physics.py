@@ -241,29 +241,28 @@ class Assist:
 
 
 # --------------------------------------------------------------------------- helpers
+def _quat_entries(w, x, y, z) -> tuple:
+    """The nine entries, row by row, of the rotation matrix of unit quaternion (w, x, y, z): floats, or
+    arrays of many quaternions (the same formulas, so the same values bit for bit)."""
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+
+
 def _quat_mat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    """Rotation matrix (3, 3) of the quaternion q (4,) (w, x, y, z)."""
+    return np.array(_quat_entries(*np.asarray(q, dtype=np.float64).tolist())).reshape(3, 3)
 
 
 def _quat_mats(q: np.ndarray) -> np.ndarray:
-    """`_quat_mat` of every row of q (T, 4) -> (T, 3, 3), the same formulas (the same values bit for bit)."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    out = np.empty((q.shape[0], 3, 3))
-    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
-    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
-    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
-    return out
+    """`_quat_mat` of every row of q (T, 4) -> (T, 3, 3)."""
+    return np.stack(_quat_entries(q[:, 0], q[:, 1], q[:, 2], q[:, 3]), axis=-1).reshape(-1, 3, 3)
 
 
 def _quat_up(q: np.ndarray) -> tuple[float, float, float]:
-    """The third column of `_quat_mat` (q): the world direction of the local z axis (the same values)."""
-    w, x, y, z = q.tolist()
-    return 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
+    """The third column of `_quat_mat` (q): the world direction of the local z axis."""
+    e = _quat_entries(*q.tolist())
+    return e[2], e[5], e[8]
 
 
 def _nlerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:

@@ -96,22 +96,6 @@ def _ray_visible(model: mujoco.MjModel, g: int, geomgroup: np.ndarray | None, fl
     return bool(geomgroup[min(max(int(model.geom_group[g]), 0), 5)])
 
 
-def _tree_body_ids(tree: KinematicTree, model: mujoco.MjModel, site_ids: np.ndarray) -> np.ndarray:
-    """MuJoCo body id of every body of ``tree`` (whose own numbering is 0 .. nb - 1).
-
-    Read off the tree itself: each site's body, then up both parent chains together.
-    """
-    ids = np.full(tree.parent.size, -1, dtype=np.int64)
-    for sid, k in zip(site_ids, tree.site_body):
-        b, k = int(model.site_bodyid[sid]), int(k)
-        while k >= 0 and ids[k] < 0:
-            ids[k] = b
-            b, k = int(model.body_parentid[b]), int(tree.parent[k])
-    if (ids < 0).any():
-        raise ValueError("BodyOcclusion: could not map the kinematic tree onto the model's bodies")
-    return ids
-
-
 def _nonneg(name: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
             or not math.isfinite(float(value)) or float(value) < 0:
@@ -232,8 +216,7 @@ class BodyOcclusion:
         self.model = model
         self.nq = int(model.nq)
         self._tree = tree
-        body_ids = _tree_body_ids(tree, model, site_ids)
-        index = {int(b): k for k, b in enumerate(body_ids)}
+        index = {int(b): k for k, b in enumerate(tree.bodies)}
         gg = body_geomgroups(model) if geomgroup is None else np.asarray(geomgroup, dtype=np.uint8).reshape(6)
         if geoms is None:
             visible = [g for g in range(model.ngeom) if _ray_visible(model, g, gg, bool(flg_static))]
@@ -269,11 +252,6 @@ class BodyOcclusion:
         return f"BodyOcclusion({len(self.geom_ids)} geoms, nq={self.nq})"
 
     # ----- helpers
-    def _tree_args(self) -> tuple:
-        t = self._tree
-        return (t.parent, t.body_pos, t.body_mat, t.jnt_start, t.jnt_count, t.jnt_type, t.jnt_axis, t.jnt_pos,
-                t.jnt_qadr, t.qpos0)
-
     def _check_qpos(self, qpos) -> tuple[np.ndarray, bool]:
         q = np.asarray(qpos, dtype=np.float64)
         single = q.ndim == 1
@@ -357,7 +335,7 @@ class BodyOcclusion:
         out_joints = np.empty((T, ns, 3)) if want_joints else np.empty((0, ns, 3))
         t = self._tree
         own = self._own if own_limbs else self._no_own
-        _k.occlusion_mask(q, *self._tree_args(), t.site_body, t.site_pos, self._geom_body, self.geom_types,
+        _k.occlusion_mask(q, *t.fk_arrays, t.site_body, t.site_pos, self._geom_body, self.geom_types,
                           self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound, static.types,
                           static.pos, static.mat, static.sizes, static.rbound, cams, joints, have,
                           margin, contain_tol, own, out, out_joints)

@@ -509,11 +509,16 @@ class KinematicTree:
             if int(model.body_mocapid[b]) >= 0:
                 raise ValueError("a site hangs on a mocap body; batch kinematics does not model mocap")
 
+    @property
+    def fk_arrays(self) -> tuple:
+        """The tree as the `_fk_kernels` take it: parent, body_pos, body_mat, jnt_start, jnt_count,
+        jnt_type, jnt_axis, jnt_pos, jnt_qadr, qpos0."""
+        return (self.parent, self.body_pos, self.body_mat, self.jnt_start, self.jnt_count, self.jnt_type,
+                self.jnt_axis, self.jnt_pos, self.jnt_qadr, self.qpos0)
+
     def sites(self, qpos: np.ndarray) -> np.ndarray:
         out = np.empty((qpos.shape[0], self.site_body.shape[0], 3))
-        _fk_kernels.fk_sites(qpos, self.parent, self.body_pos, self.body_mat, self.jnt_start, self.jnt_count,
-                             self.jnt_type, self.jnt_axis, self.jnt_pos, self.jnt_qadr, self.qpos0,
-                             self.site_body, self.site_pos, out)
+        _fk_kernels.fk_sites(qpos, *self.fk_arrays, self.site_body, self.site_pos, out)
         return out
 
 
@@ -547,12 +552,9 @@ class GeomPoses:
         q = np.ascontiguousarray(qpos, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != self.nq:
             raise ValueError(f"GeomPoses: qpos must have shape (T, nq) with nq={self.nq}, got {np.shape(qpos)}")
-        t = self.tree
         gpos = np.empty((q.shape[0], self.geom_ids.size, 3))
         gmat = np.empty((q.shape[0], self.geom_ids.size, 3, 3))
-        _fk_kernels.geom_poses(q, t.parent, t.body_pos, t.body_mat, t.jnt_start, t.jnt_count, t.jnt_type,
-                               t.jnt_axis, t.jnt_pos, t.jnt_qadr, t.qpos0, self.geom_body, self.geom_pos,
-                               self.geom_mat, gpos, gmat)
+        _fk_kernels.geom_poses(q, *self.tree.fk_arrays, self.geom_body, self.geom_pos, self.geom_mat, gpos, gmat)
         return gpos, gmat
 
 
