@@ -51,6 +51,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
+import hashlib
 import importlib
 import importlib.metadata
 import json
@@ -80,7 +81,7 @@ from harsim.datasets.recipe import Recipe, RecipeError, check_size, load_recipe,
 
 __all__ = [
     "DEFAULT_SYNTHESIZER", "FORMER_SYNTHESIZERS", "ClipJob", "GenerateError", "NoSequencesError", "RunFailedError",
-    "discover_sources", "estimate_run", "generate", "job_seed", "main_generate", "plan_jobs",
+    "clip_library", "data_fingerprint", "discover_sources", "estimate_run", "generate", "job_seed", "main_generate", "plan_jobs",
     "resolve_synthesizer", "subject_seed",
 ]
 
@@ -193,7 +194,13 @@ def _selected_refs(recipe: Recipe, available: Mapping[str, SequenceABC[str]]) ->
             return src.cad60 is not None and (not wanted_subjects or name.split("/")[0] in wanted_subjects)
         raise RecipeError(f"{recipe.path or recipe.name}: unknown source kind in ref {ref!r}")
 
-    refs = {a: [r for r in rs if usable(r)] for a, rs in available.items()}
+    excluded = {f"builtin:{name}" for name in src.exclude_clips}
+    offered = {r for rs in available.values() for r in rs}
+    unknown = sorted(excluded - offered)
+    if unknown:
+        raise RecipeError(f"{recipe.path or recipe.name}: sources.exclude_clips: "
+                          f"{[u.partition(':')[2] for u in unknown]} are not built-in clips")
+    refs = {a: [r for r in rs if usable(r) and r not in excluded] for a, rs in available.items()}
     refs = {a: rs for a, rs in refs.items() if rs}
     if src.activities:
         absent = [a for a in src.activities if a not in refs]
@@ -552,10 +559,30 @@ def _remove_temporaries(out: Path) -> int:
     return n
 
 
+def clip_library(recipe: Recipe) -> str | None:
+    """The fingerprint of the clip library a recipe draws on (`harsim.motion.clips.library_fingerprint`),
+    None for a recipe without built-in clips."""
+    if not recipe.sources.builtin:
+        return None
+    from harsim.motion.clips import library_fingerprint  # noqa: PLC0415 (heavy: MuJoCo)
+
+    return library_fingerprint()
+
+
+def data_fingerprint(recipe: Recipe) -> str:
+    """sha256 of the recipe's fingerprint and of the clip library it draws on: the key of any cache
+    of the data a recipe makes (an edited clip makes new data from the same recipe)."""
+    text = json.dumps([recipe.fingerprint(), clip_library(recipe)])
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
 def _claim(out: Path, recipe: Recipe, synth_name: str, n_jobs: int) -> None:
-    """Write run.json, or check that the folder belongs to this recipe, seed and synthesizer."""
+    """Write run.json, or check that the folder belongs to this recipe, seed, clip library and
+    synthesizer."""
     claim = {"format": "harsim-run", "recipe_fingerprint": recipe.fingerprint(), "seed": recipe.seed,
              "synthesizer": synth_name, "jobs": n_jobs}
+    if recipe.sources.builtin:
+        claim["clip_library"] = clip_library(recipe)
     path = out / RUN_FILE
     if path.is_file():
         try:
@@ -565,7 +592,7 @@ def _claim(out: Path, recipe: Recipe, synth_name: str, n_jobs: int) -> None:
         if isinstance(old, dict) and isinstance(old.get("synthesizer"), str):
             old["synthesizer"] = FORMER_SYNTHESIZERS.get(old["synthesizer"], old["synthesizer"])
         if old != claim:
-            what = "another recipe, seed or synthesizer" if isinstance(old, dict) else "an unreadable run.json"
+            what = "another recipe, seed, clip library or synthesizer" if isinstance(old, dict) else "an unreadable run.json"
             raise GenerateError(f"{out}: holds a run of {what} ({path}); use another --out or delete "
                                 f"the folder")
         return

@@ -24,6 +24,7 @@ two-number list ``[lo, hi]`` with ``lo <= hi``, sampled uniformly per clip;
                                      # path is relative to the recipe file's folder
     activities = []                  # activity names; [] = every activity a source has
     cad60_subjects = []              # CAD-60 subject folders ("data1" or 1); [] = all
+    exclude_clips = []               # built-in clips left out, by file stem ("drinking-water-sitting")
 
     [subjects]                       # simulated people (builtin clips)
     count = 4                        # int >= 1
@@ -167,6 +168,8 @@ class Sources:
     cad60: Path | None = _spec(None, "path", doc="CAD-60 folder (absolute, resolved) or None")
     activities: tuple[str, ...] = _spec((), "names", doc="activities to generate; () = all")
     cad60_subjects: tuple[str, ...] = _spec((), "subjects", doc="CAD-60 subject folders; () = all")
+    exclude_clips: tuple[str, ...] = _spec((), "names", omit_default=True,
+                                           doc="built-in clips left out (file stems, e.g. drinking-water-sitting)")
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ count) and keeps each as one ``.npz`` under ``harsim.paths.cache_dir("scenarios"
 / "pool"``. `simulated_scenarios(plans, ...)` does the same for explicit plans.
 
 Files are keyed like `harsim.envs.simulation.ScenarioCache` (the plan, the recipe's
-fingerprint, the noise factor and `harsim.envs.simulation.SIM_VERSION`), written
+fingerprint, the noise factor, `harsim.envs.simulation.SIM_VERSION` and the clip library), written
 atomically, and read back with ``allow_pickle=False``; a damaged or foreign
 file is simulated again. Joint positions and qpos are stored as float32 (0.1
 micrometre at 4 m) and every result, fresh or loaded, goes through that

@@ -397,7 +397,7 @@ class ScenarioCache:
 
     @staticmethod
     def key(scenario: Scenario, recipe: Recipe, noise: float) -> str:
-        text = json.dumps([scenario.key, float(noise), recipe.fingerprint(), SIM_VERSION])
+        text = json.dumps([scenario.key, float(noise), recipe.fingerprint(), SIM_VERSION, clips.library_fingerprint()])
         return hashlib.sha256(text.encode("utf-8")).hexdigest()[:24]
 
     def get(self, scenario: Scenario, recipe_or_settings=None, *, noise: float = 1.0) -> SimulatedScenario:

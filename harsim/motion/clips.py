@@ -18,6 +18,7 @@ from __future__ import annotations
 import difflib
 import fnmatch
 import functools
+import hashlib
 import math
 import tomllib
 import types
@@ -35,7 +36,7 @@ from harsim.paths import CLIPS_DIR
 __all__ = [
     "CLIPS_DIR", "ClipError", "Clip", "Keyframe", "Variation", "VariationGroup", "FURNITURE", "FALL_MODES",
     "ROOT_CHANNELS", "Track", "desk_pose", "furniture_anchor", "furniture_anchor_at", "furniture_body", "get_clip",
-    "list_clips", "load_all", "load_clip", "table_height",
+    "library_fingerprint", "list_clips", "load_all", "load_clip", "table_height",
 ]
 
 #: The shipped clip library.
@@ -662,6 +663,25 @@ def load_all(folder=None) -> dict[str, Clip]:
     if not root.is_dir():
         raise ClipError(f"{root}: clip folder not found")
     return {p.stem: _load(p) for p in sorted(root.glob("*.toml"))}
+
+
+def library_fingerprint(folder=None) -> str:
+    """sha256 of the clip library in ``folder`` (default: the shipped one): every file's name and
+    bytes, in name order. It changes whenever a clip is added, removed or edited, so the caches
+    of data made from the clips (scenarios, generated datasets, default models) key on it."""
+    root = _folder(folder)
+    stamp = tuple((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(root.glob("*.toml")))
+    return _library_hash(stamp)
+
+
+@functools.lru_cache(maxsize=16)
+def _library_hash(stamp: tuple[tuple[str, int, int], ...]) -> str:
+    h = hashlib.sha256()
+    for path, _, _ in stamp:
+        p = Path(path)
+        h.update(p.name.encode("utf-8") + b"\0")
+        h.update(p.read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 def list_clips(folder=None) -> dict[str, list[str]]:

@@ -16,7 +16,10 @@ Effects, in the order `KinectSensor.observe` applies them
 ---------------------------------------------------------
 0. resampling: the sensor samples the world at ``config.fps`` (30 Hz); input at
    another rate is sampled and held (frame ``floor(k * fps_in / fps_out)``).
-1. camera transform: world -> sensor frame (`CameraPose.world_to_sensor`).
+1. NiTE skeleton geometry (``nite_skeleton``, off by default): the joints are
+   placed as NiTE 1 places them (`nite_geometry`), not at the humanoid's
+   anatomical joint centres; then the camera transform: world -> sensor frame
+   (`CameraPose.world_to_sensor`).
 2. visibility: joints outside the field of view or the depth range are not
    tracked (confidence 0).
 3. occlusion: joints flagged in ``occluded`` (see `ray_occlusion`) that are in
@@ -69,6 +72,19 @@ Parameter sources
 - Inferred joints: confidence 0.5 (OpenNI/NiTE), error x3, 2 % outliers of
   10 cm sd per axis: inferred joints are extrapolated and jump when NiTE
   guesses wrong. These three are assumptions, not measurements.
+- NiTE skeleton geometry, measured on CAD-60 subjects 1-2 (every frame of
+  data1 and data2, 31,000 frames; `harsim sim2real`'s tuning subjects): NiTE
+  tracks the trunk as one rigid body. The neck is the shoulders' midpoint
+  (within 0.1 mm), the torso the midpoint of neck and hip centre (fraction
+  0.500, p5-p95 0.494-0.506), the hips sit at a fixed place in the trunk frame
+  (sd 3-5 mm) and the hip line is parallel to the shoulder line (median 1.0
+  deg). The humanoid's trunk bends and twists instead (neck 3 cm off the
+  shoulder midpoint, hips sd 4-8 cm, hip line 12 deg off). Its bones are also
+  shorter than the humanoid's at the recipes' 1.55-1.95 m (median lengths,
+  CAD-60 / humanoid): torso half 0.199 / 0.251 m, shoulder half-width 0.143 /
+  0.171, hip half-width 0.092 / 0.095, upper arm 0.242 / 0.295, forearm
+  0.261 / 0.329, thigh 0.397 / 0.434, shin 0.356 / 0.439; head-neck 0.202 /
+  0.204 (unchanged). The ``nite_*_scale`` defaults are these ratios.
 - Latency: 2 frames (67 ms). Published end-to-end skeleton latencies of the
   Kinect v1 are of the order of 100 ms or more including display; two frames
   is the part assigned to sensing and tracking. An assumption.
@@ -89,7 +105,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from recognizer.skeleton import N_JOINTS, Sequence
+from recognizer.skeleton import J as _J, N_JOINTS, Sequence
 
 from harsim.sensing import _sensor_kernels as _k
 from harsim.world.camera import CameraPose
@@ -100,7 +116,7 @@ INFERRED = 0.5
 NOT_TRACKED = 0.0
 
 __all__ = [
-    "KinectConfig", "KinectSensor",
+    "KinectConfig", "KinectSensor", "nite_geometry",
     "TRACKED", "INFERRED", "NOT_TRACKED",
 ]
 
@@ -129,6 +145,11 @@ class KinectConfig:
     inferred_noise_factor : noise sd multiplier for inferred and untracked joints.
     outlier_prob, outlier_sd : per-frame probability of a jump of an inferred or
         untracked joint, and the jump's sd per axis (m).
+    nite_skeleton : place the joints as NiTE does (`nite_geometry`: a rigid trunk, NiTE's bone
+        lengths); off by default (the humanoid's anatomical joint centres).
+    nite_torso_scale, nite_shoulder_scale, nite_hip_scale, nite_upper_arm_scale,
+    nite_forearm_scale, nite_thigh_scale, nite_shin_scale : NiTE's lengths as shares of the
+        humanoid's (trunk half-length, shoulder and hip half-widths, the four limb bones).
     fov_range : joints outside the field of view or the depth range get confidence 0.
     untracked : "estimate" (default: report the noisy estimate, as NiTE 1 did in
         CAD-60, whose recognizer keeps such joints) or "hold" (repeat the last
@@ -157,6 +178,14 @@ class KinectConfig:
     inferred_noise_factor: float = 3.0
     outlier_prob: float = 0.02
     outlier_sd: float = 0.10
+    nite_skeleton: bool = False
+    nite_torso_scale: float = 0.80
+    nite_shoulder_scale: float = 0.84
+    nite_hip_scale: float = 0.97
+    nite_upper_arm_scale: float = 0.82
+    nite_forearm_scale: float = 0.79
+    nite_thigh_scale: float = 0.91
+    nite_shin_scale: float = 0.81
     fov_range: bool = True
     untracked: str = "estimate"
     drops: bool = True
@@ -173,7 +202,10 @@ class KinectConfig:
     holt_max_deviation_radius: float = 0.04
     fps: float = 30.0
 
-    _SWITCHES = ("depth_noise", "bias", "occlusion", "own_limbs", "fov_range", "drops", "quantize", "holt_filter")
+    _SWITCHES = ("depth_noise", "bias", "occlusion", "own_limbs", "nite_skeleton", "fov_range", "drops", "quantize",
+                 "holt_filter")
+    _NITE_SCALES = ("nite_torso_scale", "nite_shoulder_scale", "nite_hip_scale", "nite_upper_arm_scale",
+                    "nite_forearm_scale", "nite_thigh_scale", "nite_shin_scale")
 
     def __post_init__(self) -> None:
         c = "KinectConfig"
@@ -201,6 +233,7 @@ class KinectConfig:
             "holt_jitter_radius": dict(lo=0.0),
             "holt_max_deviation_radius": dict(lo=0.0),
             "fps": dict(lo=0.0, lo_open=True),
+            **{key: dict(lo=0.0, lo_open=True, hi=2.0) for key in self._NITE_SCALES},
         }
         for key, kw in ranges.items():
             object.__setattr__(self, key, check_real(c, key, getattr(self, key), **kw))
@@ -236,6 +269,7 @@ class KinectConfig:
             "correlated_jitter": self.depth_noise and err and self.jitter_rho > 0,
             "bias": self.bias and err and self.bias_sd > 0,
             "occlusion": self.occlusion,
+            "nite_skeleton": self.nite_skeleton,
             "outliers": self.occlusion and err and self.outlier_prob > 0 and self.outlier_sd > 0,
             "fov_range": self.fov_range,
             "drops": self.drops,
@@ -251,6 +285,55 @@ class KinectConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> "KinectConfig":
         """From a mapping (e.g. a TOML table); an unknown key is an error that names it."""
         return from_mapping(cls, data)
+
+
+# --------------------------------------------------------------------------- NiTE geometry
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+#: (parent, child, scale field) of the limb bones, parents first.
+_LIMBS = tuple((f"{s}_{a}", f"{s}_{b}", f"nite_{k}_scale") for s in "LR" for a, b, k in (
+    ("SHOULDER", "ELBOW", "upper_arm"), ("ELBOW", "HAND", "forearm"), ("HIP", "KNEE", "thigh"),
+    ("KNEE", "FOOT", "shin")))
+
+
+def nite_geometry(joints: np.ndarray, config: "KinectConfig") -> np.ndarray:
+    """The joints (T, 15, 3) of one person as NiTE 1 places them (see the module docstring).
+
+    The trunk is one rigid body: its centre is the midpoint of the shoulder midpoint and the hip
+    centre, its up axis points from the hip centre to the shoulder midpoint, its side axis is the
+    mean of the shoulder and hip lines made orthogonal to it; the neck and the shoulders lie on the
+    top edge, the hips on the bottom edge, at the person's median half-length and half-widths over
+    the sequence times the ``nite_*_scale`` shares. The head keeps its offset from the neck; each
+    limb bone keeps its direction and is scaled, parents first. A function of each frame and of
+    the sequence's medians only, so a rigid motion of the input moves the output the same way.
+    """
+    X = np.asarray(joints, dtype=float)
+    c = config
+    ls, rs, lh, rh = (X[:, _J[k]] for k in ("L_SHOULDER", "R_SHOULDER", "L_HIP", "R_HIP"))
+    top, bottom = (ls + rs) / 2, (lh + rh) / 2
+    up = _unit(top - bottom)
+    side = (rs - ls) + (rh - lh)
+    side = _unit(side - (side * up).sum(axis=1, keepdims=True) * up)
+    half = float(np.median(np.linalg.norm(top - bottom, axis=1))) / 2 * c.nite_torso_scale
+    sw = float(np.median(np.linalg.norm(rs - ls, axis=1))) / 2 * c.nite_shoulder_scale
+    hw = float(np.median(np.linalg.norm(rh - lh, axis=1))) / 2 * c.nite_hip_scale
+    centre = (top + bottom) / 2
+    neck = centre + half * up
+    out = np.empty_like(X)
+    out[:, _J["TORSO"]] = centre
+    out[:, _J["NECK"]] = neck
+    out[:, _J["L_SHOULDER"]] = neck - sw * side
+    out[:, _J["R_SHOULDER"]] = neck + sw * side
+    out[:, _J["L_HIP"]] = centre - half * up - hw * side
+    out[:, _J["R_HIP"]] = centre - half * up + hw * side
+    out[:, _J["HEAD"]] = neck + (X[:, _J["HEAD"]] - X[:, _J["NECK"]])
+    for parent, child, scale in _LIMBS:
+        p, q = _J[parent], _J[child]
+        out[:, q] = out[:, p] + getattr(c, scale) * (X[:, q] - X[:, p])
+    return out
 
 
 # --------------------------------------------------------------------------- sensor
@@ -359,7 +442,9 @@ class KinectSensor:
 
         g_bias, g_noise, g_out, g_drop = _spawn(rng, 4)
 
-        # 1. camera transform
+        # 1. NiTE's skeleton geometry, then the camera transform
+        if c.nite_skeleton:
+            X = nite_geometry(X, c)
         P = cam.world_to_sensor(X)
 
         # 2-3. visibility and occlusion -> confidence

@@ -303,10 +303,13 @@ def level_recipe(recipe: Recipe, factor: str, level: float) -> Recipe:
 
 # --- Datasets -------------------------------------------------------------------------
 def cache_folder(recipe: Recipe, cache_dir: str | os.PathLike | None = None) -> Path:
-    """``<cache_dir>/<name>-<first 16 hex digits of the fingerprint>``; default ``cache_dir``:
+    """``<cache_dir>/<name>-<first 16 hex digits of its data fingerprint>`` (the recipe and the clip
+    library, `harsim.datasets.generate.data_fingerprint`); default ``cache_dir``:
     ``harsim.paths.cache_dir("robustness")``."""
+    from harsim.datasets.generate import data_fingerprint  # noqa: PLC0415 (heavy: pandas, pyarrow)
+
     base = Path(cache_dir) if cache_dir is not None else paths.cache_dir("robustness")
-    return base / f"{recipe.name}-{recipe.fingerprint()[:16]}"
+    return base / f"{recipe.name}-{data_fingerprint(recipe)[:16]}"
 
 
 def _complete(folder: Path, recipe: Recipe) -> bool:
