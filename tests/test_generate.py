@@ -330,3 +330,35 @@ def test_a_former_synthesizer_name_still_resumes_its_dataset(smoke, tmp_path, mo
     (out / G.RUN_FILE).write_text(json.dumps(claim, indent=2) + "\n")
     with pytest.raises(GenerateError, match="another recipe, seed, clip library or synthesizer"):
         run(smoke, out, "gen_support:synthesize")
+
+
+def test_exclude_clips_leaves_those_clips_out_and_names_unknown_ones(smoke):
+    base = smoke.to_dict()
+    kept = parse_recipe({**base, "sources": {"builtin": True, "exclude_clips": ["drink-a"]}})
+    drinks = [j.source for j in plan_jobs(kept, gen_support.AVAILABLE) if j.activity == "drinking water"]
+    assert drinks and set(drinks) == {"builtin:drink-b"}
+    assert smoke.fingerprint() == parse_recipe({**base, "sources": {**base["sources"], "exclude_clips": []}}).fingerprint()
+    assert kept.fingerprint() != smoke.fingerprint()
+    bad = parse_recipe({**base, "sources": {"builtin": True, "exclude_clips": ["drink-z"]}}, source="r.toml")
+    with pytest.raises(RecipeError, match=r"r\.toml: sources\.exclude_clips: \['drink-z'\] are not built-in clips"):
+        plan_jobs(bad, gen_support.AVAILABLE)
+    with pytest.raises(RecipeError, match="exclude_clips"):
+        parse_recipe({**base, "sources": {"builtin": True, "exclude_clips": "drink-a"}})
+
+
+def test_the_data_fingerprint_and_the_run_claim_follow_the_clip_library(smoke, tmp_path, monkeypatch):
+    import harsim.motion.clips as C
+    from harsim.datasets.generate import clip_library, data_fingerprint
+
+    before = data_fingerprint(smoke)
+    assert clip_library(smoke) == C.library_fingerprint()
+    run(smoke, tmp_path / "a")
+    assert json.loads((tmp_path / "a" / "run.json").read_text())["clip_library"] == C.library_fingerprint()
+    monkeypatch.setattr(C, "library_fingerprint", lambda folder=None: "0" * 64)
+    assert data_fingerprint(smoke) != before
+    with pytest.raises(GenerateError, match="clip library"):  # the parts were made from other clips
+        run(smoke, tmp_path / "a")
+    import dataclasses
+
+    no_clips = dataclasses.replace(smoke, sources=dataclasses.replace(smoke.sources, builtin=False))
+    assert clip_library(no_clips) is None

@@ -456,3 +456,66 @@ def test_invalid_camera_and_unknown_keys():
     assert CameraPose.from_dict(CAM.to_dict()) == CAM
     with pytest.raises(ValueError, match="world_joints"):
         KinectSensor().observe(np.zeros((5, 14, 3)), np.random.default_rng(0))
+
+
+# --- NiTE's skeleton geometry --------------------------------------------------------
+def _moving_person(T: int = 60, seed: int = 5) -> np.ndarray:
+    """World joints (T, 15, 3) of a humanoid playing a clip (the trunk bends and twists)."""
+    from harsim.motion.clips import get_clip
+    from harsim.motion.motions import play
+    from harsim.world.body import Body
+
+    body = Body()
+    motion = play(get_clip("picking-up-object"), body, T / 30.0, np.random.default_rng(seed))
+    return body.joints_batch(motion.qpos)[:T]
+
+
+def test_nite_geometry_makes_the_trunk_rigid_as_measured_on_cad60():
+    from harsim.sensing.sensor import nite_geometry
+
+    X = _moving_person()
+    c = KinectConfig()
+    P = nite_geometry(X, c)
+    ls, rs, lh, rh = P[:, J["L_SHOULDER"]], P[:, J["R_SHOULDER"]], P[:, J["L_HIP"]], P[:, J["R_HIP"]]
+    neck, torso = P[:, J["NECK"]], P[:, J["TORSO"]]
+    assert np.abs(neck - (ls + rs) / 2).max() < 1e-12                      # neck = shoulder midpoint
+    assert np.abs(torso - (neck + (lh + rh) / 2) / 2).max() < 1e-12       # torso halfway to the hip centre
+    sh, hp = rs - ls, rh - lh
+    cos = (sh * hp).sum(1) / np.linalg.norm(sh, axis=1) / np.linalg.norm(hp, axis=1)
+    assert cos.min() > 1 - 1e-12                                            # parallel lines
+    for a, b in ((J["NECK"], J["TORSO"]), (J["L_HIP"], J["R_HIP"]), (J["L_SHOULDER"], J["R_SHOULDER"]), (J["L_HIP"], J["TORSO"])):
+        d = np.linalg.norm(P[:, a] - P[:, b], axis=1)
+        assert np.ptp(d) < 1e-12                                            # one rigid body
+    half = np.median(np.linalg.norm((X[:, J["L_SHOULDER"]] + X[:, J["R_SHOULDER"]]) / 2
+                                    - (X[:, J["L_HIP"]] + X[:, J["R_HIP"]]) / 2, axis=1)) / 2
+    assert np.linalg.norm(neck - torso, axis=1)[0] == pytest.approx(half * c.nite_torso_scale)
+    # the limbs keep their directions and take NiTE's lengths; the head keeps its offset from the neck
+    for parent, child, scale in ((J["R_SHOULDER"], J["R_ELBOW"], c.nite_upper_arm_scale), (J["L_ELBOW"], J["L_HAND"], c.nite_forearm_scale),
+                                 (J["R_HIP"], J["R_KNEE"], c.nite_thigh_scale), (J["L_KNEE"], J["L_FOOT"], c.nite_shin_scale)):
+        np.testing.assert_allclose(P[:, child] - P[:, parent], scale * (X[:, child] - X[:, parent]), atol=1e-12)
+    np.testing.assert_allclose(P[:, J["HEAD"]] - P[:, J["NECK"]], X[:, J["HEAD"]] - X[:, J["NECK"]], atol=1e-12)
+
+
+def test_nite_geometry_moves_with_the_person_and_is_off_by_default():
+    from harsim.sensing.sensor import nite_geometry
+
+    X = _moving_person(30)
+    c = KinectConfig()
+    a = 0.7
+    R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    t = np.array([0.3, -1.2, 0.05])
+    np.testing.assert_allclose(nite_geometry(X @ R.T + t, c), nite_geometry(X, c) @ R.T + t, atol=1e-12)
+    assert c.nite_skeleton is False
+    rng = lambda: np.random.default_rng(3)  # noqa: E731
+    plain = KinectSensor(KinectConfig.perfect(), CAM).observe(X, rng())
+    nite = KinectSensor(KinectConfig.perfect(nite_skeleton=True), CAM).observe(X, rng())
+    np.testing.assert_allclose(plain.positions, CAM.world_to_sensor(X), atol=1e-12)
+    np.testing.assert_allclose(nite.positions, CAM.world_to_sensor(nite_geometry(X, c)), atol=1e-12)
+    assert nite.meta["sensor"]["effects"]["nite_skeleton"] and not plain.meta["sensor"]["effects"]["nite_skeleton"]
+
+
+@pytest.mark.parametrize("key,value", [("nite_torso_scale", 0.0), ("nite_shin_scale", -1.0), ("nite_hip_scale", 2.5),
+                                       ("nite_skeleton", 1)])
+def test_nite_settings_are_checked(key, value):
+    with pytest.raises(ValueError, match=key):
+        KinectConfig(**{key: value})

@@ -25,7 +25,7 @@ from recognizer.validate import ModelFileError, ModelFileNotFoundError
 from harsim.datasets.generate import discover_sources, plan_jobs
 from harsim.datasets.recipe import load_recipe, parse_recipe
 from harsim.datasets.synth import synthesize_clip
-from harsim.motion.clips import library_fingerprint
+from harsim.motion import clips
 from harsim.paths import cache_dir, data_path, file_lock
 
 __all__ = ["TRAINING_SETTINGS", "default_model", "train_default_model", "resolve_model", "model_dir", "settings_key"]
@@ -52,7 +52,7 @@ _COUNTER = itertools.count()
 def settings_key(settings: dict[str, Any]) -> str:
     """The cache key of training settings and of the clip library they train on (the file name
     of the model they train)."""
-    text = json.dumps([settings, library_fingerprint()], sort_keys=True)
+    text = json.dumps([settings, clips.library_fingerprint()], sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -82,7 +82,7 @@ from recognizer.selection import SelectionConfig, StreamConfig, causal_config
 from recognizer.stream import TRANSITION_CLASS, StreamRecognizer
 from recognizer.validate import MAX_NPZ_BYTES
 
-from harsim.motion.clips import library_fingerprint
+from harsim.motion import clips
 from harsim.paths import cache_dir, file_lock
 from harsim.envs.pool import scenario_pool
 from harsim.envs.simulation import SIM_VERSION
@@ -210,7 +210,7 @@ def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, wor
 def stream_model_path(settings: dict[str, Any] | None = None, directory: str | os.PathLike | None = None) -> Path:
     """Where the model of ``settings`` is cached (key: settings, SIM_VERSION and the clip library)."""
     s = {**TRAINING_SETTINGS, **(settings or {})}
-    key = hashlib.sha256(json.dumps([s, SIM_VERSION, library_fingerprint()], sort_keys=True).encode()).hexdigest()[:16]
+    key = hashlib.sha256(json.dumps([s, SIM_VERSION, clips.library_fingerprint()], sort_keys=True).encode()).hexdigest()[:16]
     folder = cache_dir("models") if directory is None else Path(directory)
     return folder / f"stream-{key}.npz"
 
