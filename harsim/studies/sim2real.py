@@ -66,7 +66,7 @@ from recognizer.selection import SelectionConfig, feature_names, n_features, seq
 from recognizer.skeleton import J, Sequence
 
 from harsim.datasets.dataset import read_dataset as read_synthetic
-from harsim.datasets.generate import GenerateError, RunFailedError
+from harsim.datasets.generate import GenerateError, RunFailedError, clip_library
 from harsim.paths import cache_dir, data_path
 from harsim.datasets.recipe import Recipe, load_recipe
 from harsim.studies.robustness import dataset_for
@@ -592,7 +592,8 @@ def _main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, GenerateError) as exc:  # bad arguments, recipe, data, output path
         return bad_input(WRITTEN_BY, exc)
     result["settings"].update({"recipe": str(args.recipe), "recipe_name": recipe.name, "recipe_seed": recipe.seed,
-                               "recipe_fingerprint": recipe.fingerprint(), "synthetic_dataset": str(folder),
+                               "recipe_fingerprint": recipe.fingerprint(), "clip_library": clip_library(recipe),
+                               "synthetic_dataset": str(folder),
                                "data": str(args.data), "workers": args.workers})
     result["settings"]["seconds"]["dataset"] = t_gen
     print(format_table(result))
