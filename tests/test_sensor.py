@@ -519,3 +519,21 @@ def test_nite_geometry_moves_with_the_person_and_is_off_by_default():
 def test_nite_settings_are_checked(key, value):
     with pytest.raises(ValueError, match=key):
         KinectConfig(**{key: value})
+
+
+def test_nite_keeps_the_thigh_and_head_lengths_through_the_errors():
+    from harsim.sensing.sensor import nite_geometry
+
+    X = _moving_person(60)
+    on = KinectConfig(nite_skeleton=True, quantize=False, drops=False, latency_frames=0, outlier_prob=0.5)
+    seq = KinectSensor(on, CAM).observe(X, np.random.default_rng(8))
+    ref = nite_geometry(X, on)
+    for a, b in (("L_HIP", "L_KNEE"), ("R_HIP", "R_KNEE"), ("NECK", "HEAD")):
+        got = np.linalg.norm(seq.positions[:, J[b]] - seq.positions[:, J[a]], axis=1)
+        want = np.median(np.linalg.norm(ref[:, J[b]] - ref[:, J[a]], axis=1))
+        np.testing.assert_allclose(got, want, rtol=1e-9)
+    shin = np.linalg.norm(seq.positions[:, J["L_FOOT"]] - seq.positions[:, J["L_KNEE"]], axis=1)
+    assert np.ptp(shin) > 1e-3                      # the shin keeps its errors, as in NiTE
+    off = KinectSensor(KinectConfig(quantize=False, drops=False, latency_frames=0), CAM).observe(X, np.random.default_rng(8))
+    thigh = np.linalg.norm(off.positions[:, J["L_KNEE"]] - off.positions[:, J["L_HIP"]], axis=1)
+    assert np.ptp(thigh) > 1e-3                     # without NiTE, every joint has its own error

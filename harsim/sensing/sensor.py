@@ -30,6 +30,8 @@ Effects, in the order `KinectSensor.observe` applies them
    inferred and untracked joints.
 6. outliers: inferred / untracked joints jump by a large offset with
    probability ``outlier_prob`` per frame.
+   With ``nite_skeleton``, the thighs and the head are then put back at their
+   lengths along their noisy directions (`keep_lengths`), as NiTE keeps them.
    Then untracked joints are handled: ``untracked="hold"`` repeats the last
    reported position (the leading frames before any report keep the noisy
    estimate of steps 4-6: finite, but not to be trusted); ``"estimate"`` keeps
@@ -73,7 +75,7 @@ Parameter sources
   10 cm sd per axis: inferred joints are extrapolated and jump when NiTE
   guesses wrong. These three are assumptions, not measurements.
 - NiTE skeleton geometry, measured on CAD-60 subjects 1-2 (every frame of
-  data1 and data2, 31,000 frames; `harsim sim2real`'s tuning subjects): NiTE
+  data1 and data2, 30 sequences, 33,212 frames; the tuning subjects): NiTE
   tracks the trunk as one rigid body. The neck is the shoulders' midpoint
   (within 0.1 mm), the torso the midpoint of neck and hip centre (fraction
   0.500, p5-p95 0.494-0.506), the hips sit at a fixed place in the trunk frame
@@ -116,7 +118,7 @@ INFERRED = 0.5
 NOT_TRACKED = 0.0
 
 __all__ = [
-    "KinectConfig", "KinectSensor", "nite_geometry",
+    "KinectConfig", "KinectSensor", "keep_lengths", "nite_geometry", "nite_rigid_lengths",
     "TRACKED", "INFERRED", "NOT_TRACKED",
 ]
 
@@ -336,6 +338,33 @@ def nite_geometry(joints: np.ndarray, config: "KinectConfig") -> np.ndarray:
     return out
 
 
+#: (parent, child, carried) bones whose length NiTE keeps: the child is put back at the bone's length
+#: along its noisy direction, and the carried joint moves with it.
+_RIGID_BONES = tuple((_J[a], _J[b], None if c is None else _J[c]) for a, b, c in (
+    ("L_HIP", "L_KNEE", "L_FOOT"), ("R_HIP", "R_KNEE", "R_FOOT"), ("NECK", "HEAD", None)))
+
+
+def nite_rigid_lengths(joints: np.ndarray) -> np.ndarray:
+    """The median lengths of the bones NiTE keeps (thighs, neck-head) over a sequence (T, 15, 3)."""
+    return np.array([np.median(np.linalg.norm(joints[:, b] - joints[:, a], axis=1)) for a, b, _ in _RIGID_BONES])
+
+
+def keep_lengths(M: np.ndarray, lengths: np.ndarray) -> None:
+    """Put the thighs and the head back at NiTE's lengths (in place, after the position errors).
+
+    In CAD-60 subjects 1-2 (every frame of data1-2) NiTE's thigh keeps its length to a median
+    coefficient of variation of 0.001 and the neck-head to 0.010, while independent errors of
+    hip, knee and head give the Kinect model 0.015 and 0.039; the arms vary in NiTE as well
+    (upper arm 0.094, forearm 0.048), so they keep their errors.
+    """
+    for (a, b, carried), length in zip(_RIGID_BONES, lengths):
+        v = M[:, b] - M[:, a]
+        new = M[:, a] + _unit(v) * length
+        if carried is not None:
+            M[:, carried] += new - M[:, b]
+        M[:, b] = new
+
+
 # --------------------------------------------------------------------------- sensor
 
 def _spawn(rng: np.random.Generator, n: int) -> list[np.random.Generator]:
@@ -454,6 +483,7 @@ class KinectSensor:
         degraded = inferred | ~visible  # joints whose position is a guess
 
         # 4-5. per-subject bias and depth-dependent, temporally correlated noise (one pass)
+        lengths = nite_rigid_lengths(P) if c.nite_skeleton else None  # before any error
         M = P  # a fresh array from world_to_sensor; P is not needed afterwards
         b_used = None
         if c.bias:
@@ -481,6 +511,10 @@ class KinectSensor:
             n_outliers = int(jump.sum())
             if n_outliers:
                 M[jump] += g_out.standard_normal((n_outliers, 3)) * (c.noise * c.outlier_sd)
+
+        #    NiTE keeps its thighs' and head's lengths through every error
+        if lengths is not None:
+            keep_lengths(M, lengths)
 
         #    untracked joints: hold the last reported position
         untracked = ~visible
