@@ -353,7 +353,10 @@ def test_the_data_fingerprint_and_the_run_claim_follow_the_clip_library(smoke, t
     before = data_fingerprint(smoke)
     assert clip_library(smoke) == C.library_fingerprint()
     run(smoke, tmp_path / "a")
-    assert json.loads((tmp_path / "a" / "run.json").read_text())["clip_library"] == C.library_fingerprint()
+    from harsim.datasets.generate import DATA_VERSION
+
+    claim = json.loads((tmp_path / "a" / "run.json").read_text())
+    assert claim["clip_library"] == C.library_fingerprint() and claim["data_version"] == DATA_VERSION
     monkeypatch.setattr(C, "library_fingerprint", lambda folder=None: "0" * 64)
     assert data_fingerprint(smoke) != before
     with pytest.raises(GenerateError, match="clip library"):  # the parts were made from other clips

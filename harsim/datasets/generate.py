@@ -81,7 +81,7 @@ from harsim.datasets.recipe import Recipe, RecipeError, check_size, load_recipe,
 
 __all__ = [
     "DEFAULT_SYNTHESIZER", "FORMER_SYNTHESIZERS", "ClipJob", "GenerateError", "NoSequencesError", "RunFailedError",
-    "clip_library", "data_fingerprint", "discover_sources", "estimate_run", "generate", "job_seed", "main_generate", "plan_jobs",
+    "DATA_VERSION", "clip_library", "data_fingerprint", "discover_sources", "estimate_run", "generate", "job_seed", "main_generate", "plan_jobs",
     "resolve_synthesizer", "subject_seed",
 ]
 
@@ -91,6 +91,10 @@ DEFAULT_SYNTHESIZER = "harsim.datasets.synth:synthesize_clip"
 FORMER_SYNTHESIZERS = {"harsim.synth:synthesize_clip": DEFAULT_SYNTHESIZER}
 # The built-in clip catalogue: a function returning {activity: [clip name, ...]}.
 BUILTIN_CLIPS = "harsim.motion.clips:list_clips"
+#: Bumped whenever the synthesizer makes other data from the same recipe and clips (the data
+#: fingerprint and a run's claim hold it, so caches and resumed runs of older code are not reused).
+#: 2: NiTE's kept thigh and head lengths (`harsim.sensing.sensor.keep_lengths`).
+DATA_VERSION = 2
 RUN_FILE = "run.json"
 LOCK_FILE = ".harsim.lock"
 
@@ -570,9 +574,9 @@ def clip_library(recipe: Recipe) -> str | None:
 
 
 def data_fingerprint(recipe: Recipe) -> str:
-    """sha256 of the recipe's fingerprint and of the clip library it draws on: the key of any cache
-    of the data a recipe makes (an edited clip makes new data from the same recipe)."""
-    text = json.dumps([recipe.fingerprint(), clip_library(recipe)])
+    """sha256 of the recipe's fingerprint, the clip library it draws on and `DATA_VERSION`: the key
+    of any cache of the data a recipe makes (an edited clip makes new data from the same recipe)."""
+    text = json.dumps([recipe.fingerprint(), clip_library(recipe), DATA_VERSION])
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
@@ -583,6 +587,7 @@ def _claim(out: Path, recipe: Recipe, synth_name: str, n_jobs: int) -> None:
              "synthesizer": synth_name, "jobs": n_jobs}
     if recipe.sources.builtin:
         claim["clip_library"] = clip_library(recipe)
+    claim["data_version"] = DATA_VERSION
     path = out / RUN_FILE
     if path.is_file():
         try:
