@@ -225,3 +225,36 @@ def test_motion_gap_names_the_joint_that_moved():
         q.positions[:, J["L_HAND"], 1] -= 0.3          # the synthetic left hand 30 cm lower
     g = motion_gap(real, synthetic)["wave"]
     assert g["worst"][0]["joint"] == "L_HAND" and g["worst"][0]["distance_m"] > 0.25
+
+
+def test_tune_tests_on_the_tuning_subjects_only():
+    from harsim.studies.sim2real import run_tune
+
+    real = _real()
+    synthetic = _renamed(make_dataset(subjects=("s1", "s2", "s3"), activities=tuple(NAMES)))
+    res = run_tune(real, [synthetic, synthetic], approach=2, seeds=(0,), classifier="rf")
+    assert res["mode"] == "tune" and res["tested_on"] == ["data1", "data2"] and res["draws"] == 2
+    assert res["settings"]["test_sequences"] == 6                          # data1-2 only
+    assert res["sequence_accuracy_sim"] == 1.0 and res["per_draw"][0] == res["per_draw"][1]
+    assert set(res["per_activity"]) == set(NAMES.values()) and len(res["runs"]) == 2
+    unseen = [s for s in real if s.meta["subject"] in ("data3", "data4")]
+    for s in unseen:                                                        # subjects 3-4 never read
+        s.positions = s.positions * np.nan
+    assert run_tune(real, [synthetic], approach=2, seeds=(0,), classifier="rf")["sequence_accuracy_sim"] == 1.0
+    with pytest.raises(ValueError, match="no synthetic draws"):
+        run_tune(real, [], seeds=(0,))
+
+
+def test_cli_tune_writes_the_draws(cad60_like, tmp_path, capsys):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY.format(cad60=""))
+    out = tmp_path / "tune.json"
+    argv = ["--data", str(cad60_like), "--recipe", str(path), "--tune", "--draws", "2", "--classifier", "rf",
+            "--cache", str(tmp_path / "cache"), "--json", str(out), "--quiet"]
+    assert main_sim2real(argv) == 0
+    report = json.loads(out.read_text())
+    assert report["written_by"] == "harsim sim2real" and report["mode"] == "tune"
+    assert report["recipe_seeds"] == [7, 8] and report["settings"]["seeds"] == [0, 1, 2]
+    assert "draw 1 (recipe seed 8)" in capsys.readouterr().out
+    bad = [a if a != "2" else "0" for a in argv]                           # --draws 0
+    assert main_sim2real(bad) == 2 and "--draws must be >= 1" in capsys.readouterr().err

@@ -74,7 +74,7 @@ from harsim.studies.robustness import dataset_for
 __all__ = [
     "CLASSIFIERS", "DEFAULT_RECIPE", "REAL_TEST", "REAL_TRAIN", "WRITTEN_BY", "check_recipe", "discriminator",
     "format_table", "macro_recall", "main_sim2real", "make_classifier", "ratio", "run_sim2real",
-    "body_frame", "motion_gap",
+    "body_frame", "motion_gap", "run_tune", "format_tune",
     "sequence_labels", "split_real", "stack_windows", "synthetic_sequences",
 ]
 
@@ -486,6 +486,62 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
     }
 
 
+# --- the tuning signal ----------------------------------------------------------------
+def run_tune(real: Seq[Sequence], draws: Seq[Seq[Sequence]], *, approach: int = 2, seeds: Seq[int] = (0, 1, 2),
+             classifier: str = "de-forest", n_jobs: int | None = None) -> dict[str, Any]:
+    """The tuning signal of issue 9: the synthetic model tested on the *tuning* subjects (``data1``
+    and ``data2``, originals only), for each synthetic draw (the same recipe at other seeds) and
+    forest seed; returns the JSON-ready result. Subjects 3-4 are not read: a simulator change is
+    chosen on this, and `run_sim2real` measures it."""
+    if not draws:
+        raise ValueError("no synthetic draws")
+    train, _ = split_real(real)
+    config = SelectionConfig(approach=approach)
+    n_feat = n_features(config)
+    labels = list(ACTIVITIES)
+    Xt, yt, gt = stack_windows(train, config, mirror=False)
+    seq_true = np.array([s.activity for s in train], dtype=object)
+    acts = [a for a in labels if np.any(yt == a)]
+    rows = []
+    for k, synthetic in enumerate(draws):
+        Xs, ys, _ = stack_windows(synthetic, config, mirror=True)
+        for seed in seeds:
+            clf = make_classifier(classifier, n_feat, int(seed), n_jobs)
+            clf.fit(Xs, ys)
+            proba = _full_proba(clf, Xt, labels)
+            pred = np.asarray(labels, dtype=object)[np.argmax(proba, axis=1)]
+            per = per_activity_recall(yt, pred, acts)
+            rows.append({"draw": k, "seed": int(seed),
+                         "sequence_accuracy": float(np.mean(sequence_labels(proba, gt, labels, len(train)) == seq_true)),
+                         "window_recall": float(np.mean(list(per.values()))), "window_recall_per_activity": per})
+    def mean(key, draw=None):
+        return float(np.mean([r[key] for r in rows if draw is None or r["draw"] == draw]))
+    return {
+        "mode": "tune", "tested_on": list(REAL_TRAIN), "draws": len(draws),
+        "sequence_accuracy_sim": mean("sequence_accuracy"), "window_recall_sim": mean("window_recall"),
+        "per_draw": [{"sequence_accuracy_sim": mean("sequence_accuracy", k), "window_recall_sim": mean("window_recall", k)}
+                     for k in range(len(draws))],
+        "per_activity": {a: float(np.mean([r["window_recall_per_activity"][a] for r in rows])) for a in acts},
+        "runs": rows,
+        "settings": {"approach": approach, "classifier": classifier, "seeds": [int(x) for x in seeds],
+                     "test_sequences": len(train)},
+    }
+
+
+def format_tune(result: dict) -> str:
+    s = result["settings"]
+    lines = [f"sim2real --tune, Approach {s['approach']} + {s['classifier']}: the synthetic model tested on "
+             f"{'+'.join(result['tested_on'])} ({s['test_sequences']} seq.), {result['draws']} draws x forest seeds "
+             f"{s['seeds']}"]
+    for k, d in enumerate(result["per_draw"]):
+        lines.append(f"  draw {k} (recipe seed {result['recipe_seeds'][k]}): sequence accuracy "
+                     f"{_pct(d['sequence_accuracy_sim'])}%  window recall {_pct(d['window_recall_sim'])}%")
+    lines.append(f"  mean: sequence accuracy {_pct(result['sequence_accuracy_sim'])}%  window recall "
+                 f"{_pct(result['window_recall_sim'])}%")
+    lines += [f"    {SHORT_NAMES.get(a, a):<20} {_pct(v)}%" for a, v in result["per_activity"].items()]
+    return "\n".join(lines)
+
+
 def _pct(v) -> str:
     return "     -" if v is None else f"{100 * v:6.1f}"
 
@@ -549,12 +605,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--approach", type=int, choices=(1, 2), default=2)
     ap.add_argument("--classifier", choices=CLASSIFIERS, default="de-forest",
                     help="de-forest: recognizer train's DE forest (default); rf: scikit-learn's seed forest")
-    ap.add_argument("--seeds", type=int, default=5, help="forest seeds 0..N-1 the figures are averaged over")
+    ap.add_argument("--seeds", type=int, default=None,
+                    help="forest seeds 0..N-1 the figures are averaged over (default 5; 3 per draw with --tune)")
     ap.add_argument("--discriminator-seeds", type=int, default=1,
                     help="how many of the forest seeds the discriminator is also run with (default 1: seed 0; "
                          "one run costs about 45 s on 2 cores)")
     ap.add_argument("--workers", type=int, default=1, help="generation processes and forest threads")
     ap.add_argument("--cache", default=None, help="where the synthetic dataset is kept (default $HARSIM_CACHE/sim2real or the user cache folder)")
+    ap.add_argument("--tune", action="store_true",
+                    help="the tuning signal instead: the synthetic model tested on data1+data2 (the tuning "
+                         "subjects; data3-4 are not read), over --draws draws of the recipe")
+    ap.add_argument("--draws", type=int, default=3,
+                    help="with --tune: the recipe at seeds seed, seed+1, ... (default 3)")
     ap.add_argument("--json", required=True, help="write the figures here (JSON)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--force", action="store_true", help="overwrite --json even if harsim sim2real did not write it")
@@ -568,6 +630,8 @@ def main_sim2real(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.seeds is None:
+        args.seeds = 3 if args.tune else 5
     try:
         if args.seeds < 1:
             raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
@@ -580,6 +644,8 @@ def _main(argv: list[str] | None = None) -> int:
             raise FileNotFoundError(f"--data {args.data}: no such folder")
         real = read_dataset(args.data)
         split_real(real)  # the subjects are there, before generating anything
+        if args.tune:
+            return _tune(args, recipe, real)
         t0 = time.perf_counter()
         synth, folder = synthetic_sequences(recipe, workers=args.workers, cache=args.cache,
                                             progress=not args.quiet)
@@ -597,6 +663,22 @@ def _main(argv: list[str] | None = None) -> int:
                                "data": str(args.data), "workers": args.workers})
     result["settings"]["seconds"]["dataset"] = t_gen
     print(format_table(result))
+    atomic_write_json(args.json, marked(json_safe(result), WRITTEN_BY))
+    print(f"wrote {args.json}")
+    return EXIT_OK
+
+
+def _tune(args, recipe: Recipe, real: list[Sequence]) -> int:
+    if args.draws < 1:
+        raise ValueError(f"--draws must be >= 1, got {args.draws}")
+    recipes = [recipe.with_seed(recipe.seed + k) for k in range(args.draws)]
+    draws = [synthetic_sequences(r, workers=args.workers, cache=args.cache, progress=not args.quiet)[0] for r in recipes]
+    result = run_tune(real, draws, approach=args.approach, seeds=range(args.seeds), classifier=args.classifier,
+                      n_jobs=args.workers)
+    result["recipe_seeds"] = [r.seed for r in recipes]
+    result["settings"].update({"recipe": str(args.recipe), "recipe_fingerprint": recipe.fingerprint(),
+                               "clip_library": clip_library(recipe), "data": str(args.data)})
+    print(format_tune(result))
     atomic_write_json(args.json, marked(json_safe(result), WRITTEN_BY))
     print(f"wrote {args.json}")
     return EXIT_OK
