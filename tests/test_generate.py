@@ -117,7 +117,7 @@ def test_another_seed_gives_another_dataset(smoke, tmp_path):
     run(smoke, tmp_path / "a")
     run(smoke.with_seed(8), tmp_path / "b")
     assert digest(tmp_path / "a")[0] != digest(tmp_path / "b")[0]
-    with pytest.raises(GenerateError, match=r"holds a run of another recipe, seed, clip library or synthesizer"):
+    with pytest.raises(GenerateError, match=r"holds a run of another recipe, seed, clip library, synthesis code or synthesizer"):
         run(smoke.with_seed(9), tmp_path / "a")
 
 
@@ -328,7 +328,7 @@ def test_a_former_synthesizer_name_still_resumes_its_dataset(smoke, tmp_path, mo
     assert run(smoke, out, "old_flat_module:synthesize")["synthesizer"] == "gen_support:synthesize"
     claim["synthesizer"] = "another_module:synthesize"             # a different synthesizer is still refused
     (out / G.RUN_FILE).write_text(json.dumps(claim, indent=2) + "\n")
-    with pytest.raises(GenerateError, match="another recipe, seed, clip library or synthesizer"):
+    with pytest.raises(GenerateError, match="another recipe, seed, clip library, synthesis code or synthesizer"):
         run(smoke, out, "gen_support:synthesize")
 
 

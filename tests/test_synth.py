@@ -84,6 +84,16 @@ def test_demo_trains_and_reports(tmp_path):
     assert "average" in demo.format_report(report)
 
 
+def test_demo_makes_its_dataset_again_when_it_holds_an_older_run(tmp_path, capsys):
+    demo.run(SMOKE, tmp_path, workers=1, progress=False)
+    run_file = tmp_path / "smoke" / "run.json"
+    claim = json.loads(run_file.read_text())
+    run_file.write_text(json.dumps({**claim, "clip_library": "0" * 64}))   # made from other clips
+    report = demo.run(SMOKE, tmp_path, workers=1, progress=False)
+    assert "making it again" in capsys.readouterr().err
+    assert json.loads(run_file.read_text()) == claim and report["failures"] == 0
+
+
 @pytest.mark.cad60
 def test_cad60_variants_keep_their_subject(cad60_dir, tmp_path):
     recipe = load_recipe(ROOT / "datasets" / "cad60-augmented.toml")

@@ -80,7 +80,8 @@ from harsim.datasets.jobs import ClipJob, Synthesizer
 from harsim.datasets.recipe import Recipe, RecipeError, check_size, load_recipe, size_estimate
 
 __all__ = [
-    "DEFAULT_SYNTHESIZER", "FORMER_SYNTHESIZERS", "ClipJob", "GenerateError", "NoSequencesError", "RunFailedError",
+    "DEFAULT_SYNTHESIZER", "FORMER_SYNTHESIZERS", "ClipJob", "GenerateError", "NoSequencesError", "OtherRunError",
+    "RunFailedError",
     "DATA_VERSION", "clip_library", "data_fingerprint", "discover_sources", "estimate_run", "generate", "job_seed", "main_generate", "plan_jobs",
     "resolve_synthesizer", "subject_seed",
 ]
@@ -102,6 +103,11 @@ LOCK_FILE = ".harsim.lock"
 
 class GenerateError(RuntimeError):
     """The run cannot start or continue (bad synthesizer, foreign output folder, no Ray, ...)."""
+
+
+class OtherRunError(GenerateError):
+    """The output folder holds a run of another recipe, seed, clip library, synthesis code or
+    synthesizer (its run.json says so): resuming it would mix two datasets."""
 
 
 class RunFailedError(GenerateError):
@@ -597,8 +603,8 @@ def _claim(out: Path, recipe: Recipe, synth_name: str, n_jobs: int) -> None:
         if isinstance(old, dict) and isinstance(old.get("synthesizer"), str):
             old["synthesizer"] = FORMER_SYNTHESIZERS.get(old["synthesizer"], old["synthesizer"])
         if old != claim:
-            what = "another recipe, seed, clip library or synthesizer" if isinstance(old, dict) else "an unreadable run.json"
-            raise GenerateError(f"{out}: holds a run of {what} ({path}); use another --out or delete "
+            what = "another recipe, seed, clip library, synthesis code or synthesizer" if isinstance(old, dict) else "an unreadable run.json"
+            raise OtherRunError(f"{out}: holds a run of {what} ({path}); use another --out or delete "
                                 f"the folder")
         return
     if (out / dataset.PARTS_DIR).is_dir() and any((out / dataset.PARTS_DIR).glob("*.parquet")):
