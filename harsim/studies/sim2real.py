@@ -41,6 +41,12 @@ The protocol, so the sim-to-real gap is one rerunnable number:
   mirrors a share of its clips itself). The features that separate the two
   most are ranked by the discriminator's impurity importances, averaged over
   folds, activities and seeds, and named by `recognizer.selection.feature_names`.
+
+``--tune`` is the tuning signal instead (`run_tune`): the synthetic model tested
+on the tuning subjects ``data1`` and ``data2`` only, for ``--draws`` draws of the
+recipe (its seed, seed + 1, ...; one draw moves Approach I's sequence accuracy
+by up to 0.08 on them) and 3 forest seeds each; subjects 3-4 are not read. A
+simulator change is chosen on it, then measured by the protocol above.
 """
 
 from __future__ import annotations
