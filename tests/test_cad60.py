@@ -11,9 +11,9 @@ import pytest
 
 from recognizer import cad60
 from recognizer.cad60 import (
-                              ACTIVITIES, LOCATIONS, N_COLUMNS, SHORT_NAMES, Cad60FormatError, Cad60Warning,
-                              default_data_dir, read_dataset, read_labels, read_sequence, write_dataset, write_sequence,
-                              )
+    ACTIVITIES, LOCATIONS, N_COLUMNS, SHORT_NAMES, Cad60FormatError, Cad60Warning,
+    default_data_dir, read_dataset, read_labels, read_sequence, write_dataset, write_sequence,
+)
 from recognizer.skeleton import J, Sequence
 
 # Real files: the first of each subject, and the two whose END ends with a newline.

@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 
 from recognizer.features import (
-                                 MinMaxNormalizer,
-                                 angular_velocities,
-                                 kinetic_energy,
-                                 logcov_energy,
-                                 projected_angles,
-                                 projected_distances,
-                                 triangle_normals,
-                                 velocities,
-                                 )
+    MinMaxNormalizer,
+    angular_velocities,
+    kinetic_energy,
+    logcov_energy,
+    projected_angles,
+    projected_distances,
+    triangle_normals,
+    velocities,
+)
 from recognizer.skeleton import ANGLE_TRIPLETS, DISTANCE_PAIRS, NORMAL_TRIPLETS, VELOCITY_JOINTS, J
 
 

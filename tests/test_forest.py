@@ -10,12 +10,12 @@ import pytest
 import recognizer.forest
 from recognizer import _forest_kernels as K
 from recognizer.forest import (
-                               FORMAT_VERSION,
-                               UNKNOWN,
-                               DEForestClassifier,
-                               NotFittedError,
-                               seed_random_forest,
-                               )
+    FORMAT_VERSION,
+    UNKNOWN,
+    DEForestClassifier,
+    NotFittedError,
+    seed_random_forest,
+)
 
 ARRAYS = ("n_nodes_", "tree_offsets_", "children_left_", "children_right_",
           "features_", "coefficients_", "values_")

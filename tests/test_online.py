@@ -19,14 +19,14 @@ from recognizer.model import ActivityModel
 from recognizer.online import Event, StreamingRecognizer
 from recognizer.preprocess import calibration_heights, fill_untracked, preprocess, subject_height
 from recognizer.selection import (
-                                  SelectionConfig,
-                                  causal_config,
-                                  key_poses,
-                                  running_bound,
-                                  sequence_energy,
-                                  sequence_windows,
-                                  windows_from_key_poses,
-                                  )
+    SelectionConfig,
+    causal_config,
+    key_poses,
+    running_bound,
+    sequence_energy,
+    sequence_windows,
+    windows_from_key_poses,
+)
 from recognizer.skeleton import J, UNKNOWN, Sequence
 from synthetic import make_dataset, make_sequence
 

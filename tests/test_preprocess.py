@@ -4,17 +4,17 @@ import numpy as np
 import pytest
 
 from recognizer.preprocess import (
-                                   CAMERA_NORMAL,
-                                   fill_untracked,
-                                   mirror,
-                                   normalize,
-                                   preprocess,
-                                   rotate,
-                                   subject_height,
-                                   torso_normals,
-                                   torso_rotations,
-                                   translate,
-                                   )
+    CAMERA_NORMAL,
+    fill_untracked,
+    mirror,
+    normalize,
+    preprocess,
+    rotate,
+    subject_height,
+    torso_normals,
+    torso_rotations,
+    translate,
+)
 from recognizer.skeleton import JOINTS, MIRROR, J, Sequence
 
 # A standing skeleton facing the camera, torso at the origin, metres, OpenNI

@@ -8,16 +8,16 @@ import pytest
 
 from recognizer.features import projected_angles, projected_distances, velocities
 from recognizer.selection import (
-                                  SelectionConfig,
-                                  adaptive_threshold,
-                                  approach1,
-                                  approach2,
-                                  feature_names,
-                                  key_poses,
-                                  n_features,
-                                  sequence_windows,
-                                  windows_from_key_poses,
-                                  )
+    SelectionConfig,
+    adaptive_threshold,
+    approach1,
+    approach2,
+    feature_names,
+    key_poses,
+    n_features,
+    sequence_windows,
+    windows_from_key_poses,
+)
 from recognizer.skeleton import Sequence
 
 CFG1 = SelectionConfig(approach=1)

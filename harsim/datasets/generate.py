@@ -107,7 +107,13 @@ class GenerateError(RuntimeError):
 
 class OtherRunError(GenerateError):
     """The output folder holds a run of another recipe, seed, clip library, synthesis code or
-    synthesizer (its run.json says so): resuming it would mix two datasets."""
+    synthesizer (its run.json says so): resuming it would mix two datasets. ``folder`` and
+    ``what`` (what it holds) are kept for callers that handle it."""
+
+    def __init__(self, folder: Path, what: str) -> None:
+        self.folder, self.what = Path(folder), what
+        super().__init__(f"{folder}: holds a run of {what} ({self.folder / RUN_FILE}); use another --out or "
+                         "delete the folder")
 
 
 class RunFailedError(GenerateError):
@@ -603,9 +609,8 @@ def _claim(out: Path, recipe: Recipe, synth_name: str, n_jobs: int) -> None:
         if isinstance(old, dict) and isinstance(old.get("synthesizer"), str):
             old["synthesizer"] = FORMER_SYNTHESIZERS.get(old["synthesizer"], old["synthesizer"])
         if old != claim:
-            what = "another recipe, seed, clip library, synthesis code or synthesizer" if isinstance(old, dict) else "an unreadable run.json"
-            raise OtherRunError(f"{out}: holds a run of {what} ({path}); use another --out or delete "
-                                f"the folder")
+            raise OtherRunError(out, "another recipe, seed, clip library, synthesis code or synthesizer"
+                                if isinstance(old, dict) else "an unreadable run.json")
         return
     if (out / dataset.PARTS_DIR).is_dir() and any((out / dataset.PARTS_DIR).glob("*.parquet")):
         raise GenerateError(f"{out}: has parts but no {RUN_FILE}; use another --out or delete the folder")

@@ -35,6 +35,7 @@ from tqdm import tqdm
 from recognizer.files import atomic_savez
 from recognizer.skeleton import Sequence
 
+from harsim.motion import clips
 from harsim.paths import cache_dir
 from harsim.envs.scenario import Scenario, Transitions, draw_scenario
 from harsim.envs.simulation import ScenarioCache, SimulatedScenario, resolve_recipe, json_default, simulate
@@ -137,7 +138,8 @@ def iter_simulated(plans: SequenceABC[Scenario], recipe=None, *, noise: float = 
             raise TypeError(f"expected Scenario plans, got {type(p).__name__}")
     rec = resolve_recipe(recipe)
     folder = Path(directory) if directory is not None else pool_dir()
-    paths = [folder / f"{ScenarioCache.key(p, rec, noise)}.npz" for p in plans]
+    library = clips.library_fingerprint()
+    paths = [folder / f"{ScenarioCache.key(p, rec, noise, library)}.npz" for p in plans]
     missing = [i for i, path in enumerate(paths) if not path.is_file()]
     bar = tqdm(total=len(plans), desc=desc, unit="sc", disable=not progress or not missing, file=sys.stderr)
     n_workers = _workers(workers, len(missing)) if missing else 1

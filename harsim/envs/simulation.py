@@ -396,8 +396,11 @@ class ScenarioCache:
             self._items.clear()
 
     @staticmethod
-    def key(scenario: Scenario, recipe: Recipe, noise: float) -> str:
-        text = json.dumps([scenario.key, float(noise), recipe.fingerprint(), SIM_VERSION, clips.library_fingerprint()])
+    def key(scenario: Scenario, recipe: Recipe, noise: float, library: str | None = None) -> str:
+        """The cache key of a plan simulated with ``recipe`` at ``noise``; ``library``: the clip library's
+        fingerprint when the caller keys many plans at once (default: looked up)."""
+        library = clips.library_fingerprint() if library is None else library
+        text = json.dumps([scenario.key, float(noise), recipe.fingerprint(), SIM_VERSION, library])
         return hashlib.sha256(text.encode("utf-8")).hexdigest()[:24]
 
     def get(self, scenario: Scenario, recipe_or_settings=None, *, noise: float = 1.0) -> SimulatedScenario:

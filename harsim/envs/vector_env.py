@@ -71,6 +71,7 @@ from harsim.envs._reward_kernels import MISSED_FALL, fall_missed, reward_step
 from harsim.envs.env import ACTIONS, ActivityStreamEnv, AssistiveRobotEnv, check_reset_options
 from harsim.envs.pool import draw_plans, simulated_scenarios
 from harsim.envs.simulation import ScenarioCache, resolve_recipe, scenario_cache_dir
+from harsim.motion import clips
 
 __all__ = ["ActivityStreamVectorEnv", "AssistiveRobotVectorEnv", "PoolCache", "pool_cache"]
 
@@ -194,7 +195,8 @@ def pool_cache(seeds, *, duration_s: float = 60.0, activities=None, transitions=
     rec = resolve_recipe(recipe)
     plans = draw_plans(seeds, duration_s=duration_s, activities=activities, transitions=transitions)
     sims = simulated_scenarios(plans, rec, noise=noise, workers=workers, progress=progress, keep_qpos=keep_qpos)
-    return PoolCache({ScenarioCache.key(p, rec, noise): s for p, s in zip(plans, sims)})
+    library = clips.library_fingerprint()
+    return PoolCache({ScenarioCache.key(p, rec, noise, library): s for p, s in zip(plans, sims)})
 
 
 def _autoreset_mode(value) -> AutoresetMode:

@@ -20,6 +20,7 @@ import fnmatch
 import functools
 import hashlib
 import math
+import os
 import tomllib
 import types
 from collections.abc import Mapping
@@ -670,17 +671,21 @@ def library_fingerprint(folder=None) -> str:
     bytes, in name order. It changes whenever a clip is added, removed or edited, so the caches
     of data made from the clips (scenarios, generated datasets, default models) key on it."""
     root = _folder(folder)
-    stamp = tuple((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(root.glob("*.toml")))
-    return _library_hash(stamp)
+    try:
+        with os.scandir(root) as entries:  # one directory read; the files are hashed again only when a stamp moves
+            stamp = tuple(sorted((e.name, e.stat().st_mtime_ns, e.stat().st_size) for e in entries
+                                 if e.name.endswith(".toml") and e.is_file()))
+    except FileNotFoundError:
+        stamp = ()
+    return _library_hash(str(root), stamp)
 
 
 @functools.lru_cache(maxsize=16)
-def _library_hash(stamp: tuple[tuple[str, int, int], ...]) -> str:
+def _library_hash(root: str, stamp: tuple[tuple[str, int, int], ...]) -> str:
     h = hashlib.sha256()
-    for path, _, _ in stamp:
-        p = Path(path)
-        h.update(p.name.encode("utf-8") + b"\0")
-        h.update(p.read_bytes() + b"\0")
+    for name, _, _ in stamp:
+        h.update(name.encode("utf-8") + b"\0")
+        h.update((Path(root) / name).read_bytes() + b"\0")
     return h.hexdigest()
 
 

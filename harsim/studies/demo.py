@@ -90,7 +90,7 @@ def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | 
         # seed): made again, so that `make run` after an update just works
         if not _dataset_ours(folder):
             raise
-        print(f"{WRITTEN_BY}: {exc.args[0].split(';')[0]}; making it again", file=sys.stderr)
+        print(f"{WRITTEN_BY}: {exc.folder}: holds a run of {exc.what}; making it again", file=sys.stderr)
         shutil.rmtree(folder)
         manifest = generate(recipe, folder, synth, workers=workers, progress=progress, force=force)
     t_gen = time.perf_counter() - t0

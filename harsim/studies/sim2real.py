@@ -201,6 +201,15 @@ def make_classifier(classifier: str, n_feat: int, seed: int, n_jobs: int | None 
     raise ValueError(f"classifier: expected one of {CLASSIFIERS}, got {classifier!r}")
 
 
+def _fit_predict(classifier: str, n_feat: int, seed: int, n_jobs: int | None, X: np.ndarray, y: np.ndarray,
+                 X_test: np.ndarray, labels: Seq[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Fit `make_classifier` on (X, y); (class shares in the order of ``labels``, argmax labels) of X_test."""
+    clf = make_classifier(classifier, n_feat, seed, n_jobs)
+    clf.fit(X, y)
+    proba = _full_proba(clf, X_test, labels)
+    return proba, np.asarray(labels, dtype=object)[np.argmax(proba, axis=1)]
+
+
 def _full_proba(clf, X: np.ndarray, labels: Seq[str]) -> np.ndarray:
     """Class shares in the order of ``labels`` (0 for classes the model never saw)."""
     p = clf.predict_proba(X)
@@ -360,10 +369,7 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
         for seed in seeds:
             row: dict[str, Any] = {"seed": seed}
             for side, (X, y) in (("sim", (Xs, ys)), ("real", (Xr, yr))):
-                clf = make_classifier(classifier, n_feat, seed, n_jobs)
-                clf.fit(X, y)
-                proba = _full_proba(clf, Xt, labels)
-                pred = np.asarray(labels, dtype=object)[np.argmax(proba, axis=1)]
+                proba, pred = _fit_predict(classifier, n_feat, seed, n_jobs, X, y, Xt, labels)
                 seq_pred = sequence_labels(proba, gt, labels, len(test))
                 hits = seq_pred == seq_true
                 row[side] = {
@@ -512,14 +518,12 @@ def run_tune(real: Seq[Sequence], draws: Seq[Seq[Sequence]], *, approach: int = 
     for k, synthetic in enumerate(draws):
         Xs, ys, _ = stack_windows(synthetic, config, mirror=True)
         for seed in seeds:
-            clf = make_classifier(classifier, n_feat, int(seed), n_jobs)
-            clf.fit(Xs, ys)
-            proba = _full_proba(clf, Xt, labels)
-            pred = np.asarray(labels, dtype=object)[np.argmax(proba, axis=1)]
+            proba, pred = _fit_predict(classifier, n_feat, int(seed), n_jobs, Xs, ys, Xt, labels)
             per = per_activity_recall(yt, pred, acts)
             rows.append({"draw": k, "seed": int(seed),
                          "sequence_accuracy": float(np.mean(sequence_labels(proba, gt, labels, len(train)) == seq_true)),
                          "window_recall": float(np.mean(list(per.values()))), "window_recall_per_activity": per})
+
     def mean(key, draw=None):
         return float(np.mean([r[key] for r in rows if draw is None or r["draw"] == draw]))
     return {
