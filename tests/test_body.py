@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from harsim.world.body import (
-    FACTORS, HUMANOID_XML, SCENE_XML, SITE_NAMES, Body, BodyShape, build_model, mirror_points,
+    FACTORS, HUMANOID_XML, SCENE_XML, SITE_NAMES, Body, BodyShape, build_model, mirror_points, shared_body,
 )
 from recognizer.skeleton import BONES, JOINTS, J, N_JOINTS
 
@@ -190,6 +190,18 @@ def test_each_shape_compiles_and_models_are_cached_per_shape():
             assert not np.allclose(models[a].body_pos, models[b].body_pos)
     m0, m1 = models[0], models[1]
     assert m1.body_subtreemass[1] < m0.body_subtreemass[1]            # shorter is lighter
+
+
+def test_shared_body_is_one_body_per_shape_for_playback_and_synthesis():
+    from harsim.motion import motions
+
+    a = shared_body(BodyShape(height=1.61))
+    assert shared_body(BodyShape(height=1.61)) is a and shared_body(BodyShape(height=1.62)) is not a
+    assert shared_body() is shared_body(BodyShape()) and not a.scene
+    rng = np.random.default_rng(3)
+    by_shape = motions.play("waving-with-arm", BodyShape(height=1.61), 2.0, rng)
+    by_body = motions.play("waving-with-arm", Body(BodyShape(height=1.61)), 2.0, np.random.default_rng(3))
+    assert np.array_equal(by_shape.qpos, by_body.qpos)                 # the shared body plays the same motion
 
 
 def test_bone_lengths_scale_with_the_shape():

@@ -241,6 +241,11 @@ def test_tune_tests_on_the_tuning_subjects_only():
     for s in unseen:                                                        # subjects 3-4 never read
         s.positions = s.positions * np.nan
     assert run_tune(real, [synthetic], approach=2, seeds=(0,), classifier="rf")["sequence_accuracy_sim"] == 1.0
+    assert "discriminator_auc" not in res
+    with_disc = run_tune(real, [synthetic], approach=2, seeds=(0,), classifier="rf", discriminator_draws=1,
+                         discriminator_trees=20)
+    assert 0.0 <= with_disc["discriminator_auc"] <= 1.0 and with_disc["discriminator_draws"] == 1
+    assert set(with_disc["discriminator_per_activity"]) <= set(NAMES.values())
     with pytest.raises(ValueError, match="no synthetic draws"):
         run_tune(real, [], seeds=(0,))
 
@@ -258,3 +263,5 @@ def test_cli_tune_writes_the_draws(cad60_like, tmp_path, capsys):
     assert "draw 1 (recipe seed 8)" in capsys.readouterr().out
     bad = [a if a != "2" else "0" for a in argv]                           # --draws 0
     assert main_sim2real(bad) == 2 and "--draws must be >= 1" in capsys.readouterr().err
+    assert main_sim2real(argv + ["--discriminator-draws", "3"]) == 2
+    assert "--discriminator-draws must be in 0..--draws (2)" in capsys.readouterr().err

@@ -40,7 +40,7 @@ from harsim.motion import motions, perturb, physics
 
 from harsim.motion import clips
 from harsim.datasets import variation
-from harsim.world.body import Body, BodyShape
+from harsim.world.body import Body, BodyShape, shared_body
 from harsim.datasets.jobs import ClipJob
 from harsim.motion.trajectory import Motion
 from harsim.datasets.recipe import Recipe
@@ -48,10 +48,9 @@ from harsim.sensing.occlusion import BodyOcclusion, StaticGeoms
 from harsim.world.camera import CameraPose
 from harsim.sensing.sensor import KinectConfig, KinectSensor
 
-@functools.lru_cache(maxsize=16)
 def body_for(shape: BodyShape) -> Body:
-    """The (cached) `Body` of a shape."""
-    return Body(shape)
+    """The (cached) `Body` of a shape (`harsim.world.body.shared_body`)."""
+    return shared_body(shape)
 
 
 @functools.lru_cache(maxsize=16)
@@ -78,7 +77,7 @@ def source_motion(job: ClipJob, recipe: Recipe, rng: np.random.Generator, shape:
     if job.kind == "builtin":
         clip = clips.get_clip(job.source_name)
         duration = recipe.clips.duration_s.sample(rng)
-        return motions.play(clip, shape, duration, rng, fps=recipe.fps)
+        return motions.play(clip, shared_body(shape), duration, rng, fps=recipe.fps)
     if job.kind == "cad60":
         from harsim.motion.retarget import retarget_cached  # heavy: numba IK kernels (~25 ms on every env import), CAD-60 only
 

@@ -29,6 +29,7 @@ activity label, transitions (sitting down, standing up) included.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -39,7 +40,7 @@ import numpy as np
 
 from harsim.motion.clips import ROOT_CHANNELS, Clip, Variation, furniture_anchor, get_clip
 from harsim.motion.trajectory import Motion
-from harsim.world.body import Body, BodyShape, GeomPoses
+from harsim.world.body import Body, BodyShape, GeomPoses, shared_body
 
 __all__ = ["play"]
 
@@ -217,6 +218,12 @@ class _Geometry:
         return low
 
 
+@functools.lru_cache(maxsize=32)
+def _geometry(body: Body) -> _Geometry:
+    """The `_Geometry` of a body, built once per body (bodies hash by identity)."""
+    return _Geometry(body)
+
+
 def _lowest_z(geom_type: int, sz: np.ndarray, xpos: np.ndarray, Rz: np.ndarray) -> np.ndarray:
     """(T,) lowest world z of one geom of type ``geom_type`` and size ``sz`` at positions xpos (T, 3)
     with rotation third rows Rz (T, 3) (the world z of each local axis)."""
@@ -322,9 +329,9 @@ def _play_inputs(clip: Clip | str, body_or_shape: Body | BodyShape | None, durat
     if isinstance(clip, str):
         clip = get_clip(clip)
     if body_or_shape is None:
-        body = Body()
+        body = shared_body()
     elif isinstance(body_or_shape, BodyShape):
-        body = Body(body_or_shape)
+        body = shared_body(body_or_shape)
     elif isinstance(body_or_shape, Body):
         body = body_or_shape
     else:
@@ -501,7 +508,7 @@ def _place_root(body: Body, clip: Clip, q: np.ndarray, sit: np.ndarray, dz: np.n
     Returns the seat height (or None), the lowest z of every geom (T, G), the ankles (T, 2, 3) and the
     `_Geometry`, all of the pose before the height is set (what `_plant_feet` needs).
     """
-    geo = _Geometry(body)
+    geo = _geometry(body)
     _, _, seat_h = furniture_anchor(clip.furniture)
     seated = sit > 0
     if seated.any():

@@ -76,7 +76,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from harsim.world.body import FACTORS, Body, BodyShape
+from harsim.world.body import FACTORS, Body, BodyShape, shared_body
 from harsim.motion.physics import Push
 from harsim.world.camera import CameraPose
 from harsim.motion.trajectory import Motion
@@ -428,7 +428,7 @@ def rigid(q: np.ndarray, centre: np.ndarray, theta: float, new_centre: np.ndarra
 def _body_for(shape: BodyShape, body: Body | None) -> Body:
     if body is not None and body.shape == shape:
         return body
-    return Body(shape)
+    return shared_body(shape)
 
 
 def mirror(motion: Motion, *, body: Body | None = None) -> Motion:

@@ -500,11 +500,18 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
 
 # --- the tuning signal ----------------------------------------------------------------
 def run_tune(real: Seq[Sequence], draws: Seq[Seq[Sequence]], *, approach: int = 2, seeds: Seq[int] = (0, 1, 2),
-             classifier: str = "de-forest", n_jobs: int | None = None) -> dict[str, Any]:
+             classifier: str = "de-forest", n_jobs: int | None = None, discriminator_draws: int = 0,
+             discriminator_trees: int = DISCRIMINATOR_TREES) -> dict[str, Any]:
     """The tuning signal of issue 9: the synthetic model tested on the *tuning* subjects (``data1``
     and ``data2``, originals only), for each synthetic draw (the same recipe at other seeds) and
     forest seed; returns the JSON-ready result. Subjects 3-4 are not read: a simulator change is
-    chosen on this, and `run_sim2real` measures it."""
+    chosen on this, and `run_sim2real` measures it.
+
+    ``discriminator_draws = k``: also the real-vs-synthetic discriminator (`discriminator`, forest
+    seed 0) of the tuning subjects' windows against each of the first k draws (originals only, as
+    in `run_sim2real`, whose ``discriminator_auc`` is this figure for its one draw):
+    ``discriminator_auc`` is the mean over those draws, ``discriminator_per_activity`` and
+    ``discriminator_top_features`` those of the first."""
     if not draws:
         raise ValueError("no synthetic draws")
     train, _ = split_real(real)
@@ -526,7 +533,19 @@ def run_tune(real: Seq[Sequence], draws: Seq[Seq[Sequence]], *, approach: int = 
 
     def mean(key, draw=None):
         return float(np.mean([r[key] for r in rows if draw is None or r["draw"] == draw]))
+    disc = {}
+    if discriminator_draws:
+        discs = []
+        for synthetic in draws[:int(discriminator_draws)]:
+            Xs0, ys0, gs0 = stack_windows(synthetic, config, mirror=False)
+            discs.append(discriminator(Xt, yt, gt, Xs0, ys0, gs0, seed=0, n_estimators=discriminator_trees,
+                                       n_jobs=n_jobs, activities=[a for a in acts if np.any(ys0 == a)]))
+        top = np.argsort(-discs[0]["importances"], kind="stable")[:5]
+        disc = {"discriminator_auc": float(np.mean([d["auc"] for d in discs if d["auc"] is not None])),
+                "discriminator_draws": len(discs), "discriminator_per_activity": discs[0]["per_activity"],
+                "discriminator_top_features": [int(i) for i in top]}
     return {
+        **disc,
         "mode": "tune", "tested_on": list(REAL_TRAIN), "draws": len(draws),
         "sequence_accuracy_sim": mean("sequence_accuracy"), "window_recall_sim": mean("window_recall"),
         "per_draw": [{"sequence_accuracy_sim": mean("sequence_accuracy", k), "window_recall_sim": mean("window_recall", k)}
@@ -548,6 +567,9 @@ def format_tune(result: dict) -> str:
                      f"{_pct(d['sequence_accuracy_sim'])}%  window recall {_pct(d['window_recall_sim'])}%")
     lines.append(f"  mean: sequence accuracy {_pct(result['sequence_accuracy_sim'])}%  window recall "
                  f"{_pct(result['window_recall_sim'])}%")
+    if "discriminator_auc" in result:
+        lines.append(f"  discriminator AUC (real {'+'.join(result['tested_on'])} against the first "
+                     f"{result['discriminator_draws']} draw(s)): {result['discriminator_auc']:.3f}")
     lines += [f"    {SHORT_NAMES.get(a, a):<20} {_pct(v)}%" for a, v in result["per_activity"].items()]
     return "\n".join(lines)
 
@@ -627,6 +649,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "subjects; data3-4 are not read), over --draws draws of the recipe")
     ap.add_argument("--draws", type=int, default=3,
                     help="with --tune: the recipe at seeds seed, seed+1, ... (default 3)")
+    ap.add_argument("--discriminator-draws", type=int, default=0, metavar="K",
+                    help="with --tune: also the real-vs-synthetic discriminator AUC of data1+data2 against the "
+                         "first K draws (about 45 s each on 2 cores; default 0: off)")
     ap.add_argument("--json", required=True, help="write the figures here (JSON)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--force", action="store_true", help="overwrite --json even if harsim sim2real did not write it")
@@ -681,10 +706,12 @@ def _main(argv: list[str] | None = None) -> int:
 def _tune(args, recipe: Recipe, real: list[Sequence]) -> int:
     if args.draws < 1:
         raise ValueError(f"--draws must be >= 1, got {args.draws}")
+    if not 0 <= args.discriminator_draws <= args.draws:
+        raise ValueError(f"--discriminator-draws must be in 0..--draws ({args.draws}), got {args.discriminator_draws}")
     recipes = [recipe.with_seed(recipe.seed + k) for k in range(args.draws)]
     draws = [synthetic_sequences(r, workers=args.workers, cache=args.cache, progress=not args.quiet)[0] for r in recipes]
     result = run_tune(real, draws, approach=args.approach, seeds=range(args.seeds), classifier=args.classifier,
-                      n_jobs=args.workers)
+                      n_jobs=args.workers, discriminator_draws=args.discriminator_draws)
     result["recipe_seeds"] = [r.seed for r in recipes]
     result["settings"].update({"recipe": str(args.recipe), "recipe_fingerprint": recipe.fingerprint(),
                                "clip_library": clip_library(recipe), "data": str(args.data)})

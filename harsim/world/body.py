@@ -50,6 +50,7 @@ from harsim.paths import MODELS_DIR
 __all__ = [
     "BodyShape", "Body", "build_model", "MODELS_DIR", "HUMANOID_XML", "SCENE_XML",
     "SITE_NAMES", "REF_HEIGHT", "FACTORS", "ROOT_BODY", "BODY_AXES", "mirror_points", "KinematicTree",
+    "shared_body",
 ]
 
 HUMANOID_XML = MODELS_DIR / "humanoid.xml"
@@ -756,3 +757,15 @@ def mirror_points(points: np.ndarray) -> np.ndarray:
     p = np.array(points, dtype=np.float64)[..., MIRROR, :]
     p[..., 1] *= -1.0
     return p
+
+
+def shared_body(shape: BodyShape | None = None) -> Body:
+    """One `Body` per shape (humanoid only) for the process, built on first use: clip playback,
+    perturbation and synthesis of the same person share it instead of building one each (about
+    5 ms). Like any Body it is not thread-safe; its MuJoCo-based methods set the state they read."""
+    return _shared_body(BodyShape() if shape is None else shape)
+
+
+@functools.lru_cache(maxsize=32)
+def _shared_body(shape: BodyShape) -> Body:
+    return Body(shape)
