@@ -228,7 +228,7 @@ def test_motion_gap_names_the_joint_that_moved():
 
 
 def test_tune_tests_on_the_tuning_subjects_only():
-    from harsim.studies.sim2real import run_tune
+    from harsim.studies.sim2real import format_tune, run_tune
 
     real = _real()
     synthetic = _renamed(make_dataset(subjects=("s1", "s2", "s3"), activities=tuple(NAMES)))
@@ -246,6 +246,9 @@ def test_tune_tests_on_the_tuning_subjects_only():
                          discriminator_trees=20)
     assert 0.0 <= with_disc["discriminator_auc"] <= 1.0 and with_disc["discriminator_draws"] == 1
     assert set(with_disc["discriminator_per_activity"]) <= set(NAMES.values())
+    assert len(with_disc["discriminator_top_features"]) == 5 and all(isinstance(f, str) and "[" in f
+                                                                     for f in with_disc["discriminator_top_features"])
+    assert "discriminator AUC" in format_tune({**with_disc, "recipe_seeds": [7]})
     with pytest.raises(ValueError, match="no synthetic draws"):
         run_tune(real, [], seeds=(0,))
 

@@ -543,7 +543,7 @@ def run_tune(real: Seq[Sequence], draws: Seq[Seq[Sequence]], *, approach: int = 
         top = np.argsort(-discs[0]["importances"], kind="stable")[:5]
         disc = {"discriminator_auc": float(np.mean([d["auc"] for d in discs if d["auc"] is not None])),
                 "discriminator_draws": len(discs), "discriminator_per_activity": discs[0]["per_activity"],
-                "discriminator_top_features": [int(i) for i in top]}
+                "discriminator_top_features": [feature_names(config)[int(i)] for i in top]}
     return {
         **disc,
         "mode": "tune", "tested_on": list(REAL_TRAIN), "draws": len(draws),
@@ -569,7 +569,8 @@ def format_tune(result: dict) -> str:
                  f"{_pct(result['window_recall_sim'])}%")
     if "discriminator_auc" in result:
         lines.append(f"  discriminator AUC (real {'+'.join(result['tested_on'])} against the first "
-                     f"{result['discriminator_draws']} draw(s)): {result['discriminator_auc']:.3f}")
+                     f"{result['discriminator_draws']} draw(s)): {result['discriminator_auc']:.3f}; features that "
+                     f"separate them most: {', '.join(result['discriminator_top_features'])}")
     lines += [f"    {SHORT_NAMES.get(a, a):<20} {_pct(v)}%" for a, v in result["per_activity"].items()]
     return "\n".join(lines)
 
