@@ -214,6 +214,10 @@ def test_sb3_agent_trains_for_a_frame_budget_and_loads(tmp_path, env):
     assert agent.classes == [str(c) for c in env.classes] and agent.max_wait_s == 0.5
     m = evaluate_agent(env, agent, 1, seed=9, progress=False)
     assert np.isfinite(m["mean_return"])
+    with pytest.raises(ValueError, match="hyper: learning_rat is not a keyword argument of PPO"):
+        train_sb3("ppo", 10, sims=sims, recognizer=small_model_path(), out=tmp_path / "bad", duration_s=20.0,
+                  n_envs=1, progress=False, hyper={"learning_rat": 1e-4})
+    assert not (tmp_path / "bad.zip").exists()
     path.with_name(path.name + ".json").write_text(json.dumps({**meta, "max_wait_s": -1}))
     with pytest.raises(ValueError, match="max_wait_s"):
         load_sb3(path)
@@ -306,3 +310,9 @@ def test_checkpoint_selection_is_refused_where_it_does_not_apply(tmp_path, capsy
         main_train_agent(["--algo", "dqn", "--select-episodes", "3", "--select-seed", "2000000",
                           "--out", str(tmp_path / "a.zip")])
     assert "validation" in capsys.readouterr().err
+    for hyper, said in (('{"gamma": 0.9}', "--hyper applies to --algo ppo and dqn"), ("{gamma", "--hyper is not JSON"),
+                        ('[1, 2]', "--hyper must be a JSON object")):
+        algo = "cem" if "applies" in said else "dqn"
+        with pytest.raises(SystemExit):
+            main_train_agent(["--algo", algo, "--hyper", hyper, "--out", str(tmp_path / "a.zip")])
+        assert said in capsys.readouterr().err

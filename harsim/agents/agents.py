@@ -67,7 +67,7 @@ from recognizer.validate import ModelFileError, int_scalar, json_scalar, read_np
 from harsim.envs.env import ACTIONS, ALERT, WAIT, AssistiveRobotV1Env, ObservationView, check_duration, response_for
 from harsim.agents.policy import PolicyAgent, fit_policy, is_policy_file, policy_episodes
 from harsim.envs.pool import scenario_pool
-from harsim.agents.sb3 import META_FORMAT, SB3Agent, load_sb3, sb3_meta_path, sb3_zip_path, train_sb3
+from harsim.agents.sb3 import META_FORMAT, SB3Agent, check_hyper, load_sb3, sb3_meta_path, sb3_zip_path, train_sb3
 from harsim.envs.seeds import TEST, TRAIN, VALIDATION, check_split
 
 AGENT_FORMAT_VERSION = 2
@@ -602,6 +602,9 @@ def main_train_agent(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-wait", type=float, default=None, metavar="S",
                     help="ppo/dqn with decision points: also decide after S seconds without a decision point "
                          "(default: 0.3 for dqn, chosen on validation episodes; none for ppo)")
+    ap.add_argument("--hyper", default=None, metavar="JSON",
+                    help="ppo/dqn: a JSON object of keyword arguments of the SB3 algorithm, over harsim's "
+                         "defaults, e.g. '{\"learning_rate\": 1e-4, \"gamma\": 0.9}' (the file's .json records them)")
     sel = ap.add_argument_group("ppo/dqn checkpoint selection (on validation episodes, never test)")
     sel.add_argument("--select-episodes", type=int, default=0, metavar="N",
                      help="keep the policy with the best mean return on N validation episodes, scored every "
@@ -631,6 +634,22 @@ def main_train_agent(argv: list[str] | None = None) -> int:
         ap.error("--select-episodes must be >= 0 and --select-every >= 1")
     if args.select_episodes and args.algo not in ("ppo", "dqn"):
         ap.error("--select-episodes applies to --algo ppo and dqn")
+    hyper = None
+    if args.hyper is not None:
+        if args.algo not in ("ppo", "dqn"):
+            ap.error("--hyper applies to --algo ppo and dqn")
+        try:
+            hyper = json.loads(args.hyper)
+        except json.JSONDecodeError as exc:
+            ap.error(f"--hyper is not JSON: {exc}")
+        if not isinstance(hyper, dict) or not all(isinstance(k, str) and k.isidentifier() for k in hyper):
+            ap.error("--hyper must be a JSON object of keyword arguments (names -> values)")
+        try:
+            check_hyper(args.algo, hyper)     # before any scenario is simulated
+        except ImportError as exc:
+            return bad_input("harsim train-agent", exc)
+        except ValueError as exc:
+            ap.error(str(exc))
     if args.select_episodes:
         _seeds_or_error(ap, args.select_seed, args.select_episodes, ("validation",), "checkpoint selection")
     if args.max_wait is None and args.algo == "dqn" and args.decision_points == "on":
@@ -685,7 +704,8 @@ def main_train_agent(argv: list[str] | None = None) -> int:
             path, used = train_sb3(args.algo, frames, sims=sims, recognizer=args.recognizer, out=out,
                                    seed=args.seed, fall_detector=detector,
                                    decision_points=args.decision_points == "on", duration_s=args.duration,
-                                   progress=not args.quiet, max_wait_s=args.max_wait, select=select)
+                                   progress=not args.quiet, max_wait_s=args.max_wait, select=select,
+                                   hyper=hyper)
             print(f"trained {args.algo} for {used} frames over {n_pool} scenarios; wrote {path}")
     except (ValueError, OSError, ImportError) as exc:  # a bad model or output path, an extra not installed
         return bad_input("harsim train-agent", exc)

@@ -32,7 +32,7 @@ from recognizer.validate import ModelFileError, ModelFileNotFoundError, read_jso
 
 from harsim.envs.env import ACTIONS, WAIT, AssistiveRobotV1Env, ObservationView, V1Layout
 
-__all__ = ["SB3Agent", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE", "META_FORMAT",
+__all__ = ["SB3Agent", "check_hyper", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE", "META_FORMAT",
            "sb3_meta_path", "sb3_zip_path"]
 
 ALGOS = ("ppo", "dqn")
@@ -164,6 +164,24 @@ def CheckpointSelector(budget, every_frames: int, score):
     return _Select()
 
 
+def check_hyper(algo: str, hyper: dict | None) -> None:
+    """ValueError unless ``algo`` is one of `ALGOS` and every key of ``hyper`` is a keyword argument of
+    its SB3 class that harsim does not set itself (policy, env, seed, verbose, device) and that JSON can give."""
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    if not hyper:
+        return
+    import inspect
+
+    cls = getattr(require_sb3(), algo.upper())
+    known = {k for k in inspect.signature(cls.__init__).parameters if not k.startswith("_")} - {
+        "self", "policy", "env", "seed", "verbose", "device", "replay_buffer_class"}   # a class: not from JSON
+    unknown = sorted(set(hyper) - known)
+    if unknown:
+        raise ValueError(f"hyper: {', '.join(unknown)} {'is' if len(unknown) == 1 else 'are'} not a keyword argument of "
+                         f"{cls.__name__} (known: {', '.join(sorted(known))})")
+
+
 def _make_env(sims, recognizer, fall_detector, decision_points: bool, duration_s: float, seed: int,
               max_wait_s: float | None = None):
     from harsim.envs.wrappers import DecisionPoints  # heavy: sklearn, pandas (recognizer.model, harsim.datasets.generate)
@@ -209,8 +227,7 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
     from stable_baselines3.common.env_util import make_vec_env  # optional extra: rl
 
     algo = algo.lower()
-    if algo not in ALGOS:
-        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    check_hyper(algo, hyper)
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
     import torch  # optional extra: rl
@@ -236,7 +253,11 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
                   target_update_interval=250, exploration_fraction=0.3, exploration_final_eps=0.01)
         cls = sb3.DQN
     kw.update(hyper or {})
-    model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **kw)
+    try:
+        model = cls("MlpPolicy", venv, seed=seed, verbose=0, device="cpu", **kw)
+    except (TypeError, ValueError, AssertionError) as exc:   # SB3's own checks of the values
+        venv.close()
+        raise ValueError(f"hyper: {cls.__name__} refused {hyper}: {type(exc).__name__}: {exc}") from None
     budget = FrameBudget(frames, progress=progress)
     callbacks = [budget]
     selector = None
