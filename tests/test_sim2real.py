@@ -268,3 +268,5 @@ def test_cli_tune_writes_the_draws(cad60_like, tmp_path, capsys):
     assert main_sim2real(bad) == 2 and "--draws must be >= 1" in capsys.readouterr().err
     assert main_sim2real(argv + ["--discriminator-draws", "3"]) == 2
     assert "--discriminator-draws must be in 0..--draws (2)" in capsys.readouterr().err
+    assert main_sim2real([a for a in argv if a != "--tune"] + ["--discriminator-draws", "1"]) == 2
+    assert "--discriminator-draws applies to --tune" in capsys.readouterr().err

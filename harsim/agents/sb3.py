@@ -32,8 +32,8 @@ from recognizer.validate import ModelFileError, ModelFileNotFoundError, read_jso
 
 from harsim.envs.env import ACTIONS, WAIT, AssistiveRobotV1Env, ObservationView, V1Layout
 
-__all__ = ["SB3Agent", "check_hyper", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE", "META_FORMAT",
-           "sb3_meta_path", "sb3_zip_path"]
+__all__ = ["SB3Agent", "check_hyper", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE",
+           "META_FORMAT", "sb3_meta_path", "sb3_zip_path"]
 
 ALGOS = ("ppo", "dqn")
 META_FORMAT = 1

@@ -541,7 +541,8 @@ def run_tune(real: Seq[Sequence], draws: Seq[Seq[Sequence]], *, approach: int = 
             discs.append(discriminator(Xt, yt, gt, Xs0, ys0, gs0, seed=0, n_estimators=discriminator_trees,
                                        n_jobs=n_jobs, activities=[a for a in acts if np.any(ys0 == a)]))
         top = np.argsort(-discs[0]["importances"], kind="stable")[:5]
-        disc = {"discriminator_auc": float(np.mean([d["auc"] for d in discs if d["auc"] is not None])),
+        scored = [d["auc"] for d in discs if d["auc"] is not None]
+        disc = {"discriminator_auc": float(np.mean(scored)) if scored else None,
                 "discriminator_draws": len(discs), "discriminator_per_activity": discs[0]["per_activity"],
                 "discriminator_top_features": [feature_names(config)[int(i)] for i in top]}
     return {
@@ -568,8 +569,9 @@ def format_tune(result: dict) -> str:
     lines.append(f"  mean: sequence accuracy {_pct(result['sequence_accuracy_sim'])}%  window recall "
                  f"{_pct(result['window_recall_sim'])}%")
     if "discriminator_auc" in result:
+        auc = result["discriminator_auc"]
         lines.append(f"  discriminator AUC (real {'+'.join(result['tested_on'])} against the first "
-                     f"{result['discriminator_draws']} draw(s)): {result['discriminator_auc']:.3f}; features that "
+                     f"{result['discriminator_draws']} draw(s)): {'-' if auc is None else f'{auc:.3f}'}; features that "
                      f"separate them most: {', '.join(result['discriminator_top_features'])}")
     lines += [f"    {SHORT_NAMES.get(a, a):<20} {_pct(v)}%" for a, v in result["per_activity"].items()]
     return "\n".join(lines)
@@ -673,6 +675,9 @@ def _main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
         if args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        if args.discriminator_draws and not args.tune:
+            raise ValueError("--discriminator-draws applies to --tune (the protocol's own discriminator: "
+                             "--discriminator-seeds)")
         check_output(args.json, force=args.force, ours=json_ours(WRITTEN_BY), kind="file", what=WRITTEN_BY)
         recipe = load_recipe(args.recipe)
         check_recipe(recipe)
