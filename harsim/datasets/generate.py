@@ -80,10 +80,9 @@ from harsim.datasets.jobs import ClipJob, Synthesizer
 from harsim.datasets.recipe import Recipe, RecipeError, check_size, load_recipe, size_estimate
 
 __all__ = [
-    "DEFAULT_SYNTHESIZER", "FORMER_SYNTHESIZERS", "ClipJob", "GenerateError", "NoSequencesError", "OtherRunError",
-    "RunFailedError",
-    "DATA_VERSION", "clip_library", "data_fingerprint", "discover_sources", "estimate_run", "generate", "job_seed", "main_generate", "plan_jobs",
-    "resolve_synthesizer", "subject_seed",
+    "DATA_VERSION", "DEFAULT_SYNTHESIZER", "FORMER_SYNTHESIZERS", "ClipJob", "GenerateError", "NoSequencesError",
+    "OtherRunError", "RunFailedError", "clip_library", "data_fingerprint", "discover_sources", "estimate_run",
+    "generate", "job_seed", "main_generate", "plan_jobs", "resolve_synthesizer", "subject_seed",
 ]
 
 DEFAULT_SYNTHESIZER = "harsim.datasets.synth:synthesize_clip"

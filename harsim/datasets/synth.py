@@ -48,11 +48,6 @@ from harsim.sensing.occlusion import BodyOcclusion, StaticGeoms
 from harsim.world.camera import CameraPose
 from harsim.sensing.sensor import KinectConfig, KinectSensor
 
-def body_for(shape: BodyShape) -> Body:
-    """The (cached) `Body` of a shape (`harsim.world.body.shared_body`)."""
-    return shared_body(shape)
-
-
 @functools.lru_cache(maxsize=16)
 def _occlusion(body: Body) -> BodyOcclusion:
     """Self-occlusion caster (numba ray casts against the humanoid's own geoms)."""
@@ -175,7 +170,7 @@ def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPos
                      shape=base_shape)
     if (motion.meta.get("physics") or {}).get("mode") == "fall":
         p = p.replace(start_phase=0.0)    # a fall clip starts standing (or seated): its push time must hold
-    body = body_for(perturb.body_shape(p))
+    body = shared_body(perturb.body_shape(p))
     motion = perturb.apply(motion, p, body=body)
 
     wants_fall = (motion.meta.get("physics") or {}).get("mode") == "fall"

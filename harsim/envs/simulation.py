@@ -71,6 +71,7 @@ from harsim.motion import clips, motions, perturb, physics
 from harsim.motion.trajectory import Motion
 from harsim.paths import cache_dir, data_path
 from harsim.sensing.occlusion import StaticGeoms
+from harsim.world.body import shared_body
 from harsim.world.camera import CameraPose
 
 __all__ = [
@@ -315,7 +316,7 @@ def simulate(scenario: Scenario, recipe_or_settings=None, rng: np.random.Generat
     base = variation.draw_shape(recipe.subjects, rng=g_body)
     p0 = variation.draw(recipe.perturb, recipe.subjects, recipe.camera, g_person, shape=base)
     shape = perturb.body_shape(p0)
-    body = synth.body_for(shape)
+    body = shared_body(shape)
     camera = perturb.camera_pose(p0)
 
     xy = np.asarray(scenario.places[scenario.start_place], dtype=float)

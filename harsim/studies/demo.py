@@ -28,7 +28,7 @@ from recognizer.selection import SelectionConfig
 from recognizer.skeleton import UNKNOWN
 
 from harsim.datasets.dataset import is_dataset_folder, read_dataset
-from harsim.datasets.generate import GenerateError, OtherRunError, RunFailedError, generate
+from harsim.datasets.generate import DEFAULT_SYNTHESIZER, GenerateError, OtherRunError, RunFailedError, generate
 from harsim.paths import data_path
 from harsim.datasets.recipe import load_recipe
 
@@ -82,9 +82,8 @@ def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | 
     t = check_targets(out, recipe.name, force=force)
     folder = t["dataset"]
     t0 = time.perf_counter()
-    synth = "harsim.datasets.synth:synthesize_clip"
     try:
-        manifest = generate(recipe, folder, synth, workers=workers, progress=progress, force=force)
+        manifest = generate(recipe, folder, DEFAULT_SYNTHESIZER, workers=workers, progress=progress, force=force)
     except OtherRunError as exc:
         # the demo's own dataset folder from an older run (other clips or synthesis code, or another
         # seed): made again, so that `make run` after an update just works
@@ -92,7 +91,7 @@ def run(recipe_path=DEFAULT_RECIPE, out="out", *, workers: int = 2, seed: int | 
             raise
         print(f"{WRITTEN_BY}: {exc.folder}: holds a run of {exc.what}; making it again", file=sys.stderr)
         shutil.rmtree(folder)
-        manifest = generate(recipe, folder, synth, workers=workers, progress=progress, force=force)
+        manifest = generate(recipe, folder, DEFAULT_SYNTHESIZER, workers=workers, progress=progress, force=force)
     t_gen = time.perf_counter() - t0
     seqs = read_dataset(folder)
     subjects = sorted({s.meta["subject"] for s in seqs})

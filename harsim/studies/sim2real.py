@@ -142,18 +142,33 @@ def stack_windows(sequences: Seq[Sequence], config: SelectionConfig, *, mirror: 
                   progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(X, y, group) of the windows of ``sequences``: ``group`` is the index of the sequence a
     window came from (its mirrored copy's windows, with ``mirror``, share the index)."""
-    xs, ys, gs = [], [], []
+    return _stack(sequences, config, mirror=mirror, progress=progress)[:3]
+
+
+def _stack(sequences: Seq[Sequence], config: SelectionConfig, *, mirror: bool,
+           progress: Callable[[int], None] | None = None):
+    """`stack_windows` plus ``copy`` (n,) bool: the rows of mirrored copies (the others are exactly the
+    windows of ``mirror=False``, in the same order)."""
+    xs, ys, gs, cs = [], [], [], []
     for i, seq in enumerate(sequences):
         for m in (False, True) if mirror else (False,):
             w = sequence_windows(seq, config, mirror=m)
             xs.append(w.X)
             ys += [seq.activity] * len(w.X)
             gs += [i] * len(w.X)
+            cs += [m] * len(w.X)
         if progress:
             progress(1)
     if not xs:
         raise ValueError("no sequences")
-    return np.concatenate(xs), np.asarray(ys, dtype=object), np.asarray(gs, dtype=np.int64)
+    return np.concatenate(xs), np.asarray(ys, dtype=object), np.asarray(gs, dtype=np.int64), np.asarray(cs, dtype=bool)
+
+
+def _top_features(importances: np.ndarray, config: SelectionConfig, k: int = TOP_FEATURES) -> list[dict[str, Any]]:
+    """The ``k`` features of largest importance: index, name (`feature_names`), importance."""
+    names = feature_names(config)
+    order = np.argsort(importances)[::-1][:k]
+    return [{"index": int(j), "name": names[j], "importance": float(importances[j])} for j in order]
 
 
 def sequence_labels(proba: np.ndarray, groups: np.ndarray, classes: Seq[str], n_groups: int) -> np.ndarray:
@@ -350,13 +365,13 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
 
     b, up = bar(len(train) + len(test) + len(synthetic), "windows")
     with b:
-        Xr, yr, gr = stack_windows(train, config, mirror=True, progress=up)
-        Xs, ys, gs = stack_windows(synthetic, config, mirror=True, progress=up)
+        Xr, yr, gr, cr = _stack(train, config, mirror=True, progress=up)
+        Xs, ys, gs, cs = _stack(synthetic, config, mirror=True, progress=up)
         Xt, yt, gt = stack_windows(test, config, mirror=False, progress=up)
     t_windows = time.perf_counter() - t_start
     # the discriminator's inputs: original windows only (mirror=False rows)
-    Xr0, yr0, gr0 = stack_windows(train, config, mirror=False)
-    Xs0, ys0, gs0 = stack_windows(synthetic, config, mirror=False)
+    Xr0, yr0, gr0 = Xr[~cr], yr[~cr], gr[~cr]
+    Xs0, ys0, gs0 = Xs[~cs], ys[~cs], gs[~cs]
     labels = list(ACTIVITIES)
     test_acts = [a for a in labels if np.any(yt == a)]
     seq_true = np.array([s.activity for s in test], dtype=object)
@@ -432,10 +447,7 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
             "windows_taken_for_sim": taken_for("sim", a),
             "windows_taken_for_real": taken_for("real", a),
         }
-    importances = np.mean([d["importances"] for d in discs], axis=0)
-    names = feature_names(config)
-    order = np.argsort(importances)[::-1][:TOP_FEATURES]
-    top = [{"index": int(j), "name": names[j], "importance": float(importances[j])} for j in order]
+    top = _top_features(np.mean([d["importances"] for d in discs], axis=0), config)
     return {
         "sequence_accuracy_sim": seq_sim,
         "sequence_accuracy_real": seq_real,
@@ -521,9 +533,11 @@ def run_tune(real: Seq[Sequence], draws: Seq[Seq[Sequence]], *, approach: int = 
     Xt, yt, gt = stack_windows(train, config, mirror=False)
     seq_true = np.array([s.activity for s in train], dtype=object)
     acts = [a for a in labels if np.any(yt == a)]
-    rows = []
+    rows, originals = [], []
     for k, synthetic in enumerate(draws):
-        Xs, ys, _ = stack_windows(synthetic, config, mirror=True)
+        Xs, ys, gs, copy = _stack(synthetic, config, mirror=True)
+        if k < discriminator_draws:                      # the discriminator's inputs: original windows only
+            originals.append((Xs[~copy], ys[~copy], gs[~copy]))
         for seed in seeds:
             proba, pred = _fit_predict(classifier, n_feat, int(seed), n_jobs, Xs, ys, Xt, labels)
             per = per_activity_recall(yt, pred, acts)
@@ -534,17 +548,13 @@ def run_tune(real: Seq[Sequence], draws: Seq[Seq[Sequence]], *, approach: int = 
     def mean(key, draw=None):
         return float(np.mean([r[key] for r in rows if draw is None or r["draw"] == draw]))
     disc = {}
-    if discriminator_draws:
-        discs = []
-        for synthetic in draws[:int(discriminator_draws)]:
-            Xs0, ys0, gs0 = stack_windows(synthetic, config, mirror=False)
-            discs.append(discriminator(Xt, yt, gt, Xs0, ys0, gs0, seed=0, n_estimators=discriminator_trees,
-                                       n_jobs=n_jobs, activities=[a for a in acts if np.any(ys0 == a)]))
-        top = np.argsort(-discs[0]["importances"], kind="stable")[:5]
+    if originals:
+        discs = [discriminator(Xt, yt, gt, Xs0, ys0, gs0, seed=0, n_estimators=discriminator_trees, n_jobs=n_jobs,
+                               activities=[a for a in acts if np.any(ys0 == a)]) for Xs0, ys0, gs0 in originals]
         scored = [d["auc"] for d in discs if d["auc"] is not None]
         disc = {"discriminator_auc": float(np.mean(scored)) if scored else None,
                 "discriminator_draws": len(discs), "discriminator_per_activity": discs[0]["per_activity"],
-                "discriminator_top_features": [feature_names(config)[int(i)] for i in top]}
+                "discriminator_top_features": [f["name"] for f in _top_features(discs[0]["importances"], config, 5)]}
     return {
         **disc,
         "mode": "tune", "tested_on": list(REAL_TRAIN), "draws": len(draws),
