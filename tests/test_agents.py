@@ -316,3 +316,102 @@ def test_checkpoint_selection_is_refused_where_it_does_not_apply(tmp_path, capsy
         with pytest.raises(SystemExit):
             main_train_agent(["--algo", algo, "--hyper", hyper, "--out", str(tmp_path / "a.zip")])
         assert said in capsys.readouterr().err
+
+
+def test_margin_action_holds_back_unsure_responses_but_never_an_alert():
+    from harsim.agents.sb3 import check_margin, margin_action, select_margin
+
+    assert margin_action([0.0, 0.05, 0.0, 0.0, 0.0], 0.1) == WAIT          # greet by 0.05 < 0.1
+    assert margin_action([0.0, 0.05, 0.0, 0.0, 0.0], 0.01) == GREET
+    assert margin_action([0.0, 0.05, 0.1, 0.0, 0.0], 0.0) == ACTIONS.index("follow")
+    assert margin_action([0.0, 0.0, 0.0, 0.3, 0.0], 0.3) == WAIT           # by exactly the margin: wait
+    assert margin_action([0.0, 0.0, 0.0, 0.0, 0.01], 0.5) == ALERT         # alert: the plain argmax
+    assert margin_action([0.2, 0.1, 0.0, 0.0, 0.1], 0.0) == WAIT
+    for bad in (True, float("nan"), -0.1, 1.5, "0.2", None):
+        with pytest.raises(ValueError, match="margin must be a number in"):
+            check_margin(bad)
+    best, tried = select_margin(None, lambda model, m: -abs(m - 0.2), grid=(0.0, 0.1, 0.2, 0.3))
+    assert best == 0.2 and [m for m, _ in tried] == [0.0, 0.1, 0.2, 0.3]
+    assert select_margin(None, lambda model, m: 1.0, grid=(0.3, 0.0, 0.1))[0] == 0.0   # a tie: the smallest
+
+
+class _QModel:
+    """A stand-in DQN: fixed Q-values through ``policy.obs_to_tensor`` and ``q_net``, as SB3's DQN has."""
+
+    def __init__(self, q):
+        import torch
+
+        self.q = torch.tensor([q], dtype=torch.float32)
+        self.policy = self
+        self.predicted = 0
+
+    def obs_to_tensor(self, obs):
+        return obs, False
+
+    def q_net(self, t):
+        return self.q
+
+    def predict(self, obs, deterministic=True):
+        self.predicted += 1
+        return int(self.q.argmax()), None
+
+
+def test_sb3_dqn_agent_acts_by_the_margin_on_its_q_values():
+    pytest.importorskip("torch")
+    from harsim.agents.sb3 import SB3Agent
+
+    o = obs([0.1, 0.8, 0.1], new=True)
+    model = _QModel([0.0, 0.08, 0.0, 0.0, -1.0])
+    assert SB3Agent(model, CLASSES, algo="dqn").act(o) == GREET and model.predicted == 1   # margin 0: SB3's predict
+    assert SB3Agent(model, CLASSES, algo="dqn", margin=0.1).act(o) == WAIT and model.predicted == 1
+    assert SB3Agent(model, CLASSES, algo="dqn", margin=0.05).act(o) == GREET
+    with pytest.raises(ValueError, match="margin applies to dqn"):
+        SB3Agent(model, CLASSES, algo="ppo", margin=0.1)
+
+
+def test_sb3_dqn_chooses_its_margin_on_a_score_and_records_it(tmp_path, env):
+    pytest.importorskip("stable_baselines3")
+    from harsim.envs.pool import scenario_pool
+    from harsim.agents.sb3 import MARGIN_GRID, load_sb3, train_sb3
+
+    sims = scenario_pool([3], duration_s=20.0, workers=1, progress=False)
+    seen = []
+
+    def score(model, margin):
+        seen.append(margin)
+        return -abs(margin - 0.15)
+
+    path, _ = train_sb3("dqn", 400, sims=sims, recognizer=small_model_path(), out=tmp_path / "dqn", seed=0,
+                        duration_s=20.0, max_wait_s=0.5, progress=False, margin_score=score,
+                        hyper={"learning_starts": 50, "buffer_size": 1000})
+    meta = json.loads(path.with_name(path.name + ".json").read_text())
+    assert seen == list(MARGIN_GRID) and meta["margin"] == 0.15
+    assert [m for m, _ in meta["margin_selection"]] == list(MARGIN_GRID)
+    agent = load_sb3(path, notice=False)
+    assert agent.margin == 0.15 and agent.algo == "dqn"
+    assert np.isfinite(evaluate_agent(env, agent, 1, seed=9, progress=False)["mean_return"])
+    with pytest.raises(ValueError, match="a response margin applies to dqn"):
+        train_sb3("ppo", 10, sims=sims, recognizer=small_model_path(), out=tmp_path / "p", duration_s=20.0,
+                  n_envs=1, progress=False, margin=0.1)
+    for bad in (-1, "x", 2.0):
+        path.with_name(path.name + ".json").write_text(json.dumps({**meta, "margin": bad}))
+        with pytest.raises(ValueError, match="margin must be a number"):
+            load_sb3(path, notice=False)
+    del meta["margin"]                               # a file written before the margin: the plain argmax
+    path.with_name(path.name + ".json").write_text(json.dumps(meta))
+    assert load_sb3(path, notice=False).margin == 0.0
+
+
+def test_margin_options_are_checked_before_any_work(tmp_path, capsys):
+    out = str(tmp_path / "a.zip")
+    for argv, msg in ((["--algo", "ppo", "--margin", "0.1"], "--margin applies to --algo dqn"),
+                      (["--algo", "dqn", "--margin", "2"], "--margin must be a number in"),
+                      (["--algo", "dqn", "--margin-episodes", "-1"], "--margin-episodes must be >= 0"),
+                      (["--algo", "dqn", "--select-seed", "2000000"], "margin choice")):
+        with pytest.raises(SystemExit):
+            main_train_agent([*argv, "--steps", "100", "--out", out, "--quiet"])
+        assert msg in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main_evaluate_agent(["--agent", "reactive", "--margin", "0.1", "--episodes", "1", "--quiet"])
+    assert "--margin applies to --agent sb3" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())

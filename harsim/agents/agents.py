@@ -67,7 +67,8 @@ from recognizer.validate import ModelFileError, int_scalar, json_scalar, read_np
 from harsim.envs.env import ACTIONS, ALERT, WAIT, AssistiveRobotV1Env, ObservationView, check_duration, response_for
 from harsim.agents.policy import PolicyAgent, fit_policy, is_policy_file, policy_episodes
 from harsim.envs.pool import scenario_pool
-from harsim.agents.sb3 import META_FORMAT, SB3Agent, check_hyper, load_sb3, sb3_meta_path, sb3_zip_path, train_sb3
+from harsim.agents.sb3 import (META_FORMAT, SB3Agent, check_hyper, check_margin, load_sb3, sb3_meta_path, sb3_zip_path,
+                               train_sb3)
 from harsim.envs.seeds import TEST, TRAIN, VALIDATION, check_split
 
 AGENT_FORMAT_VERSION = 2
@@ -514,7 +515,9 @@ parameters of a response rule from the return of --episodes training episodes (d
 budget in frames is episodes x population x iterations, printed); a plain .npz agent file.
 --algo tabular: semi-Markov Q-learning of the table (a plain .npz agent file).
 --algo ppo|dqn: a stable-baselines3 policy (needs the optional extra: pip install -e '.[rl]');
-its agent file is SB3's .zip, which holds pickled objects: load only files you trust.
+its agent file is SB3's .zip, which holds pickled objects: load only files you trust. A dqn agent
+gives greet / follow / assist only when its Q-value beats wait's by a margin (--margin), chosen after
+training on validation episodes unless given.
 Budgets count 30 Hz frames (--steps) or episodes; seeds come from the training split."""
 
 
@@ -556,6 +559,9 @@ def check_agent_target(out, algo: str, *, force: bool = False) -> None:
 #: with it against 1.938 at the recognizer's answers alone (reactive 2.304, oracle 2.960).
 DQN_MAX_WAIT_S = 0.3
 
+#: Validation episodes ``train-agent --algo dqn`` chooses the response margin on (`harsim.agents.sb3.select_margin`).
+MARGIN_EPISODES = 30
+
 EVAL_WRITTEN_BY = "harsim evaluate-agent"  # the marker of its --json report
 # keys only its report has (reports written before the written_by marker)
 EVAL_KEYS = ("agent", "episodes", "mean_return", "fall_detection_rate", "correct_response_share")
@@ -566,16 +572,16 @@ EVAL_KEYS = ("agent", "episodes", "mean_return", "fall_detection_rate", "correct
 SELECT_SEED = VALIDATION.start + 500_000
 
 
-def _validation_score(args, detector):
-    """``score(model)`` for `harsim.agents.sb3.CheckpointSelector`: the mean return of the policy (as
-    `SB3Agent` plays it) on ``args.select_episodes`` validation episodes from ``args.select_seed``."""
-    sims = episode_pool(range(args.select_seed, args.select_seed + args.select_episodes),
+def _validation_score(args, detector, episodes: int):
+    """``score(model, margin=0)`` for `harsim.agents.sb3.CheckpointSelector` and the margin choice: the mean
+    return of the policy (as `SB3Agent` plays it) on ``episodes`` validation episodes from ``args.select_seed``."""
+    sims = episode_pool(range(args.select_seed, args.select_seed + episodes),
                         duration_s=args.duration, progress=not args.quiet)
     env = make_env(args.recognizer, duration_s=args.duration, fall_detector=detector, split="validation")
 
-    def score(model) -> float:
+    def score(model, margin: float = 0.0) -> float:
         agent = SB3Agent(model, env.classes, decision_points=args.decision_points == "on", algo=args.algo,
-                         max_wait_s=args.max_wait)
+                         max_wait_s=args.max_wait, margin=margin)
         return evaluate_agent(env, agent, len(sims), seed=args.select_seed, sims=sims,
                               progress=False)["mean_return"]
 
@@ -613,6 +619,13 @@ def main_train_agent(argv: list[str] | None = None) -> int:
                      help=f"first validation seed of those episodes (default {SELECT_SEED:,})")
     sel.add_argument("--select-every", type=int, default=50_000, metavar="FRAMES",
                      help="frames between two checks (default 50000)")
+    sel.add_argument("--margin", type=float, default=None, metavar="M",
+                     help="dqn: the response margin (greet / follow / assist only when its Q-value beats wait's "
+                          "by more than M; harsim.agents.sb3.margin_action); default: chosen after training on "
+                          "--margin-episodes validation episodes from --select-seed")
+    sel.add_argument("--margin-episodes", type=int, default=MARGIN_EPISODES, metavar="N",
+                     help=f"dqn: validation episodes the margin is chosen on (default {MARGIN_EPISODES}; "
+                          "0: margin 0, the plain argmax)")
     cem = ap.add_argument_group("cem")
     cem.add_argument("--iterations", type=int, default=12, help="cem: iterations (default 12)")
     cem.add_argument("--population", type=int, default=32, help="cem: candidates per iteration (default 32)")
@@ -634,6 +647,18 @@ def main_train_agent(argv: list[str] | None = None) -> int:
         ap.error("--select-episodes must be >= 0 and --select-every >= 1")
     if args.select_episodes and args.algo not in ("ppo", "dqn"):
         ap.error("--select-episodes applies to --algo ppo and dqn")
+    if args.margin is not None:
+        if args.algo != "dqn":
+            ap.error("--margin applies to --algo dqn")
+        try:
+            check_margin(args.margin, "--margin")
+        except ValueError as exc:
+            ap.error(str(exc))
+    if args.margin_episodes < 0:
+        ap.error("--margin-episodes must be >= 0")
+    choose_margin = args.algo == "dqn" and args.margin is None and args.margin_episodes > 0
+    if choose_margin:
+        _seeds_or_error(ap, args.select_seed, args.margin_episodes, ("validation",), "margin choice")
     hyper = None
     if args.hyper is not None:
         if args.algo not in ("ppo", "dqn"):
@@ -700,13 +725,18 @@ def main_train_agent(argv: list[str] | None = None) -> int:
             frames = args.steps if args.steps is not None else args.episodes * fpe
             select = None
             if args.select_episodes:
-                select = (args.select_every, _validation_score(args, detector))
+                select = (args.select_every, _validation_score(args, detector, args.select_episodes))
+            margin_score = _validation_score(args, detector, args.margin_episodes) if choose_margin else None
             path, used = train_sb3(args.algo, frames, sims=sims, recognizer=args.recognizer, out=out,
                                    seed=args.seed, fall_detector=detector,
                                    decision_points=args.decision_points == "on", duration_s=args.duration,
                                    progress=not args.quiet, max_wait_s=args.max_wait, select=select,
-                                   hyper=hyper)
+                                   hyper=hyper, margin=args.margin or 0.0, margin_score=margin_score)
             print(f"trained {args.algo} for {used} frames over {n_pool} scenarios; wrote {path}")
+            meta = json.loads(sb3_meta_path(path).read_text())
+            if "margin_selection" in meta:
+                print(f"  response margin {meta['margin']:g}, chosen on {args.margin_episodes} validation episodes "
+                      "(margin: mean return) " + ", ".join(f"{m:g}: {r:.3f}" for m, r in meta["margin_selection"]))
     except (ValueError, OSError, ImportError) as exc:  # a bad model or output path, an extra not installed
         return bad_input("harsim train-agent", exc)
     return EXIT_OK
@@ -757,6 +787,9 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=TEST.start, help="first episode seed (default: the test split)")
     ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--margin", type=float, default=None, metavar="M",
+                    help="sb3 dqn agents: act with this response margin instead of the file's "
+                         "(harsim.agents.sb3.margin_action; 0: the plain argmax)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--force", action="store_true",
@@ -764,6 +797,13 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
+    if args.margin is not None:
+        if args.agent != "sb3":
+            ap.error("--margin applies to --agent sb3")
+        try:
+            check_margin(args.margin, "--margin")
+        except ValueError as exc:
+            ap.error(str(exc))
     _duration_or_error(ap, args.duration)
     _seeds_or_error(ap, args.seed, args.episodes, ("train", "validation", "test"), "evaluation")
     if args.agent == "sb3" and not args.model:
@@ -777,6 +817,10 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
         env = make_env(args.recognizer, duration_s=args.duration,
                        fall_detector=None if args.no_fall_detector else "default")
         agent = load_agent(args.agent, args.model, env.classes)
+        if args.margin is not None:
+            if agent.algo != "dqn":
+                raise ValueError(f"--margin applies to dqn agents; {args.model} is {agent.algo}")
+            agent.margin = args.margin
         sims = episode_pool(range(args.seed, args.seed + args.episodes), duration_s=args.duration,
                             progress=not args.quiet)
         metrics = evaluate_agent(env, agent, args.episodes, seed=args.seed, sims=sims, progress=not args.quiet)

@@ -11,8 +11,20 @@ reads the wrapper's ``info["frames"]``). `load_sb3` gives an `SB3Agent` for
 `harsim.agents.agents.evaluate_agent`; at evaluation the agent acts at the same
 decision points it was trained on and waits in between.
 
+A DQN acts with a **response margin** (`margin_action`): greet, follow or
+assist only when its Q-value beats wait's by more than ``margin``; alert
+and wait are the plain argmax. The margin is not learned by SB3: `train_sb3`
+chooses it after training on validation episodes (``select_margin``) and
+records it. Why: the DQN's Q-values of a response and of waiting differ by a
+few hundredths where it is unsure, so the plain argmax answers again and
+again (-0.1 each) where the recognizer's answer flickers. On 60 validation
+episodes (seeds 1,000,000-1,000,059; oracle 3.100, reactive 2.322) two DQNs
+(training seeds 0 and 1) returned 1.899 / 2.248 with the argmax and 2.694 /
+2.797 with margin 0.2: the right responses stayed (155 / 153 of them), the
+wrong ones fell from about 300 to 90 / 65.
+
 Files: the policy is SB3's ``.zip`` (``model.save``) and a small JSON beside it
-(``<file>.json``: algorithm, classes, decision points, frames trained). **An
+(``<file>.json``: algorithm, classes, decision points, margin, frames trained). **An
 SB3 .zip holds pickled Python objects (cloudpickle) that are unpickled on
 load: load only agent files you trust.** The project's own formats (.npz
 models and agents) are read with ``allow_pickle=False``.
@@ -25,18 +37,42 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from recognizer.files import atomic_write_json
 from recognizer.validate import ModelFileError, ModelFileNotFoundError, read_json_file
 
+from harsim.envs.actions import ASSIST, FOLLOW, GREET
 from harsim.envs.env import ACTIONS, WAIT, AssistiveRobotV1Env, ObservationView, V1Layout
 
-__all__ = ["SB3Agent", "check_hyper", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE",
+__all__ = ["SB3Agent", "check_hyper", "check_margin", "margin_action", "select_margin", "MARGIN_GRID", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE",
            "META_FORMAT", "sb3_meta_path", "sb3_zip_path"]
 
 ALGOS = ("ppo", "dqn")
 META_FORMAT = 1
+#: The margins `select_margin` tries (`margin_action`); the largest allowed in a file is `MAX_MARGIN`.
+MARGIN_GRID = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
+MAX_MARGIN = 1.0
+_HELD_BACK = (GREET, FOLLOW, ASSIST)       # the responses the margin holds back (never alert)
+
+
+def check_margin(margin, name: str = "margin") -> float:
+    """``margin`` as a float, or ValueError naming ``name`` unless it is a finite number in [0, `MAX_MARGIN`]."""
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not math.isfinite(margin) \
+            or not 0.0 <= margin <= MAX_MARGIN:
+        raise ValueError(f"{name} must be a number in [0, {MAX_MARGIN:g}], got {margin!r}")
+    return float(margin)
+
+
+def margin_action(q, margin: float) -> int:
+    """The action for Q-values ``q`` (one per `ACTIONS`) under a response margin: the argmax, except
+    that a greet, follow or assist whose value does not beat wait's by more than ``margin`` becomes
+    wait. Alert is never held back (a missed fall costs far more than a response)."""
+    a = int(np.argmax(q))
+    if a in _HELD_BACK and not q[a] - q[WAIT] > margin:
+        return WAIT
+    return a
 
 
 def require_sb3():
@@ -61,14 +97,20 @@ def sb3_zip_path(path) -> Path:
 
 
 class SB3Agent:
-    """A trained SB3 policy as a harsim agent (``reset`` / ``act(obs, info)``)."""
+    """A trained SB3 policy as a harsim agent (``reset`` / ``act(obs, info)``).
+
+    ``margin`` (DQN only, > 0): act by `margin_action` on the Q-network's values instead of
+    SB3's argmax (``model.predict``); 0 is SB3's own choice."""
 
     name = "sb3"
 
     def __init__(self, model, classes, *, decision_points: bool = True, algo: str = "ppo",
-                 max_wait_s: float | None = None, fps: float = 30.0):
+                 max_wait_s: float | None = None, fps: float = 30.0, margin: float = 0.0):
         self.model, self.classes = model, [str(c) for c in classes]
         self.decision_points, self.algo = bool(decision_points), str(algo)
+        self.margin = check_margin(margin)
+        if self.margin and self.algo != "dqn":
+            raise ValueError(f"margin applies to dqn agents (Q-values), not {self.algo}")
         self.max_wait_s = max_wait_s
         self._limit = math.inf if max_wait_s is None else float(max_wait_s) * fps
         self._view = ObservationView(len(self.classes))
@@ -88,8 +130,18 @@ class SB3Agent:
             if not point:
                 return 0
             self._waited = 0
+        if self.margin:
+            return margin_action(self.q_values(obs), self.margin)
         action, _ = self.model.predict(obs, deterministic=True)
         return int(action)
+
+    def q_values(self, obs) -> np.ndarray:
+        """The DQN's Q-values (one per action) for one observation."""
+        import torch  # optional extra: rl
+
+        with torch.no_grad():
+            t, _ = self.model.policy.obs_to_tensor(np.asarray(obs))
+            return self.model.q_net(t).cpu().numpy()[0]
 
 
 
@@ -164,6 +216,14 @@ def CheckpointSelector(budget, every_frames: int, score):
     return _Select()
 
 
+def select_margin(model, score, grid=MARGIN_GRID) -> tuple[float, list[list[float]]]:
+    """The margin of ``grid`` with the best ``score(model, margin)`` (e.g. the mean return on validation
+    episodes; the smaller margin on a tie) and every ``[margin, score]`` tried."""
+    tried = [[float(m), float(score(model, check_margin(m)))] for m in grid]
+    best = max(tried, key=lambda ms: (ms[1], -ms[0]))
+    return best[0], tried
+
+
 def check_hyper(algo: str, hyper: dict | None) -> None:
     """ValueError unless ``algo`` is one of `ALGOS` and every key of ``hyper`` is a keyword argument of
     its SB3 class that harsim does not set itself (policy, env, seed, verbose, device) and that JSON can give."""
@@ -211,8 +271,13 @@ def frames_per_step(env, sims, n: int = 4) -> float:
 def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-ppo.zip", seed: int = 0,
               fall_detector="default", decision_points: bool = True, duration_s: float = 60.0, n_envs: int = 4,
               progress: bool = True, hyper: dict | None = None, max_wait_s: float | None = None,
-              select: tuple[int, Any] | None = None) -> tuple[Path, int]:
+              select: tuple[int, Any] | None = None, margin: float = 0.0,
+              margin_score=None) -> tuple[Path, int]:
     """Train PPO or DQN for ``frames`` 30 Hz frames over the pool ``sims``; returns (file, frames used).
+
+    ``margin`` (dqn): the response margin the agent acts with (`margin_action`), recorded in the
+    file's JSON; with ``margin_score`` (``score(model, margin) -> float``, e.g. the mean return on
+    validation episodes) it is chosen after training by `select_margin` over `MARGIN_GRID` instead.
 
     ``select = (every_frames, score)``: checkpoint selection (`CheckpointSelector`); the saved policy
     is the one of the best ``score(model)`` (scored every ``every_frames`` frames and at the end)
@@ -228,6 +293,9 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
 
     algo = algo.lower()
     check_hyper(algo, hyper)
+    margin = check_margin(margin)
+    if (margin or margin_score is not None) and algo != "dqn":
+        raise ValueError(f"a response margin applies to dqn, not {algo}")
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
     import torch  # optional extra: rl
@@ -270,13 +338,19 @@ def train_sb3(algo: str, frames: int, *, sims, recognizer=None, out="out/agent-p
     from stable_baselines3.common.callbacks import CallbackList  # optional extra: rl
 
     model.learn(total_timesteps=int(frames / fps_step * 1.5) + 1000, callback=CallbackList(callbacks))
+    tried = None
+    if margin_score is not None:
+        margin, tried = select_margin(model, margin_score)
     path = sb3_zip_path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
     env0 = venv.envs[0].unwrapped
     meta = {"format": META_FORMAT, "algo": algo, "classes": [str(c) for c in env0.classes],
             "decision_points": bool(decision_points), "max_wait_s": max_wait_s, "frames": int(budget.frames), "seed": int(seed),
-            "scenarios": len(sims), "env": "harsim/AssistiveRobot-v1", "hyper": {k: v for k, v in kw.items()}}
+            "scenarios": len(sims), "env": "harsim/AssistiveRobot-v1", "hyper": {k: v for k, v in kw.items()},
+            "margin": margin}
+    if tried is not None:
+        meta["margin_selection"] = tried
     if selector is not None:
         meta["selection"] = {"every_frames": int(select[0]), "best_score": selector.best,
                              "best_frames": selector.best_frames,
@@ -320,6 +394,12 @@ def load_sb3(path, *, notice: bool = True) -> SB3Agent:
     if wait is not None and (isinstance(wait, bool) or not isinstance(wait, (int, float))
                              or not (math.isfinite(wait) and 0 < wait <= 3600)):
         raise ModelFileError(meta_path, f"max_wait_s must be null or a number of seconds in (0, 3600], got {wait!r}")
+    try:
+        margin = check_margin(meta.get("margin", 0.0))       # files written before the margin: 0
+    except ValueError as exc:
+        raise ModelFileError(meta_path, str(exc)) from None
+    if margin and meta["algo"] != "dqn":
+        raise ModelFileError(meta_path, f"margin applies to dqn agents, not {meta['algo']}")
     if notice:
         print(PICKLE_NOTICE.format(path=path), file=sys.stderr)
     cls = sb3.PPO if meta["algo"] == "ppo" else sb3.DQN
@@ -336,4 +416,4 @@ def load_sb3(path, *, notice: bool = True) -> SB3Agent:
         raise ModelFileError(path, f"policy action space {model.action_space} is not the {len(ACTIONS)} actions "
                                    f"of AssistiveRobot-v1")
     return SB3Agent(model, classes, decision_points=meta["decision_points"], algo=meta["algo"],
-                    max_wait_s=None if wait is None else float(wait))
+                    max_wait_s=None if wait is None else float(wait), margin=margin)
