@@ -35,7 +35,8 @@ costs -1 per step, so a good agent answers a new recognition once, then waits.
     them only for actions tried often enough (a conservative improvement).
 `harsim.agents.sb3.SB3Agent` (``--agent sb3``)
     A stable-baselines3 PPO or DQN policy (``harsim train-agent --algo ppo|dqn``;
-    the optional extra ``rl``).
+    the optional extra ``rl``). A DQN acts with a response margin on its
+    Q-values (`harsim.agents.sb3.margin_action`), chosen on validation episodes.
 
 `evaluate_agent` runs seeded episodes and measures the return, the fall
 detection rate and delay (an alert counts from the first frame of the
