@@ -529,6 +529,18 @@ def _duration_or_error(ap, duration: float) -> None:
         ap.error(str(exc))
 
 
+def _margin_or_error(ap, margin, applies: bool, where: str) -> None:
+    """A usage error unless ``--margin`` is absent, or given where it ``applies`` and in range."""
+    if margin is None:
+        return
+    if not applies:
+        ap.error(f"--margin applies to {where}")
+    try:
+        check_margin(margin, "--margin")
+    except ValueError as exc:
+        ap.error(str(exc))
+
+
 def check_agent_target(out, algo: str, *, force: bool = False) -> None:
     """Refuse (one line) an agent file that harsim train-agent did not write, before training.
 
@@ -648,13 +660,7 @@ def main_train_agent(argv: list[str] | None = None) -> int:
         ap.error("--select-episodes must be >= 0 and --select-every >= 1")
     if args.select_episodes and args.algo not in ("ppo", "dqn"):
         ap.error("--select-episodes applies to --algo ppo and dqn")
-    if args.margin is not None:
-        if args.algo != "dqn":
-            ap.error("--margin applies to --algo dqn")
-        try:
-            check_margin(args.margin, "--margin")
-        except ValueError as exc:
-            ap.error(str(exc))
+    _margin_or_error(ap, args.margin, args.algo == "dqn", "--algo dqn")
     if args.margin_episodes < 0:
         ap.error("--margin-episodes must be >= 0")
     choose_margin = args.algo == "dqn" and args.margin is None and args.margin_episodes > 0
@@ -798,13 +804,7 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
-    if args.margin is not None:
-        if args.agent != "sb3":
-            ap.error("--margin applies to --agent sb3")
-        try:
-            check_margin(args.margin, "--margin")
-        except ValueError as exc:
-            ap.error(str(exc))
+    _margin_or_error(ap, args.margin, args.agent == "sb3", "--agent sb3")
     _duration_or_error(ap, args.duration)
     _seeds_or_error(ap, args.seed, args.episodes, ("train", "validation", "test"), "evaluation")
     if args.agent == "sb3" and not args.model:

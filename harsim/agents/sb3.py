@@ -20,8 +20,8 @@ few hundredths where it is unsure, so the plain argmax answers again and
 again (-0.1 each) where the recognizer's answer flickers. On 60 validation
 episodes (seeds 1,000,000-1,000,059; oracle 3.100, reactive 2.322) two DQNs
 (training seeds 0 and 1) returned 1.899 / 2.248 with the argmax and 2.694 /
-2.797 with margin 0.2: the right responses stayed (155 / 153 of them), the
-wrong ones fell from about 300 to 90 / 65.
+2.797 with margin 0.2: the right responses stayed (156 -> 155 and 156 -> 153),
+the wrong ones fell from 564 to 90 and from 422 to 65.
 
 Files: the policy is SB3's ``.zip`` (``model.save``) and a small JSON beside it
 (``<file>.json``: algorithm, classes, decision points, margin, frames trained). **An
@@ -46,8 +46,9 @@ from recognizer.validate import ModelFileError, ModelFileNotFoundError, read_jso
 from harsim.envs.actions import ASSIST, FOLLOW, GREET
 from harsim.envs.env import ACTIONS, WAIT, AssistiveRobotV1Env, ObservationView, V1Layout
 
-__all__ = ["SB3Agent", "check_hyper", "check_margin", "margin_action", "select_margin", "MARGIN_GRID", "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE",
-           "META_FORMAT", "sb3_meta_path", "sb3_zip_path"]
+__all__ = ["SB3Agent", "check_hyper", "check_margin", "margin_action", "select_margin", "MARGIN_GRID", "MAX_MARGIN",
+           "train_sb3", "load_sb3", "FrameBudget", "require_sb3", "ALGOS", "PICKLE_NOTICE", "META_FORMAT",
+           "sb3_meta_path", "sb3_zip_path"]
 
 ALGOS = ("ppo", "dqn")
 META_FORMAT = 1
