@@ -1,13 +1,16 @@
 """harsim: MuJoCo humanoid, Kinect sensor model and Gymnasium environments (built on `recognizer`).
 
-Importing harsim selects numba's fork-safe threading layer (`_use_forksafe_numba_threads`):
+harsim's and recognizer's batch kernels no longer use numba's threading layer:
+they are GIL-free kernels run over blocks in Python threads (`recognizer.threads`).
+Importing harsim still selects numba's fork-safe threading layer
+(`_use_forksafe_numba_threads`) for any ``parallel=True`` kernel of the user's:
 numba picks, by default, TBB, else OpenMP, else its own workqueue; the wheels'
 OpenMP layer is GNU OpenMP (libgomp), which cannot survive ``fork()`` once it has
-run: a child forked after any parallel kernel (occlusion ray casts, forest fit or
-predict) aborts with "fork() called from a process already using GNU OpenMP" at its
-first parallel region. That is what broke ``gymnasium.make_vec(id, n,
-vectorization_mode="async")`` (fork context on Linux) after a simulation or
-``check_env``. ``NUMBA_THREADING_LAYER=forksafe`` makes numba take TBB when it is
+run: a child forked after a parallel kernel aborts with "fork() called from a
+process already using GNU OpenMP" at its first parallel region. That is what broke
+``gymnasium.make_vec(id, n, vectorization_mode="async")`` (fork context on Linux)
+after a simulation or ``check_env`` while the occlusion ray casts and the forest
+were ``parallel=True`` kernels. ``NUMBA_THREADING_LAYER=forksafe`` makes numba take TBB when it is
 installed, else the workqueue layer (on Linux it never takes GNU OpenMP), both safe
 to fork; the workqueue layer must not be entered from two Python threads at once,
 which no harsim or recognizer code does. A value the user set in the environment

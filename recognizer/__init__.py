@@ -7,6 +7,7 @@ entries (`recognizer.cache.configure_numba`: ``NUMBA_CACHE_DIR`` and
 Importing it asks numba for a fork-safe threading layer (``NUMBA_THREADING_LAYER=forksafe``:
 TBB when installed, else numba's workqueue) unless the user chose one: the OpenMP layer of
 numba's wheels (GNU libgomp) aborts a child forked after a parallel kernel ran (see `harsim`).
+The package's own batch kernels do not use that layer (`recognizer.threads`).
 """
 import os as _os
 

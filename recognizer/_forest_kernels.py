@@ -17,7 +17,7 @@ counts, a log table), so it is unchanged by the weighted paths.
 """
 
 import numpy as np
-from numba import njit, prange, types
+from numba import njit, types
 from numba.extending import overload
 
 _U5 = np.uint64(5)
@@ -640,17 +640,18 @@ def grow_tree(X, y, n_classes, n_draw, bootstrap, k, n_pop, n_iter, mutation,
     return n_nodes
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True)
 def fit_trees(X, y, n_classes, seeds, n_draw, bootstrap, k, n_pop, n_iter,
               mutation, crossover, chi2_threshold, xlogx,
               left, right, feat, coef, value, n_nodes, draw_w=None, stat_w=None):
-    """Grow len(seeds) trees in parallel, tree t from seeds[t] (uint64[4]).
+    """Grow len(seeds) trees, tree t from seeds[t] (uint64[4]).
 
     Outputs are (n_trees, cap, ...) arenas, cap = 2 * n_draw - 1; n_nodes[t]
     receives tree t's size. Each tree touches only its own rows and state, so
-    the result is the same for any thread count.
+    the caller may grow slices of the trees in threads (`recognizer.threads`)
+    and the result is the same for any thread count.
     """
-    for t in prange(seeds.shape[0]):
+    for t in range(seeds.shape[0]):
         state = seeds[t].copy()
         n_nodes[t] = grow_tree(X, y, n_classes, n_draw, bootstrap, k, n_pop,
                                n_iter, mutation, crossover, chi2_threshold,
@@ -779,10 +780,11 @@ def add_row_proba(x, roots, depth, child, feat, coef, value, out):
         out[c] *= inv
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True)
 def predict_proba_batch(X, roots, depth, child, feat, coef, value, out):
-    """out (n, n_classes): summed leaf fractions / n_trees for every row of X."""
-    for r in prange(X.shape[0]):
+    """out (n, n_classes): summed leaf fractions / n_trees for every row of X (rows apart: threads
+    may take slices of X and out)."""
+    for r in range(X.shape[0]):
         add_row_proba(X[r], roots, depth, child, feat, coef, value, out[r])
 
 
@@ -800,9 +802,9 @@ def predict_proba_row(x, roots, depth, child, feat, coef, value):
     return True, out
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True)
 def apply_batch(X, roots, left, right, feat, coef, out):
-    """out (n, n_trees) int64: the leaf index each row reaches in each tree."""
-    for r in prange(X.shape[0]):
+    """out (n, n_trees) int64: the leaf index each row reaches in each tree (rows apart)."""
+    for r in range(X.shape[0]):
         for t in range(roots.shape[0]):
             out[r, t] = tree_leaf(X[r], roots[t], left, right, feat, coef)

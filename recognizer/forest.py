@@ -12,7 +12,6 @@ import io
 import json
 import numbers
 import time
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Mapping
 
@@ -26,6 +25,7 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from . import _forest_kernels as _k
 from .files import atomic_write
 from .skeleton import UNKNOWN
+from .threads import run_blocks, thread_count
 from .validate import FOREST_KEYS, FOREST_OPTIONAL_KEYS, FOREST_SCALARS, ModelFileError, check_forest_arrays, read_npz
 
 __all__ = ["DEForestClassifier", "NotFittedError", "ModelFileError", "seed_random_forest", "UNKNOWN", "FORMAT_VERSION",
@@ -47,6 +47,7 @@ AUTO = "auto"
 # left one tree per batch there. Trees depend on their seeds only, never on
 # the batch.
 _ARENA_BYTES = 2**30
+_MIN_ROWS = 512          # predict / apply: fewer rows per thread are not worth a thread
 
 _PARAM_NAMES = (
     "n_estimators", "max_features", "n_pop", "n_iter", "mutation", "crossover",
@@ -100,8 +101,9 @@ class DEForestClassifier(ClassifierMixin, BaseEstimator):
         Grow each tree on a bootstrap sample (n draws with replacement);
         otherwise on the whole training set.
     n_jobs : int or None, default=None
-        numba threads for `fit`, `predict_proba`, `predict` and `apply`.
-        None keeps numba's current setting (``numba.get_num_threads()``), -1
+        Threads for `fit`, `predict_proba`, `predict` and `apply` (Python
+        threads over the GIL-free kernels, `recognizer.threads`). None takes
+        numba's current setting (``numba.get_num_threads()``), -1
         uses all (``NUMBA_NUM_THREADS``), -2 all but one, and so on. Results
         never depend on it.
     random_state : int, numpy Generator, RandomState, SeedSequence or None, default=None
@@ -349,31 +351,35 @@ class DEForestClassifier(ClassifierMixin, BaseEstimator):
         parts = {"left": [], "right": [], "feat": [], "coef": [], "value": []}
         n_nodes = np.empty(n_trees, np.int64)
         offset = 0
-        with _numba_threads(p["n_threads"]):
-            for b0 in range(0, n_trees, batch):
-                nb = min(batch, n_trees - b0)
-                left = np.empty((nb, cap), np.int32)
-                right = np.empty((nb, cap), np.int32)
-                feat = np.empty((nb, cap, k), np.int32)
-                coef = np.empty((nb, cap, k), np.float64)
-                value = np.empty((nb, cap, n_classes), np.float64)
-                nn = np.empty(nb, np.int64)
+        for b0 in range(0, n_trees, batch):
+            nb = min(batch, n_trees - b0)
+            left = np.empty((nb, cap), np.int32)
+            right = np.empty((nb, cap), np.int32)
+            feat = np.empty((nb, cap, k), np.int32)
+            coef = np.empty((nb, cap, k), np.float64)
+            value = np.empty((nb, cap, n_classes), np.float64)
+            nn = np.empty(nb, np.int64)
+            bs = seeds[b0:b0 + nb]
+
+            def grow(t0, t1, bs=bs, left=left, right=right, feat=feat, coef=coef, value=value, nn=nn):
                 _k.fit_trees(
-                    X, y_enc, n_classes, seeds[b0:b0 + nb], n_draw, p["bootstrap"], k,
+                    X, y_enc, n_classes, bs[t0:t1], n_draw, p["bootstrap"], k,
                     p["n_pop"], p["n_iter"], p["mutation"], p["crossover"],
-                    p["chi2_threshold"], xlogx, left, right, feat, coef, value, nn,
-                    draw_w, stat_w,
+                    p["chi2_threshold"], xlogx, left[t0:t1], right[t0:t1], feat[t0:t1], coef[t0:t1],
+                    value[t0:t1], nn[t0:t1], draw_w, stat_w,
                 )
-                for t in range(nb):
-                    m = int(nn[t])
-                    for name, arr in (("left", left), ("right", right)):
-                        child = arr[t, :m]
-                        parts[name].append(np.where(child >= 0, child + offset, -1).astype(np.int32))
-                    parts["feat"].append(feat[t, :m])
-                    parts["coef"].append(coef[t, :m])
-                    parts["value"].append(value[t, :m])
-                    offset += m
-                n_nodes[b0:b0 + nb] = nn
+
+            run_blocks(grow, nb, p["n_threads"], block=1)     # one tree per task: trees differ in cost
+            for t in range(nb):
+                m = int(nn[t])
+                for name, arr in (("left", left), ("right", right)):
+                    child = arr[t, :m]
+                    parts[name].append(np.where(child >= 0, child + offset, -1).astype(np.int32))
+                parts["feat"].append(feat[t, :m])
+                parts["coef"].append(coef[t, :m])
+                parts["value"].append(value[t, :m])
+                offset += m
+            n_nodes[b0:b0 + nb] = nn
 
         self.classes_ = classes
         self.max_features_ = k
@@ -421,8 +427,9 @@ class DEForestClassifier(ClassifierMixin, BaseEstimator):
         """
         X = self._check_predict_X(X)
         out = np.empty((X.shape[0], len(self.classes_)), np.float64)
-        with _numba_threads(_resolve_n_jobs(self.n_jobs)):
-            _k.predict_proba_batch(X, *self._model, out)
+        model = self._model
+        run_blocks(lambda r0, r1: _k.predict_proba_batch(X[r0:r1], *model, out[r0:r1]), X.shape[0],
+                   _resolve_n_jobs(self.n_jobs), min_block=_MIN_ROWS)
         return out
 
     def predict(self, X):
@@ -493,11 +500,9 @@ class DEForestClassifier(ClassifierMixin, BaseEstimator):
         """
         X = self._check_predict_X(X)
         out = np.empty((X.shape[0], len(self._model[0])), np.int64)
-        with _numba_threads(_resolve_n_jobs(self.n_jobs)):
-            _k.apply_batch(
-                X, self._model[0], self.children_left_, self.children_right_,
-                self.features_, self.coefficients_, out,
-            )
+        run_blocks(lambda r0, r1: _k.apply_batch(X[r0:r1], self._model[0], self.children_left_, self.children_right_,
+                                                 self.features_, self.coefficients_, out[r0:r1]),
+                   X.shape[0], _resolve_n_jobs(self.n_jobs), min_block=_MIN_ROWS)
         return out
 
     # --- persistence -----------------------------------------------------------
@@ -745,28 +750,15 @@ def resolve_unknown_threshold(value, n_classes: int) -> float:
     return _check_unknown_threshold(value)
 
 
-def _resolve_n_jobs(n_jobs):
-    """numba thread count for n_jobs (None: leave numba's setting alone)."""
+def _resolve_n_jobs(n_jobs) -> int:
+    """Thread count for n_jobs (None: numba's setting, `recognizer.threads.thread_count`)."""
     if n_jobs is None:
-        return None
+        return thread_count()
     n_jobs = _check_int("n_jobs", n_jobs, -(2**31))
     top = numba.config.NUMBA_NUM_THREADS
     if n_jobs == 0:
         raise ValueError("n_jobs must be nonzero (or None).")
     return min(n_jobs, top) if n_jobs > 0 else max(1, top + 1 + n_jobs)
-
-
-@contextmanager
-def _numba_threads(n):
-    if n is None:
-        yield
-        return
-    previous = numba.get_num_threads()
-    numba.set_num_threads(n)
-    try:
-        yield
-    finally:
-        numba.set_num_threads(previous)
 
 
 def _seed_sequence(random_state):

@@ -18,7 +18,7 @@ ignored. Small free functions with explicit loops, ``cache=True``.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from harsim.world._fk_kernels import CHUNK, fk_bodies, geoms_world
 
@@ -277,7 +277,7 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
             out[t, j] = hit
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
                    jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
                    geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
@@ -295,11 +295,12 @@ def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_t
     when it has T rows); margin >= 0; contain_tol >= 0 (see `contains`);
     own (ns, G) bool: joint j never hidden by geom g (its own limbs), or (0, G): no such rule;
     out (T, ns) bool.
-    Frames run in chunks of CHUNK, in parallel over the numba threads.
+    Frames run in chunks of CHUNK; every frame is computed apart, so the caller may run slices of the
+    frames in threads (`recognizer.threads`).
     """
     T = qpos.shape[0]
     n = (T + CHUNK - 1) // CHUNK
-    for c in prange(n):
+    for c in range(n):
         t0 = c * CHUNK
         t1 = min(T, t0 + CHUNK)
         _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,

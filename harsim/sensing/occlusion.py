@@ -36,7 +36,8 @@ model (scene objects). Furniture is passed per call as `StaticGeoms`
 tested after the body's geoms with the same formulas and the same
 auto_self rule), which equals ``ray_occlusion(..., flg_static=True)`` on a
 scene model holding that furniture.
-Frames run in parallel over the numba threads (``numba.set_num_threads``).
+Blocks of frames run in Python threads over the GIL-free kernel (`recognizer.threads`; as many as
+``numba.set_num_threads`` / ``NUMBA_NUM_THREADS`` say).
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ import math
 
 import mujoco
 import numpy as np
+
+from recognizer.threads import run_blocks, thread_count
 
 from harsim.sensing import _occlusion_kernels as _k
 from harsim.world.body import SITE_NAMES, Body, GeomPoses, KinematicTree
@@ -335,10 +338,15 @@ class BodyOcclusion:
         out_joints = np.empty((T, ns, 3)) if want_joints else np.empty((0, ns, 3))
         t = self._tree
         own = self._own if own_limbs else self._no_own
-        _k.occlusion_mask(q, *t.fk_arrays, t.site_body, t.site_pos, self._geom_body, self.geom_types,
-                          self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound, static.types,
-                          static.pos, static.mat, static.sizes, static.rbound, cams, joints, have,
-                          margin, contain_tol, own, out, out_joints)
+        def frames(t0: int, t1: int) -> None:     # per-frame arrays sliced; (1, ...) ones shared
+            def cut(a):
+                return a[t0:t1] if a.shape[0] == T else a
+            _k.occlusion_mask(q[t0:t1], *t.fk_arrays, t.site_body, t.site_pos, self._geom_body, self.geom_types,
+                              self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound, static.types,
+                              static.pos, static.mat, static.sizes, static.rbound, cut(cams), cut(joints), have,
+                              margin, contain_tol, own, out[t0:t1], cut(out_joints))
+
+        run_blocks(frames, T, thread_count(), min_block=_k.CHUNK)
         if want_joints and have:
             out_joints[:] = joints
         if single:
