@@ -286,9 +286,9 @@ def main(argv=None) -> int:
     fork = async_fork(ACTIVITY_STREAM_ID, vkw)      # after simulations and the recognizer ran here
     out["async_fork_ok"] = bool(fork["ok"])
     out["async_fork"] = fork
-    import numba
+    from recognizer.threads import running_layer
 
-    out["numba_threading_layer"] = numba.threading_layer()
+    out["numba_threading_layer"] = running_layer() or "not started"   # harsim's kernels do not start it
     for key, env_id in (("vector_native", ACTIVITY_STREAM_ID), ("assistive_vector_native", ASSISTIVE_ROBOT_ID)):
         r = time_native(env_id, args.native_envs, args.native_scenarios, args.duration_s, args.native_steps)
         out[f"{key}_sps"] = r["sps"]

@@ -24,13 +24,20 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numba
 
-__all__ = ["thread_count", "run_blocks"]
+__all__ = ["thread_count", "run_blocks", "running_layer"]
+
+
+def running_layer() -> str | None:
+    """The name of numba's threading layer ("tbb", "omp", "workqueue") once it has started, else None."""
+    parallel = sys.modules.get("numba.np.ufunc.parallel")
+    if parallel is not None and getattr(parallel, "_is_initialized", False):
+        return str(numba.threading_layer())
+    return None
 
 
 def thread_count() -> int:
     """numba's thread setting: ``numba.get_num_threads()`` if its threading layer runs, else ``NUMBA_NUM_THREADS``."""
-    parallel = sys.modules.get("numba.np.ufunc.parallel")
-    if parallel is not None and getattr(parallel, "_is_initialized", False):
+    if running_layer() is not None:
         return int(numba.get_num_threads())
     return int(numba.config.NUMBA_NUM_THREADS)
 

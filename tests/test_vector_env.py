@@ -3,7 +3,6 @@ and the async (fork) vector env after kernels ran in the parent."""
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 import pytest
 import gymnasium as gym
@@ -176,17 +175,18 @@ def test_async_fork_after_kernels_in_the_parent(cache):
     from harsim.envs.scenario import draw_scenario
     from harsim.envs.simulation import simulate
     from recognizer.forest import DEForestClassifier
+    from recognizer.threads import running_layer
 
     if multiprocessing.get_start_method(allow_none=False) != "fork":
         pytest.skip("the platform's default start method is not fork: nothing fork-specific to check")
     env = gym.make(ACTIVITY_STREAM_ID, duration_s=DURATION_S)
     check_env(env.unwrapped)
     env.close()
-    simulate(draw_scenario(7, duration_s=2.0))                   # occlusion kernel (parallel)
+    simulate(draw_scenario(7, duration_s=2.0))                   # occlusion kernel (threads)
     rng = np.random.default_rng(0)
     X = rng.normal(size=(120, 6))
-    DEForestClassifier(n_estimators=4, random_state=0).fit(X, (X[:, 0] > 0).astype(int))   # parallel fit
-    assert numba.threading_layer() in ("workqueue", "tbb")     # not GNU OpenMP, which forbids fork
+    DEForestClassifier(n_estimators=4, random_state=0, n_jobs=2).fit(X, (X[:, 0] > 0).astype(int))
+    assert running_layer() in (None, "workqueue", "tbb")      # never GNU OpenMP, which forbids fork
     venv = gym.make_vec(ACTIVITY_STREAM_ID, 2, vectorization_mode="async")
     try:
         assert [p._popen.method for p in venv.processes] == ["fork", "fork"]
