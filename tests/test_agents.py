@@ -390,6 +390,11 @@ def test_sb3_dqn_chooses_its_margin_on_a_score_and_records_it(tmp_path, env):
     agent = load_sb3(path, notice=False)
     assert agent.margin == 0.15 and agent.algo == "dqn"
     assert np.isfinite(evaluate_agent(env, agent, 1, seed=9, progress=False)["mean_return"])
+    js = tmp_path / "eval.json"
+    assert main_evaluate_agent(["--agent", "sb3", "--model", str(path), "--recognizer", small_model_path(),
+                                "--episodes", "1", "--duration", "6", "--margin", "0.05", "--json", str(js),
+                                "--quiet"]) == 0
+    assert json.loads(js.read_text())["margin"] == 0.05           # the override, reported
     with pytest.raises(ValueError, match="a response margin applies to dqn"):
         train_sb3("ppo", 10, sims=sims, recognizer=small_model_path(), out=tmp_path / "p", duration_s=20.0,
                   n_envs=1, progress=False, margin=0.1)

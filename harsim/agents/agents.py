@@ -489,7 +489,8 @@ def _score_segment(per_activity: dict[str, list[int]], activity: str, actions: s
 
 
 def format_metrics(m: dict) -> str:
-    lines = [f"{m['agent']} agent, {m['episodes']} episodes from seed {m['seed']} ({m['hours']:.2f} h of stream)",
+    margin = f", response margin {m['margin']:g}" if m.get("margin") else ""
+    lines = [f"{m['agent']} agent{margin}, {m['episodes']} episodes from seed {m['seed']} ({m['hours']:.2f} h of stream)",
              f"  mean return            {m['mean_return']:8.3f} (sd {m['std_return']:.3f})",
              f"  fall detection rate    {m['fall_detection_rate']:8.3f} over {m['falls']} falls",
              f"  fall delay, median     {m['fall_delay_median_s']:8.2f} s",
@@ -825,6 +826,8 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
         sims = episode_pool(range(args.seed, args.seed + args.episodes), duration_s=args.duration,
                             progress=not args.quiet)
         metrics = evaluate_agent(env, agent, args.episodes, seed=args.seed, sims=sims, progress=not args.quiet)
+        if getattr(agent, "algo", None) == "dqn":
+            metrics["margin"] = agent.margin
     except (ValueError, OSError, ImportError) as exc:  # a bad agent / model file or output path
         return bad_input("harsim evaluate-agent", exc)
     print(format_metrics(metrics))
