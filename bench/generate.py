@@ -33,6 +33,12 @@ perturbation, physics for falls and pushes, forward kinematics, occlusion,
 Kinect model, Parquet parts, manifest) on ``--e2e-recipe`` (daily-living: 24
 activities, falls included), one worker, in a fresh temporary folder, after a
 warm-up run of the smoke recipe (compile excluded). ``--e2e-recipe none`` skips it.
+Inside that run, every ``physics.simulate_fall`` call of the path is timed:
+``physics_real_time_factor`` is the seconds MuJoCo stepped (up to the frame
+where a fallen body came to rest, after which the pose is held) over the wall
+seconds, ``physics_clip_real_time_factor`` the fall clips' whole length over
+them (issue 11: falls >= 100x real time), ``physics_falls`` / ``physics_seconds``
+the count and the wall time.
 Its ratio to ``frames_per_second`` is what the per-clip Python around the
 kernels costs.
 """
@@ -204,16 +210,39 @@ def end_to_end(recipe_name: str) -> dict:
     from harsim.datasets.generate import DEFAULT_SYNTHESIZER, generate
     from harsim.datasets.recipe import load_recipe
 
+    from harsim.motion import physics
+
     recipe = load_recipe(recipe_name)
+    falls = []                      # (wall seconds, seconds stepped by MuJoCo, seconds of the clip) per fall
+    real = physics.simulate_fall
+
+    def timed(*args, **kwargs):     # the generate path's own calls (synth: physics.simulate_fall), timed
+        t0 = time.perf_counter()
+        motion = real(*args, **kwargs)
+        wall = time.perf_counter() - t0
+        info = motion.meta["simulation"]
+        stepped = info["rest_from_frame"] if info["rest_from_frame"] is not None else len(motion) - 1
+        falls.append((wall, stepped / motion.fps, (len(motion) - 1) / motion.fps))
+        return motion
+
     with tempfile.TemporaryDirectory(prefix="harsim-bench-") as tmp:
         generate(load_recipe("smoke"), Path(tmp) / "warm-up", DEFAULT_SYNTHESIZER, workers=1, progress=False)
-        t0 = time.perf_counter()
-        manifest = generate(recipe, Path(tmp) / recipe.name, DEFAULT_SYNTHESIZER, workers=1, progress=False)
-        seconds = time.perf_counter() - t0
+        physics.simulate_fall = timed
+        try:
+            falls.clear()
+            t0 = time.perf_counter()
+            manifest = generate(recipe, Path(tmp) / recipe.name, DEFAULT_SYNTHESIZER, workers=1, progress=False)
+            seconds = time.perf_counter() - t0
+        finally:
+            physics.simulate_fall = real
     counts = manifest["counts"]
+    wall, stepped, clip = (sum(f[i] for f in falls) for i in range(3))
     return {"end_to_end_frames_per_second": counts["frames"] / seconds, "end_to_end_seconds": seconds,
             "end_to_end_frames": int(counts["frames"]), "end_to_end_sequences": int(counts["sequences"]),
-            "end_to_end_recipe": recipe.name, "end_to_end_failures": int(counts["failures"])}
+            "end_to_end_recipe": recipe.name, "end_to_end_failures": int(counts["failures"]),
+            "physics_falls": len(falls), "physics_seconds": wall,
+            "physics_real_time_factor": stepped / wall if wall else float("nan"),
+            "physics_clip_real_time_factor": clip / wall if wall else float("nan")}
 
 
 def main(argv=None) -> dict:
@@ -296,6 +325,9 @@ def main(argv=None) -> dict:
               f"{result['end_to_end_sequences']} sequences in {result['end_to_end_seconds']:.1f} s = "
               f"{result['end_to_end_frames_per_second']:,.0f} frames/s "
               f"({result['end_to_end_frames_per_second'] / result['frames_per_second']:.1%} of the kernels' rate)")
+        print(f"physics for falls inside it: {result['physics_falls']} falls, {result['physics_seconds']:.1f} s; "
+              f"{result['physics_real_time_factor']:.1f}x real time over the seconds MuJoCo stepped, "
+              f"{result['physics_clip_real_time_factor']:.1f}x over the fall clips' length (target 100x)")
 
     print(f"replay: {T} frames ({T / FPS:.0f} s at 30 fps) of {len(CLIPS)} perturbed clips; "
           f"occluded {result['occluded_share']:.1%} of joint-frames; one core "
