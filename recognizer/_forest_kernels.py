@@ -548,7 +548,7 @@ def grow_tree(X, y, n_classes, n_draw, bootstrap, k, n_pop, n_iter, mutation,
         total = ct.sum()
         # The search sees only the classes present (pct, their segments pseg
         # in the class-sorted sample), which keeps deep nodes cheap.
-        n_present = 0
+        n_present = np.int64(0)       # not the literal 0: a literal argument types de_split twice
         pseg[0] = 0
         for c in range(n_classes):
             value[node, c] = ct[c] / total
