@@ -229,7 +229,6 @@ def end_to_end(recipe_name: str) -> dict:
         generate(load_recipe("smoke"), Path(tmp) / "warm-up", DEFAULT_SYNTHESIZER, workers=1, progress=False)
         physics.simulate_fall = timed
         try:
-            falls.clear()
             t0 = time.perf_counter()
             manifest = generate(recipe, Path(tmp) / recipe.name, DEFAULT_SYNTHESIZER, workers=1, progress=False)
             seconds = time.perf_counter() - t0

@@ -820,9 +820,10 @@ def main_evaluate_agent(argv: list[str] | None = None) -> int:
                        fall_detector=None if args.no_fall_detector else "default")
         agent = load_agent(args.agent, args.model, env.classes)
         if args.margin is not None:
-            if agent.algo != "dqn":
-                raise ValueError(f"--margin applies to dqn agents; {args.model} is {agent.algo}")
-            agent.margin = args.margin
+            try:
+                agent.margin = args.margin              # SB3Agent refuses a margin for a ppo agent
+            except ValueError as exc:
+                raise ValueError(f"{args.model}: --{exc}") from None
         sims = episode_pool(range(args.seed, args.seed + args.episodes), duration_s=args.duration,
                             progress=not args.quiet)
         metrics = evaluate_agent(env, agent, args.episodes, seed=args.seed, sims=sims, progress=not args.quiet)

@@ -109,9 +109,7 @@ class SB3Agent:
                  max_wait_s: float | None = None, fps: float = 30.0, margin: float = 0.0):
         self.model, self.classes = model, [str(c) for c in classes]
         self.decision_points, self.algo = bool(decision_points), str(algo)
-        self.margin = check_margin(margin)
-        if self.margin and self.algo != "dqn":
-            raise ValueError(f"margin applies to dqn agents (Q-values), not {self.algo}")
+        self.margin = margin
         self.max_wait_s = max_wait_s
         self._limit = math.inf if max_wait_s is None else float(max_wait_s) * fps
         self._view = ObservationView(len(self.classes))
@@ -135,6 +133,18 @@ class SB3Agent:
             return margin_action(self.q_values(obs), self.margin)
         action, _ = self.model.predict(obs, deterministic=True)
         return int(action)
+
+    @property
+    def margin(self) -> float:
+        """The response margin (`margin_action`; 0: SB3's own argmax). Set it to change how a DQN acts."""
+        return self._margin
+
+    @margin.setter
+    def margin(self, value) -> None:
+        value = check_margin(value)
+        if value and self.algo != "dqn":
+            raise ValueError(f"margin applies to dqn agents (Q-values), not {self.algo}")
+        self._margin = value
 
     def q_values(self, obs) -> np.ndarray:
         """The DQN's Q-values (one per action) for one observation."""

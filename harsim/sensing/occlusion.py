@@ -173,6 +173,11 @@ class StaticGeoms:
         return cls(g["type"], g["size"], g["pos"], g["mat"])
 
 
+def _rows(a: np.ndarray, T: int, rows: slice) -> np.ndarray:
+    """``a[rows]`` for a per-frame array of T rows; a shared one (1 or 0 rows) as it is."""
+    return a[rows] if a.shape[0] == T else a
+
+
 class BodyOcclusion:
     """Self-occlusion caster for one compiled humanoid (see the module docstring).
 
@@ -338,13 +343,13 @@ class BodyOcclusion:
         out_joints = np.empty((T, ns, 3)) if want_joints else np.empty((0, ns, 3))
         t = self._tree
         own = self._own if own_limbs else self._no_own
-        def frames(t0: int, t1: int) -> None:     # per-frame arrays sliced; (1, ...) ones shared
-            def cut(a):
-                return a[t0:t1] if a.shape[0] == T else a
-            _k.occlusion_mask(q[t0:t1], *t.fk_arrays, t.site_body, t.site_pos, self._geom_body, self.geom_types,
+        def frames(t0: int, t1: int) -> None:     # per-frame arrays sliced; (1, ...) and (0, ...) ones shared
+            rows = slice(t0, t1)
+            _k.occlusion_mask(q[rows], *t.fk_arrays, t.site_body, t.site_pos, self._geom_body, self.geom_types,
                               self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound, static.types,
-                              static.pos, static.mat, static.sizes, static.rbound, cut(cams), cut(joints), have,
-                              margin, contain_tol, own, out[t0:t1], cut(out_joints))
+                              static.pos, static.mat, static.sizes, static.rbound, _rows(cams, T, rows),
+                              _rows(joints, T, rows), have, margin, contain_tol, own, out[rows],
+                              _rows(out_joints, T, rows))
 
         run_blocks(frames, T, thread_count(), min_block=_k.CHUNK)
         if want_joints and have:
