@@ -22,13 +22,14 @@ from .features import MinMaxNormalizer
 from .forest import AUTO, DEForestClassifier, resolve_unknown_threshold
 from .selection import (SelectionConfig, StreamConfig, Windows, n_features, sequence_sliding_windows,
                         sequence_windows)
+from .stacking import STACKER_KEYS, AnswerStacker
 from .skeleton import Sequence
 from .validate import (FOREST_KEYS, FOREST_OPTIONAL_KEYS, FOREST_SCALARS, ModelFileError, bool_scalar, config_from_json, int_scalar,
                        json_scalar, read_npz, real_array)
 
-MODEL_FORMAT_VERSION = 2
-#: Versions `ActivityModel.load` reads (1: no stream_config).
-READABLE_VERSIONS = (1, 2)
+MODEL_FORMAT_VERSION = 3
+#: Versions `ActivityModel.load` reads (1: no stream_config; 2: no stacker).
+READABLE_VERSIONS = (1, 2, 3)
 
 
 @dataclass
@@ -144,6 +145,10 @@ class ActivityModel:
     stream : StreamConfig, optional
         Steady-rate windows for streams (`recognizer.stream`, `recognizer.online`);
         saved with the model. Needs Approach II (the windows share its features).
+    stacker : AnswerStacker, optional
+        A second stage over the recent steady answers (`recognizer.stacking`);
+        needs a ``stream`` without key-pose answers. Set it after `fit`
+        (`attach_stacker`); saved with the model.
 
     Examples
     --------
@@ -154,7 +159,7 @@ class ActivityModel:
 
     def __init__(self, config: SelectionConfig | None = None, forest: DEForestClassifier | None = None,
                  normalize: bool = False, stream: StreamConfig | None = None, *,
-                 unknown_threshold: float | str | None = None):
+                 unknown_threshold: float | str | None = None, stacker: AnswerStacker | None = None):
         self.config = config or SelectionConfig()
         if stream is not None:
             if not isinstance(stream, StreamConfig):
@@ -170,6 +175,21 @@ class ActivityModel:
         self.forest = forest or DEForestClassifier()
         self.normalize = normalize
         self.normalizer: MinMaxNormalizer | None = None
+        self.stacker: AnswerStacker | None = None
+        if stacker is not None:
+            self.attach_stacker(stacker)
+
+    def attach_stacker(self, stacker: AnswerStacker | None) -> "ActivityModel":
+        """Set (or with None remove) the second stage over the steady answers."""
+        if stacker is not None:
+            if not isinstance(stacker, AnswerStacker):
+                raise TypeError(f"stacker must be an AnswerStacker, got {type(stacker).__name__}")
+            if self.stream_config is None or self.stream_config.keypose:
+                raise ValueError("a stacker reads steady answers only: it needs a stream config with keypose=False")
+            if self.stream_config.smooth != 1:
+                raise ValueError("a stacker replaces smoothing: it needs a stream config with smooth=1")
+        self.stacker = stacker
+        return self
 
     # -- training -------------------------------------------------------------------
     def fit(self, sequences: Iterable[Sequence], *, mirror: bool = True) -> "ActivityModel":
@@ -213,6 +233,16 @@ class ActivityModel:
         labels, proba = self.predict_windows(w.X)
         return WindowPrediction(w, labels, proba, self.forest.classes_)
 
+    def predict_answers(self, seq: Sequence) -> WindowPrediction:
+        """`predict_steady` followed by the stacker (when the model has one): the shares a stream
+        answers at each steady window, offline."""
+        pred = self.predict_steady(seq)
+        if self.stacker is None:
+            return pred
+        proba = self.stacker.transform(pred.proba)
+        return WindowPrediction(pred.windows, self.forest.labels_from_proba(proba).astype(object), proba,
+                                self.forest.classes_)
+
     # -- persistence ----------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
         """Write the model to one .npz (atomically); returns the path."""
@@ -225,6 +255,8 @@ class ActivityModel:
         if self.normalizer is not None:
             arrays["normalizer.min"] = self.normalizer.min_
             arrays["normalizer.max"] = self.normalizer.max_
+        if self.stacker is not None:
+            arrays.update({f"stacker.{k}": v for k, v in self.stacker.to_arrays().items()})
         return atomic_savez(path, **arrays)
 
     @classmethod
@@ -294,12 +326,22 @@ class ActivityModel:
                 raise ModelFileError(path, f"normalizer column {j}: min {lo[j]} is above max {hi[j]}")
             model.normalizer = MinMaxNormalizer()
             model.normalizer.min_, model.normalizer.max_ = lo, hi
+        stack = {k[len("stacker."):]: v for k, v in f.items() if k.startswith("stacker.")}
+        if stack:
+            if version < 3:
+                raise ModelFileError(path, f"stacker arrays in a version {version} model file")
+            stacker = AnswerStacker.from_arrays(stack, len(forest.classes_), path)
+            try:
+                model.attach_stacker(stacker)
+            except ValueError as exc:
+                raise ModelFileError(path, str(exc)) from None
         return model
 
 
 _MODEL_KEYS = frozenset({"model_format_version", "selection_config", "normalize", "normalizer.min", "normalizer.max",
-                         "stream_config", *(f"forest.{k}" for k in FOREST_KEYS + FOREST_OPTIONAL_KEYS)})
-_MODEL_SCALARS = frozenset({"model_format_version", "selection_config", "normalize", "stream_config",
+                         "stream_config", *(f"forest.{k}" for k in FOREST_KEYS + FOREST_OPTIONAL_KEYS),
+                         *(f"stacker.{k}" for k in STACKER_KEYS)})
+_MODEL_SCALARS = frozenset({"model_format_version", "selection_config", "normalize", "stream_config", "stacker.config",
                             *(f"forest.{k}" for k in FOREST_SCALARS)})
 
 #: Largest frame count a model file's configs may hold (one hour at 30 Hz): a recognizer keeps

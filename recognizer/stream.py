@@ -25,7 +25,9 @@ after the first); with one (`recognizer.selection.StreamConfig`), a window
 over the last ``window`` frames every ``hop`` frames, plus the key-pose
 windows when ``stream_config.keypose``. The class shares of the answers are
 smoothed causally (``stream_config.smooth``: mean of the last n answers or an
-exponential average) and the current answer is their argmax (``unknown``
+exponential average), or, with a ``model.stacker`` (`recognizer.stacking`), read
+with the shares of the answers before them by a second stage; the current
+answer is their argmax (``unknown``
 under the forest's ``unknown_threshold``, when it has one). `run` over a whole
 recording is exactly `push` frame by frame (tested).
 
@@ -150,6 +152,7 @@ class StreamRecognizer:
         self._smooth = 1 if self.stream is None else int(self.stream.smooth)
         self._ema = self.stream is not None and self.stream.smooth_mode == "ema"
         self._threshold = float(model.forest.unknown_threshold)
+        self._stacker = getattr(model, "stacker", None)
         model_classes = [str(c) for c in model.classes_]
         self._model_classes = model_classes
         classes = [c for c in model_classes if c != TRANSITION_CLASS]
@@ -185,6 +188,7 @@ class StreamRecognizer:
         self._t_change = math.nan
         self._recent: deque = deque(maxlen=self._smooth)
         self._avg = None
+        self._history: deque | None = None if self._stacker is None else deque(maxlen=self._stacker.config.history)
 
     @property
     def frames_seen(self) -> int:
@@ -196,6 +200,9 @@ class StreamRecognizer:
         return out
 
     def _from_event(self, shares: np.ndarray) -> None:
+        if self._history is not None:        # steady answers only (a stacker needs keypose=False)
+            self._history.append(np.asarray(shares, dtype=np.float64))
+            shares = self._stacker.shares(np.array(self._history))
         if self._smooth > 1:
             if self._ema:
                 a = 1.0 / self._smooth

@@ -208,7 +208,7 @@ def test_stream_model_save_load(steady_model, tmp_path):
 
 def test_train_stream_model_classes_from_data_and_scores():
     train = [_labelled_stream(s, acts=("wave", "stir", "drink")) for s in (0, 7)]
-    settings = {"n_estimators": 6, "window": 20, "hop": 4, "train_hop": 6}
+    settings = {"n_estimators": 6, "window": 20, "hop": 4, "train_hop": 6, "stacker": False}
     model = sm.train_stream_model(settings, sims=train)
     assert sorted(model.classes_) == ["drink", "stir", "wave"]          # whatever the streams hold
     assert model.stream_config == sm.stream_config_of({**sm.TRAINING_SETTINGS, **settings})

@@ -8,7 +8,9 @@ each labelled by the activity that holds most of its frames (``labels =
 (``labels = "transition"``), adds their mirrored copies, and fits the DE
 forest on them (argmax answers: an ``unknown`` answer only counts as wrong in
 a stream). The classes are whatever the scenarios hold, i.e. whatever the clip
-library offers. Optionally the key-pose windows of the same streams are added
+library offers. With ``stacker`` (default) a second stage
+(`recognizer.stacking.AnswerStacker`) is fitted on ``stack_scenarios`` further
+training scenarios, which the forest does not train on (`fit_stacker`). Optionally the key-pose windows of the same streams are added
 (``keypose_windows``), which a model answering at key poses too needs.
 
 `default_stream_model` trains it once with `TRAINING_SETTINGS` and keeps it
@@ -58,6 +60,25 @@ changed between some of these runs, so only rows of one run compare exactly):
   loads it; 50 trees: 0.822 / 0.787 at half the size. Chosen: 640 scenarios,
   50 trees.
 
+* run G (the stacker, `recognizer.stacking.AnswerStacker`: a logistic
+  regression over the shares of the last answers, fitted on ``stack_scenarios``
+  training scenarios after the forest's, which the forest never saw; scored by
+  ``harsim stream-eval --split validation --episodes 200``, i.e. with the fall
+  detector and with the stacker's own ``falling`` answer masked as the forest's
+  is): without 0.793 / 0.788 (start latency 0.67 s), with it 0.817 / 0.812
+  (0.60 s). Offline on the same episodes, fitted on 600 training fall
+  episodes instead of the pool's scenarios: 0.818 / 0.810, and 0.819 / 0.812
+  with the forest's ``falling`` share left out of the inputs. In a first
+  offline scoring that (wrongly) let the stacker answer ``falling``, 150 /
+  300 / 600 stacking streams gave 0.827 / 0.832 / 0.834, lags up to 32
+  answers with a 120-answer mean 0.834, labels one frame later 0.834; C = 0.1
+  or 10 half a point under C = 1 (fitted on 100 validation episodes, scored on
+  100 others). A causal HMM filter over the forest's
+  shares (transition matrix from labels, emissions the shares to a power
+  0.3-2, with or without dividing by the class prior) lost 0.7-8.6 points on 50
+  validation scenarios. Chosen: 600 scenarios, lags 0, 1, 2, 4, 8, 16, means
+  over 20 and 60 answers, C = 1.
+
 `frame_scores` is the small per-frame scoring used to choose the settings on
 VALIDATION seeds (share of frames whose current answer is the true label,
 macro-F1 over the activities present, coverage); `harsim.studies.stream_eval` is the
@@ -79,6 +100,7 @@ import numpy as np
 from recognizer.forest import DEForestClassifier
 from recognizer.model import LABEL_MODES, ActivityModel, stream_windows_dataset, window_labels
 from recognizer.selection import SelectionConfig, StreamConfig, causal_config
+from recognizer.stacking import AnswerStacker, StackConfig
 from recognizer.stream import TRANSITION_CLASS, StreamRecognizer
 from recognizer.validate import MAX_NPZ_BYTES
 
@@ -89,7 +111,7 @@ from harsim.envs.simulation import SIM_VERSION
 from harsim.envs.seeds import check_split, split_seeds
 
 __all__ = ["TRAINING_SETTINGS", "LABEL_MODES", "window_labels", "stream_windows_dataset", "train_stream_model",
-           "default_stream_model", "stream_model_path", "frame_scores", "stream_config_of", "CLASS_WEIGHTS", "balanced_resample"]
+           "default_stream_model", "stream_model_path", "frame_scores", "stream_config_of", "CLASS_WEIGHTS", "balanced_resample", "fit_stacker"]
 
 #: How `default_stream_model` trains (chosen on validation seeds; see the README).
 TRAINING_SETTINGS: dict[str, Any] = {
@@ -117,6 +139,9 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "n_estimators": 50,
     "unknown_threshold": 0.0,
     "random_state": 20261216,
+    "stacker": True,
+    "stack_scenarios": 600,
+    "stack_C": 1.0,
     "version": 1,
 }
 
@@ -169,28 +194,41 @@ def _check_settings(s: dict[str, Any]) -> None:
                          f"got {s['class_weight']!r}")
     if int(s["n_scenarios"]) < 1:
         raise ValueError(f"stream model settings: n_scenarios must be >= 1, got {s['n_scenarios']!r}")
+    if s["stacker"] and int(s["stack_scenarios"]) < 1:
+        raise ValueError(f"stream model settings: stack_scenarios must be >= 1 with a stacker, "
+                         f"got {s['stack_scenarios']!r}")
 
 
-def training_sims(settings: dict[str, Any] | None = None, *, workers: int | None = None, progress: bool = False):
-    """The simulated scenarios `train_stream_model` trains on (from the scenario pool)."""
+def training_sims(settings: dict[str, Any] | None = None, *, workers: int | None = None, progress: bool = False,
+                  stacking: bool = False):
+    """The simulated scenarios `train_stream_model` trains the forest on (from the scenario pool), or
+    with ``stacking`` the ``stack_scenarios`` after them that the stacker is fitted on."""
     s = {**TRAINING_SETTINGS, **(settings or {})}
     _check_settings(s)
-    seeds = split_seeds(s["split"], int(s["n_scenarios"]), int(s["seed_offset"]))
+    if stacking:
+        seeds = split_seeds(s["split"], int(s["stack_scenarios"]), int(s["seed_offset"]) + int(s["n_scenarios"]))
+    else:
+        seeds = split_seeds(s["split"], int(s["n_scenarios"]), int(s["seed_offset"]))
     check_split(seeds, s["split"])
     return scenario_pool(seeds, duration_s=float(s["duration_s"]), noise=float(s["noise"]), workers=workers,
                          progress=progress)
 
 
-def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, workers: int | None = None,
-                       progress: bool = False) -> ActivityModel:
+def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, stack_sims=None,
+                       workers: int | None = None, progress: bool = False) -> ActivityModel:
     """Train a stream recognizer (deterministic given the settings).
 
     ``settings`` override `TRAINING_SETTINGS` key by key. ``sims`` (simulated
     scenarios or Sequences with per-frame labels) replaces the pool draw of
-    ``n_scenarios`` training seeds.
+    ``n_scenarios`` training seeds, ``stack_sims`` the draw of the
+    ``stack_scenarios`` after them that the stacker (``settings["stacker"]``)
+    is fitted on.
     """
     s = {**TRAINING_SETTINGS, **(settings or {})}
     _check_settings(s)
+    if s["stacker"] and sims is not None and stack_sims is None:
+        raise ValueError("train_stream_model: with sims, pass stack_sims too (streams the forest does not "
+                         "train on) or settings {'stacker': False}")
     if sims is None:
         sims = training_sims(s, workers=workers, progress=progress)
     sequences = [getattr(x, "sequence", x) for x in sims]
@@ -204,7 +242,27 @@ def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, wor
         X, y = X[keep], y[keep]
     forest = DEForestClassifier(n_estimators=int(s["n_estimators"]), unknown_threshold=float(s["unknown_threshold"]),
                                 random_state=int(s["random_state"]), n_jobs=workers)
-    return ActivityModel(config, forest, normalize=bool(s["normalize"]), stream=stream).fit_windows(X, y)
+    model = ActivityModel(config, forest, normalize=bool(s["normalize"]), stream=stream).fit_windows(X, y)
+    del X, y
+    if s["stacker"]:
+        if stack_sims is None:
+            stack_sims = training_sims(s, workers=workers, progress=progress, stacking=True)
+        model.attach_stacker(fit_stacker(model, stack_sims, StackConfig(C=float(s["stack_C"]))))
+    return model
+
+
+def fit_stacker(model: ActivityModel, sims, config: StackConfig | None = None) -> AnswerStacker:
+    """The second stage of ``model`` (`recognizer.stacking.AnswerStacker`) fitted on labelled streams
+    the forest did not train on: each steady answer should name the activity at its window's last
+    frame (frames of other labels are left out)."""
+    index = {str(c): i for i, c in enumerate(model.classes_)}
+    streams = []
+    for x in sims:
+        seq = getattr(x, "sequence", x)
+        pred = model.predict_steady(seq)
+        labels = np.asarray(seq.labels).astype(str)[pred.windows.bounds[:, 1]]
+        streams.append((pred.proba, np.array([index.get(v, -1) for v in labels], dtype=np.int64)))
+    return AnswerStacker.fit(streams, len(model.classes_), config)
 
 
 def stream_model_path(settings: dict[str, Any] | None = None, directory: str | os.PathLike | None = None) -> Path:

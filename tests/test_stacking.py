@@ -1,0 +1,158 @@
+"""recognizer.stacking: the second stage over the recent steady answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import harsim.envs.stream_model as sm  # before any numba kernel (harsim checks the threading layer)
+
+from recognizer.model import ActivityModel
+from recognizer.stacking import AnswerStacker, StackConfig, history_features
+from recognizer.stream import StreamRecognizer
+from recognizer.validate import ModelFileError
+
+from test_stream import _labelled_stream
+
+
+def test_history_features_lags_and_means_clamp_to_the_first_answer():
+    hist = np.arange(12, dtype=float).reshape(6, 2)         # answers 0..5, newest last
+    x = history_features(hist, (0, 1, 8), (2, 10))
+    assert x.shape == (StackConfig(lags=(0, 1, 8), means=(2, 10)).n_features(2),) == (10,)
+    np.testing.assert_array_equal(x[0:2], hist[5])          # lag 0: the newest
+    np.testing.assert_array_equal(x[2:4], hist[4])
+    np.testing.assert_array_equal(x[4:6], hist[0])          # lag 8 reaches before answer 0
+    np.testing.assert_array_equal(x[6:8], hist[4:].mean(0))
+    np.testing.assert_array_equal(x[8:10], hist.mean(0))    # a 10-answer mean over the 6 there are
+    assert StackConfig().history == 60 and StackConfig(lags=(0, 70), means=(5,)).history == 71
+
+
+@pytest.mark.parametrize("bad", [dict(lags=()), dict(lags=(0, 0)), dict(lags=(-1,)), dict(means=(0,)),
+                                 dict(C=0.0), dict(C=float("nan")), dict(lags=[0, 1]), dict(lags=(0, 1.5))])
+def test_stack_config_refuses_bad_values(bad):
+    with pytest.raises(ValueError, match="StackConfig"):
+        StackConfig(**bad)
+
+
+def _streams(rng, n_streams=40, n=120):
+    """Class shares that name the true class only 2 answers late and flicker: a history helps."""
+    out = []
+    for _ in range(n_streams):
+        y = np.repeat(rng.integers(0, 3, size=n // 20), 20)
+        late = np.concatenate([[y[0], y[0]], y[:-2]])
+        P = np.full((n, 4), 0.05)
+        P[np.arange(n), late] = 0.6
+        flip = rng.random(n) < 0.3
+        P[np.flatnonzero(flip), rng.integers(0, 3, size=int(flip.sum()))] += 0.7
+        out.append((P / P.sum(1, keepdims=True), y))
+    return out
+
+
+def test_fit_learns_from_the_history_and_transform_is_causal():
+    rng = np.random.default_rng(0)
+    train, test = _streams(rng), _streams(rng, 20)
+    st = AnswerStacker.fit(train, 4, StackConfig(lags=(0, 1, 2, 4), means=(5,)))
+    assert st.columns.tolist() == [0, 1, 2]                 # class 3 never asked for: share 0
+    raw = np.mean(np.concatenate([P.argmax(1) == y for P, y in test]))
+    stacked = np.mean(np.concatenate([st.transform(P).argmax(1) == y for P, y in test]))
+    assert stacked > raw + 0.1
+    P = test[0][0]
+    out = st.transform(P)
+    np.testing.assert_allclose(out.sum(1), 1.0)
+    assert (out[:, 3] == 0).all()
+    # row i depends on rows ..i only, and equals `shares` on the same history
+    P2 = P.copy()
+    P2[50:] = np.roll(P2[50:], 1, axis=1)
+    np.testing.assert_array_equal(st.transform(P2)[:50], out[:50])
+    for i in (0, 3, 49, 119):
+        np.testing.assert_array_equal(st.shares(P[max(0, i + 1 - st.config.history):i + 1]), out[i])
+    # deterministic
+    again = AnswerStacker.fit(train, 4, StackConfig(lags=(0, 1, 2, 4), means=(5,)))
+    np.testing.assert_array_equal(again.coef, st.coef)
+
+
+def test_fit_checks_its_input():
+    with pytest.raises(ValueError, match="no answers"):
+        AnswerStacker.fit([], 3)
+    with pytest.raises(ValueError, match=r"\(n, 3\)"):
+        AnswerStacker.fit([(np.zeros((4, 2)), np.zeros(4, int))], 3)
+    with pytest.raises(ValueError, match="at least 2 classes"):
+        AnswerStacker.fit([(np.full((4, 3), 1 / 3), np.zeros(4, int))], 3)
+    with pytest.raises(ValueError, match="class indices"):
+        AnswerStacker.fit([(np.full((4, 3), 1 / 3), np.array([0, 1, 5, 1]))], 3)
+
+
+@pytest.fixture(scope="module")
+def stacked_model():
+    acts = ("wave", "stir", "drink")
+    settings = {"n_estimators": 6, "window": 20, "hop": 4, "train_hop": 6}
+    train = [_labelled_stream(s, acts=acts) for s in (0, 7)]
+    stack = [_labelled_stream(s, acts=acts[::-1]) for s in (13, 19)]
+    return sm.train_stream_model(settings, sims=train, stack_sims=stack)
+
+
+def test_stream_answers_equal_offline_stacked_answers(stacked_model):
+    assert stacked_model.stacker is not None and stacked_model.stacker.n_classes == len(stacked_model.classes_)
+    seq = _labelled_stream(50, acts=("stir", "wave", "drink"))
+    rec = StreamRecognizer(stacked_model)
+    track = rec.run(seq.positions, seq.confidence)
+    pred = stacked_model.predict_answers(seq)
+    ends = pred.windows.bounds[:, 1]
+    np.testing.assert_allclose(track.shares[ends, :len(stacked_model.classes_)], pred.proba, atol=1e-9)
+    assert [track.activity(int(e)) for e in ends] == list(pred.labels)
+    raw = stacked_model.predict_steady(seq)
+    assert not np.allclose(raw.proba, pred.proba)          # the stacker changed the shares
+    rec.reset()
+    for i in range(0, len(seq)):
+        a = rec.push(seq.positions[i], seq.confidence[i])
+        assert a.label == track.label[i]
+    with pytest.raises(ValueError, match="stack_sims"):
+        sm.train_stream_model({"n_estimators": 2}, sims=[seq])
+
+
+def test_stacker_saved_loaded_and_checked(stacked_model, tmp_path):
+    path = stacked_model.save(tmp_path / "m.npz")
+    back = ActivityModel.load(path)
+    np.testing.assert_array_equal(back.stacker.coef, stacked_model.stacker.coef)
+    assert back.stacker.config == stacked_model.stacker.config
+    seq = _labelled_stream(60)
+    a = StreamRecognizer(stacked_model).run(seq.positions, seq.confidence)
+    b = StreamRecognizer(back).run(seq.positions, seq.confidence)
+    np.testing.assert_array_equal(a.label, b.label)
+    f = dict(np.load(path, allow_pickle=False))
+
+    def refused(name, match, **change):
+        g = {**f, **change}
+        np.savez(tmp_path / name, **g)
+        with pytest.raises(ModelFileError, match=match):
+            ActivityModel.load(tmp_path / name)
+
+    coef = f["stacker.coef"].copy()
+    coef[0, 3] = np.nan
+    refused("nan.npz", r"nan\.npz: stacker\.coef\[0, 3\] is nan", **{"stacker.coef": coef})
+    refused("shape.npz", r"shape\.npz: stacker: coef", **{"stacker.coef": f["stacker.coef"][:, 1:]})
+    refused("cols.npz", r"cols\.npz: stacker: columns", **{"stacker.columns": f["stacker.columns"] + 5})
+    refused("cfg.npz", r"cfg\.npz: stacker\.config: unknown field", **{"stacker.config": np.array('{"lag": [0]}')})
+    refused("cfg2.npz", r"cfg2\.npz: stacker\.config: StackConfig\.means",
+            **{"stacker.config": np.array('{"means": [0]}')})
+    refused("v2.npz", r"v2\.npz: stacker arrays in a version 2", model_format_version=np.array(2))
+    g = {k: v for k, v in f.items() if k != "stacker.intercept"}
+    np.savez(tmp_path / "part.npz", **g)
+    with pytest.raises(ModelFileError, match=r"part\.npz: stacker\.intercept is missing"):
+        ActivityModel.load(tmp_path / "part.npz")
+
+
+def test_attach_stacker_needs_steady_answers_only(stacked_model):
+    import dataclasses
+
+    m = ActivityModel(stacked_model.config, stacked_model.forest, normalize=True,
+                      stream=dataclasses.replace(stacked_model.stream_config, keypose=True, global_features=False,
+                                                context_mode="dynamic", context=0))
+    with pytest.raises(ValueError, match="keypose=False"):
+        m.attach_stacker(stacked_model.stacker)
+    m = ActivityModel(stacked_model.config, stacked_model.forest, normalize=True,
+                      stream=dataclasses.replace(stacked_model.stream_config, smooth=3))
+    with pytest.raises(ValueError, match="smooth=1"):
+        m.attach_stacker(stacked_model.stacker)
+    with pytest.raises(TypeError, match="AnswerStacker"):
+        m.attach_stacker("not a stacker")
