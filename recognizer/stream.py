@@ -15,7 +15,8 @@ With a fall detector, the model's own ``falling`` class is not answered by
 default (``model_falls=False``: the answer is then the best other class), so
 that every ``falling`` answer is a confirmed alarm of the detector: a stream
 benchmark counts a ``falling`` answer as a fall alarm, and the forest alone
-says ``falling`` for look-alikes (lying down) too. Likewise a model's
+says ``falling`` for look-alikes (lying down) too; the reported ``falling``
+share is then the detector's as well (1 while it confirms, else 0). Likewise a model's
 ``transition`` class is not answered when ``stream_config.transition_answers``
 is False.
 
@@ -138,7 +139,11 @@ class StreamRecognizer:
         Frame rate of the stream (velocities and energies, as offline).
     model_falls : bool, optional
         Whether the model's ``falling`` class may be the answer; default: only
-        without a fall detector. The reported shares are the model's either way.
+        without a fall detector. When it may not, the reported share of ``falling``
+        is the detector's too (1 while it confirms, else 0), so that an agent
+        reading the shares cannot alert on the model's own ``falling`` belief
+        (for look-alikes such as lying down it can be high); the other shares
+        are the model's.
     """
 
     def __init__(self, model, *, fall_detector=None, fps: float = 30.0, model_falls: bool | None = None):
@@ -217,6 +222,8 @@ class StreamRecognizer:
         else:
             self._model_label = int(self._code[best])
         self._model_shares = self._shares(shares)
+        if not self.model_falls:        # the detector owns `falling`: its share is 1 while it confirms, else 0
+            self._model_shares[self._falling] = 0.0
 
     # -- frames -----------------------------------------------------------------------
     def push(self, frame: np.ndarray, confidence: np.ndarray, t: float | None = None) -> FrameAnswer:
