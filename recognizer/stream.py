@@ -15,8 +15,7 @@ With a fall detector, the model's own ``falling`` class is not answered by
 default (``model_falls=False``: the answer is then the best other class), so
 that every ``falling`` answer is a confirmed alarm of the detector: a stream
 benchmark counts a ``falling`` answer as a fall alarm, and the forest alone
-says ``falling`` for look-alikes (lying down) too; the reported ``falling``
-share is then the detector's as well (1 while it confirms, else 0). Likewise a model's
+says ``falling`` for look-alikes (lying down) too. Likewise a model's
 ``transition`` class is not answered when ``stream_config.transition_answers``
 is False.
 
@@ -57,6 +56,12 @@ TRANSITION = -3
 TRANSITION_CLASS = "transition"
 FALLING = "falling"
 _CODE_NAMES = {NONE: "none", UNKNOWN_CODE: UNKNOWN, TRANSITION: TRANSITION_CLASS}
+
+
+def model_classes_index(model, name: str) -> int:
+    """The column of class ``name`` in ``model.classes_`` (-1 when the model lacks it)."""
+    names = [str(c) for c in model.classes_]
+    return names.index(name) if name in names else -1
 
 
 def code_name(label: int, classes) -> str:
@@ -139,11 +144,12 @@ class StreamRecognizer:
         Frame rate of the stream (velocities and energies, as offline).
     model_falls : bool, optional
         Whether the model's ``falling`` class may be the answer; default: only
-        without a fall detector. When it may not, the reported share of ``falling``
-        is the detector's too (1 while it confirms, else 0), so that an agent
-        reading the shares cannot alert on the model's own ``falling`` belief
-        (for look-alikes such as lying down it can be high); the other shares
-        are the model's.
+        without a fall detector. The reported shares are the model's either way,
+        with one exception: when the model has a stacker and may not answer
+        ``falling``, the reported ``falling`` share is the forest's window share,
+        not the stacker's (the stacker learned that lying on the floor goes on
+        a fall, and says so for look-alikes such as lying down on the couch
+        too; agents that alert on the share raised false alarms on it).
     """
 
     def __init__(self, model, *, fall_detector=None, fps: float = 30.0, model_falls: bool | None = None):
@@ -158,6 +164,7 @@ class StreamRecognizer:
         self._ema = self.stream is not None and self.stream.smooth_mode == "ema"
         self._threshold = float(model.forest.unknown_threshold)
         self._stacker = getattr(model, "stacker", None)
+        self._fall_col = model_classes_index(model, FALLING)
         model_classes = [str(c) for c in model.classes_]
         self._model_classes = model_classes
         classes = [c for c in model_classes if c != TRANSITION_CLASS]
@@ -222,8 +229,9 @@ class StreamRecognizer:
         else:
             self._model_label = int(self._code[best])
         self._model_shares = self._shares(shares)
-        if not self.model_falls:        # the detector owns `falling`: its share is 1 while it confirms, else 0
-            self._model_shares[self._falling] = 0.0
+        if self._history is not None and not self.model_falls and self._fall_col >= 0:
+            # the detector owns `falling`: the reported share stays the forest's window share
+            self._model_shares[self._falling] = self._history[-1][self._fall_col]
 
     # -- frames -----------------------------------------------------------------------
     def push(self, frame: np.ndarray, confidence: np.ndarray, t: float | None = None) -> FrameAnswer:

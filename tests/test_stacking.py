@@ -156,3 +156,38 @@ def test_attach_stacker_needs_steady_answers_only(stacked_model):
         m.attach_stacker(stacked_model.stacker)
     with pytest.raises(TypeError, match="AnswerStacker"):
         m.attach_stacker("not a stacker")
+
+
+def test_with_a_detector_the_falling_share_stays_the_forests():
+    from recognizer.stream import FALLING
+
+    from test_stream import _FakeFalls
+
+    def falls(s, acts):
+        q = _labelled_stream(s, acts=acts)
+        q.labels = np.where(q.labels == "drink", FALLING, q.labels).astype(object)
+        return q
+
+    acts = ("wave", "drink", "stir")
+    settings = {"n_estimators": 6, "window": 20, "hop": 4, "train_hop": 6}
+    model = sm.train_stream_model(settings, sims=[falls(s, acts) for s in (0, 7)],
+                                  stack_sims=[falls(s, acts[::-1]) for s in (13, 19)])
+    assert FALLING in model.classes_
+
+    class Never(_FakeFalls):
+        def push(self, frame, conf, t):
+            super().push(frame, conf, t)
+            return 0
+
+    seq = falls(50, acts)
+    gated = StreamRecognizer(model, fall_detector=Never()).run(seq.positions, seq.confidence)
+    pred, raw = model.predict_answers(seq), model.predict_steady(seq)
+    ends = pred.windows.bounds[:, 1]
+    fc, mc = list(gated.classes).index(FALLING), list(model.classes_).index(FALLING)
+    np.testing.assert_allclose(gated.shares[ends, fc], raw.proba[:, mc], atol=1e-9)     # the forest's
+    others = [i for i, c in enumerate(model.classes_) if c != FALLING]
+    cols = [list(gated.classes).index(model.classes_[i]) for i in others]
+    np.testing.assert_allclose(gated.shares[np.ix_(ends, cols)], pred.proba[:, others], atol=1e-9)
+    assert FALLING not in gated.activities()
+    alone = StreamRecognizer(model).run(seq.positions, seq.confidence)       # no detector: the stacker's
+    np.testing.assert_allclose(alone.shares[ends, fc], pred.proba[:, mc], atol=1e-9)

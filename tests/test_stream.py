@@ -280,9 +280,6 @@ def test_model_falling_only_with_detector_confirmation(steady_model):
 
     gated = StreamRecognizer(model, fall_detector=Never()).run(test.positions, test.confidence)
     assert FALLING not in gated.activities() and (gated.label >= 0).any()
-    fc = list(gated.classes).index(FALLING)
-    others = [i for i in range(len(gated.classes)) if i != fc]
-    np.testing.assert_array_equal(gated.shares[:, others], alone.shares[:, others])   # the model's
-    assert (gated.shares[:, fc] == 0).all() and alone.shares[:, fc].max() > 0.5       # the detector's
+    np.testing.assert_array_equal(gated.shares, alone.shares)     # shares are the model's either way
     both = StreamRecognizer(model, fall_detector=Never(), model_falls=True).run(test.positions, test.confidence)
     assert both.activities() == alone.activities()
