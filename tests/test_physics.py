@@ -275,3 +275,54 @@ def test_rest_stop_holds_the_lying_pose():
     assert (rest.qpos[k:] == rest.qpos[k]).all()
     assert np.abs(full.qpos[k:, :3] - rest.qpos[k:, :3]).max() < 0.02      # full simulation barely moves on
     assert rest.meta["simulation"]["on_floor"]
+
+
+# --------------------------------------------------------------------------- the compiled loop
+def _both_engines(monkeypatch, fn):
+    out = []
+    for engine in ("python", "kernel"):
+        monkeypatch.setattr(ph, "ENGINE", engine)
+        out.append(fn())
+    return out
+
+
+@pytest.mark.parametrize("case", ["push", "faint-rest", "free", "noise", "no-gravity-comp", "chair", "walking"])
+def test_the_compiled_loop_equals_the_python_loop_bit_for_bit(monkeypatch, standing, case):
+    """`_physics_kernels.run` is `_Simulation._run_python` compiled: the same states, labels and meta."""
+    if ph._pk.binding() is None:
+        pytest.skip("the compiled physics loop cannot run with this MuJoCo build (the Python loop runs)")
+    rng = lambda: np.random.default_rng(11)                       # noqa: E731
+    fns = {
+        "push": lambda: ph.simulate_fall(standing, rng(), direction_deg=30.0),
+        "faint-rest": lambda: ph.simulate_fall(standing, rng(), mode="faint", rest_stop_s=0.3),
+        "free": lambda: ph.track(standing, root="free"),
+        "noise": lambda: ph.track(standing, motor_noise_nm=3.0, rng=rng()),
+        "no-gravity-comp": lambda: ph.simulate_fall(standing, rng(), gravity_comp=False, direction_deg=200.0),
+        "chair": lambda: ph.simulate_fall(standing, rng(), furniture={"chair": (0.45, 0.0, 180.0)},
+                                          direction_deg=180.0),
+        "walking": lambda: ph.track(standing, pushes=(_push(standing, 0.5, 150.0, 90.0),
+                                                      _push(standing, 1.5, 300.0, 0.0))),
+    }
+    a, b = _both_engines(monkeypatch, fns[case])
+    assert np.array_equal(a.qpos, b.qpos)
+    assert list(a.labels) == list(b.labels)
+    assert a.meta == b.meta
+
+
+def test_the_compiled_loop_reports_an_explosion_like_the_python_loop(monkeypatch, standing):
+    if ph._pk.binding() is None:
+        pytest.skip("the compiled physics loop cannot run with this MuJoCo build (the Python loop runs)")
+    huge = ph.Push(0.2, "torso", (1e9, 0.0, 0.0), 0.1)
+    msgs = []
+    for engine in ("python", "kernel"):
+        monkeypatch.setattr(ph, "ENGINE", engine)
+        with pytest.raises(ph.PhysicsError) as e:
+            ph.track(standing, pushes=(huge,))
+        msgs.append(str(e.value))
+    assert msgs[0] == msgs[1]
+
+
+def test_an_unknown_engine_is_refused(monkeypatch, standing):
+    monkeypatch.setattr(ph, "ENGINE", "fortran")
+    with pytest.raises(ValueError, match="engine"):
+        ph.track(standing)

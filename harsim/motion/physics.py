@@ -109,6 +109,7 @@ import mujoco
 import numpy as np
 
 from harsim.world.body import ROOT_BODY, Body, BodyShape, build_model
+from harsim.motion import _physics_kernels as _pk
 from harsim.motion.trajectory import Motion
 
 __all__ = [
@@ -127,6 +128,11 @@ FLOOR_TORSO_M = 0.5
 #: Joints (by name prefix) that get gravity compensation: the upper body.
 _UPPER_BODY = ("waist_", "neck_", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow")
 _MAX_QVEL = 200.0          # rad/s or m/s: anything above is an explosion
+#: Where `track` steps: "auto" (the compiled loop where it can run, else Python), "kernel" or "python";
+#: ``HARSIM_PHYSICS_ENGINE=python`` in the environment makes "auto" run Python.
+ENGINE = "auto"
+_CAUSES = {_pk.CAUSE_PUSH: "push", _pk.CAUSE_COLLAPSE: "collapse", _pk.CAUSE_LOST_BALANCE: "lost_balance"}
+_ONSET_BY = {_pk.BY_RELEASE: "release", _pk.BY_LOSE_SUPPORT: "lose_support_at", _pk.BY_DETECTOR: "detector"}
 
 
 class PhysicsError(RuntimeError):
@@ -801,7 +807,79 @@ class _Simulation:
         self.out[0] = d.qpos
         self.torso_z[0] = d.site_xpos[self.ids.torso_site, 2]
 
-    def run(self) -> None:
+    def run(self, engine: str | None = None) -> None:
+        """Every step: in the compiled kernel (`harsim.motion._physics_kernels.run`, the same arithmetic) when
+        it can run here, else in Python. ``engine``: "python" or "kernel" to choose (default: `ENGINE`)."""
+        engine = ENGINE if engine is None else engine
+        if engine not in ("auto", "kernel", "python"):
+            raise ValueError(f"track: the physics engine must be 'auto', 'kernel' or 'python', got {engine!r}")
+        if engine != "python":
+            b = _pk.binding()
+            if b is not None:
+                self._run_kernel(b)
+                return
+            if engine == "kernel":
+                raise RuntimeError("track: the compiled physics loop cannot run with this MuJoCo "
+                                   f"({mujoco.__version__}); use engine 'python'")
+        self._run_python()
+
+    def _run_kernel(self, b) -> None:
+        """`run` in `harsim.motion._physics_kernels.run`; its outcome copied back to the attributes."""
+        m, d, s, ids, ref = self.m, self.d, self.s, self.ids, self.ref
+        noisy = s.motor_noise_nm > 0
+        n_frames = self.out.shape[0]
+        noise = self.rng.normal(0.0, s.motor_noise_nm, (max(n_frames - 1, 0), m.nu)) if noisy \
+            else np.zeros((0, m.nu))
+        pushes = self.schedule.pushes
+        upper = np.flatnonzero(ids.upper).astype(np.int64)
+        c = _pk.Control(
+            ff_vel=self.servos.ff_vel, upper=upper, comp_dofs=np.asarray(self.comp_dofs, np.int64),
+            comp_kp=np.ascontiguousarray(self.comp_kp, dtype=np.float64),
+            act_dadr=np.asarray(ids.act_dadr, np.int64), kp0=self.servos.kp0, kv0=self.servos.kv0, noise=noise,
+            push_steps=np.array([(p[0], p[1]) for p in pushes], np.int64).reshape(-1, 2),
+            push_body=np.array([p[2] for p in pushes], np.int64),
+            push_force=np.array([p[3] for p in pushes], np.float64).reshape(-1, 3),
+            push_release=np.array([p[4] for p in pushes], bool),
+            flags=np.array([self.assisted, bool(s.gravity_comp), bool(s.detect_falls), noisy]),
+            ints=np.array([self.n_sub, ids.pelvis, ids.torso_site,
+                           -1 if self.schedule.release_step is None else self.schedule.release_step,
+                           -1 if self.rest_steps is None else self.rest_steps], np.int64),
+            gains=np.array([self.harness.kp_pos, self.harness.kd_pos, self.harness.kp_rot, self.harness.kd_rot,
+                            self.harness.f_max, self.harness.t_max]),
+            detector=np.array([self.detector.g, self.detector.xcom_tol, self.detector.pos_tol,
+                               self.detector.drop_tol, self.detector.cos_tilt]),
+            consts=np.array([self.dt, float(s.fall_gain), FLOOR_TORSO_M, _MAX_QVEL]))
+        r = _pk.Reference(ref.hinge, ref.hinge_vel, ref.pos, ref.vel, ref.quat, ref.com, ref.com_vel,
+                          self.ref_up, self.ref_omega_world)
+        ist = np.zeros(_pk.N_ISTATE, np.int64)
+        ist[_pk.S_ONSET] = ist[_pk.S_REST_FROM] = -1
+        fst = np.zeros(_pk.N_FSTATE)
+        _pk.run(b.mj_step, b.mju_subquat, m._address, d._address, _pk.views(b, m, d), c, r, self.out,
+                self.torso_z, self.com_prev, ist, fst)
+        if ist[_pk.S_ERROR]:
+            t = int(ist[_pk.S_ERROR_FRAME]) / self.fps
+            if ist[_pk.S_ERROR] == _pk.ERR_UNSTABLE:
+                raise PhysicsError(f"track: the simulation went unstable at t = {t:.3f} s "
+                                   f"(max |qvel| = {float(fst[_pk.F_ERROR_VALUE]):.3g})")
+            raise PhysicsError(f"track: MuJoCo reported bad accelerations at t = {t:.3f} s")
+        if ist[_pk.S_FALLEN]:
+            self.fallen, self.onset_step = True, int(ist[_pk.S_ONSET])
+            self.cause = _CAUSES[int(ist[_pk.S_CAUSE])]
+            self.onset_by = _ONSET_BY[int(ist[_pk.S_BY])]
+            self.hold = ref.hinge[self.onset_step].copy()
+        self.still_steps = int(ist[_pk.S_STILL])
+        self.rest_from = None if ist[_pk.S_REST_FROM] < 0 else int(ist[_pk.S_REST_FROM])
+        self.max_pen = float(fst[_pk.F_MAX_PEN])
+        # the peak recomputed with Python's hypot, so the recorded number is the Python loop's
+        self.xcom_peak = math.hypot(float(fst[_pk.F_XCOM_X]), float(fst[_pk.F_XCOM_Y])) \
+            if fst[_pk.F_XCOM_PEAK] > 0 else 0.0
+        self.f_sq_sum, self.f_peak, self.f_count = float(fst[_pk.F_F_SQ]), float(fst[_pk.F_F_PEAK]), \
+            int(ist[_pk.S_F_COUNT])
+        if d.ncon and d.contact.dist.ctypes.data != _pk.views(b, m, d).contact_dist.ctypes.data:
+            raise RuntimeError("track: MuJoCo's contacts were not where the compiled loop read them; "
+                               "set HARSIM_PHYSICS_ENGINE=python and report this MuJoCo version")
+
+    def _run_python(self) -> None:
         for i in range(self.ref.n_steps):
             if self._at_rest(i):
                 break
