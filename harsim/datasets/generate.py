@@ -94,7 +94,8 @@ BUILTIN_CLIPS = "harsim.motion.clips:list_clips"
 #: Bumped whenever the synthesizer makes other data from the same recipe and clips (the data
 #: fingerprint and a run's claim hold it, so caches and resumed runs of older code are not reused).
 #: 2: NiTE's kept thigh and head lengths (`harsim.sensing.sensor.keep_lengths`).
-DATA_VERSION = 2
+#: 3: physics (pushes, falls) steps of 3.70 ms instead of 1.96 ms.
+DATA_VERSION = 3
 RUN_FILE = "run.json"
 LOCK_FILE = ".harsim.lock"
 

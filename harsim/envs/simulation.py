@@ -83,7 +83,8 @@ __all__ = [
 DEFAULT_RECIPE = data_path("datasets/daily-living.toml")
 #: Bumped whenever `simulate` changes what it produces (invalidates disk caches).
 #: 2: furniture in the plan (physics, ray casts), more falls, getting up, look-alikes.
-SIM_VERSION = 2
+#: 3: physics steps of 3.70 ms instead of 1.96 ms (`harsim.motion.physics.TrackSettings.timestep`).
+SIM_VERSION = 3
 _FALL_LEAD_S = (0.3, 0.7)            # standing time of the fall segment before the push
 _REST_STOP_S = 0.5                   # physics stops once the fallen person has lain still this long
 _SIM_STREAM = 0x5CE7A210             # derives simulate's generator from the scenario seed

@@ -55,7 +55,8 @@ The person loses support, and the harness is released, at the first of:
   ``Assist.drop_tol_m`` downward, or tilts more than ``Assist.tilt_tol_deg``
   (lengths times ``shape.scale``). With the default gains a standing person
   recovers from torso pushes up to 200 N for 0.2 s (40 N s) in every
-  direction and falls from 250 - 300 N for 0.2 s on. The detector also runs
+  direction and falls from 250 N for 0.2 s on (in 8 of 8 directions; 5 of 8
+  with the 2 ms step used before). The detector also runs
   with ``root="free"`` (it only labels there).
 
 From the onset on, the servos hold the reference pose of the onset instant
@@ -78,13 +79,20 @@ penetration, the harness force (RMS, peak) and the joint tracking error
 before the onset (``tracking_rms_deg``). The input's own ``meta["physics"]``
 (the clip's hand-over request in `harsim.motion.motions`) is left as it is.
 Wall-clock timing is deliberately *not* recorded (the meta must be
-deterministic); measure around the call (a 1.70 m person runs 25-40x
-faster than real time on one core: 1.96 ms steps, 17 per 30 Hz frame).
+deterministic); measure around the call (``python bench/generate.py``
+reports ``physics_real_time_factor``: a 1.70 m person falls about 140x
+faster than real time on one core with 3.70 ms steps, 9 per 30 Hz frame).
+The loop is compiled (`harsim.motion._physics_kernels`); the Python loop of
+`_Simulation` is its reference, bit for bit, and runs where the compiled one
+cannot (``ENGINE``, ``HARSIM_PHYSICS_ENGINE=python``).
 
 Numerics
 --------
-Step ``1 / (fps substeps)`` <= ``timestep`` (default 2 ms: 17 substeps of
-1.96 ms at 30 fps), implicitfast integrator of the MJCF. The private model
+Step ``1 / (fps substeps)`` <= ``timestep`` (default 4 ms: 9 substeps of
+3.70 ms at 30 fps, as common for MuJoCo humanoids; 2 ms, 17 substeps, until
+`harsim.envs.simulation.SIM_VERSION` 3: on 40 falls both steps gave the same
+outcomes, every person on the floor, median time to the floor 0.77 / 0.79 s,
+penetration under 2 cm), implicitfast integrator of the MJCF. The private model
 copy gets stiffer contacts (``contact_timeconst`` = 8 ms instead of the
 MJCF's 15 - 20 ms) so that a body hitting the floor at 3 - 4 m/s sinks less
 than 2 cm into it. Every frame is checked: a non-finite state, a velocity
@@ -219,7 +227,7 @@ class Assist:
     Detector (lengths times ``shape.scale``): extrapolated centre of mass
     (XCoM) more than ``xcom_tol_m`` from the reference's XCoM (12 cm: with
     the default gains a push of 200 N for 0.2 s is recovered from in every
-    direction, 250 - 300 N for 0.2 s is not); horizontal pelvis error >
+    direction, 250 N for 0.2 s is not); horizontal pelvis error >
     ``pos_tol_m``; pelvis below the reference by > ``drop_tol_m``; or the
     pelvis axis tilted > ``tilt_tol_deg`` from the reference's.
     """
@@ -417,7 +425,7 @@ class TrackSettings:
         Stored as a tuple.
     substeps, timestep : MuJoCo steps per frame and the largest step (s).
         ``substeps`` defaults to ``ceil(1 / (fps timestep))``; the step used
-        is ``1 / (fps substeps)`` (1.96 ms at 30 fps).
+        is ``1 / (fps substeps)`` (3.70 ms at 30 fps).
     kp_scale, kd_scale : factors on every servo's stiffness kp and damping kv.
     root : "assisted" (the harness, see `Assist`) or "free".
     assist : Assist, optional
@@ -467,7 +475,7 @@ class TrackSettings:
 
     pushes: tuple[Push, ...] = ()
     substeps: int | None = None
-    timestep: float = 0.002
+    timestep: float = 0.004
     kp_scale: float = 1.0
     kd_scale: float = 1.0
     root: str = "assisted"
