@@ -174,6 +174,8 @@ def binding() -> Binding | None:
 
 
 def _make_binding() -> Binding | None:
+    """The binding, checked by `_probe`; None with ``HARSIM_PHYSICS_ENGINE=python`` (read once, at the first
+    call), without MuJoCo's shared library, or when the probe disagrees."""
     if os.environ.get("HARSIM_PHYSICS_ENGINE", "").strip().lower() == "python":
         return None
     path = _library_path()
@@ -209,6 +211,8 @@ def _contact_size() -> int:
 
 
 def views(b: Binding, m: mujoco.MjModel, d: mujoco.MjData) -> Views:
+    """The arrays `run` reads and writes: the bindings' own views, and aliases of the scalars and contacts at
+    ``b``'s offsets. The aliases do not keep ``m`` and ``d`` alive: the caller does, for as long as it uses them."""
     base = d._address
     arena = ctypes.c_void_p.from_address(base + b.off_arena).value
     n_max = max(1, int(m.narena) // b.contact_size)

@@ -862,8 +862,9 @@ class _Simulation:
         ist = np.zeros(_pk.N_ISTATE, np.int64)
         ist[_pk.S_ONSET] = ist[_pk.S_REST_FROM] = -1
         fst = np.zeros(_pk.N_FSTATE)
-        _pk.run(b.mj_step, b.mju_subquat, m._address, d._address, _pk.views(b, m, d), c, r, self.out,
-                self.torso_z, self.com_prev, ist, fst)
+        v = _pk.views(b, m, d)             # aliases of m's and d's memory: both outlive the call
+        _pk.run(b.mj_step, b.mju_subquat, m._address, d._address, v, c, r, self.out, self.torso_z, self.com_prev,
+                ist, fst)
         if ist[_pk.S_ERROR]:
             t = int(ist[_pk.S_ERROR_FRAME]) / self.fps
             if ist[_pk.S_ERROR] == _pk.ERR_UNSTABLE:
@@ -883,7 +884,7 @@ class _Simulation:
             if fst[_pk.F_XCOM_PEAK] > 0 else 0.0
         self.f_sq_sum, self.f_peak, self.f_count = float(fst[_pk.F_F_SQ]), float(fst[_pk.F_F_PEAK]), \
             int(ist[_pk.S_F_COUNT])
-        if d.ncon and d.contact.dist.ctypes.data != _pk.views(b, m, d).contact_dist.ctypes.data:
+        if d.ncon and d.contact.dist.ctypes.data != v.contact_dist.ctypes.data:
             raise RuntimeError("track: MuJoCo's contacts were not where the compiled loop read them; "
                                "set HARSIM_PHYSICS_ENGINE=python and report this MuJoCo version")
 
