@@ -309,9 +309,10 @@ def test_the_compiled_loop_equals_the_python_loop_bit_for_bit(monkeypatch, stand
     assert a.meta == b.meta
 
 
-def test_the_compiled_loop_reports_an_explosion_like_the_python_loop(monkeypatch, standing):
+def test_the_compiled_loop_reports_an_explosion_like_the_python_loop(monkeypatch, standing, tmp_path):
     if ph._pk.binding() is None:
         pytest.skip("the compiled physics loop cannot run with this MuJoCo build (the Python loop runs)")
+    monkeypatch.chdir(tmp_path)            # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working folder
     huge = ph.Push(0.2, "torso", (1e9, 0.0, 0.0), 0.1)
     msgs = []
     for engine in ("python", "kernel"):
