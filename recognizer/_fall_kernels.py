@@ -47,7 +47,11 @@ P_SLUMPHEAD = 17     # head height (m) under which a body is slumped
 P_TILTDEG = 18       # deg: body axis over which a fast head descent is a tilted impact
 P_TILTSPEED = 19     # downward head speed (m/s) of a tilted impact
 P_TILTTRUNK = 20     # downward trunk speed (m/s) of a tilted impact
-N_PARAMS = 21
+P_BACKDEG = 21       # deg: backward lean over which a fast descent of head and trunk is a backward impact
+P_BACKTRUNKSPEED = 22  # downward trunk speed (m/s) of a backward impact (the head's: P_TILTSPEED)
+P_BACKTRUNK = 23     # trunk height (m) under which a body is slumped after a backward impact
+P_BACKHEAD = 24      # head height (m) under which a body is slumped after a backward impact
+N_PARAMS = 25
 
 # --- layout of S -------------------------------------------------------------------
 N = 0                # frames processed
@@ -74,7 +78,9 @@ VH = 28              # smoothed vertical speed of the head (m/s)
 HHS = 29             # head height of the previous frame (nan: none)
 LASTTILT = 30        # time of the last tilted impact (fast head descent with the body tilted)
 SLUMPED = 31         # 1.0 while the current down episode holds by the slumped rule
-SIZE = 32
+LX = 32              # smoothed hip line, left hip -> right hip (3)
+LASTBACK = 35        # time of the last backward impact (fast descent of head and trunk, leaning back)
+SIZE = 36
 
 # signals written per frame into ``sig``
 SIG_HEAD = 0         # head height above the floor (m)
@@ -84,7 +90,8 @@ SIG_AXIS = 3         # body axis angle from up (deg)
 SIG_SPEED = 4        # trunk speed (m/s)
 SIG_FLOOR = 5        # floor level along up (m, sensor frame)
 SIG_HVSPEED = 6      # vertical speed of the head (m/s, + up)
-N_SIGNALS = 7
+SIG_BACK = 7         # backward lean of the body axis in the sagittal plane (deg; + backward, - forward)
+N_SIGNALS = 8
 
 BAD_INPUT = -1
 
@@ -103,6 +110,7 @@ def reset_state(S: np.ndarray) -> None:
     S[TPREV] = np.nan
     S[LASTFAST] = -np.inf
     S[LASTTILT] = -np.inf
+    S[LASTBACK] = -np.inf
     S[DOWNSINCE] = np.inf
 
 
@@ -170,6 +178,8 @@ def step(S, P, positions, confidence, i, t, signals):
     S[AX] += a * (axx - S[AX])
     S[AX + 1] += a * (axy - S[AX + 1])
     S[AX + 2] += a * (axz - S[AX + 2])
+    for d in range(3):
+        S[LX + d] += a * (positions[i, _RHIP, d] - positions[i, _LHIP, d] - S[LX + d])
     if dt > 0.0:
         ddx = S[CX] - pcx
         ddy = S[CX + 1] - pcy
@@ -273,7 +283,30 @@ def step(S, P, positions, confidence, i, t, signals):
     signals[i, SIG_SPEED] = S[SPEED]
     signals[i, SIG_FLOOR] = floor
     signals[i, SIG_HVSPEED] = S[VH]
-    return decide(S, P, hh, hc, S[VS], S[VH], axis, S[SPEED], armed, t)
+    back = _back_lean(S, ux, uy, uz)
+    signals[i, SIG_BACK] = back
+    return decide(S, P, hh, hc, S[VS], S[VH], axis, S[SPEED], back, armed, t)
+
+
+@njit(cache=True, nogil=True)
+def _back_lean(S, ux, uy, uz):
+    """Signed lean (deg) of the smoothed body axis in the sagittal plane: + backward, - forward, 0 when
+    the hip line is too short to say where forward is. Forward is up x (left hip -> right hip) with
+    the hip line taken across up (the OpenNI sensor frame: x right, y up, z away from the camera)."""
+    lx, ly, lz = S[LX], S[LX + 1], S[LX + 2]
+    c = lx * ux + ly * uy + lz * uz
+    lx -= c * ux
+    ly -= c * uy
+    lz -= c * uz
+    if math.sqrt(lx * lx + ly * ly + lz * lz) < 0.05:
+        return 0.0
+    fx = uy * lz - uz * ly
+    fy = uz * lx - ux * lz
+    fz = ux * ly - uy * lx
+    nf = math.sqrt(fx * fx + fy * fy + fz * fz)
+    a_f = (S[AX] * fx + S[AX + 1] * fy + S[AX + 2] * fz) / nf
+    a_u = S[AX] * ux + S[AX + 1] * uy + S[AX + 2] * uz
+    return math.degrees(math.atan2(-a_f, a_u))
 
 
 @njit(cache=True, nogil=True)
@@ -284,13 +317,16 @@ def _down(P, hh, hc, axis, m, tilt):
 
 
 @njit(cache=True, nogil=True)
-def _slumped(P, hh, hc, m):
-    """Slumped with margin ``m``: trunk and head both low (half reclined on the floor, against furniture)."""
+def _slumped(P, hh, hc, m, kind):
+    """Slumped with margin ``m``: trunk and head both low (half reclined on the floor, against furniture);
+    ``kind`` 1 after a tilted impact, 2 after a backward one (its own heights)."""
+    if kind == 2:
+        return hc < P[P_BACKTRUNK] + m and hh < P[P_BACKHEAD] + m
     return hc < P[P_SLUMPTRUNK] + m and hh < P[P_SLUMPHEAD] + m
 
 
 @njit(cache=True, nogil=True)
-def decide(S, P, hh, hc, vs, vh, axis, speed, armed, t):
+def decide(S, P, hh, hc, vs, vh, axis, speed, back, armed, t):
     """The decision part of `step`: from one frame's signals (and ``S``'s decision block) to 0 / 1 / 2."""
     S[ARMED] = 1.0 if armed else 0.0
     if not armed:
@@ -299,6 +335,7 @@ def decide(S, P, hh, hc, vs, vh, axis, speed, armed, t):
         S[DOWNSINCE] = np.inf
         S[LASTFAST] = -np.inf
         S[LASTTILT] = -np.inf
+        S[LASTBACK] = -np.inf
         S[SLUMPED] = 0.0
         return 0
 
@@ -310,6 +347,11 @@ def decide(S, P, hh, hc, vs, vh, axis, speed, armed, t):
     if vh < -P[P_TILTSPEED] and vs < -P[P_TILTTRUNK] and axis > P[P_TILTDEG]:
         S[LASTTILT] = t
         S[LASTFAST] = t
+    # backward impact: head and trunk come down fast while the body leans back (a fall onto a seat or
+    # against furniture; lying down on a couch leans back with the trunk already at rest on the seat)
+    if vh < -P[P_TILTSPEED] and vs < -P[P_BACKTRUNKSPEED] and back > P[P_BACKDEG]:
+        S[LASTBACK] = t
+        S[LASTFAST] = t
 
     # down: entered without margins, left only beyond the hysteresis (and 15 deg of axis); also
     # slumped (trunk and head low) within the impact window of a tilted impact
@@ -318,15 +360,19 @@ def decide(S, P, hh, hc, vs, vh, axis, speed, armed, t):
             S[DOWN] = 1.0
             S[DOWNSINCE] = t
             S[SLUMPED] = 0.0
-        elif _slumped(P, hh, hc, 0.0) and t - S[LASTTILT] <= P[P_WINDOW]:
+        elif _slumped(P, hh, hc, 0.0, 1) and t - S[LASTTILT] <= P[P_WINDOW]:
             S[DOWN] = 1.0
             S[DOWNSINCE] = t
             S[SLUMPED] = 1.0
+        elif _slumped(P, hh, hc, 0.0, 2) and t - S[LASTBACK] <= P[P_WINDOW]:
+            S[DOWN] = 1.0
+            S[DOWNSINCE] = t
+            S[SLUMPED] = 2.0
     else:
-        if S[SLUMPED] == 1.0 and _down(P, hh, hc, axis, 0.0, 0.0):
+        if S[SLUMPED] > 0.0 and _down(P, hh, hc, axis, 0.0, 0.0):
             S[SLUMPED] = 0.0        # lying now: from here on the lying rule's margins decide when it is up again
         if not (_down(P, hh, hc, axis, P[P_HYST], 15.0)
-                or (S[SLUMPED] == 1.0 and _slumped(P, hh, hc, P[P_HYST]))):
+                or (S[SLUMPED] > 0.0 and _slumped(P, hh, hc, P[P_HYST], int(S[SLUMPED])))):
             S[DOWN] = 0.0
             S[DOWNSINCE] = np.inf
             S[CONFIRMED] = 0.0
@@ -348,7 +394,7 @@ def decide_run(S, P, sig, armed, fps, state):
     """`decide` over precomputed signals (T, N_SIGNALS) and armed flags at times i / fps (what fitting uses)."""
     for i in range(sig.shape[0]):
         state[i] = decide(S, P, sig[i, SIG_HEAD], sig[i, SIG_TORSO], sig[i, SIG_VSPEED], sig[i, SIG_HVSPEED],
-                          sig[i, SIG_AXIS], sig[i, SIG_SPEED], armed[i], i / fps)
+                          sig[i, SIG_AXIS], sig[i, SIG_SPEED], sig[i, SIG_BACK], armed[i], i / fps)
 
 
 @njit(cache=True, nogil=True)

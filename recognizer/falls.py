@@ -39,7 +39,15 @@ step and no camera pose:
   ``impact_window_s`` of a *tilted impact* (head coming down faster than
   ``tilt_impact_speed_mps`` and trunk faster than ``tilt_trunk_speed_mps``
   while the body axis is over ``tilt_impact_deg``: sitting down keeps the
-  trunk upright, bending or kneeling lowers it slowly). It is left only
+  trunk upright, bending or kneeling lowers it slowly); or *slumped back*:
+  trunk centre under ``back_trunk_m`` and head under ``back_head_m``, entered
+  only within ``impact_window_s`` of a *backward impact* (head coming down
+  faster than ``tilt_impact_speed_mps`` and trunk faster than
+  ``back_trunk_speed_mps`` while the body leans back by more than
+  ``back_impact_deg``: a fall onto a seat or against furniture; bending and
+  kneeling lean forward, and lying down on a couch leans back with the trunk
+  already at rest on the seat). The backward lean is the body axis's angle
+  in the sagittal plane, forward being up x (left hip -> right hip). It is left only
   beyond the margins (``hysteresis_m`` on every height, 15 degrees on the
   axis). *Impact*: the
   trunk's vertical speed under ``-impact_speed_mps`` or the head's under
@@ -100,6 +108,10 @@ _RANGES: dict[str, tuple[float, float, bool]] = {
     "tilt_impact_deg": (15.0, 180.0, False),
     "tilt_impact_speed_mps": (0.0, 10.0, True),
     "tilt_trunk_speed_mps": (0.0, 10.0, True),
+    "back_impact_deg": (0.0, 180.0, False),
+    "back_trunk_speed_mps": (0.0, 10.0, True),
+    "back_trunk_m": (0.0, 1.5, False),
+    "back_head_m": (0.0, 2.0, False),
 }
 
 
@@ -107,21 +119,27 @@ _RANGES: dict[str, tuple[float, float, bool]] = {
 class FallParams:
     """The detector's thresholds (see the module docstring for what each does).
 
-    The decision thresholds were fitted on simulated TRAINING people
-    (SIM_VERSION 2) in two stages of ``python -m harsim.studies.fall_fit``: the
-    lying rule (down_height_m .. head_impact_speed_mps) on 120 fall streams
-    and 1.5 h of fall-free streams with look-alikes (`harsim.studies.fall_fit.GRID_STAGE1`),
-    then the slumped rule (slump_trunk_m .. tilt_trunk_speed_mps, and
-    confirm_s again) by ``python -m harsim.studies.fall_fit --json out/fall-fit.json
-    --workers 2`` on those 120 plus 400 balanced 60 s fall episodes and 3 h
-    of fall-free streams (`harsim.studies.fall_fit.GRID`; no candidate reached the
-    0.99 training recall, so the fallback rule chose: 9 misses of 520, no
-    false alarm). On VALIDATION people (200 balanced episodes as
-    ``harsim stream-eval`` draws them, 200 random-type streams, 2 h
-    fall-free) they give recall 0.980 / 0.990 (the lying rule alone: 0.970 /
-    0.985), delay median 1.13 s / p90 1.55 s, 0 false alarms, and 0 alarms
-    on the real CAD-60 recordings. hysteresis_m, impact_window_s and the
-    estimation settings (smooth_s .. calibration_frames) were set by hand.
+    The decision thresholds were fitted on simulated TRAINING people in
+    three stages of ``python -m harsim.studies.fall_fit``: the lying rule
+    (down_height_m .. head_impact_speed_mps; SIM_VERSION 2) on 120 fall
+    streams and 1.5 h of fall-free streams with look-alikes
+    (`harsim.studies.fall_fit.GRID_STAGE1`); the slumped rule (slump_trunk_m ..
+    tilt_trunk_speed_mps, and confirm_s again; SIM_VERSION 2) on those 120
+    plus 400 balanced 60 s fall episodes and 3 h of fall-free streams
+    (`harsim.studies.fall_fit.GRID_STAGE2`: 9 misses of 520, no false alarm);
+    then the backward rule (back_impact_deg .. back_head_m; SIM_VERSION 3) by
+    ``python -m harsim.studies.fall_fit --json out/fall-fit.json --workers 2``
+    on the same streams (`harsim.studies.fall_fit.GRID`; no candidate reached
+    the 0.99 training recall, so the fallback rule chose: 6 misses of 520
+    instead of 13, no false alarm). On VALIDATION people (200 random-type
+    streams, 2 h fall-free; 200 balanced episodes as ``harsim stream-eval``
+    draws them) they give recall 0.990 / 0.995 (without the backward rule:
+    0.985), delay median 1.07 s / p90 1.50 s, 0 false alarms, and 0 alarms on
+    the real CAD-60 recordings; on 400 more validation episodes (seeds from
+    1,500,000) and 3 h fall-free, 0.985 against 0.943 without it (backward
+    falls 0.988 against 0.80), no false alarm. hysteresis_m, impact_window_s
+    and the estimation settings (smooth_s .. calibration_frames) were set by
+    hand.
     """
 
     down_height_m: float = 0.30
@@ -145,6 +163,10 @@ class FallParams:
     tilt_impact_deg: float = 55.0
     tilt_impact_speed_mps: float = 1.5
     tilt_trunk_speed_mps: float = 1.3
+    back_impact_deg: float = 30.0
+    back_trunk_speed_mps: float = 0.3
+    back_trunk_m: float = 0.85
+    back_head_m: float = 1.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -215,7 +237,8 @@ class FallTrack:
     (T,) m above the estimated floor (torso = trunk centre); vertical_speed :
     (T,) m/s of the trunk (+ up); axis_deg : (T,) body axis angle from up;
     speed : (T,) trunk speed (m/s); floor : (T,) floor level along the estimated up (sensor frame);
-    head_vertical_speed : (T,) m/s of the head (+ up).
+    head_vertical_speed : (T,) m/s of the head (+ up); back_lean_deg : (T,) lean of the body axis in
+    the sagittal plane (deg, + backward, - forward), None when not recorded.
     """
 
     state: np.ndarray
@@ -228,6 +251,7 @@ class FallTrack:
     floor: np.ndarray
     fps: float
     head_vertical_speed: np.ndarray
+    back_lean_deg: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.state)
@@ -293,12 +317,12 @@ class FallDetector:
 
     @property
     def signals(self) -> dict[str, float]:
-        """The last frame's signals (heights, speeds, axis angle, floor)."""
+        """The last frame's signals (heights, speeds, axis angle, floor, backward lean)."""
         s = self._sig[0]
         return {"head_height": float(s[_k.SIG_HEAD]), "torso_height": float(s[_k.SIG_TORSO]),
                 "vertical_speed": float(s[_k.SIG_VSPEED]), "axis_deg": float(s[_k.SIG_AXIS]),
                 "speed": float(s[_k.SIG_SPEED]), "floor": float(s[_k.SIG_FLOOR]),
-                "head_vertical_speed": float(s[_k.SIG_HVSPEED])}
+                "head_vertical_speed": float(s[_k.SIG_HVSPEED]), "back_lean_deg": float(s[_k.SIG_BACK])}
 
     def push(self, frame: np.ndarray, confidence: np.ndarray, t: float) -> int:
         """One frame: (15, 3) positions (m), (15,) confidence, time ``t`` (s, non-decreasing) -> 0 / 1 / 2."""
@@ -338,7 +362,7 @@ class FallDetector:
             self.state = int(state[-1])
         return FallTrack(state, armed, sig[:, _k.SIG_HEAD], sig[:, _k.SIG_TORSO], sig[:, _k.SIG_VSPEED],
                          sig[:, _k.SIG_AXIS], sig[:, _k.SIG_SPEED], sig[:, _k.SIG_FLOOR], fps,
-                         sig[:, _k.SIG_HVSPEED])
+                         sig[:, _k.SIG_HVSPEED], sig[:, _k.SIG_BACK])
 
 
 def _checked_stream(positions, confidence, fps, where: str) -> tuple[np.ndarray, np.ndarray, float]:

@@ -485,8 +485,8 @@ def test_a_fast_backward_fall_into_a_half_reclined_pose_is_confirmed_by_the_slum
     assert (tr.state[:onset] == 0).all()
     on = np.flatnonzero(tr.state == 2)
     assert len(on) and 0 <= (on[0] - onset) / FPS <= 2.0
-    # the rule switched off: the same stream raises nothing
-    assert (FallDetector(p.replace(slump_trunk_m=0.0)).run(pos, conf, FPS).state == 0).all()
+    # the rule switched off, and the backward rule (which this fall also meets): the same stream raises nothing
+    assert (FallDetector(p.replace(slump_trunk_m=0.0, back_impact_deg=180.0)).run(pos, conf, FPS).state == 0).all()
 
 
 def test_sitting_down_into_the_same_pose_slowly_is_not_a_fall():
@@ -495,5 +495,69 @@ def test_sitting_down_into_the_same_pose_slowly_is_not_a_fall():
     world = np.concatenate([hold(STAND, 5), move(STAND, SIT, 1.2), move(SIT, end, 2.0), hold(end, 8),
                             move(end, STAND, 2.0), hold(STAND, 2)])
     pos, conf = observe(world, seed=12)
+    tr = FallDetector().run(pos, conf, FPS)
+    assert (tr.state == 0).all()
+
+
+def test_the_backward_lean_is_signed_forward_and_back():
+    """The sagittal lean signal: about 0 standing, negative bending forward, positive reclining back."""
+    bent = _upper_body_tilt(STAND, math.radians(70))
+    back = _upper_body_tilt(STAND, math.radians(-50))
+    world = np.concatenate([hold(STAND, 3), hold(bent, 2), hold(STAND, 2), hold(back, 2)])
+    pos, conf = observe(world, seed=13, pitch_deg=15.0, cam_height=1.4)
+    tr = FallDetector().run(pos, conf, FPS)
+    lean = tr.back_lean_deg
+    assert lean is not None and lean.shape == (len(pos),)
+    assert abs(np.median(lean[60:90])) < 5
+    assert abs(np.median(lean[int(4.5 * FPS):int(5 * FPS)]) + 70) < 5
+    assert abs(np.median(lean[-20:]) - 50) < 5
+    # FallDetector.signals reports it too, the same number as run's last frame
+    det = FallDetector()
+    for i in range(len(pos)):
+        det.push(pos[i], conf[i], i / FPS)
+    assert det.signals["back_lean_deg"] == lean[-1]
+
+
+def _on_seat(hip_height: float, lean_deg: float) -> np.ndarray:
+    """Sitting with the hips ``hip_height`` above the floor (the feet on it), the upper body leaning back
+    ``lean_deg`` (forward when negative)."""
+    p = SIT.copy()
+    feet = [JOINTS.index("L_FOOT"), JOINTS.index("R_FOOT")]
+    rest = [k for k in range(len(JOINTS)) if k not in feet]
+    p[rest, 2] += hip_height - SIT[JOINTS.index("L_HIP"), 2]
+    return _upper_body_tilt(p, math.radians(-lean_deg))
+
+
+def test_a_fast_fall_back_onto_a_seat_is_confirmed_by_the_backward_rule():
+    """Falling backward onto a seat: the trunk stays over the slumped height, the body leans back."""
+    end = _on_seat(0.72, 70.0)
+    world = np.concatenate([hold(STAND, 5), _accelerating(STAND, end, 0.45), hold(end, 6)])
+    pos, conf = observe(world, seed=14)
+    p = FallParams()
+    tr = FallDetector(p).run(pos, conf, FPS)
+    onset = int(5 * FPS)
+    tail = slice(-60, None)
+    # neither the lying nor the slumped rule holds: the trunk is over slump_trunk_m ...
+    assert np.median(tr.torso_height[tail]) > p.slump_trunk_m
+    # ... but under the backward rule's heights, leaning back
+    assert np.median(tr.torso_height[tail]) < p.back_trunk_m
+    assert np.median(tr.head_height[tail]) < p.back_head_m
+    assert np.median(tr.back_lean_deg[tail]) > p.back_impact_deg
+    assert (tr.state[:onset] == 0).all()
+    on = np.flatnonzero(tr.state == 2)
+    assert len(on) and 0 <= (on[0] - onset) / FPS <= 2.0
+    # the rule switched off (no lean is over 180 degrees): the same stream raises nothing
+    assert (FallDetector(p.replace(back_impact_deg=180.0)).run(pos, conf, FPS).state == 0).all()
+
+
+@pytest.mark.parametrize("lean", [70.0, -70.0])
+def test_sitting_down_then_leaning_back_or_forward_is_not_a_fall(lean):
+    """Sitting down on the same seat, then leaning back against it (or bending forward): the trunk is at
+    rest on the seat when the body leans, so there is no backward impact."""
+    end = _on_seat(0.72, lean)
+    seat = _on_seat(0.72, 0.0)
+    world = np.concatenate([hold(STAND, 5), move(STAND, seat, 0.8), move(seat, end, 0.8), hold(end, 6),
+                            move(end, STAND, 1.5), hold(STAND, 2)])
+    pos, conf = observe(world, seed=15)
     tr = FallDetector().run(pos, conf, FPS)
     assert (tr.state == 0).all()

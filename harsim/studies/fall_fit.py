@@ -43,9 +43,10 @@ highest recall, then the longest ``confirm_s`` (the strongest "stays down"),
 then the fewest suspected-state events of the loosened copy on the fall-free
 streams, then the smallest delays. When none is feasible: the fewest misses
 + 10 x false alarms, then the fewest alarms of the loosened copy
-(``fallback`` in the report). ``GRID`` is the second stage (the slumped
-rule) over the first stage's lying-rule thresholds (``GRID_STAGE1``, now
-`FallParams`' defaults). Only
+(``fallback`` in the report). ``GRID`` is the third stage (the backward
+rule) over the second stage's slumped-rule thresholds (``GRID_STAGE2``) and
+the first stage's lying-rule thresholds (``GRID_STAGE1``), both now
+`FallParams`' defaults. Only
 training seeds are fitted on; validation seeds are only scored, and the test
 split is never touched (`harsim.envs.seeds.check_split`).
 """
@@ -80,7 +81,8 @@ from harsim.envs.seeds import check_split, split_seeds
 _FIELDS = [f.name for f in dataclasses.fields(FallParams)]
 
 __all__ = ["Stream", "fall_streams", "fall_episodes", "fall_free_streams", "fall_free_transitions", "score", "fit",
-           "loosen", "tighten", "look_alikes", "GRID", "GRID_STAGE1", "DECISION_FIELDS", "main", "LOOK_ALIKE_WEIGHT",
+           "loosen", "tighten", "look_alikes", "GRID", "GRID_STAGE1", "GRID_STAGE2", "DECISION_FIELDS", "main",
+           "LOOK_ALIKE_WEIGHT",
            "EPISODE_OFFSET", "FALL_FREE_OFFSET", "FALLBACK_LOOK_ALIKES"]
 
 FALLING = "falling"
@@ -106,15 +108,25 @@ GRID_STAGE1: dict[str, tuple[float, ...]] = {
     "still_speed_mps": (0.7, 1.2),
 }
 
-#: The second stage, the default: the slumped rule (falls that end half reclined on the floor or against
-#: furniture: trunk and head low after a tilted impact) on top of the first stage's lying rule.
-GRID: dict[str, tuple[float, ...]] = {
+#: The second stage: the slumped rule (falls that end half reclined on the floor or against furniture: trunk
+#: and head low after a tilted impact) on top of the first stage's lying rule (its winner is `FallParams`'
+#: defaults now).
+GRID_STAGE2: dict[str, tuple[float, ...]] = {
     "slump_trunk_m": (0.45, 0.6, 0.8),
     "slump_head_m": (1.0, 1.2),
     "tilt_impact_deg": (45.0, 50.0, 55.0),
     "tilt_impact_speed_mps": (1.5, 1.8),
     "tilt_trunk_speed_mps": (0.9, 1.1, 1.3),
     "confirm_s": (0.3, 1.0),
+}
+
+#: The third stage, the default (SIM_VERSION 3): the backward rule (falls onto a seat or against furniture,
+#: leaning back as head and trunk come down) on top of the first two stages' winners.
+GRID: dict[str, tuple[float, ...]] = {
+    "back_impact_deg": (30.0, 40.0, 50.0),
+    "back_trunk_speed_mps": (0.3, 0.4, 0.6),
+    "back_trunk_m": (0.65, 0.75, 0.85),
+    "back_head_m": (1.0, 1.1, 1.2),
 }
 
 #: Balanced benchmark-style training episodes (`harsim.studies.stream_eval.episode_plans`) start this far into
@@ -127,7 +139,8 @@ EPISODE_OFFSET = 300_000
 DECISION_FIELDS = ("down_height_m", "hysteresis_m", "head_down_m", "lying_axis_deg", "impact_speed_mps",
                    "impact_window_s", "confirm_s", "long_lie_s", "still_speed_mps", "head_floor_m",
                    "head_impact_speed_mps", "slump_trunk_m", "slump_head_m", "tilt_impact_deg",
-                   "tilt_impact_speed_mps", "tilt_trunk_speed_mps")
+                   "tilt_impact_speed_mps", "tilt_trunk_speed_mps", "back_impact_deg", "back_trunk_speed_mps",
+                   "back_trunk_m", "back_head_m")
 
 
 _ESTIMATION_INDEX = frozenset(i for i, f in enumerate(_FIELDS) if f not in DECISION_FIELDS)
@@ -319,7 +332,11 @@ def loosen(p: FallParams) -> FallParams:
                      slump_head_m=min(p.slump_head_m + 0.05, 2.0) if p.slump_trunk_m > 0 else p.slump_head_m,
                      tilt_impact_deg=max(p.tilt_impact_deg - 10.0, 15.0),
                      tilt_impact_speed_mps=p.tilt_impact_speed_mps * 0.8,
-                     tilt_trunk_speed_mps=p.tilt_trunk_speed_mps * 0.8)
+                     tilt_trunk_speed_mps=p.tilt_trunk_speed_mps * 0.8,
+                     back_impact_deg=max(p.back_impact_deg - 10.0, 0.0),
+                     back_trunk_speed_mps=p.back_trunk_speed_mps * 0.8,
+                     back_trunk_m=min(p.back_trunk_m + 0.05, 1.5),
+                     back_head_m=min(p.back_head_m + 0.05, 2.0))
 
 
 def tighten(p: FallParams) -> FallParams:
@@ -337,7 +354,11 @@ def tighten(p: FallParams) -> FallParams:
                      slump_head_m=max(p.slump_head_m - 0.05, 0.0),
                      tilt_impact_deg=min(p.tilt_impact_deg + 10.0, 180.0),
                      tilt_impact_speed_mps=p.tilt_impact_speed_mps * 1.25,
-                     tilt_trunk_speed_mps=p.tilt_trunk_speed_mps * 1.25)
+                     tilt_trunk_speed_mps=p.tilt_trunk_speed_mps * 1.25,
+                     back_impact_deg=min(p.back_impact_deg + 10.0, 180.0),
+                     back_trunk_speed_mps=p.back_trunk_speed_mps * 1.25,
+                     back_trunk_m=max(p.back_trunk_m - 0.05, 0.0),
+                     back_head_m=max(p.back_head_m - 0.05, 0.0))
 
 
 def fit(falls: SequenceABC[Stream], free: SequenceABC[Stream], *, base: FallParams | None = None,
