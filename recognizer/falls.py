@@ -134,7 +134,7 @@ class FallParams:
     instead of 13, no false alarm). On VALIDATION people (200 random-type
     streams, 2 h fall-free; 200 balanced episodes as ``harsim stream-eval``
     draws them) they give recall 0.990 / 0.995 (without the backward rule:
-    0.985), delay median 1.07 s / p90 1.50 s, 0 false alarms, and 0 alarms on
+    0.985 / 0.980), delay median 1.07 s / p90 1.50 s, 0 false alarms, and 0 alarms on
     the real CAD-60 recordings; on 400 more validation episodes (seeds from
     1,500,000) and 3 h fall-free, 0.985 against 0.943 without it (backward
     falls 0.988 against 0.80), no false alarm. hysteresis_m, impact_window_s

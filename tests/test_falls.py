@@ -468,14 +468,17 @@ def _accelerating(a: np.ndarray, b: np.ndarray, seconds: float) -> np.ndarray:
     return a[None] * (1 - u) + b[None] * u
 
 
-def test_a_fast_backward_fall_into_a_half_reclined_pose_is_confirmed_by_the_slumped_rule():
-    end = _reclined()
-    world = np.concatenate([hold(STAND, 5), _accelerating(STAND, end, 0.4), hold(end, 6)])
-    pos, conf = observe(world, seed=11)
+def _fast_fall_to(end: np.ndarray, seconds: float, seed: int):
+    """Standing 5 s, an accelerating fall into ``end`` in ``seconds``, 6 s there: (positions, confidence, the
+    default params, their track, the onset frame, the last 2 s)."""
+    world = np.concatenate([hold(STAND, 5), _accelerating(STAND, end, seconds), hold(end, 6)])
+    pos, conf = observe(world, seed=seed)
     p = FallParams()
-    tr = FallDetector(p).run(pos, conf, FPS)
-    onset = int(5 * FPS)
-    tail = slice(-60, None)
+    return pos, conf, p, FallDetector(p).run(pos, conf, FPS), int(5 * FPS), slice(-60, None)
+
+
+def test_a_fast_backward_fall_into_a_half_reclined_pose_is_confirmed_by_the_slumped_rule():
+    pos, conf, p, tr, onset, tail = _fast_fall_to(_reclined(), 0.4, seed=11)
     # neither lying rule holds: the trunk is above down_height_m and the head far above head_floor_m ...
     assert np.median(tr.torso_height[tail]) > p.down_height_m + p.hysteresis_m
     assert np.median(tr.head_height[tail]) > p.head_down_m + p.hysteresis_m
@@ -530,13 +533,7 @@ def _on_seat(hip_height: float, lean_deg: float) -> np.ndarray:
 
 def test_a_fast_fall_back_onto_a_seat_is_confirmed_by_the_backward_rule():
     """Falling backward onto a seat: the trunk stays over the slumped height, the body leans back."""
-    end = _on_seat(0.72, 70.0)
-    world = np.concatenate([hold(STAND, 5), _accelerating(STAND, end, 0.45), hold(end, 6)])
-    pos, conf = observe(world, seed=14)
-    p = FallParams()
-    tr = FallDetector(p).run(pos, conf, FPS)
-    onset = int(5 * FPS)
-    tail = slice(-60, None)
+    pos, conf, p, tr, onset, tail = _fast_fall_to(_on_seat(0.72, 70.0), 0.45, seed=14)
     # neither the lying nor the slumped rule holds: the trunk is over slump_trunk_m ...
     assert np.median(tr.torso_height[tail]) > p.slump_trunk_m
     # ... but under the backward rule's heights, leaning back
