@@ -241,25 +241,37 @@ def _quat_mat(w, x, y, z):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _fall_now(step, cause, by, v, c, ref, hold, ist):  # pragma: no cover - compiled
-    """`_Simulation._fall_now`: the onset; the servos hold the reference at ``step`` with ``fall_gain``."""
+def _copy(dst, src):  # pragma: no cover - compiled
+    """``dst[:] = src`` for two 1-D arrays of one length, as a loop: an array assignment compiles numba's
+    shape-mismatch message (string formatting), about 5 of the kernel's 11-13 s of first-run compiling."""
+    for j in range(dst.shape[0]):
+        dst[j] = src[j]
+
+
+@njit(cache=True)
+def _fall_now(step, cause, by, hold, hinge_ref, gainprm, biasprm, kp0, kv0, g, ist):  # pragma: no cover
+    """`_Simulation._fall_now`: the onset; the servos hold the reference at ``step`` with ``fall_gain`` ``g``.
+
+    Takes arrays, not the `Views` / `Control` / `Reference` tuples: each compiled function that takes
+    those costs about a second more of first-run compiling."""
     ist[S_FALLEN] = 1
     ist[S_ONSET] = step
     ist[S_CAUSE] = cause
     ist[S_BY] = by
-    hold[:] = ref.hinge[step]
-    g = c.consts[1]
-    for j in range(c.kp0.shape[0]):
-        v.gainprm[j, 0] = c.kp0[j] * g
-        v.biasprm[j, 1] = -c.kp0[j] * g
-        v.biasprm[j, 2] = -c.kv0[j] * g
+    _copy(hold, hinge_ref[step])
+    for j in range(kp0.shape[0]):
+        gainprm[j, 0] = kp0[j] * g
+        biasprm[j, 1] = -kp0[j] * g
+        biasprm[j, 2] = -kv0[j] * g
 
 
-@njit(cache=True)
+# The helpers that take the tuples are inlined into `run` (numba IR inlining): the tuples' types are then
+# compiled into one function instead of five, about 2 s less of first-run compiling; the arithmetic is the same.
+@njit(cache=True, inline="always")
 def _controls(i, v, c, ref, hold, ctrl, noise, fallen):  # pragma: no cover - compiled
     """`_Simulation._set_joint_controls`."""
     if fallen:
-        ctrl[:] = hold
+        _copy(ctrl, hold)
     else:
         for j in range(ctrl.shape[0]):
             ctrl[j] = c.ff_vel[j] * ref.hinge_vel[i, j]
@@ -267,14 +279,14 @@ def _controls(i, v, c, ref, hold, ctrl, noise, fallen):  # pragma: no cover - co
         if c.flags[1]:
             for k in range(c.upper.shape[0]):
                 ctrl[c.upper[k]] += v.qfrc_bias[c.comp_dofs[k]] / c.comp_kp[k]
-    v.ctrl[:] = ctrl
+    _copy(v.ctrl, ctrl)
     v.qfrc_applied[:] = 0.0
     if c.flags[3]:
         for j in range(c.act_dadr.shape[0]):
             v.qfrc_applied[c.act_dadr[j]] = noise[j]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _harness(i, subquat, v, c, ref, err, fst, ist):  # pragma: no cover - compiled
     """`_Simulation._apply_harness` (the caller checks assisted and not fallen)."""
     qpos, qvel = v.qpos, v.qvel
@@ -312,7 +324,7 @@ def _harness(i, subquat, v, c, ref, err, fst, ist):  # pragma: no cover - compil
     ist[S_F_COUNT] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _pushed_recently(c, step, window_steps):  # pragma: no cover - compiled
     """`_PushSchedule.recent`."""
     for k in range(c.push_steps.shape[0]):
@@ -321,7 +333,7 @@ def _pushed_recently(c, step, window_steps):  # pragma: no cover - compiled
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _detect(i, v, c, ref, com_prev, hold, fst, ist):  # pragma: no cover - compiled
     """`_Simulation._detect_loss_of_support`, after step ``i``."""
     g, xcom_tol, pos_tol, drop_tol, cos_tilt = c.detector[0], c.detector[1], c.detector[2], c.detector[3], \
@@ -340,7 +352,7 @@ def _detect(i, v, c, ref, com_prev, hold, fst, ist):  # pragma: no cover - compi
             fst[F_XCOM_PEAK] = xcom_err
             fst[F_XCOM_X] = ex0
             fst[F_XCOM_Y] = ex1
-    com_prev[:] = com
+    _copy(com_prev, com)
     if not fallen and c.flags[2]:
         qpos = v.qpos
         e0 = ref.pos[i + 1, 0] - qpos[0]
@@ -352,7 +364,8 @@ def _detect(i, v, c, ref, com_prev, hold, fst, ist):  # pragma: no cover - compi
         tilt_cos = u0 * r[0] + u1 * r[1] + u2 * r[2]
         if xcom_err > xcom_tol or math.hypot(e0, e1) > pos_tol or e2 > drop_tol or tilt_cos < cos_tilt:
             recent = _pushed_recently(c, i + 1, 0.5 / dt)
-            _fall_now(i + 1, CAUSE_PUSH if recent else CAUSE_LOST_BALANCE, BY_DETECTOR, v, c, ref, hold, ist)
+            _fall_now(i + 1, CAUSE_PUSH if recent else CAUSE_LOST_BALANCE, BY_DETECTOR, hold, ref.hinge, v.gainprm,
+                      v.biasprm, c.kp0, c.kv0, c.consts[1], ist)
 
 
 @njit(cache=True)
@@ -395,18 +408,20 @@ def run(mj_step, subquat, m_ptr, d_ptr, v, c, ref, out, torso_z, com_prev, ist, 
         if rest_steps >= 0 and fallen and ist[S_STILL] >= rest_steps and i % n_sub == 0:   # _at_rest
             kf = i // n_sub
             for r in range(kf, out.shape[0]):
-                out[r] = v.qpos
+                _copy(out[r], v.qpos)
                 torso_z[r] = v.site_xpos[p_torso, 2]
             ist[S_REST_FROM] = kf
             break
         if not fallen and release_step >= 0 and i >= release_step:                          # _release_if_due
             if released_by_push:
-                _fall_now(release_step, CAUSE_PUSH, BY_RELEASE, v, c, ref, hold, ist)
+                _fall_now(release_step, CAUSE_PUSH, BY_RELEASE, hold, ref.hinge, v.gainprm, v.biasprm, c.kp0, c.kv0,
+                          c.consts[1], ist)
             else:
-                _fall_now(release_step, CAUSE_COLLAPSE, BY_LOSE_SUPPORT, v, c, ref, hold, ist)
+                _fall_now(release_step, CAUSE_COLLAPSE, BY_LOSE_SUPPORT, hold, ref.hinge, v.gainprm, v.biasprm, c.kp0,
+                          c.kv0, c.consts[1], ist)
             fallen = True
         if c.flags[3] and i % n_sub == 0:                                                      # _draw_noise
-            noise[:] = c.noise[i // n_sub]
+            _copy(noise, c.noise[i // n_sub])
         _controls(i, v, c, ref, hold, ctrl, noise, fallen)
         v.xfrc_applied[:] = 0.0                                                                # _apply_harness
         if c.flags[0] and not fallen:
@@ -433,7 +448,7 @@ def run(mj_step, subquat, m_ptr, d_ptr, v, c, ref, out, torso_z, com_prev, ist, 
             if v.badqacc[0]:
                 ist[S_ERROR], ist[S_ERROR_FRAME] = ERR_BADQACC, kf
                 return
-            out[kf] = v.qpos
+            _copy(out[kf], v.qpos)
             torso_z[kf] = v.site_xpos[p_torso, 2]
         if rest_steps >= 0 and ist[S_FALLEN] == 1:                                             # _count_still
             if v.site_xpos[p_torso, 2] < floor_z and _max_abs(v.qvel) < 0.05:
