@@ -77,7 +77,7 @@ FP = 25              # a point of the floor (3): the feet's running mean, steps 
 VH = 28              # smoothed vertical speed of the head (m/s)
 HHS = 29             # head height of the previous frame (nan: none)
 LASTTILT = 30        # time of the last tilted impact (fast head descent with the body tilted)
-SLUMPED = 31         # 1.0 while the current down episode holds by the slumped rule
+SLUMPED = 31         # 1.0 / 2.0 while the current down episode holds by the slumped / slumped-back rule
 LX = 32              # smoothed hip line, left hip -> right hip (3)
 LASTBACK = 35        # time of the last backward impact (fast descent of head and trunk, leaning back)
 SIZE = 36
@@ -354,7 +354,8 @@ def decide(S, P, hh, hc, vs, vh, axis, speed, back, armed, t):
         S[LASTFAST] = t
 
     # down: entered without margins, left only beyond the hysteresis (and 15 deg of axis); also
-    # slumped (trunk and head low) within the impact window of a tilted impact
+    # slumped (trunk and head low) within the impact window of a tilted impact, or slumped back (its own
+    # heights) within that of a backward impact
     if S[DOWN] == 0.0:
         if _down(P, hh, hc, axis, 0.0, 0.0):
             S[DOWN] = 1.0
