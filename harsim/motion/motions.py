@@ -40,7 +40,7 @@ import numpy as np
 
 from harsim.motion.clips import ROOT_CHANNELS, Clip, Variation, furniture_anchor, get_clip
 from harsim.motion.trajectory import Motion
-from harsim.world.body import Body, BodyShape, GeomPoses, shared_body
+from harsim.world.body import Body, BodyShape, GeomPoses, KinematicTree, shared_body
 
 __all__ = ["play"]
 
@@ -178,8 +178,8 @@ class _Geometry:
         self.thigh = [name.index(n) for n in _THIGH_GEOMS]
         self.foot_site = [body.site_ids[13], body.site_ids[14]]   # L_FOOT, R_FOOT (ankles)
 
-        self.body = body
         self.poses = GeomPoses(m, self.ids)
+        self._ankles = KinematicTree(m, body.site_ids[13:15])   # the legs' bodies only: the same bits, less work
         self._foot_poses: list[GeomPoses] = []    # built by `foot_lowest` when first needed
 
     def run(self, qpos: np.ndarray, ankles: bool = True):
@@ -187,7 +187,7 @@ class _Geometry:
         (`harsim.world.body.GeomPoses`, equal to MuJoCo's ``geom_xpos`` / ``geom_xmat``)."""
         q = np.ascontiguousarray(qpos, dtype=np.float64)
         xpos, xmat = self.poses(q)
-        ank = self.body.joints_batch(q)[:, 13:15] if ankles else None   # L_FOOT, R_FOOT (ankles)
+        ank = self._ankles.sites(q) if ankles else None   # L_FOOT, R_FOOT (ankles)
         return xpos, xmat, ank
 
     def lowest(self, xpos: np.ndarray, xmat: np.ndarray, only=None) -> np.ndarray:
