@@ -6,9 +6,11 @@ import json
 import math
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
+from harsim.motion import _physics_kernels as pk
 from harsim.motion import perturb as P
 from harsim.datasets import variation as V
 from harsim.world.body import FACTORS, Body, BodyShape
@@ -343,3 +345,28 @@ def test_reshape_to_the_drawn_body(body):
                        atol=1e-9)
     with pytest.raises(ValueError, match="body is for"):
         P.apply(mo, p, body=body)
+
+
+def test_the_feet_kinematics_from_compiled_code_equal_the_python_loop(body, monkeypatch):
+    """`_feet` calls MuJoCo's mj_kinematics from a numba loop where the C library is bound; the Python
+    loop over `mujoco.mj_kinematics` is its reference: the same ankles and soles, bit for bit."""
+    if pk.binding() is None:
+        pytest.skip("MuJoCo's C library is not bound here (the Python loop runs)")
+    rng = np.random.default_rng(3)
+    q = np.tile(body.qpos0, (90, 1))
+    q[:, :3] += rng.normal(0.0, 0.3, (90, 3))
+    quat = rng.normal(size=(90, 4))
+    q[:, 3:7] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    lo, hi = body.joint_ranges[:, 0], body.joint_ranges[:, 1]
+    q[:, body.joint_qpos_adr] = lo + (hi - lo) * rng.random((90, len(lo)))
+    kernel = P._feet(body, q)
+    monkeypatch.setattr(pk, "binding", lambda: None)
+    loop = P._feet(body, q)
+    for a, b in zip(kernel, loop):
+        assert a.shape == b.shape and np.array_equal(a, b)
+    assert kernel[0].shape == (90, 2, 3) and kernel[1].shape == (90, 2)
+    # the ankles are MuJoCo's site positions for each row
+    body.data.qpos[:] = q[17]
+    mujoco.mj_kinematics(body.model, body.data)
+    assert np.array_equal(kernel[0][17], body.data.site_xpos[[body.model.site("l_foot").id,
+                                                               body.model.site("r_foot").id]])

@@ -108,6 +108,7 @@ class Binding(NamedTuple):
     off_badqacc: int
     off_arena: int
     contact_size: int
+    mj_kinematics: object      # `kinematics_rows`: forward kinematics only, no layout offsets needed
 
 
 _BINDING: list = []
@@ -183,17 +184,18 @@ def _make_binding() -> Binding | None:
         return None
     try:
         lib = ctypes.CDLL(path)
-        step, subquat = lib.mj_step, lib.mju_subQuat
+        step, subquat, kin = lib.mj_step, lib.mju_subQuat, lib.mj_kinematics
     except (OSError, AttributeError):
         return None
     step.argtypes, step.restype = [ctypes.c_void_p, ctypes.c_void_p], None
+    kin.argtypes, kin.restype = [ctypes.c_void_p, ctypes.c_void_p], None
     subquat.argtypes, subquat.restype = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p], None
     probe_m = mujoco.MjModel.from_xml_string("<mujoco/>")
     off_ncon, off_badqacc, off_arena = _offsets(mujoco.MjData(probe_m))
     size = _contact_size()
     if size % 8:                            # pragma: no cover - dist could not be read as a float64 stride
         return None
-    b = Binding(step, subquat, off_ncon, off_badqacc, off_arena, size)
+    b = Binding(step, subquat, off_ncon, off_badqacc, off_arena, size, kin)
     try:
         return b if _probe(b) else None
     except Exception:                       # pragma: no cover - a layout we do not know
@@ -455,3 +457,25 @@ def run(mj_step, subquat, m_ptr, d_ptr, v, c, ref, out, torso_z, com_prev, ist, 
                 ist[S_STILL] += 1
             else:
                 ist[S_STILL] = 0
+
+
+@njit(cache=True)
+def kinematics_rows(mj_kinematics, m_ptr, d_ptr, qpos, q, geom_xpos, geom_xmat, site_xpos, gids, sids, gpos, gmat,
+                    spos):  # pragma: no cover - compiled
+    """MuJoCo's own ``mj_kinematics`` for every row of ``q`` (T, nq), called from compiled code: the rows'
+    poses of the geoms ``gids`` into ``gpos`` (T, G, 3) / ``gmat`` (T, G, 9) and of the sites ``sids`` into
+    ``spos`` (T, S, 3). ``qpos``, ``geom_xpos``, ``geom_xmat`` and ``site_xpos`` are the bindings' views of
+    the same ``mjData``; the same numbers as the Python loop over `mujoco.mj_kinematics`, bit for bit."""
+    for k in range(q.shape[0]):
+        for j in range(q.shape[1]):
+            qpos[j] = q[k, j]
+        mj_kinematics(m_ptr, d_ptr)
+        for f in range(gids.shape[0]):
+            g = gids[f]
+            for a in range(3):
+                gpos[k, f, a] = geom_xpos[g, a]
+            for a in range(9):
+                gmat[k, f, a] = geom_xmat[g, a]
+        for f in range(sids.shape[0]):
+            for a in range(3):
+                spos[k, f, a] = site_xpos[sids[f], a]

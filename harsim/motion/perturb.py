@@ -77,6 +77,7 @@ import mujoco
 import numpy as np
 
 from harsim.world.body import FACTORS, Body, BodyShape, shared_body
+from harsim.motion import _physics_kernels as _pk
 from harsim.motion.physics import Push
 from harsim.world.camera import CameraPose
 from harsim.motion.trajectory import Motion
@@ -452,28 +453,35 @@ def mirror(motion: Motion, *, body: Body | None = None) -> Motion:
 def _feet(b: Body, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ankle positions (T, 2, 3) and the lowest point of each sole box (T, 2) per frame (MuJoCo kinematics).
 
-    One ``mj_kinematics`` per frame into MjData views fetched once (the frame loop
-    does nothing else); the sole's lowest corner is then found for all frames at once.
+    One ``mj_kinematics`` per frame: from compiled code where the C library is bound
+    (`harsim.motion._physics_kernels.kinematics_rows`), else a Python loop into MjData views fetched once;
+    the same numbers either way. The sole's lowest corner is then found for all frames at once.
     """
     m, d = b.model, b.data
-    gids = np.array([m.geom(f"{side}_foot").id for side in "lr"])
-    sids = np.array([m.site(f"{side}_foot").id for side in "lr"])
+    gids = np.array([m.geom(f"{side}_foot").id for side in "lr"], dtype=np.int64)
+    sids = np.array([m.site(f"{side}_foot").id for side in "lr"], dtype=np.int64)
     T = q.shape[0]
-    gpos, grot, spos = np.empty((T, m.ngeom, 3)), np.empty((T, m.ngeom, 9)), np.empty((T, m.nsite, 3))
-    qpos, xpos, xmat, sxpos = d.qpos, d.geom_xpos, d.geom_xmat, d.site_xpos
-    for k in range(T):
-        qpos[:] = q[k]
-        mujoco.mj_kinematics(m, d)
-        gpos[k] = xpos
-        grot[k] = xmat
-        spos[k] = sxpos
+    gpos, grot, spos = np.empty((T, 2, 3)), np.empty((T, 2, 9)), np.empty((T, 2, 3))
+    kb = _pk.binding()
+    if kb is not None:
+        _pk.kinematics_rows(kb.mj_kinematics, m._address, d._address, d.qpos,
+                            np.ascontiguousarray(q, dtype=np.float64), d.geom_xpos, d.geom_xmat, d.site_xpos, gids,
+                            sids, gpos, grot, spos)
+    else:
+        qpos, xpos, xmat, sxpos = d.qpos, d.geom_xpos, d.geom_xmat, d.site_xpos
+        for k in range(T):
+            qpos[:] = q[k]
+            mujoco.mj_kinematics(m, d)
+            gpos[k] = xpos[gids]
+            grot[k] = xmat[gids]
+            spos[k] = sxpos[sids]
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
     low = np.empty((T, 2))
     for f, g in enumerate(gids):
-        Rz = grot[:, g, 6:9]                                         # third row of each geom rotation
+        Rz = grot[:, f, 6:9]                                         # third row of each geom rotation
         corners = np.stack([Rz @ c for c in signs * m.geom_size[g]], axis=1)   # (T, 8) z of the corners
-        low[:, f] = gpos[:, g, 2] + corners.min(axis=1)
-    return spos[:, sids], low
+        low[:, f] = gpos[:, f, 2] + corners.min(axis=1)
+    return spos, low
 
 
 def _ground(b_in: Body, q_in: np.ndarray, b_out: Body, q: np.ndarray) -> None:
