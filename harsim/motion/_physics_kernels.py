@@ -176,7 +176,8 @@ def binding() -> Binding | None:
 
 def _make_binding() -> Binding | None:
     """The binding, checked by `_probe`; None with ``HARSIM_PHYSICS_ENGINE=python`` (read once, at the first
-    call), without MuJoCo's shared library, or when the probe disagrees."""
+    call), without MuJoCo's shared library, or when the probe disagrees. None also sends `kinematics_rows`'
+    caller (`harsim.motion.perturb`) to its Python loop."""
     if os.environ.get("HARSIM_PHYSICS_ENGINE", "").strip().lower() == "python":
         return None
     path = _library_path()

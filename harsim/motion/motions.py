@@ -176,10 +176,10 @@ class _Geometry:
         self.foot = [name.index(n) for n in _FOOT_GEOMS]
         self.seat = [name.index(n) for n in _SEAT_GEOMS]
         self.thigh = [name.index(n) for n in _THIGH_GEOMS]
-        self.foot_site = [body.site_ids[13], body.site_ids[14]]   # L_FOOT, R_FOOT (ankles)
 
         self.poses = GeomPoses(m, self.ids)
-        self._ankles = KinematicTree(m, body.site_ids[13:15])   # the legs' bodies only: the same bits, less work
+        # the ankle sites L_FOOT, R_FOOT on the legs' bodies only: the same bits as the whole tree, less work
+        self._ankles = KinematicTree(m, body.site_ids[13:15])
         self._foot_poses: list[GeomPoses] = []    # built by `foot_lowest` when first needed
 
     def run(self, qpos: np.ndarray, ankles: bool = True):
