@@ -324,6 +324,11 @@ class FallDetector:
                 "speed": float(s[_k.SIG_SPEED]), "floor": float(s[_k.SIG_FLOOR]),
                 "head_vertical_speed": float(s[_k.SIG_HVSPEED]), "back_lean_deg": float(s[_k.SIG_BACK])}
 
+    @property
+    def signal_row(self) -> np.ndarray:
+        """A copy of the last frame's signals (`N_SIGNALS`,), in `estimate_signals`'s column order."""
+        return self._sig[0].copy()
+
     def push(self, frame: np.ndarray, confidence: np.ndarray, t: float) -> int:
         """One frame: (15, 3) positions (m), (15,) confidence, time ``t`` (s, non-decreasing) -> 0 / 1 / 2."""
         frame = np.asarray(frame, dtype=np.float64)

@@ -22,7 +22,7 @@ from .features import MinMaxNormalizer
 from .forest import AUTO, DEForestClassifier, resolve_unknown_threshold
 from .selection import (SelectionConfig, StreamConfig, Windows, n_features, sequence_sliding_windows,
                         sequence_windows)
-from .stacking import STACKER_KEYS, AnswerStacker
+from .stacking import STACKER_KEYS, STACKER_OPTIONAL_KEYS, AnswerStacker
 from .skeleton import Sequence
 from .validate import (FOREST_KEYS, FOREST_OPTIONAL_KEYS, FOREST_SCALARS, ModelFileError, bool_scalar, config_from_json, int_scalar,
                        json_scalar, read_npz, real_array)
@@ -239,7 +239,8 @@ class ActivityModel:
         pred = self.predict_steady(seq)
         if self.stacker is None:
             return pred
-        proba = self.stacker.transform(pred.proba)
+        motion = self.stacker.motion_rows(seq.positions, seq.confidence, seq.fps, pred.windows.bounds[:, 1])
+        proba = self.stacker.transform(pred.proba, motion)
         return WindowPrediction(pred.windows, self.forest.labels_from_proba(proba).astype(object), proba,
                                 self.forest.classes_)
 
@@ -340,8 +341,9 @@ class ActivityModel:
 
 _MODEL_KEYS = frozenset({"model_format_version", "selection_config", "normalize", "normalizer.min", "normalizer.max",
                          "stream_config", *(f"forest.{k}" for k in FOREST_KEYS + FOREST_OPTIONAL_KEYS),
-                         *(f"stacker.{k}" for k in STACKER_KEYS)})
+                         *(f"stacker.{k}" for k in STACKER_KEYS + STACKER_OPTIONAL_KEYS)})
 _MODEL_SCALARS = frozenset({"model_format_version", "selection_config", "normalize", "stream_config", "stacker.config",
+                            "stacker.signal_params",
                             *(f"forest.{k}" for k in FOREST_SCALARS)})
 
 #: Largest frame count a model file's configs may hold (one hour at 30 Hz): a recognizer keeps

@@ -19,6 +19,16 @@ forest shares. Chosen on validation streams (see
 `harsim.envs.stream_model`); the defaults are those: ``lags`` 0, 1, 2, 4, 8, 16
 answers and ``means`` over 20 and 60 answers (at one answer per 3 frames: up to
 0.5 s back for the lags, 2 s and 6 s for the means).
+
+With ``motion`` the row also holds what the body does right now, which the
+shares of a one-second window only show late: the fall detector's signals
+(`recognizer.falls`: head and trunk height above the floor, vertical speeds of
+trunk and head, trunk speed, body axis, backward lean) at the answer's last
+frame, their changes over ``motion_lags`` frames, their mean magnitudes over
+the last ``motion_mean`` frames and the detector's armed flag (`motion_features`).
+They are estimated by a detector of the stacker's own (``signal_params``, saved
+with it), whatever detector the stream has. A person sitting down or starting to
+walk shows it in the trunk's height and speed within a few frames.
 """
 
 from __future__ import annotations
@@ -31,15 +41,24 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from . import _fall_kernels as _fk
+from .falls import FallParams, estimate_signals
 from .validate import ModelFileError, json_scalar, real_array
 
-__all__ = ["StackConfig", "AnswerStacker", "history_features", "STACKER_KEYS", "MAX_HISTORY"]
+__all__ = ["StackConfig", "AnswerStacker", "history_features", "motion_features", "signal_rows", "STACKER_KEYS",
+           "STACKER_OPTIONAL_KEYS", "MAX_HISTORY", "MOTION_SIGNALS"]
 
 #: Longest history (answers) a stacker may look back: a larger value in a file is damage, not a model.
 MAX_HISTORY = 10_000
 
 #: Keys of a stacker inside a model file (each prefixed with ``stacker.``).
 STACKER_KEYS = ("config", "coef", "intercept", "columns")
+#: Keys only a stacker with ``motion`` has: its detector's parameters (JSON of `FallParams`).
+STACKER_OPTIONAL_KEYS = ("signal_params",)
+
+#: The fall detector's signals that the motion features read (every one but the floor level).
+MOTION_SIGNALS = (_fk.SIG_HEAD, _fk.SIG_TORSO, _fk.SIG_VSPEED, _fk.SIG_AXIS, _fk.SIG_SPEED, _fk.SIG_HVSPEED,
+                  _fk.SIG_BACK)
 
 
 @dataclass(frozen=True)
@@ -48,15 +67,22 @@ class StackConfig:
 
     lags : answers back whose shares are features (0 = the current answer).
     means : lengths (answers) of trailing means of the shares.
-    C : inverse L2 strength of the logistic regression (scikit-learn's ``C``).
+    C : inverse L2 strength of the logistic regression (scikit-learn's ``C``), on
+        standardised features.
+    motion : also read the body's signals (`motion_features`).
+    motion_lags : frames back over which the signals' changes are features.
+    motion_mean : frames of the trailing mean of the signals' magnitudes.
     """
 
     lags: tuple[int, ...] = (0, 1, 2, 4, 8, 16)
     means: tuple[int, ...] = (20, 60)
     C: float = 1.0
+    motion: bool = False
+    motion_lags: tuple[int, ...] = (6, 15)
+    motion_mean: int = 10
 
     def __post_init__(self) -> None:
-        for name in ("lags", "means"):
+        for name in ("lags", "means", "motion_lags"):
             v = getattr(self, name)
             if not isinstance(v, tuple) or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
                 raise ValueError(f"StackConfig.{name} must be a tuple of integers, got {v!r}")
@@ -71,34 +97,57 @@ class StackConfig:
         if isinstance(self.C, bool) or not isinstance(self.C, (int, float)) or not (math.isfinite(self.C)
                                                                                   and self.C > 0):
             raise ValueError(f"StackConfig.C must be a positive finite number, got {self.C!r}")
+        if not isinstance(self.motion, bool):
+            raise ValueError(f"StackConfig.motion must be true or false, got {self.motion!r}")
+        if self.motion_lags and (min(self.motion_lags) < 1 or max(self.motion_lags) >= MAX_HISTORY):
+            raise ValueError(f"StackConfig.motion_lags must be in [1, {MAX_HISTORY - 1}], got {self.motion_lags!r}")
+        if isinstance(self.motion_mean, bool) or not isinstance(self.motion_mean, int) \
+                or not 1 <= self.motion_mean <= MAX_HISTORY:
+            raise ValueError(f"StackConfig.motion_mean must be an integer in [1, {MAX_HISTORY}], "
+                             f"got {self.motion_mean!r}")
 
     @property
     def history(self) -> int:
         """How many answers back the features reach (the length of the online ring)."""
         return max(max(self.lags) + 1, max(self.means, default=1))
 
+    @property
+    def motion_history(self) -> int:
+        """How many frames back the motion features reach (0 without ``motion``)."""
+        if not self.motion:
+            return 0
+        return max(max(self.motion_lags, default=0) + 1, self.motion_mean)
+
+    def n_motion_features(self) -> int:
+        return (2 + len(self.motion_lags)) * len(MOTION_SIGNALS) + 1 if self.motion else 0
+
     def n_features(self, n_classes: int) -> int:
-        return (len(self.lags) + len(self.means)) * int(n_classes)
+        return (len(self.lags) + len(self.means)) * int(n_classes) + self.n_motion_features()
 
     def to_json(self) -> str:
-        return json.dumps({"lags": list(self.lags), "means": list(self.means), "C": float(self.C)})
+        out: dict[str, Any] = {"lags": list(self.lags), "means": list(self.means), "C": float(self.C)}
+        if self.motion:
+            out.update(motion=True, motion_lags=list(self.motion_lags), motion_mean=int(self.motion_mean))
+        return json.dumps(out)
 
     @classmethod
     def from_json(cls, data: Any, where: Any, field: str = "stacker.config") -> "StackConfig":
         if not isinstance(data, dict):
             raise ModelFileError(where, f"{field}: expected a JSON object, got {type(data).__name__}")
-        unknown = sorted(set(map(str, data)) - {"lags", "means", "C"})
+        known = {"lags", "means", "C", "motion", "motion_lags", "motion_mean"}
+        unknown = sorted(set(map(str, data)) - known)
         if unknown:
-            raise ModelFileError(where, f"{field}: unknown field(s) {unknown}; known: ['C', 'lags', 'means']")
+            raise ModelFileError(where, f"{field}: unknown field(s) {unknown}; known: {sorted(known)}")
         kw = {}
-        for name in ("lags", "means"):
+        for name in ("lags", "means", "motion_lags"):
             if name in data:
                 v = data[name]
                 if not isinstance(v, list):
                     raise ModelFileError(where, f"{field}.{name} must be a list of integers, got {v!r}")
                 kw[name] = tuple(v)
-        if "C" in data:
-            kw["C"] = data["C"]
+        for name in ("C", "motion", "motion_mean"):
+            if name in data:
+                kw[name] = data[name]
         try:
             return cls(**kw)
         except ValueError as exc:
@@ -114,6 +163,19 @@ def history_features(hist: np.ndarray, lags: tuple[int, ...], means: tuple[int, 
     return np.concatenate(parts)
 
 
+def motion_features(signals: np.ndarray, armed: np.ndarray, lags: tuple[int, ...], mean: int) -> np.ndarray:
+    """The motion part of the newest answer's row: ``signals`` (k, N_SIGNALS) and ``armed`` (k,) of
+    the fall detector's last k >= 1 frames, newest last. The `MOTION_SIGNALS` now, their change over
+    each lag of ``lags`` frames, the mean of their magnitudes over the last ``mean`` frames, the
+    armed flag now. A lag or mean reaching before the first frame uses the first one (clamped)."""
+    S = signals[:, MOTION_SIGNALS]
+    k = len(S)
+    now = S[k - 1]
+    parts = [now] + [now - S[max(k - 1 - lag, 0)] for lag in lags]
+    parts += [np.abs(S[max(k - mean, 0):]).mean(axis=0), np.array([1.0 if armed[k - 1] else 0.0])]
+    return np.concatenate(parts)
+
+
 class AnswerStacker:
     """Multinomial logistic regression over the recent answers' class shares.
 
@@ -123,8 +185,14 @@ class AnswerStacker:
     """
 
     def __init__(self, config: StackConfig, coef: np.ndarray, intercept: np.ndarray, columns: np.ndarray,
-                 n_classes: int):
+                 n_classes: int, signal_params: FallParams | None = None):
         self.config = config
+        if config.motion and signal_params is None:
+            signal_params = FallParams()
+        if signal_params is not None and not isinstance(signal_params, FallParams):
+            raise TypeError(f"stacker: signal_params must be FallParams, got {type(signal_params).__name__}")
+        #: the estimation parameters of the detector whose signals the motion features read (None without)
+        self.signal_params = signal_params if config.motion else None
         self.coef = np.ascontiguousarray(coef, dtype=np.float64)
         self.intercept = np.ascontiguousarray(intercept, dtype=np.float64)
         self.columns = np.ascontiguousarray(columns, dtype=np.int64)
@@ -139,50 +207,73 @@ class AnswerStacker:
                              f"got {self.columns.tolist()}")
 
     # -- answers ----------------------------------------------------------------------
-    def shares(self, hist: np.ndarray) -> np.ndarray:
-        """The stacked shares (n_classes,) of the newest answer of ``hist`` (k, n_classes)."""
+    def shares(self, hist: np.ndarray, motion: np.ndarray | None = None) -> np.ndarray:
+        """The stacked shares (n_classes,) of the newest answer of ``hist`` (k, n_classes); with
+        ``config.motion``, ``motion`` is its `motion_features` row."""
         x = history_features(hist, self.config.lags, self.config.means)
+        if self.config.motion:
+            if motion is None:
+                raise ValueError("stacker.shares: this stacker reads motion features; pass the answer's row")
+            x = np.concatenate([x, motion])
         z = self.coef @ x + self.intercept
         z = np.exp(z - z.max())
         out = np.zeros(self.n_classes)
         out[self.columns] = z / z.sum()
         return out
 
-    def transform(self, proba: np.ndarray) -> np.ndarray:
+    def transform(self, proba: np.ndarray, motion: np.ndarray | None = None) -> np.ndarray:
         """Stacked shares of every answer of one stream, offline: ``proba`` (n, n_classes), the
-        forest's shares in answer order; row i uses rows ..i only (as `shares` online)."""
+        forest's shares in answer order; row i uses rows ..i only (as `shares` online). With
+        ``config.motion``, ``motion`` (n, M) holds the answers' rows (`motion_rows`)."""
         proba = np.ascontiguousarray(proba, dtype=np.float64)
         if proba.ndim != 2 or proba.shape[1] != self.n_classes:
             raise ValueError(f"stacker.transform: expected (n, {self.n_classes}) shares, got {proba.shape}")
+        motion = _checked_motion(self.config, motion, len(proba), "stacker.transform")
         H = self.config.history
         out = np.empty_like(proba)
         for i in range(len(proba)):
-            out[i] = self.shares(proba[max(0, i + 1 - H):i + 1])
+            out[i] = self.shares(proba[max(0, i + 1 - H):i + 1], None if motion is None else motion[i])
         return out
+
+    def motion_rows(self, positions: np.ndarray, confidence: np.ndarray, fps: float,
+                    ends: np.ndarray) -> np.ndarray | None:
+        """The `motion_features` rows (n, M) of answers closing at frames ``ends`` of one stream
+        ((T, 15, 3) positions, (T, 15) confidence), offline (None without ``config.motion``)."""
+        if not self.config.motion:
+            return None
+        return signal_rows(self.config, self.signal_params, positions, confidence, fps, ends)
 
     # -- fitting ----------------------------------------------------------------------
     @classmethod
-    def fit(cls, streams: Iterable[tuple[np.ndarray, np.ndarray]], n_classes: int,
-            config: StackConfig | None = None) -> "AnswerStacker":
-        """Fit on held-out streams: pairs of (forest shares (n, n_classes), labels (n,) int: the model
-        class index the answer should name, -1 for rows to leave out). Deterministic (one BLAS thread)."""
+    def fit(cls, streams: Iterable[tuple], n_classes: int, config: StackConfig | None = None,
+            signal_params: FallParams | None = None) -> "AnswerStacker":
+        """Fit on held-out streams: tuples of (forest shares (n, n_classes), labels (n,) int: the model
+        class index the answer should name, -1 for rows to leave out), with ``config.motion`` a third
+        item, the answers' `motion_rows` (n, M) estimated with ``signal_params`` (default `FallParams()`).
+        The regression runs on standardised features; the scaling is folded into ``coef`` and
+        ``intercept``. Deterministic (one BLAS thread)."""
         from sklearn.exceptions import ConvergenceWarning  # heavy: sklearn
         from sklearn.linear_model import LogisticRegression
         from threadpoolctl import threadpool_limits
 
         config = config or StackConfig()
         X, y = [], []
-        for proba, labels in streams:
-            proba = np.ascontiguousarray(proba, dtype=np.float64)
-            labels = np.asarray(labels, dtype=np.int64)
+        for item in streams:
+            if len(item) != (3 if config.motion else 2):
+                raise ValueError(f"stacker.fit: expected (shares, labels{', motion rows' if config.motion else ''})"
+                                 f" per stream, got {len(item)} items")
+            proba = np.ascontiguousarray(item[0], dtype=np.float64)
+            labels = np.asarray(item[1], dtype=np.int64)
             if proba.ndim != 2 or proba.shape[1] != n_classes or labels.shape != (len(proba),):
                 raise ValueError(f"stacker.fit: shares must be (n, {n_classes}) with (n,) labels, got "
                                  f"{proba.shape} and {labels.shape}")
+            motion = _checked_motion(config, item[2] if config.motion else None, len(proba), "stacker.fit")
             if len(proba) == 0:
                 continue
             H = config.history
-            X.append(np.stack([history_features(proba[max(0, i + 1 - H):i + 1], config.lags, config.means)
-                               for i in range(len(proba))]))
+            rows = np.stack([history_features(proba[max(0, i + 1 - H):i + 1], config.lags, config.means)
+                             for i in range(len(proba))])
+            X.append(rows if motion is None else np.hstack([rows, motion]))
             y.append(labels)
         if not X:
             raise ValueError("stacker.fit: no answers to fit on")
@@ -195,18 +286,27 @@ class AnswerStacker:
         columns = np.unique(y)
         if len(columns) < 2:
             raise ValueError(f"stacker.fit: needs answers of at least 2 classes, got {len(columns)}")
+        mu = X.mean(axis=0)
+        sd = X.std(axis=0)
+        sd[sd < 1e-12] = 1.0                     # a constant column: left as it is
         lr = LogisticRegression(C=float(config.C), max_iter=300, tol=1e-3)
         with threadpool_limits(1), warnings.catch_warnings():
             # tol 1e-3 is met long before the regression would move an answer; lbfgs still reports
             # the iteration cap on some draws
             warnings.simplefilter("ignore", ConvergenceWarning)
-            lr.fit(X, y)
-        return cls(config, lr.coef_, lr.intercept_, lr.classes_.astype(np.int64), n_classes)
+            lr.fit((X - mu) / sd, y)
+        coef = lr.coef_ / sd                     # logits of raw rows: coef @ ((x - mu) / sd) + b
+        intercept = lr.intercept_ - coef @ mu
+        return cls(config, coef, intercept, lr.classes_.astype(np.int64), n_classes,
+                   signal_params if config.motion else None)
 
     # -- persistence ------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"config": np.array(self.config.to_json()), "coef": self.coef, "intercept": self.intercept,
-                "columns": self.columns}
+        out = {"config": np.array(self.config.to_json()), "coef": self.coef, "intercept": self.intercept,
+               "columns": self.columns}
+        if self.signal_params is not None:
+            out["signal_params"] = np.array(json.dumps(self.signal_params.to_dict()))
+        return out
 
     @classmethod
     def from_arrays(cls, arrays: Mapping[str, Any], n_classes: int, where: Any,
@@ -224,7 +324,49 @@ class AnswerStacker:
         if columns.dtype.kind not in "iu" or columns.ndim != 1:
             raise ModelFileError(where, f"{prefix}columns: expected a 1-D integer array, got "
                                         f"{columns.dtype} of shape {columns.shape}")
+        params = None
+        if config.motion:
+            if "signal_params" not in arrays:
+                raise ModelFileError(where, f"{prefix}signal_params is missing (a stacker with motion features "
+                                            f"needs its detector's parameters)")
+            raw = json_scalar(arrays, "signal_params", where, shown=prefix + "signal_params")
+            try:
+                params = FallParams.from_dict(raw, source=f"{prefix}signal_params")
+            except ValueError as exc:
+                raise ModelFileError(where, str(exc)) from None
+        elif "signal_params" in arrays:
+            raise ModelFileError(where, f"{prefix}signal_params in a stacker without motion features")
         try:
-            return cls(config, coef, intercept, columns, n_classes)
+            return cls(config, coef, intercept, columns, n_classes, params)
         except ValueError as exc:
             raise ModelFileError(where, str(exc)) from None
+
+
+def _checked_motion(config: StackConfig, motion, n: int, where: str) -> np.ndarray | None:
+    """``motion`` rows as (n, M) float64 for a stacker with motion features (None without)."""
+    if not config.motion:
+        if motion is not None:
+            raise ValueError(f"{where}: this stacker reads no motion features")
+        return None
+    if motion is None:
+        raise ValueError(f"{where}: this stacker reads motion features; pass the answers' rows (motion_rows)")
+    motion = np.ascontiguousarray(motion, dtype=np.float64)
+    if motion.shape != (n, config.n_motion_features()):
+        raise ValueError(f"{where}: motion rows must be ({n}, {config.n_motion_features()}), got {motion.shape}")
+    return motion
+
+
+def signal_rows(config: StackConfig, params: FallParams, positions: np.ndarray, confidence: np.ndarray,
+                fps: float, ends: np.ndarray) -> np.ndarray:
+    """`motion_features` of the frames ``ends`` of one stream, from its signals estimated by a fall
+    detector with ``params`` (`recognizer.falls.estimate_signals`: checked input, reset state)."""
+    sig, armed = estimate_signals(params, positions, confidence, fps)
+    ends = np.asarray(ends, dtype=np.int64)
+    if ends.ndim != 1 or (len(ends) and (ends.min() < 0 or ends.max() >= len(sig))):
+        raise ValueError(f"stacker motion rows: answer frames must lie in [0, {len(sig)})")
+    H = config.motion_history
+    out = np.empty((len(ends), config.n_motion_features()))
+    for i, e in enumerate(ends):
+        lo = max(0, int(e) + 1 - H)
+        out[i] = motion_features(sig[lo:e + 1], armed[lo:e + 1], config.motion_lags, config.motion_mean)
+    return out

@@ -44,7 +44,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .falls import FallDetector
 from .online import StreamingRecognizer
+from .stacking import motion_features
 from .skeleton import N_JOINTS, UNKNOWN
 
 __all__ = ["FALLING", "NONE", "UNKNOWN_CODE", "TRANSITION", "TRANSITION_CLASS", "FrameAnswer", "Track",
@@ -164,6 +166,10 @@ class StreamRecognizer:
         self._ema = self.stream is not None and self.stream.smooth_mode == "ema"
         self._threshold = float(model.forest.unknown_threshold)
         self._stacker = getattr(model, "stacker", None)
+        # a stacker with motion features reads the signals of a detector of its own
+        self._motion = None
+        if self._stacker is not None and self._stacker.config.motion:
+            self._motion = FallDetector(self._stacker.signal_params)
         self._fall_col = model_classes_index(model, FALLING)
         model_classes = [str(c) for c in model.classes_]
         self._model_classes = model_classes
@@ -201,6 +207,11 @@ class StreamRecognizer:
         self._recent: deque = deque(maxlen=self._smooth)
         self._avg = None
         self._history: deque | None = None if self._stacker is None else deque(maxlen=self._stacker.config.history)
+        if self._motion is not None:
+            self._motion.reset()
+            h = self._stacker.config.motion_history
+            self._signals: deque = deque(maxlen=h)
+            self._armed: deque = deque(maxlen=h)
 
     @property
     def frames_seen(self) -> int:
@@ -214,7 +225,12 @@ class StreamRecognizer:
     def _from_event(self, shares: np.ndarray) -> None:
         if self._history is not None:        # steady answers only (a stacker needs keypose=False)
             self._history.append(np.asarray(shares, dtype=np.float64))
-            shares = self._stacker.shares(np.array(self._history))
+            motion = None
+            if self._motion is not None:
+                cfg = self._stacker.config
+                motion = motion_features(np.array(self._signals), np.array(self._armed), cfg.motion_lags,
+                                         cfg.motion_mean)
+            shares = self._stacker.shares(np.array(self._history), motion)
         if self._smooth > 1:
             if self._ema:
                 a = 1.0 / self._smooth
@@ -239,6 +255,10 @@ class StreamRecognizer:
         the answer at that frame."""
         n = self._n
         t = n / self.fps if t is None else float(t)
+        if self._motion is not None:        # this frame's signals, before the answer it may close
+            self._motion.push(frame, confidence, t)
+            self._signals.append(self._motion.signal_row)
+            self._armed.append(self._motion.armed)
         for event in self._keypose.push_events(frame, confidence, t):
             if event.kind == "steady" or self._use_kp:
                 self._from_event(event.shares)

@@ -191,3 +191,91 @@ def test_with_a_detector_the_falling_share_stays_the_forests():
     assert FALLING not in gated.activities()
     alone = StreamRecognizer(model).run(seq.positions, seq.confidence)       # no detector: the stacker's
     np.testing.assert_allclose(alone.shares[ends, fc], pred.proba[:, mc], atol=1e-9)
+
+
+# ---------------------------------------------------------------------------- motion features
+def test_motion_features_now_changes_means_and_armed_clamp_to_the_first_frame():
+    from recognizer.falls import N_SIGNALS
+    from recognizer.stacking import MOTION_SIGNALS, motion_features
+
+    rng = np.random.default_rng(3)
+    sig = rng.normal(size=(8, N_SIGNALS))
+    armed = np.array([False] * 3 + [True] * 5)
+    x = motion_features(sig, armed, (2, 20), 4)
+    S = sig[:, MOTION_SIGNALS]
+    m = len(MOTION_SIGNALS)
+    assert m == N_SIGNALS - 1 and x.shape == (StackConfig(motion=True, motion_lags=(2, 20)).n_motion_features(),)
+    assert x.shape == (4 * m + 1,)
+    np.testing.assert_array_equal(x[:m], S[7])
+    np.testing.assert_array_equal(x[m:2 * m], S[7] - S[5])
+    np.testing.assert_array_equal(x[2 * m:3 * m], S[7] - S[0])                # lag 20 reaches before frame 0
+    np.testing.assert_array_equal(x[3 * m:4 * m], np.abs(S[4:]).mean(0))
+    assert x[-1] == 1.0 and motion_features(sig[:2], armed[:2], (2,), 4)[-1] == 0.0
+
+
+def test_stack_config_motion_fields_checked_and_kept_in_json():
+    cfg = StackConfig(motion=True, motion_lags=(3, 9), motion_mean=5)
+    assert cfg.motion_history == 10 and StackConfig().motion_history == 0
+    assert StackConfig().n_features(4) == 8 * 4 and cfg.n_features(4) == 8 * 4 + 4 * 7 + 1
+    import json
+    assert StackConfig.from_json(json.loads(cfg.to_json()), "f") == cfg
+    assert "motion" not in json.loads(StackConfig().to_json())     # files of stackers without motion unchanged
+    for bad in (dict(motion=1), dict(motion=True, motion_lags=(0,)), dict(motion_mean=0), dict(motion_mean=2.5)):
+        with pytest.raises(ValueError, match="StackConfig.motion"):
+            StackConfig(**bad)
+
+
+def test_folded_scaling_gives_the_regressions_own_probabilities():
+    """coef / intercept of raw rows equal scikit-learn's regression on the standardised rows."""
+    from sklearn.linear_model import LogisticRegression
+
+    rng = np.random.default_rng(1)
+    train = _streams(rng)
+    cfg = StackConfig(lags=(0, 1, 2), means=(5,))
+    st = AnswerStacker.fit(train, 4, cfg)
+    H = cfg.history
+    X = np.concatenate([np.stack([history_features(P[max(0, i + 1 - H):i + 1], cfg.lags, cfg.means)
+                                  for i in range(len(P))]) for P, _ in train])
+    y = np.concatenate([y for _, y in train])
+    mu, sd = X.mean(0), X.std(0)
+    lr = LogisticRegression(C=1.0, max_iter=300, tol=1e-3).fit((X - mu) / sd, y)
+    P = train[0][0]
+    ref = lr.predict_proba((X[:len(P)] - mu) / sd)
+    np.testing.assert_allclose(st.transform(P)[:, st.columns], ref, atol=1e-9)
+
+
+def test_motion_stacker_online_equals_offline_and_its_file_is_checked(stacked_model, tmp_path):
+    st = stacked_model.stacker
+    assert st.config.motion and st.signal_params is not None          # the default stream model's choice
+    assert st.coef.shape[1] == st.config.n_features(len(stacked_model.classes_))
+    seq = _labelled_stream(51, acts=("drink", "stir", "wave"))
+    ends = stacked_model.predict_steady(seq).windows.bounds[:, 1]
+    rows = st.motion_rows(seq.positions, seq.confidence, seq.fps, ends)
+    rec = StreamRecognizer(stacked_model)
+    seen = []
+    orig = st.shares
+    try:                                  # the rows the online stacker reads, frame by frame
+        st.shares = lambda hist, motion=None: (seen.append(motion), orig(hist, motion))[1]
+        rec.run(seq.positions, seq.confidence)
+    finally:
+        del st.shares
+    np.testing.assert_array_equal(np.stack(seen), rows)
+    with pytest.raises(ValueError, match="motion features"):
+        st.transform(stacked_model.predict_steady(seq).proba)
+    with pytest.raises(ValueError, match=r"motion rows must be"):
+        st.transform(stacked_model.predict_steady(seq).proba, rows[:, 1:])
+
+    path = stacked_model.save(tmp_path / "m.npz")
+    f = dict(np.load(path, allow_pickle=False))
+    assert ActivityModel.load(path).stacker.signal_params == st.signal_params
+
+    def refused(name, match, drop=(), **change):
+        g = {k: v for k, v in {**f, **change}.items() if k not in drop}
+        np.savez(tmp_path / name, **g)
+        with pytest.raises(ModelFileError, match=match):
+            ActivityModel.load(tmp_path / name)
+
+    refused("nosig.npz", r"nosig\.npz: stacker\.signal_params is missing", drop=("stacker.signal_params",))
+    refused("badsig.npz", r"badsig\.npz: .*smooth_s", **{"stacker.signal_params": np.array('{"smooth_s": -1}')})
+    refused("extra.npz", r"extra\.npz: stacker\.signal_params in a stacker without motion",
+            **{"stacker.config": np.array(StackConfig().to_json())})

@@ -100,7 +100,8 @@ import numpy as np
 from recognizer.forest import DEForestClassifier
 from recognizer.model import LABEL_MODES, ActivityModel, stream_windows_dataset, window_labels
 from recognizer.selection import SelectionConfig, StreamConfig, causal_config
-from recognizer.stacking import AnswerStacker, StackConfig
+from recognizer.falls import FallParams
+from recognizer.stacking import AnswerStacker, StackConfig, signal_rows
 from recognizer.stream import TRANSITION_CLASS, StreamRecognizer
 from recognizer.validate import MAX_NPZ_BYTES
 
@@ -142,6 +143,7 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "stacker": True,
     "stack_scenarios": 600,
     "stack_C": 1.0,
+    "stack_motion": True,
     "version": 1,
 }
 
@@ -247,7 +249,8 @@ def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, sta
     if s["stacker"]:
         if stack_sims is None:
             stack_sims = training_sims(s, workers=workers, progress=progress, stacking=True)
-        model.attach_stacker(fit_stacker(model, stack_sims, StackConfig(C=float(s["stack_C"]))))
+        model.attach_stacker(fit_stacker(model, stack_sims, StackConfig(C=float(s["stack_C"]),
+                                                                        motion=bool(s["stack_motion"]))))
     return model
 
 
@@ -260,9 +263,14 @@ def fit_stacker(model: ActivityModel, sims, config: StackConfig | None = None) -
     for x in sims:
         seq = getattr(x, "sequence", x)
         pred = model.predict_steady(seq)
-        labels = np.asarray(seq.labels).astype(str)[pred.windows.bounds[:, 1]]
-        streams.append((pred.proba, np.array([index.get(v, -1) for v in labels], dtype=np.int64)))
-    return AnswerStacker.fit(streams, len(model.classes_), config)
+        ends = pred.windows.bounds[:, 1]
+        labels = np.array([index.get(v, -1) for v in np.asarray(seq.labels).astype(str)[ends]], dtype=np.int64)
+        if config is not None and config.motion:
+            streams.append((pred.proba, labels, signal_rows(config, FallParams(), seq.positions, seq.confidence,
+                                                            seq.fps, ends)))
+        else:
+            streams.append((pred.proba, labels))
+    return AnswerStacker.fit(streams, len(model.classes_), config, FallParams())
 
 
 def stream_model_path(settings: dict[str, Any] | None = None, directory: str | os.PathLike | None = None) -> Path:
