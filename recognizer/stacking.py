@@ -29,6 +29,13 @@ the last ``motion_mean`` frames and the detector's armed flag (`motion_features`
 They are estimated by a detector of the stacker's own (``signal_params``, saved
 with it), whatever detector the stream has. A person sitting down or starting to
 walk shows it in the trunk's height and speed within a few frames.
+
+With ``hidden`` the row is read by a multilayer perceptron (ReLU hidden layers,
+softmax out; scikit-learn's ``MLPClassifier`` fits it, the weights are saved as
+arrays and the forward pass is NumPy) instead of the regression: what a signal
+means depends on what the forest says (a trunk coming down is sitting down
+after walking, lying down on a couch, tying a shoe when bending), which a
+linear read cannot express.
 """
 
 from __future__ import annotations
@@ -53,8 +60,12 @@ MAX_HISTORY = 10_000
 
 #: Keys of a stacker inside a model file (each prefixed with ``stacker.``).
 STACKER_KEYS = ("config", "coef", "intercept", "columns")
-#: Keys only a stacker with ``motion`` has: its detector's parameters (JSON of `FallParams`).
-STACKER_OPTIONAL_KEYS = ("signal_params",)
+#: Most hidden layers, and widest layer, a stacker's perceptron may have (larger is a damaged file).
+MAX_HIDDEN_LAYERS = 4
+MAX_HIDDEN_WIDTH = 4096
+#: Keys only some stackers have: the detector's parameters of one with ``motion`` (JSON of
+#: `FallParams`), the weights (out, in) and biases of a perceptron's hidden layers.
+STACKER_OPTIONAL_KEYS = ("signal_params", *(f"hidden{i}.{w}" for i in range(MAX_HIDDEN_LAYERS) for w in ("weight", "bias")))
 
 #: The fall detector's signals that the motion features read (every one but the floor level).
 MOTION_SIGNALS = (_fk.SIG_HEAD, _fk.SIG_TORSO, _fk.SIG_VSPEED, _fk.SIG_AXIS, _fk.SIG_SPEED, _fk.SIG_HVSPEED,
@@ -72,6 +83,10 @@ class StackConfig:
     motion : also read the body's signals (`motion_features`).
     motion_lags : frames back over which the signals' changes are features.
     motion_mean : frames of the trailing mean of the signals' magnitudes.
+    hidden : widths of the hidden layers (ReLU) of a multilayer perceptron read
+        instead of the logistic regression (scikit-learn's ``MLPClassifier``);
+        () = the regression.
+    alpha : L2 strength of the perceptron (scikit-learn's ``alpha``).
     """
 
     lags: tuple[int, ...] = (0, 1, 2, 4, 8, 16)
@@ -80,9 +95,11 @@ class StackConfig:
     motion: bool = False
     motion_lags: tuple[int, ...] = (6, 15)
     motion_mean: int = 10
+    hidden: tuple[int, ...] = ()
+    alpha: float = 1e-3
 
     def __post_init__(self) -> None:
-        for name in ("lags", "means", "motion_lags"):
+        for name in ("lags", "means", "motion_lags", "hidden"):
             v = getattr(self, name)
             if not isinstance(v, tuple) or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
                 raise ValueError(f"StackConfig.{name} must be a tuple of integers, got {v!r}")
@@ -105,6 +122,13 @@ class StackConfig:
                 or not 1 <= self.motion_mean <= MAX_HISTORY:
             raise ValueError(f"StackConfig.motion_mean must be an integer in [1, {MAX_HISTORY}], "
                              f"got {self.motion_mean!r}")
+        if len(self.hidden) > MAX_HIDDEN_LAYERS or (self.hidden and not 1 <= min(self.hidden) <= max(self.hidden)
+                                                    <= MAX_HIDDEN_WIDTH):
+            raise ValueError(f"StackConfig.hidden must hold at most {MAX_HIDDEN_LAYERS} widths in "
+                             f"[1, {MAX_HIDDEN_WIDTH}], got {self.hidden!r}")
+        if isinstance(self.alpha, bool) or not isinstance(self.alpha, (int, float)) \
+                or not (math.isfinite(self.alpha) and self.alpha >= 0):
+            raise ValueError(f"StackConfig.alpha must be a finite number >= 0, got {self.alpha!r}")
 
     @property
     def history(self) -> int:
@@ -128,24 +152,26 @@ class StackConfig:
         out: dict[str, Any] = {"lags": list(self.lags), "means": list(self.means), "C": float(self.C)}
         if self.motion:
             out.update(motion=True, motion_lags=list(self.motion_lags), motion_mean=int(self.motion_mean))
+        if self.hidden:
+            out.update(hidden=list(self.hidden), alpha=float(self.alpha))
         return json.dumps(out)
 
     @classmethod
     def from_json(cls, data: Any, where: Any, field: str = "stacker.config") -> "StackConfig":
         if not isinstance(data, dict):
             raise ModelFileError(where, f"{field}: expected a JSON object, got {type(data).__name__}")
-        known = {"lags", "means", "C", "motion", "motion_lags", "motion_mean"}
+        known = {"lags", "means", "C", "motion", "motion_lags", "motion_mean", "hidden", "alpha"}
         unknown = sorted(set(map(str, data)) - known)
         if unknown:
             raise ModelFileError(where, f"{field}: unknown field(s) {unknown}; known: {sorted(known)}")
         kw = {}
-        for name in ("lags", "means", "motion_lags"):
+        for name in ("lags", "means", "motion_lags", "hidden"):
             if name in data:
                 v = data[name]
                 if not isinstance(v, list):
                     raise ModelFileError(where, f"{field}.{name} must be a list of integers, got {v!r}")
                 kw[name] = tuple(v)
-        for name in ("C", "motion", "motion_mean"):
+        for name in ("C", "motion", "motion_mean", "alpha"):
             if name in data:
                 kw[name] = data[name]
         try:
@@ -177,15 +203,18 @@ def motion_features(signals: np.ndarray, armed: np.ndarray, lags: tuple[int, ...
 
 
 class AnswerStacker:
-    """Multinomial logistic regression over the recent answers' class shares.
+    """Multinomial logistic regression (or a small perceptron) over the recent answers' class shares.
 
     ``coef`` (K, F) and ``intercept`` (K,) give the logits of the model classes
     ``columns`` (K indices into the forest's classes, the ones the stacking data
-    held); `shares` returns a row over all ``n_classes`` (zero for the others).
+    held) from the feature row, or with ``config.hidden`` from the last of the
+    ``hidden`` layers (weight (out, in), bias (out,), ReLU after each); `shares`
+    returns a row over all ``n_classes`` (zero for the others).
     """
 
     def __init__(self, config: StackConfig, coef: np.ndarray, intercept: np.ndarray, columns: np.ndarray,
-                 n_classes: int, signal_params: FallParams | None = None):
+                 n_classes: int, signal_params: FallParams | None = None,
+                 hidden: Iterable[tuple[np.ndarray, np.ndarray]] = ()):
         self.config = config
         if config.motion and signal_params is None:
             signal_params = FallParams()
@@ -197,7 +226,17 @@ class AnswerStacker:
         self.intercept = np.ascontiguousarray(intercept, dtype=np.float64)
         self.columns = np.ascontiguousarray(columns, dtype=np.int64)
         self.n_classes = int(n_classes)
+        #: the perceptron's hidden layers: (weight (out, in), bias (out,)) each, ReLU after each
+        self.hidden = [(np.ascontiguousarray(w, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64))
+                       for w, b in hidden]
         F = config.n_features(self.n_classes)
+        if len(self.hidden) != len(config.hidden):
+            raise ValueError(f"stacker: {len(self.hidden)} hidden layers for a config of {len(config.hidden)}")
+        for i, ((w, b), width) in enumerate(zip(self.hidden, config.hidden)):
+            if w.shape != (width, F) or b.shape != (width,):
+                raise ValueError(f"stacker: hidden layer {i} weight {w.shape} and bias {b.shape} do not fit "
+                                 f"{width} units over {F} inputs")
+            F = width
         K = len(self.columns)
         if self.coef.shape != (K, F) or self.intercept.shape != (K,):
             raise ValueError(f"stacker: coef {self.coef.shape} and intercept {self.intercept.shape} do not fit "
@@ -215,6 +254,8 @@ class AnswerStacker:
             if motion is None:
                 raise ValueError("stacker.shares: this stacker reads motion features; pass the answer's row")
             x = np.concatenate([x, motion])
+        for w, b in self.hidden:
+            x = np.maximum(w @ x + b, 0.0)
         z = self.coef @ x + self.intercept
         z = np.exp(z - z.max())
         out = np.zeros(self.n_classes)
@@ -254,6 +295,7 @@ class AnswerStacker:
         ``intercept``. Deterministic (one BLAS thread)."""
         from sklearn.exceptions import ConvergenceWarning  # heavy: sklearn
         from sklearn.linear_model import LogisticRegression
+        from sklearn.neural_network import MLPClassifier
         from threadpoolctl import threadpool_limits
 
         config = config or StackConfig()
@@ -289,16 +331,28 @@ class AnswerStacker:
         mu = X.mean(axis=0)
         sd = X.std(axis=0)
         sd[sd < 1e-12] = 1.0                     # a constant column: left as it is
-        lr = LogisticRegression(C=float(config.C), max_iter=300, tol=1e-3)
+        if config.hidden:
+            est = MLPClassifier(hidden_layer_sizes=config.hidden, alpha=float(config.alpha), early_stopping=True,
+                                max_iter=60, random_state=0)
+        else:
+            est = LogisticRegression(C=float(config.C), max_iter=300, tol=1e-3)
         with threadpool_limits(1), warnings.catch_warnings():
             # tol 1e-3 is met long before the regression would move an answer; lbfgs still reports
-            # the iteration cap on some draws
+            # the iteration cap on some draws (and the perceptron its epoch cap)
             warnings.simplefilter("ignore", ConvergenceWarning)
-            lr.fit((X - mu) / sd, y)
-        coef = lr.coef_ / sd                     # logits of raw rows: coef @ ((x - mu) / sd) + b
-        intercept = lr.intercept_ - coef @ mu
-        return cls(config, coef, intercept, lr.classes_.astype(np.int64), n_classes,
-                   signal_params if config.motion else None)
+            est.fit((X - mu) / sd, y)
+        if config.hidden:                        # scikit-learn's (in, out) matrices as (out, in)
+            layers = [(w.T, b) for w, b in zip(est.coefs_, est.intercepts_)]
+        else:
+            layers = [(est.coef_, est.intercept_)]
+        w0, b0 = layers[0]
+        w0 = w0 / sd                             # the first layer on raw rows: w0 @ ((x - mu) / sd) + b0
+        layers[0] = (w0, b0 - w0 @ mu)
+        coef, intercept = layers[-1]
+        if len(est.classes_) == 2:               # one logit z for the second class: logits (0, z)
+            coef, intercept = np.vstack([np.zeros_like(coef), coef]), np.concatenate([[0.0], intercept])
+        return cls(config, coef, intercept, est.classes_.astype(np.int64), n_classes,
+                   signal_params if config.motion else None, layers[:-1])
 
     # -- persistence ------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -306,6 +360,8 @@ class AnswerStacker:
                "columns": self.columns}
         if self.signal_params is not None:
             out["signal_params"] = np.array(json.dumps(self.signal_params.to_dict()))
+        for i, (w, b) in enumerate(self.hidden):
+            out[f"hidden{i}.weight"], out[f"hidden{i}.bias"] = w, b
         return out
 
     @classmethod
@@ -336,8 +392,23 @@ class AnswerStacker:
                 raise ModelFileError(where, str(exc)) from None
         elif "signal_params" in arrays:
             raise ModelFileError(where, f"{prefix}signal_params in a stacker without motion features")
+        hidden = []
+        for i in range(MAX_HIDDEN_LAYERS):
+            names = (f"hidden{i}.weight", f"hidden{i}.bias")
+            if i >= len(config.hidden):
+                extra = [n for n in names if n in arrays]
+                if extra:
+                    raise ModelFileError(where, f"{prefix}{extra[0]} in a stacker of {len(config.hidden)} "
+                                                f"hidden layers")
+                continue
+            missing = [n for n in names if n not in arrays]
+            if missing:
+                raise ModelFileError(where, f"{prefix}{missing[0]} is missing (the config has "
+                                            f"{len(config.hidden)} hidden layers)")
+            hidden.append((real_array(arrays, names[0], where, shown=prefix + names[0], ndim=2),
+                           real_array(arrays, names[1], where, shown=prefix + names[1])))
         try:
-            return cls(config, coef, intercept, columns, n_classes, params)
+            return cls(config, coef, intercept, columns, n_classes, params, hidden)
         except ValueError as exc:
             raise ModelFileError(where, str(exc)) from None
 

@@ -247,7 +247,7 @@ def test_folded_scaling_gives_the_regressions_own_probabilities():
 def test_motion_stacker_online_equals_offline_and_its_file_is_checked(stacked_model, tmp_path):
     st = stacked_model.stacker
     assert st.config.motion and st.signal_params is not None          # the default stream model's choice
-    assert st.coef.shape[1] == st.config.n_features(len(stacked_model.classes_))
+    assert (st.hidden[0][0] if st.hidden else st.coef).shape[1] == st.config.n_features(len(stacked_model.classes_))
     seq = _labelled_stream(51, acts=("drink", "stir", "wave"))
     ends = stacked_model.predict_steady(seq).windows.bounds[:, 1]
     rows = st.motion_rows(seq.positions, seq.confidence, seq.fps, ends)
@@ -279,3 +279,76 @@ def test_motion_stacker_online_equals_offline_and_its_file_is_checked(stacked_mo
     refused("badsig.npz", r"badsig\.npz: .*smooth_s", **{"stacker.signal_params": np.array('{"smooth_s": -1}')})
     refused("extra.npz", r"extra\.npz: stacker\.signal_params in a stacker without motion",
             **{"stacker.config": np.array(StackConfig().to_json())})
+
+
+# ---------------------------------------------------------------------------- the perceptron
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")     # the reference's epoch cap
+def test_perceptron_stacker_gives_scikit_learns_probabilities_and_learns():
+    from sklearn.neural_network import MLPClassifier
+
+    rng = np.random.default_rng(2)
+    train, test = _streams(rng), _streams(rng, 20)
+    cfg = StackConfig(lags=(0, 1, 2, 4), means=(5,), hidden=(8,), alpha=1e-3)
+    st = AnswerStacker.fit(train, 4, cfg)
+    assert [w.shape for w, _ in st.hidden] == [(8, cfg.n_features(4))] and st.coef.shape == (3, 8)
+    H = cfg.history
+    X = np.concatenate([np.stack([history_features(P[max(0, i + 1 - H):i + 1], cfg.lags, cfg.means)
+                                  for i in range(len(P))]) for P, _ in train])
+    y = np.concatenate([y for _, y in train])
+    mu, sd = X.mean(0), X.std(0)
+    ref = MLPClassifier(hidden_layer_sizes=(8,), alpha=1e-3, early_stopping=True, max_iter=60,
+                        random_state=0).fit((X - mu) / sd, y)
+    P = train[0][0]
+    np.testing.assert_allclose(st.transform(P)[:, st.columns], ref.predict_proba((X[:len(P)] - mu) / sd), atol=1e-9)
+    raw = np.mean(np.concatenate([P.argmax(1) == y for P, y in test]))
+    assert np.mean(np.concatenate([st.transform(P).argmax(1) == y for P, y in test])) > raw + 0.1
+    again = AnswerStacker.fit(train, 4, cfg)
+    np.testing.assert_array_equal(again.hidden[0][0], st.hidden[0][0])      # deterministic
+
+
+def test_two_classes_give_two_logits():
+    rng = np.random.default_rng(4)
+    streams = [(P[:, :2] / P[:, :2].sum(1, keepdims=True), np.minimum(y, 1)) for P, y in _streams(rng, 10)]
+    for cfg in (StackConfig(lags=(0, 1), means=()), StackConfig(lags=(0, 1), means=(), hidden=(4,))):
+        st = AnswerStacker.fit(streams, 2, cfg)
+        assert st.coef.shape[0] == 2
+        out = st.transform(streams[0][0])
+        np.testing.assert_allclose(out.sum(1), 1.0)
+
+
+@pytest.mark.parametrize("bad", [dict(hidden=(0,)), dict(hidden=(8,) * 5), dict(hidden=(10_000,)),
+                                 dict(alpha=-1.0), dict(alpha=float("inf")), dict(hidden=[8])])
+def test_stack_config_refuses_bad_perceptrons(bad):
+    with pytest.raises(ValueError, match="StackConfig"):
+        StackConfig(**bad)
+
+
+def test_perceptron_stacker_in_a_model_file_is_checked(tmp_path):
+    acts = ("wave", "stir", "drink")
+    settings = {"n_estimators": 6, "window": 20, "hop": 4, "train_hop": 6, "stack_hidden": [6, 5]}
+    model = sm.train_stream_model(settings, sims=[_labelled_stream(s, acts=acts) for s in (0, 7)],
+                                  stack_sims=[_labelled_stream(s, acts=acts[::-1]) for s in (13, 19)])
+    assert model.stacker.config.hidden == (6, 5) and len(model.stacker.hidden) == 2
+    seq = _labelled_stream(52, acts=("stir", "wave", "drink"))
+    track = StreamRecognizer(model).run(seq.positions, seq.confidence)
+    pred = model.predict_answers(seq)
+    np.testing.assert_allclose(track.shares[pred.windows.bounds[:, 1], :len(model.classes_)], pred.proba, atol=1e-9)
+    path = model.save(tmp_path / "mlp.npz")
+    back = ActivityModel.load(path)
+    np.testing.assert_array_equal(StreamRecognizer(back).run(seq.positions, seq.confidence).label, track.label)
+    f = dict(np.load(path, allow_pickle=False))
+
+    def refused(name, match, drop=(), **change):
+        g = {k: v for k, v in {**f, **change}.items() if k not in drop}
+        np.savez(tmp_path / name, **g)
+        with pytest.raises(ModelFileError, match=match):
+            ActivityModel.load(tmp_path / name)
+
+    refused("miss.npz", r"miss\.npz: stacker\.hidden1\.bias is missing", drop=("stacker.hidden1.bias",))
+    refused("extra.npz", r"extra\.npz: stacker\.hidden2\.weight in a stacker of 2 hidden",
+            **{"stacker.hidden2.weight": f["stacker.hidden1.weight"]})
+    refused("shape.npz", r"shape\.npz: stacker: hidden layer 1",
+            **{"stacker.hidden1.weight": f["stacker.hidden1.weight"][:, 1:]})
+    w = f["stacker.hidden0.weight"].copy()
+    w[2, 1] = np.inf
+    refused("inf.npz", r"inf\.npz: stacker\.hidden0\.weight", **{"stacker.hidden0.weight": w})

@@ -79,6 +79,16 @@ changed between some of these runs, so only rows of one run compare exactly):
   validation scenarios. Chosen: 600 scenarios, lags 0, 1, 2, 4, 8, 16, means
   over 20 and 60 answers, C = 1.
 
+* run H (stop 23; the stacker's motion features, ``stack_motion``: the fall
+  detector's signals at the answer's last frame, their changes over 6 and 15
+  frames, mean magnitudes over 10 frames, the armed flag; offline on 150
+  validation scenarios, seeds 1,000,000-1,000,149, current answer per frame):
+  without 0.841, with them 0.859 (changes over 3, 6, 15, 30 frames: 0.859;
+  over 6, 15, 45 with a 30-frame mean: 0.859; the signals now without changes
+  or means: 0.854); a gradient-boosted stacker on the same rows 0.781.
+  ``harsim stream-eval --split validation --episodes 200``: 0.835 / 0.829
+  (0.820 / 0.815 without), start latency 0.50 s (0.57). Chosen: on.
+
 `frame_scores` is the small per-frame scoring used to choose the settings on
 VALIDATION seeds (share of frames whose current answer is the true label,
 macro-F1 over the activities present, coverage); `harsim.studies.stream_eval` is the
@@ -144,6 +154,8 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "stack_scenarios": 600,
     "stack_C": 1.0,
     "stack_motion": True,
+    "stack_hidden": [64],
+    "stack_alpha": 1e-3,
     "version": 1,
 }
 
@@ -249,8 +261,9 @@ def train_stream_model(settings: dict[str, Any] | None = None, *, sims=None, sta
     if s["stacker"]:
         if stack_sims is None:
             stack_sims = training_sims(s, workers=workers, progress=progress, stacking=True)
-        model.attach_stacker(fit_stacker(model, stack_sims, StackConfig(C=float(s["stack_C"]),
-                                                                        motion=bool(s["stack_motion"]))))
+        config = StackConfig(C=float(s["stack_C"]), motion=bool(s["stack_motion"]),
+                             hidden=tuple(int(v) for v in s["stack_hidden"]), alpha=float(s["stack_alpha"]))
+        model.attach_stacker(fit_stacker(model, stack_sims, config))
     return model
 
 
