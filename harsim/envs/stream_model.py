@@ -151,7 +151,7 @@ TRAINING_SETTINGS: dict[str, Any] = {
     "unknown_threshold": 0.0,
     "random_state": 20261216,
     "stacker": True,
-    "stack_scenarios": 600,
+    "stack_scenarios": 1200,
     "stack_C": 1.0,
     "stack_motion": True,
     "stack_hidden": [64],
