@@ -10,7 +10,8 @@ forest on them (argmax answers: an ``unknown`` answer only counts as wrong in
 a stream). The classes are whatever the scenarios hold, i.e. whatever the clip
 library offers. With ``stacker`` (default) a second stage
 (`recognizer.stacking.AnswerStacker`) is fitted on ``stack_scenarios`` further
-training scenarios, which the forest does not train on (`fit_stacker`). Optionally the key-pose windows of the same streams are added
+training scenarios, which the forest does not train on (`fit_stacker`): a perceptron
+over the recent answers' shares and the body's signals (``stack_hidden``, ``stack_motion``). Optionally the key-pose windows of the same streams are added
 (``keypose_windows``), which a model answering at key poses too needs.
 
 `default_stream_model` trains it once with `TRAINING_SETTINGS` and keeps it
@@ -88,6 +89,15 @@ changed between some of these runs, so only rows of one run compare exactly):
   or means: 0.854); a gradient-boosted stacker on the same rows 0.781.
   ``harsim stream-eval --split validation --episodes 200``: 0.835 / 0.829
   (0.820 / 0.815 without), start latency 0.50 s (0.57). Chosen: on.
+
+* run I (stop 23; the same rows read by a perceptron, ``stack_hidden``; offline
+  as run H): one hidden layer of 64 ReLU units 0.877 (LR 0.859), 32 units 0.874,
+  128 + 64 units 0.871, 64 units with alpha 1e-2 0.876; stream-eval
+  validation 0.850 / 0.845, start latency 0.47 s. Fitted on 1,200 stacking
+  scenarios instead of 600 (``stack_scenarios``): 0.858 / 0.856, 0.43 s. The
+  forest on 1,280 scenarios with 25 trees instead (a file of the same size, LR
+  stacker with motion): 0.833 / 0.823. Chosen: 64 units, alpha 1e-3, 1,200
+  scenarios.
 
 `frame_scores` is the small per-frame scoring used to choose the settings on
 VALIDATION seeds (share of frames whose current answer is the true label,
