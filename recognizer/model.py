@@ -27,9 +27,10 @@ from .skeleton import Sequence
 from .validate import (FOREST_KEYS, FOREST_OPTIONAL_KEYS, FOREST_SCALARS, ModelFileError, bool_scalar, config_from_json, int_scalar,
                        json_scalar, read_npz, real_array)
 
-MODEL_FORMAT_VERSION = 3
-#: Versions `ActivityModel.load` reads (1: no stream_config; 2: no stacker).
-READABLE_VERSIONS = (1, 2, 3)
+MODEL_FORMAT_VERSION = 4
+#: Versions `ActivityModel.load` reads (1: no stream_config; 2: no stacker; 3: a stacker without
+#: motion features or hidden layers).
+READABLE_VERSIONS = (1, 2, 3, 4)
 
 
 @dataclass
@@ -332,6 +333,9 @@ class ActivityModel:
             if version < 3:
                 raise ModelFileError(path, f"stacker arrays in a version {version} model file")
             stacker = AnswerStacker.from_arrays(stack, len(forest.classes_), path)
+            if version < 4 and (stacker.config.motion or stacker.config.hidden):
+                raise ModelFileError(path, f"a stacker with motion features or hidden layers in a version "
+                                           f"{version} model file")
             try:
                 model.attach_stacker(stacker)
             except ValueError as exc:

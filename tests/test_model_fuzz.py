@@ -347,7 +347,7 @@ def model_edits(a: dict, rng):
     sel = json.loads(str(a["selection_config"]))
     stream = json.loads(str(a["stream_config"]))
     put = lambda key, value: (lambda b: b.__setitem__(key, value))  # noqa: E731
-    E = [("model_format_version 4", "error", put("model_format_version", np.array(4))),
+    E = [("model_format_version 5", "error", put("model_format_version", np.array(5))),
          ("model_format_version 0", "error", put("model_format_version", np.array(0))),
          ('model_format_version "2"', "error", put("model_format_version", np.array("2"))),
          ("model_format_version removed", "error", lambda b: b.pop("model_format_version")),

@@ -275,6 +275,8 @@ def test_motion_stacker_online_equals_offline_and_its_file_is_checked(stacked_mo
         with pytest.raises(ModelFileError, match=match):
             ActivityModel.load(tmp_path / name)
 
+    refused("v3.npz", r"v3\.npz: a stacker with motion features or hidden layers in a version 3",
+            model_format_version=np.array(3))
     refused("nosig.npz", r"nosig\.npz: stacker\.signal_params is missing", drop=("stacker.signal_params",))
     refused("badsig.npz", r"badsig\.npz: .*smooth_s", **{"stacker.signal_params": np.array('{"smooth_s": -1}')})
     refused("extra.npz", r"extra\.npz: stacker\.signal_params in a stacker without motion",
