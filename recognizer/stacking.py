@@ -291,8 +291,9 @@ class AnswerStacker:
         """Fit on held-out streams: tuples of (forest shares (n, n_classes), labels (n,) int: the model
         class index the answer should name, -1 for rows to leave out), with ``config.motion`` a third
         item, the answers' `motion_rows` (n, M) estimated with ``signal_params`` (default `FallParams()`).
-        The regression runs on standardised features; the scaling is folded into ``coef`` and
-        ``intercept``. Deterministic (one BLAS thread)."""
+        The regression, or with ``config.hidden`` the perceptron (adam, early stopping on 10% of the
+        rows, at most 60 epochs, ``random_state`` 0), runs on standardised features; the scaling is
+        folded into the first layer. Deterministic (one BLAS thread)."""
         from sklearn.exceptions import ConvergenceWarning  # heavy: sklearn
         from sklearn.linear_model import LogisticRegression
         from sklearn.neural_network import MLPClassifier

@@ -26,7 +26,9 @@ over the last ``window`` frames every ``hop`` frames, plus the key-pose
 windows when ``stream_config.keypose``. The class shares of the answers are
 smoothed causally (``stream_config.smooth``: mean of the last n answers or an
 exponential average), or, with a ``model.stacker`` (`recognizer.stacking`), read
-with the shares of the answers before them by a second stage; the current
+with the shares of the answers before them by a second stage (a stacker with
+motion features also reads the signals of a fall detector of its own, pushed
+every frame, whatever ``fall_detector`` is); the current
 answer is their argmax (``unknown``
 under the forest's ``unknown_threshold``, when it has one). `run` over a whole
 recording is exactly `push` frame by frame (tested).

@@ -94,7 +94,8 @@ changed between some of these runs, so only rows of one run compare exactly):
   as run H): one hidden layer of 64 ReLU units 0.877 (LR 0.859), 32 units 0.874,
   128 + 64 units 0.871, 64 units with alpha 1e-2 0.876; stream-eval
   validation 0.850 / 0.845, start latency 0.47 s. Fitted on 1,200 stacking
-  scenarios instead of 600 (``stack_scenarios``): 0.858 / 0.856, 0.43 s. The
+  scenarios instead of 600 (``stack_scenarios``): 0.858 / 0.856, 0.43 s (1,800:
+  0.858 / 0.855, 0.43 s). The
   forest on 1,280 scenarios with 25 trees instead (a file of the same size, LR
   stacker with motion): 0.833 / 0.823. Chosen: 64 units, alpha 1e-3, 1,200
   scenarios.
