@@ -84,7 +84,7 @@ changed between some of these runs, so only rows of one run compare exactly):
   detector's signals at the answer's last frame, their changes over 6 and 15
   frames, mean magnitudes over 10 frames, the armed flag; offline on 150
   validation scenarios, seeds 1,000,000-1,000,149, current answer per frame):
-  without 0.841, with them 0.859 (changes over 3, 6, 15, 30 frames: 0.859;
+  without 0.841 (that regression unstandardised), with them 0.859 (changes over 3, 6, 15, 30 frames: 0.859;
   over 6, 15, 45 with a 30-frame mean: 0.859; the signals now without changes
   or means: 0.854); a gradient-boosted stacker on the same rows 0.781.
   ``harsim stream-eval --split validation --episodes 200``: 0.835 / 0.829
