@@ -352,8 +352,7 @@ class AnswerStacker:
         coef, intercept = layers[-1]
         if len(est.classes_) == 2:               # one logit z for the second class: logits (0, z)
             coef, intercept = np.vstack([np.zeros_like(coef), coef]), np.concatenate([[0.0], intercept])
-        return cls(config, coef, intercept, est.classes_.astype(np.int64), n_classes,
-                   signal_params if config.motion else None, layers[:-1])
+        return cls(config, coef, intercept, est.classes_.astype(np.int64), n_classes, signal_params, layers[:-1])
 
     # -- persistence ------------------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -27,8 +27,9 @@ windows when ``stream_config.keypose``. The class shares of the answers are
 smoothed causally (``stream_config.smooth``: mean of the last n answers or an
 exponential average), or, with a ``model.stacker`` (`recognizer.stacking`), read
 with the shares of the answers before them by a second stage (a stacker with
-motion features also reads the signals of a fall detector of its own, pushed
-every frame, whatever ``fall_detector`` is); the current
+motion features also reads the signals of a fall detector with its
+``signal_params``, pushed every frame: ``fall_detector`` itself when it is a
+`recognizer.falls.FallDetector` with those parameters, else one of its own); the current
 answer is their argmax (``unknown``
 under the forest's ``unknown_threshold``, when it has one). `run` over a whole
 recording is exactly `push` frame by frame (tested).
@@ -168,10 +169,14 @@ class StreamRecognizer:
         self._ema = self.stream is not None and self.stream.smooth_mode == "ema"
         self._threshold = float(model.forest.unknown_threshold)
         self._stacker = getattr(model, "stacker", None)
-        # a stacker with motion features reads the signals of a detector of its own
+        # a stacker with motion features reads the signals of a fall detector with its parameters: the
+        # attached one when it has them (the same signals; run once a frame), else one of its own
         self._motion = None
+        self._motion_shared = False
         if self._stacker is not None and self._stacker.config.motion:
-            self._motion = FallDetector(self._stacker.signal_params)
+            self._motion_shared = isinstance(fall_detector, FallDetector) \
+                and fall_detector.params == self._stacker.signal_params
+            self._motion = fall_detector if self._motion_shared else FallDetector(self._stacker.signal_params)
         self._fall_col = model_classes_index(model, FALLING)
         model_classes = [str(c) for c in model.classes_]
         self._model_classes = model_classes
@@ -210,7 +215,8 @@ class StreamRecognizer:
         self._avg = None
         self._history: deque | None = None if self._stacker is None else deque(maxlen=self._stacker.config.history)
         if self._motion is not None:
-            self._motion.reset()
+            if not self._motion_shared:
+                self._motion.reset()
             h = self._stacker.config.motion_history
             self._signals: deque = deque(maxlen=h)
             self._armed: deque = deque(maxlen=h)
@@ -257,17 +263,21 @@ class StreamRecognizer:
         the answer at that frame."""
         n = self._n
         t = n / self.fps if t is None else float(t)
+        fall = None
         if self._motion is not None:        # this frame's signals, before the answer it may close
-            self._motion.push(frame, confidence, t)
+            state = int(self._motion.push(frame, confidence, t))
+            fall = state if self._motion_shared else None
             self._signals.append(self._motion.signal_row)
             self._armed.append(self._motion.armed)
         for event in self._keypose.push_events(frame, confidence, t):
             if event.kind == "steady" or self._use_kp:
                 self._from_event(event.shares)
-        fall, armed = 0, False
+        armed = False
         if self.fall_detector is not None:
-            fall = int(self.fall_detector.push(frame, confidence, t))
+            if fall is None:
+                fall = int(self.fall_detector.push(frame, confidence, t))
             armed = bool(getattr(self.fall_detector, "armed", False))
+        fall = 0 if fall is None else fall
         if n == 0:
             self._t_change = t
         self._n = n + 1

@@ -354,3 +354,38 @@ def test_perceptron_stacker_in_a_model_file_is_checked(tmp_path):
     w = f["stacker.hidden0.weight"].copy()
     w[2, 1] = np.inf
     refused("inf.npz", r"inf\.npz: stacker\.hidden0\.weight", **{"stacker.hidden0.weight": w})
+
+
+def test_an_attached_detector_with_the_stackers_parameters_is_run_once(stacked_model):
+    """A FallDetector with the stacker's signal parameters gives the stacker its signals (one push a frame);
+    any other detector leaves the stacker its own: the same answers either way."""
+    from recognizer.falls import FallDetector
+
+    class Wrapped:                          # the same detector, but not a FallDetector: not shared
+        def __init__(self):
+            self.d = FallDetector(stacked_model.stacker.signal_params)
+
+        def reset(self):
+            self.d.reset()
+
+        def push(self, frame, conf, t):
+            return self.d.push(frame, conf, t)
+
+        @property
+        def armed(self):
+            return self.d.armed
+
+    seq = _labelled_stream(53, acts=("wave", "drink", "stir"))
+    det = FallDetector(stacked_model.stacker.signal_params)
+    shared = StreamRecognizer(stacked_model, fall_detector=det)
+    own = StreamRecognizer(stacked_model, fall_detector=Wrapped())
+    assert shared._motion is det and own._motion is not own.fall_detector
+    a = shared.run(seq.positions, seq.confidence)
+    b = own.run(seq.positions, seq.confidence)
+    for field in ("label", "shares", "fall", "armed", "new"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    other = StreamRecognizer(stacked_model, fall_detector=FallDetector(stacked_model.stacker.signal_params
+                                                                       .replace(smooth_s=0.2)))
+    assert other._motion is not other.fall_detector
+    shared.reset()                          # reset resets the shared detector once, and the stream again
+    np.testing.assert_array_equal(shared.run(seq.positions, seq.confidence).label, a.label)
