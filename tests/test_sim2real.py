@@ -130,6 +130,9 @@ def test_protocol_on_one_distribution_keeps_the_ratio_near_one():
     assert isinstance(m["windows_taken_for_sim"], dict) and "windows_taken_for_real" in m
     assert len(res["per_seed"]) == 2 and res["settings"]["counts"]["real_test_sequences"] == 6
     assert res["top_features"][0]["name"]  # named by recognizer.selection.feature_names
+    # the reference AUC of two groups of real people (training vs test subjects), per activity too
+    assert 0.0 <= res["discriminator_auc_real_pairs"] <= 1.0
+    assert all(0.0 <= m["discriminator_auc_real_pairs"] <= 1.0 for m in res["per_activity"].values())
     gap = res["motion_gap"]                  # real training subjects vs synthetic, per activity
     assert set(gap) == set(NAMES.values())
     assert all(0.0 <= w["distance_m"] < 0.2 for g in gap.values() for w in g["worst"])   # one generator
@@ -176,7 +179,8 @@ def test_cli_writes_the_json_keys(cad60_like, tmp_path, capsys):
     report = json.loads(out.read_text())
     assert next(iter(report)) == "written_by" and report["written_by"] == "harsim sim2real"
     for key in ("sequence_accuracy_sim", "sequence_accuracy_real", "sequence_ratio", "window_recall_sim",
-                "window_recall_real", "window_ratio", "discriminator_auc", "per_activity", "per_seed"):
+                "window_recall_real", "window_ratio", "discriminator_auc", "discriminator_auc_real_pairs",
+                "per_activity", "per_seed"):
         assert key in report, key
     assert report["settings"]["seeds"] == [0, 1] and report["settings"]["recipe_name"] == "sim2real-test"
     assert "sequence accuracy" in capsys.readouterr().out

@@ -41,6 +41,9 @@ The protocol, so the sim-to-real gap is one rerunnable number:
   mirrors a share of its clips itself). The features that separate the two
   most are ranked by the discriminator's impurity importances, averaged over
   folds, activities and seeds, and named by `recognizer.selection.feature_names`.
+  ``discriminator_auc_real_pairs`` is the reference to read it by: the same
+  discriminator (first seed) telling the training subjects' windows from the
+  test subjects', two groups of real people. It is never a tuning signal.
 
 ``--tune`` is the tuning signal instead (`run_tune`): the synthetic model tested
 on the tuning subjects ``data1`` and ``data2`` only, for ``--draws`` draws of the
@@ -408,12 +411,18 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
     disc_acts = [a for a in labels if np.any(yr0 == a) and np.any(ys0 == a)]
     discs = []
     disc_seeds = seeds[:max(1, int(discriminator_seeds))]
-    b, up = bar(len(disc_seeds) * len(disc_acts), "discriminator")
+    b, up = bar((len(disc_seeds) + 1) * len(disc_acts), "discriminator")
     with b:
         for seed in disc_seeds:
             discs.append(discriminator(Xr0, yr0, gr0, Xs0, ys0, gs0, seed=seed, n_splits=discriminator_folds,
                                        n_estimators=discriminator_trees, n_jobs=n_jobs, activities=disc_acts,
                                        progress=up))
+        # the reference: the same discriminator telling two groups of real people apart (the
+        # training subjects from the test subjects, original windows): what the AUC of data as
+        # real as real looks like under this protocol. It is a figure to read the AUC by, not a
+        # tuning signal (`run_tune` never computes it).
+        pairs = discriminator(Xr0, yr0, gr0, Xt, yt, gt, seed=disc_seeds[0], n_splits=discriminator_folds,
+                              n_estimators=discriminator_trees, n_jobs=n_jobs, activities=disc_acts, progress=up)
     t_disc = time.perf_counter() - t0
 
     def mean(vals):
@@ -444,6 +453,7 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
             "sequence_hits_sim": mean([r["sim"]["sequence_hits_per_activity"][a] for r in per_seed]),
             "sequence_hits_real": mean([r["real"]["sequence_hits_per_activity"][a] for r in per_seed]),
             "discriminator_auc": mean([d["per_activity"].get(a) for d in discs]),
+            "discriminator_auc_real_pairs": pairs["per_activity"].get(a),
             "windows_taken_for_sim": taken_for("sim", a),
             "windows_taken_for_real": taken_for("real", a),
         }
@@ -456,6 +466,7 @@ def run_sim2real(real: Seq[Sequence], synthetic: Seq[Sequence], *, approach: int
         "window_recall_real": win_real,
         "window_ratio": ratio(win_sim, win_real),
         "discriminator_auc": mean([d["auc"] for d in discs]),
+        "discriminator_auc_real_pairs": pairs["auc"],
         # body-frame joint positions, real training subjects vs synthetic (what the clips miss)
         "motion_gap": motion_gap(train, synthetic),
         # share of the test windows the unknown rule would reject: the seed's 0.45 and the scaled
@@ -619,6 +630,9 @@ def format_table(result: dict) -> str:
               f"{_pct(result['window_recall_real'])}%  ratio {r(result['window_ratio'])}  (macro over activities)",
               f"discriminator AUC  {r(result['discriminator_auc'])}  (real {'+'.join(s['real_train_subjects'])} vs "
               "synthetic, per activity, 0.5 = indistinguishable)",
+              f"                   {r(result['discriminator_auc_real_pairs'])}  (the same, real "
+              f"{'+'.join(s['real_train_subjects'])} vs real {'+'.join(s['real_test_subjects'])}: two groups of "
+              "real people)",
               f"unknown rule (not applied above): rejects sim {_pct(result['unknown_share_seed_rule_sim'])}% / real "
               f"{_pct(result['unknown_share_seed_rule_real'])}% of the test windows at 0.45, sim "
               f"{_pct(result['unknown_share_auto_sim'])}% / real {_pct(result['unknown_share_auto_real'])}% at "
