@@ -9,7 +9,7 @@ The protocol, so the sim-to-real gap is one rerunnable number:
   authored clips only: a recipe with ``sources.cad60`` set is refused, so no
   real recording enters the synthetic model, neither directly nor replayed on
   the humanoid. Its activities must be CAD-60 activities (default recipe
-  ``datasets/sim2real.toml``: the 12 of them, 216 sequences).
+  ``datasets/sim2real.toml``: the 12 of them, 1,728 sequences).
 * **Test**: every sequence of ``data3`` and ``data4`` (30 sequences), the
   originals only; 12 classes, no location given to the model, plain argmax
   (``unknown_threshold=0``); a window's label is the argmax of its class
