@@ -18,9 +18,11 @@ block it falls in, so results never depend on the thread count.
 from __future__ import annotations
 
 import math
+import os
 import sys
+import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 
 import numba
 
@@ -51,6 +53,11 @@ def run_blocks(call: Callable[[int, int], None], n: int, threads: int, *, block:
     least ``min_block``) run in ``threads`` Python threads, and the first
     exception raised by a block is raised here after every block has ended.
     ``call`` must write only its own items (the kernels do).
+
+    The threads are kept for the next call (one pool per thread count, per
+    process: starting them cost about 1 ms a call, a tenth of a 60 s
+    scenario's occlusion pass); a call made from inside one of them runs
+    its blocks in a pool of its own, so nested calls never wait on each other.
     """
     if n <= 0:
         return
@@ -59,7 +66,42 @@ def run_blocks(call: Callable[[int, int], None], n: int, threads: int, *, block:
     if threads <= 1 or len(starts) == 1:
         call(0, n)
         return
-    with ThreadPoolExecutor(max_workers=min(int(threads), len(starts))) as pool:
+    workers = min(int(threads), len(starts))
+    if getattr(_worker, "active", False):          # nested: the shared pool may be busy with our caller
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(call, i, min(n, i + size)) for i in starts]
+    else:
+        pool = _pool(workers)
         futures = [pool.submit(call, i, min(n, i + size)) for i in starts]
+    wait(futures)       # every block ends before the first exception is raised
     for f in futures:
         f.result()
+
+
+_worker = threading.local()
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
+
+
+def _mark_worker() -> None:
+    _worker.active = True
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """The process's pool of ``workers`` threads (created on first use)."""
+    with _pools_lock:
+        pool = _pools.get(workers)
+        if pool is None:
+            pool = _pools[workers] = ThreadPoolExecutor(max_workers=workers, initializer=_mark_worker,
+                                                        thread_name_prefix=f"run_blocks-{workers}")
+        return pool
+
+
+def _forget_pools() -> None:       # a forked child has none of its parent's threads
+    global _pools_lock
+    _pools.clear()
+    _pools_lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pools)

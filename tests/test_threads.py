@@ -44,6 +44,61 @@ def test_blocks_run_at_the_same_time_and_errors_come_back():
         run_blocks(fail, 3, 3)
 
 
+def test_threads_are_kept_between_calls_and_nested_calls_do_not_wait_on_each_other():
+    names = []
+    lock = threading.Lock()
+
+    def call(i0, i1):
+        with lock:
+            names.append(threading.current_thread().name)
+
+    for _ in range(20):
+        run_blocks(call, 4, 2)
+    assert len(names) == 40 and len(set(names)) <= 2     # the same two threads at most, not new ones per call
+    assert all(n.startswith("run_blocks-2") for n in names)
+
+    done = []
+
+    def outer(i0, i1):          # every thread of the pool busy with a block that itself runs blocks
+        run_blocks(lambda a, b: done.append((i0, a)), 2, 2)
+
+    run_blocks(outer, 2, 2)
+    assert sorted(done) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+
+
+def test_every_block_ends_before_an_error_is_raised():
+    import time
+
+    ended = []
+
+    def call(i0, i1):
+        if i0 == 0:
+            raise ValueError("first block")
+        time.sleep(0.05)
+        ended.append(i0)
+
+    with pytest.raises(ValueError, match="first block"):
+        run_blocks(call, 3, 3)
+    assert sorted(ended) == [1, 2]
+
+
+def test_a_forked_child_gets_threads_of_its_own():
+    import os
+
+    if not hasattr(os, "fork"):
+        pytest.skip("no fork() on this platform")
+    run_blocks(lambda a, b: None, 2, 2)          # the parent's pool exists
+    pid = os.fork()
+    if pid == 0:                                  # child: the parent's threads are gone, a new pool runs
+        ok = []
+        try:
+            run_blocks(lambda a, b: ok.append(a), 2, 2)
+        finally:
+            os._exit(0 if sorted(ok) == [0, 1] else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+
+
 def test_forest_and_occlusion_never_start_numbas_threading_layer():
     code = """
 import sys, numpy as np

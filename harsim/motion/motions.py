@@ -40,6 +40,7 @@ import numpy as np
 
 from harsim.motion.clips import ROOT_CHANNELS, Clip, Variation, furniture_anchor, get_clip
 from harsim.motion.trajectory import Motion
+from harsim.motion import _placement_kernels as _pk
 from harsim.world.body import Body, BodyShape, GeomPoses, KinematicTree, shared_body
 
 __all__ = ["play"]
@@ -48,6 +49,7 @@ _GRAVITY = 9.81
 _SEAT_GEOMS = ("pelvis",)            # rest on the seat, with the hip ends of the thighs
 _THIGH_GEOMS = ("l_thigh", "r_thigh")
 _FOOT_GEOMS = ("l_foot", "r_foot")
+_BOUNDED = (_pk.CAPSULE, _pk.SPHERE, _pk.ELLIPSOID, _pk.BOX, _pk.CYLINDER)   # geom types `lowest` can bound
 _LEG_PREFIXES = ("l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle")
 
 
@@ -177,6 +179,12 @@ class _Geometry:
         self.seat = [name.index(n) for n in _SEAT_GEOMS]
         self.thigh = [name.index(n) for n in _THIGH_GEOMS]
 
+        for g in self.ids:
+            if int(m.geom_type[g]) not in _BOUNDED:
+                raise ValueError(f"harsim.motion.motions cannot bound geom type {int(m.geom_type[g])}")
+        self.type = self.type.astype(np.int64)
+        self.size = np.ascontiguousarray(self.size, dtype=np.float64)
+        self._all = np.arange(self.ids.size, dtype=np.int64)
         self.poses = GeomPoses(m, self.ids)
         # the ankle sites L_FOOT, R_FOOT on the legs' bodies only: the same bits as the whole tree, less work
         self._ankles = KinematicTree(m, body.site_ids[13:15])
@@ -192,21 +200,27 @@ class _Geometry:
 
     def lowest(self, xpos: np.ndarray, xmat: np.ndarray, only=None) -> np.ndarray:
         """(T, G) lowest world z of every geom (of the geoms ``only`` lists, as (T, len(only)))."""
-        Rz = xmat[:, :, 2, :]                                      # third row: z of each local axis
-        which = range(self.ids.size) if only is None else list(only)
-        low = np.empty((xpos.shape[0], self.ids.size))
-        for g in which:
-            low[:, g] = _lowest_z(self.type[g], self.size[g], xpos[:, g], Rz[:, g])
-        return low if only is None else low[:, list(only)]
+        which = self._all if only is None else np.asarray(list(only), dtype=np.int64)
+        low = np.empty((xpos.shape[0], which.size))
+        _pk.lowest_z(self.type, self.size, which, np.ascontiguousarray(xpos), np.ascontiguousarray(xmat), low)
+        return low
 
-    def foot_lowest(self, qpos: np.ndarray, f: int) -> np.ndarray:
-        """(T,) lowest world z of foot ``f`` (0 left, 1 right): `lowest` of that geom alone, from the
-        forward kinematics of its leg (the same values bit for bit)."""
+    def sole_change(self, qs: np.ndarray, sel: np.ndarray, f: int, joints: tuple[int, int, int],
+                    raise_knee: bool, top: float, lo: np.ndarray, hi: np.ndarray, steps: int) -> np.ndarray:
+        """(len(sel),) the smallest change of leg ``f`` (0 left, 1 right) that brings the sole of frames
+        ``qs[sel]`` to the floor, by ``steps`` bisections in [0, top] (see `_seat_legs`); ``joints`` the qpos
+        indices of its hip swing, knee and ankle flexion. One kernel call on the forward kinematics of that
+        leg alone (`harsim.motion._placement_kernels.seat_bisect`)."""
         if not self._foot_poses:    # one foot's geom alone: its kinematics runs over the leg's bodies only
             self._foot_poses = [GeomPoses(self.m, self.ids[[g]]) for g in self.foot]
-        xpos, xmat = self._foot_poses[f](qpos)
-        g = self.foot[f]
-        return _lowest_z(self.type[g], self.size[g], xpos[:, 0], xmat[:, 0, 2, :])
+        poses, g = self._foot_poses[f], self.foot[f]
+        out = np.empty(sel.size)
+        hip, knee, ankle = joints
+        _pk.seat_bisect(np.ascontiguousarray(qs, dtype=np.float64), np.ascontiguousarray(sel, dtype=np.int64),
+                        bool(raise_knee), int(hip), int(knee), int(ankle), lo, hi, float(top), int(steps),
+                        *poses.tree.fk_arrays, poses.geom_body, poses.geom_pos, poses.geom_mat,
+                        int(self.type[g]), self.size[g], out)
+        return out
 
     def seat_contact(self, xpos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
         """(T,) lowest z of the pelvis and of the hip-end spheres of the thighs."""
@@ -222,24 +236,6 @@ class _Geometry:
 def _geometry(body: Body) -> _Geometry:
     """The `_Geometry` of a body, built once per body (bodies hash by identity)."""
     return _Geometry(body)
-
-
-def _lowest_z(geom_type: int, sz: np.ndarray, xpos: np.ndarray, Rz: np.ndarray) -> np.ndarray:
-    """(T,) lowest world z of one geom of type ``geom_type`` and size ``sz`` at positions xpos (T, 3)
-    with rotation third rows Rz (T, 3) (the world z of each local axis)."""
-    if geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        e = np.abs(Rz[:, 2]) * sz[1] + sz[0]
-    elif geom_type == mujoco.mjtGeom.mjGEOM_SPHERE:
-        e = np.full(xpos.shape[0], sz[0])
-    elif geom_type == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
-        e = np.sqrt(((Rz * sz[:3]) ** 2).sum(axis=1))
-    elif geom_type == mujoco.mjtGeom.mjGEOM_BOX:
-        e = (np.abs(Rz) * sz[:3]).sum(axis=1)
-    elif geom_type == mujoco.mjtGeom.mjGEOM_CYLINDER:
-        e = np.abs(Rz[:, 2]) * sz[1] + np.sqrt(np.maximum(0.0, 1 - Rz[:, 2] ** 2)) * sz[0]
-    else:
-        raise ValueError(f"harsim.motion.motions cannot bound geom type {geom_type}")
-    return xpos[:, 2] - e
 
 
 def _yaw_pitch_roll_quat(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
@@ -622,27 +618,14 @@ def _seat_legs(body: Body, geo: _Geometry, q: np.ndarray, sit: np.ndarray, dz: n
         ankle = body.qpos_index(f"{side}_ankle_flex")
 
         hip = body.qpos_index(f"{side}_hip_swing")
-
-        def sole(dlt, raise_knee, sel):
-            qq = qs[sel].copy()
-            if raise_knee:  # hip and knee flex together: the thigh tilts up, the shin keeps its angle
-                qq[:, hip] = np.clip(qq[:, hip] + dlt, lo[hip], hi[hip])
-                qq[:, knee] = np.clip(qq[:, knee] + dlt, lo[knee], hi[knee])
-            else:           # plantar flexion: the toes go down
-                qq[:, ankle] = np.clip(qq[:, ankle] - dlt, lo[ankle], hi[ankle])
-            return geo.foot_lowest(qq, f)
-
         for raise_knee, mask, top in ((True, foot[:, f] < 0.0, math.radians(45)),
                                       (False, foot[:, f] > 0.005, math.radians(40))):
             sel = np.flatnonzero(mask)
             if not sel.size:
                 continue
-            a, b = np.zeros(sel.size), np.full(sel.size, top)
-            for _ in range(14):     # bisection: b ends at the smallest change reaching the floor
-                mid = 0.5 * (a + b)
-                h = sole(mid, raise_knee, sel)
-                more = (h < 0.0) if raise_knee else (h > 0.0)
-                a, b = np.where(more, mid, a), np.where(more, b, mid)
+            # bisection (14 steps): b ends at the smallest change reaching the floor; a raised knee flexes
+            # hip and knee together (the thigh tilts up, the shin keeps its angle), else the toes go down
+            b = geo.sole_change(qs, sel, f, (hip, knee, ankle), raise_knee, top, lo, hi, 14)
             d = b * w[sel]
             r = rows[sel]
             if raise_knee:
