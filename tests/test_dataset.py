@@ -129,6 +129,28 @@ def test_finalize_is_byte_identical(tmp_path, monkeypatch):
     assert not [p for p in (tmp_path / "a").iterdir() if p.name.endswith(".tmp")]
 
 
+def test_parts_written_either_way_join_into_the_same_frames_file(tmp_path, monkeypatch):
+    """Parts are LZ4 without statistics (fast); those of earlier versions (zstd, dictionaries, statistics)
+    resume into the same frames.parquet bytes, which keep zstd."""
+    seqs = [make_seq(i, subject=f"s{i % 2}") for i in range(5)]
+    build(tmp_path / "new", seqs)
+    part = pq.ParquetFile(D.part_path(tmp_path / "new", "seq-00")).metadata.row_group(0).column(3)
+    assert part.compression.startswith("LZ4") and not part.is_stats_set
+    frames = pq.ParquetFile(tmp_path / "new" / "frames.parquet").metadata.row_group(0).column(3)
+    assert frames.compression == "ZSTD" and frames.is_stats_set
+    old = dict(D._WRITE_OPTIONS, compression="zstd", compression_level=3, use_dictionary=True,
+               write_statistics=True)
+    for k, s in enumerate(seqs):                 # a resumed folder: old parts and new ones side by side
+        if k % 2:
+            monkeypatch.setattr(D, "_WRITE_OPTIONS", old)
+        D.write_part(s, tmp_path / "mixed")
+        monkeypatch.undo()
+    D.finalize(tmp_path / "mixed", [s.meta["id"] for s in seqs], {"name": "t", "seed": 1})
+    assert pq.ParquetFile(D.part_path(tmp_path / "mixed", "seq-01")).metadata.row_group(0).column(3) \
+        .compression == "ZSTD"
+    assert sha(tmp_path / "mixed" / "frames.parquet") == sha(tmp_path / "new" / "frames.parquet")
+
+
 def test_finalize_order_follows_the_given_ids(tmp_path):
     seqs = [make_seq(i) for i in range(3)]
     for s in seqs:

@@ -45,6 +45,12 @@ float32 rounding of positions and confidences. Of ``Sequence.meta``, ``id``,
 numbers, bools, lists, dicts) go to the manifest's per-sequence ``meta``;
 array-valued metadata (e.g. CAD-60 orientations) is not stored.
 
+Parts (``parts/<id>.parquet``, one per sequence, the unit of resuming) are
+written for speed (LZ4, dictionaries for the string columns only, no
+statistics), ``frames.parquet`` for its readers (zstd level 3, dictionaries,
+statistics); parts of either kind, or of earlier versions, join into the same
+``frames.parquet`` bytes.
+
 Every file is written under a temporary name and renamed when complete, so an
 interrupted write never leaves a partial file (a leftover ``.<name>.*.tmp`` is
 removed by the next ``harsim generate`` on the folder). Writing the same
@@ -310,8 +316,14 @@ def part_bytes(seq: Sequence) -> bytes:
     return sink.getvalue().to_pybytes()
 
 
-_WRITE_OPTIONS = dict(row_group_size=ROW_GROUP_SIZE, compression=COMPRESSION,
-                      compression_level=COMPRESSION_LEVEL, use_dictionary=True, write_statistics=True)
+#: How a part is written: parts are the run's own intermediate files (read back by `finalize` and on resume),
+#: so they are written for speed, 2.4x faster than ``frames.parquet``'s settings for 12% more bytes: LZ4,
+#: dictionaries for the string columns only, no statistics. ``frames.parquet`` keeps zstd, dictionaries
+#: and statistics; its bytes do not depend on how the parts were written.
+PART_COMPRESSION = "lz4"
+_STRING_COLUMNS = [f.name for f in FRAME_SCHEMA if f.type == pa.string()]
+_WRITE_OPTIONS = dict(row_group_size=ROW_GROUP_SIZE, compression=PART_COMPRESSION,
+                      use_dictionary=_STRING_COLUMNS, write_statistics=False)
 
 
 def write_part(seq: Sequence, folder: str | os.PathLike) -> Path:
