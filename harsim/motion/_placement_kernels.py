@@ -69,26 +69,39 @@ def seat_bisect(qs, sel, raise_knee, hip, knee, ankle, lo, hi, top, steps,
     """
     nb = parent.shape[0]
     nq = qs.shape[1]
-    row = np.empty((1, nq))
-    xpos = np.empty((1, nb, 3))
-    xmat = np.empty((1, nb, 3, 3))
+    row = np.empty(nq)
+    xpos = np.empty((nb, 3))
+    xmat = np.empty((nb, 3, 3))
+    rloc = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    anchor = np.empty(3)
     gpos = np.empty((1, 3))
     gmat = np.empty((1, 3, 3))
+    # the first body that the search moves (the hip's, or the ankle's): the bodies before it keep their
+    # poses from the one whole-tree pass of each frame (the same values: the same operations on the same inputs)
+    moved = hip if raise_knee else ankle
+    b0 = nb
+    for b in range(nb):
+        for j in range(jnt_start[b], jnt_start[b] + jnt_count[b]):
+            if jnt_qadr[j] == moved:
+                b0 = min(b0, b)
     for k in range(sel.shape[0]):
         src = qs[sel[k]]
+        for i in range(nq):
+            row[i] = src[i]
+        fk.fk_frame_from(row, 0, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
+                         jnt_qadr, qpos0, xpos, xmat, rloc, tmp, anchor)
         a, b = 0.0, top
         for _ in range(steps):
             mid = 0.5 * (a + b)
-            for i in range(nq):
-                row[0, i] = src[i]
             if raise_knee:
-                row[0, hip] = min(max(src[hip] + mid, lo[hip]), hi[hip])
-                row[0, knee] = min(max(src[knee] + mid, lo[knee]), hi[knee])
+                row[hip] = min(max(src[hip] + mid, lo[hip]), hi[hip])
+                row[knee] = min(max(src[knee] + mid, lo[knee]), hi[knee])
             else:
-                row[0, ankle] = min(max(src[ankle] - mid, lo[ankle]), hi[ankle])
-            fk.fk_bodies(row, 0, 1, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                         jnt_qadr, qpos0, xpos, xmat)
-            fk.geoms_world(xpos[0], xmat[0], foot_body, foot_pos, foot_mat, gpos, gmat)
+                row[ankle] = min(max(src[ankle] - mid, lo[ankle]), hi[ankle])
+            fk.fk_frame_from(row, b0, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis,
+                             jnt_pos, jnt_qadr, qpos0, xpos, xmat, rloc, tmp, anchor)
+            fk.geoms_world(xpos, xmat, foot_body, foot_pos, foot_mat, gpos, gmat)
             h = geom_bottom(foot_type, foot_size, gpos[0, 2], gmat[0, 2, 0], gmat[0, 2, 1], gmat[0, 2, 2])
             more = (h < 0.0) if raise_knee else (h > 0.0)
             if more:

@@ -104,46 +104,53 @@ def fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jn
     poses per frame (`fk_sites`, `harsim.sensing._occlusion_kernels`) run it over chunks
     of frames, which keeps the scratch small and the call overhead negligible.
     """
-    nb = parent.shape[0]
     rloc = np.zeros((3, 3))
     tmp = np.zeros((3, 3))
     anchor = np.zeros(3)
     for t in range(t0, t1):
-        q = qpos[t]
-        xpos = xpos_out[t - t0]
-        xmat = xmat_out[t - t0]
-        for b in range(nb):
-            j0 = jnt_start[b]
-            nj = jnt_count[b]
-            if nj == 1 and jnt_type[j0] == FREE:
-                a = jnt_qadr[j0]
-                xpos[b, 0] = q[a]
-                xpos[b, 1] = q[a + 1]
-                xpos[b, 2] = q[a + 2]
-                quat_to_mat(q[a + 3], q[a + 4], q[a + 5], q[a + 6], xmat[b])
+        fk_frame_from(qpos[t], 0, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
+                      jnt_qadr, qpos0, xpos_out[t - t0], xmat_out[t - t0], rloc, tmp, anchor)
+
+
+@njit(cache=True)
+def fk_frame_from(q, b0, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
+                  jnt_qadr, qpos0, xpos, xmat, rloc, tmp, anchor):
+    """One frame's body poses from body ``b0`` on (xpos (nb, 3), xmat (nb, 3, 3), in place); the bodies
+    before ``b0`` must hold this frame's poses already (parents come first). ``rloc``, ``tmp`` (3, 3) and
+    ``anchor`` (3,) are scratch. With ``b0 = 0`` the whole tree (`fk_bodies`)."""
+    nb = parent.shape[0]
+    for b in range(b0, nb):
+        j0 = jnt_start[b]
+        nj = jnt_count[b]
+        if nj == 1 and jnt_type[j0] == FREE:
+            a = jnt_qadr[j0]
+            xpos[b, 0] = q[a]
+            xpos[b, 1] = q[a + 1]
+            xpos[b, 2] = q[a + 2]
+            quat_to_mat(q[a + 3], q[a + 4], q[a + 5], q[a + 6], xmat[b])
+            continue
+        place_body(b, parent[b], body_pos, body_mat, xpos, xmat)
+        for j in range(j0, j0 + nj):
+            jt = jnt_type[j]
+            a = jnt_qadr[j]
+            if jt == SLIDE:
+                d = q[a] - qpos0[a]
+                for i in range(3):
+                    xpos[b, i] += d * (xmat[b, i, 0] * jnt_axis[j, 0] + xmat[b, i, 1] * jnt_axis[j, 1]
+                                       + xmat[b, i, 2] * jnt_axis[j, 2])
                 continue
-            place_body(b, parent[b], body_pos, body_mat, xpos, xmat)
-            for j in range(j0, j0 + nj):
-                jt = jnt_type[j]
-                a = jnt_qadr[j]
-                if jt == SLIDE:
-                    d = q[a] - qpos0[a]
-                    for i in range(3):
-                        xpos[b, i] += d * (xmat[b, i, 0] * jnt_axis[j, 0] + xmat[b, i, 1] * jnt_axis[j, 1]
-                                           + xmat[b, i, 2] * jnt_axis[j, 2])
-                    continue
-                # hinge or ball: rotate about the joint anchor
-                for i in range(3):
-                    anchor[i] = (xpos[b, i] + xmat[b, i, 0] * jnt_pos[j, 0] + xmat[b, i, 1] * jnt_pos[j, 1]
-                                 + xmat[b, i, 2] * jnt_pos[j, 2])
-                if jt == HINGE:
-                    axis_angle_to_mat(jnt_axis[j, 0], jnt_axis[j, 1], jnt_axis[j, 2], q[a] - qpos0[a], rloc)
-                else:
-                    quat_to_mat(q[a], q[a + 1], q[a + 2], q[a + 3], rloc)
-                matmul_inplace(xmat[b], rloc, tmp)
-                for i in range(3):
-                    xpos[b, i] = anchor[i] - (xmat[b, i, 0] * jnt_pos[j, 0] + xmat[b, i, 1] * jnt_pos[j, 1]
-                                              + xmat[b, i, 2] * jnt_pos[j, 2])
+            # hinge or ball: rotate about the joint anchor
+            for i in range(3):
+                anchor[i] = (xpos[b, i] + xmat[b, i, 0] * jnt_pos[j, 0] + xmat[b, i, 1] * jnt_pos[j, 1]
+                             + xmat[b, i, 2] * jnt_pos[j, 2])
+            if jt == HINGE:
+                axis_angle_to_mat(jnt_axis[j, 0], jnt_axis[j, 1], jnt_axis[j, 2], q[a] - qpos0[a], rloc)
+            else:
+                quat_to_mat(q[a], q[a + 1], q[a + 2], q[a + 3], rloc)
+            matmul_inplace(xmat[b], rloc, tmp)
+            for i in range(3):
+                xpos[b, i] = anchor[i] - (xmat[b, i, 0] * jnt_pos[j, 0] + xmat[b, i, 1] * jnt_pos[j, 1]
+                                          + xmat[b, i, 2] * jnt_pos[j, 2])
 
 
 #: Frames per `fk_bodies` call in the batch kernels.
