@@ -40,7 +40,9 @@ seconds, ``physics_clip_real_time_factor`` the fall clips' whole length over
 them (issue 11: falls >= 100x real time), ``physics_falls`` / ``physics_seconds``
 the count and the wall time.
 Its ratio to ``frames_per_second`` is what the per-clip Python around the
-kernels costs.
+kernels costs. ``end_to_end_frames_per_cpu_second`` divides the same frames by
+the process's CPU time instead (``end_to_end_cpu_seconds``), leaving out the
+time spent waiting for the disk (fsync of every part).
 """
 
 from __future__ import annotations
@@ -229,14 +231,15 @@ def end_to_end(recipe_name: str) -> dict:
         generate(load_recipe("smoke"), Path(tmp) / "warm-up", DEFAULT_SYNTHESIZER, workers=1, progress=False)
         physics.simulate_fall = timed
         try:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             manifest = generate(recipe, Path(tmp) / recipe.name, DEFAULT_SYNTHESIZER, workers=1, progress=False)
-            seconds = time.perf_counter() - t0
+            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         finally:
             physics.simulate_fall = real
     counts = manifest["counts"]
     wall, stepped, clip = (sum(f[i] for f in falls) for i in range(3))
     return {"end_to_end_frames_per_second": counts["frames"] / seconds, "end_to_end_seconds": seconds,
+            "end_to_end_cpu_seconds": cpu, "end_to_end_frames_per_cpu_second": counts["frames"] / cpu,
             "end_to_end_frames": int(counts["frames"]), "end_to_end_sequences": int(counts["sequences"]),
             "end_to_end_recipe": recipe.name, "end_to_end_failures": int(counts["failures"]),
             "physics_falls": len(falls), "physics_seconds": wall,
@@ -323,7 +326,9 @@ def main(argv=None) -> dict:
         print(f"end to end (harsim generate {args.e2e_recipe}, 1 worker): {result['end_to_end_frames']:,} frames of "
               f"{result['end_to_end_sequences']} sequences in {result['end_to_end_seconds']:.1f} s = "
               f"{result['end_to_end_frames_per_second']:,.0f} frames/s "
-              f"({result['end_to_end_frames_per_second'] / result['frames_per_second']:.1%} of the kernels' rate)")
+              f"({result['end_to_end_frames_per_second'] / result['frames_per_second']:.1%} of the kernels' rate); "
+              f"{result['end_to_end_cpu_seconds']:.1f} s of CPU time = "
+              f"{result['end_to_end_frames_per_cpu_second']:,.0f} frames per CPU second")
         print(f"physics for falls inside it: {result['physics_falls']} falls, {result['physics_seconds']:.1f} s; "
               f"{result['physics_real_time_factor']:.1f}x real time over the seconds MuJoCo stepped, "
               f"{result['physics_clip_real_time_factor']:.1f}x over the fall clips' length (target 100x)")
