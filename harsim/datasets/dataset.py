@@ -149,18 +149,19 @@ def sequence_to_arrow(seq: Sequence) -> pa.Table:
         time = _default_time(frames, seq.fps)
     subject = seq.meta.get("subject")
     subject = "" if subject is None else str(subject)
-    pos = seq.positions.astype(np.float32).reshape(T, N_JOINTS * 3)
-    conf = seq.confidence.astype(np.float32)
-    arrays: dict[str, Any] = {"sequence_id": pa.array(np.full(T, seq_id, dtype=object), pa.string()),
+    # one contiguous row per column (pyarrow takes those without a copy), the per-sequence columns repeated
+    pos = np.ascontiguousarray(seq.positions.astype(np.float32).reshape(T, N_JOINTS * 3).T)
+    conf = np.ascontiguousarray(seq.confidence.astype(np.float32).T)
+    arrays: dict[str, Any] = {"sequence_id": pa.repeat(pa.scalar(seq_id, pa.string()), T),
                               "frame": pa.array(frames.astype(np.int32)),
                               "time": pa.array(time)}
     for j in range(N_JOINTS):
         for a in range(3):
-            arrays[_XYZ[3 * j + a]] = pa.array(pos[:, 3 * j + a])
-        arrays[_CONF[j]] = pa.array(conf[:, j])
+            arrays[_XYZ[3 * j + a]] = pa.array(pos[3 * j + a])
+        arrays[_CONF[j]] = pa.array(conf[j])
     arrays["label"] = pa.array([str(x) for x in seq.labels], pa.string())
-    arrays["subject"] = pa.array(np.full(T, subject, dtype=object), pa.string())
-    arrays["activity"] = pa.array(np.full(T, seq.activity or "", dtype=object), pa.string())
+    arrays["subject"] = pa.repeat(pa.scalar(subject, pa.string()), T)
+    arrays["activity"] = pa.repeat(pa.scalar(seq.activity or "", pa.string()), T)
     arrays["fps"] = pa.array(np.full(T, seq.fps, dtype=np.float64))
     return pa.Table.from_arrays([arrays[c] for c in FRAME_COLUMNS], schema=FRAME_SCHEMA)
 
