@@ -55,9 +55,9 @@ def run_blocks(call: Callable[[int, int], None], n: int, threads: int, *, block:
     ``call`` must write only its own items (the kernels do).
 
     The threads are kept for the next call (one pool per thread count, per
-    process: starting them cost about 1 ms a call, a tenth of a 60 s
-    scenario's occlusion pass); a call made from inside one of them runs
-    its blocks in a pool of its own, so nested calls never wait on each other.
+    process: starting two cost 0.35 ms a call, a fifth of a 211-frame clip's
+    occlusion pass on 2 cores); a call made from inside one of them runs its
+    blocks in a pool of its own, so nested calls never wait on each other.
     """
     if n <= 0:
         return

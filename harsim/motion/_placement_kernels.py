@@ -1,12 +1,13 @@
 """Numba kernels of clip placement (`harsim.motion.motions`): the lowest point of the body's geoms and the
 seated legs' bisection, over whole clips.
 
-`lowest_z` bounds each geom from below given its world pose (the same
-formulas, in the same order of operations, as ``motions._lowest_z``: the
-same values bit for bit); `seat_bisect` is ``motions._seat_legs``'s search for
-the smallest change of one leg that brings its sole to the floor, every
-selected frame at once, on the forward kinematics of that leg's bodies
-(`harsim.world._fk_kernels.fk_bodies`).
+`lowest_z` bounds each geom from below given its world pose (the numpy
+formulas it replaced, in the same order of operations: the same values bit
+for bit, as tests/test_placement_kernels.py checks); `seat_bisect` is
+``motions._seat_legs``'s search for the smallest change of one leg that
+brings its sole to the floor, every selected frame at once, on the forward
+kinematics of that leg's bodies from the moved joint's body down
+(`harsim.world._fk_kernels.fk_frame_from`).
 """
 
 from __future__ import annotations

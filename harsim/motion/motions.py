@@ -35,7 +35,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import mujoco
 import numpy as np
 
 from harsim.motion.clips import ROOT_CHANNELS, Clip, Variation, furniture_anchor, get_clip
