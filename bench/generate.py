@@ -38,7 +38,9 @@ Inside that run, every ``physics.simulate_fall`` call of the path is timed:
 where a fallen body came to rest, after which the pose is held) over the wall
 seconds, ``physics_clip_real_time_factor`` the fall clips' whole length over
 them (issue 11: falls >= 100x real time), ``physics_falls`` / ``physics_seconds``
-the count and the wall time.
+the count and the wall time. ``--e2e-repeats N`` reports the fastest of N
+runs (``end_to_end_runs_seconds`` keeps them all): on a shared machine one
+run's rate can move by 1.5x from the next.
 Its ratio to ``frames_per_second`` is what the per-clip Python around the
 kernels costs. ``end_to_end_frames_per_cpu_second`` divides the same frames by
 the process's CPU time instead (``end_to_end_cpu_seconds``), leaving out the
@@ -205,8 +207,9 @@ def _rates(n: int, seconds: dict[str, float]) -> dict[str, float]:
     return out
 
 
-def end_to_end(recipe_name: str) -> dict:
-    """The real ``harsim generate`` path, one worker, timed after a warm-up run of the smoke recipe."""
+def end_to_end(recipe_name: str, repeats: int = 1) -> dict:
+    """The real ``harsim generate`` path, one worker, timed after a warm-up run of the smoke recipe; with
+    ``repeats`` > 1 the fastest of that many runs (each into a fresh folder), every run's seconds kept."""
     import tempfile
 
     from harsim.datasets.generate import DEFAULT_SYNTHESIZER, generate
@@ -215,7 +218,7 @@ def end_to_end(recipe_name: str) -> dict:
     from harsim.motion import physics
 
     recipe = load_recipe(recipe_name)
-    falls = []                      # (wall seconds, seconds stepped by MuJoCo, seconds of the clip) per fall
+    falls: list = []                # (wall seconds, seconds stepped by MuJoCo, seconds of the clip) per fall
     real = physics.simulate_fall
 
     def timed(*args, **kwargs):     # the generate path's own calls (synth: physics.simulate_fall), timed
@@ -230,15 +233,21 @@ def end_to_end(recipe_name: str) -> dict:
     with tempfile.TemporaryDirectory(prefix="harsim-bench-") as tmp:
         generate(load_recipe("smoke"), Path(tmp) / "warm-up", DEFAULT_SYNTHESIZER, workers=1, progress=False)
         physics.simulate_fall = timed
+        runs = []                   # (wall seconds, CPU seconds, the run's falls, manifest) per run
         try:
-            t0, c0 = time.perf_counter(), time.process_time()
-            manifest = generate(recipe, Path(tmp) / recipe.name, DEFAULT_SYNTHESIZER, workers=1, progress=False)
-            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+            for k in range(max(1, int(repeats))):
+                falls = []
+                t0, c0 = time.perf_counter(), time.process_time()
+                manifest = generate(recipe, Path(tmp) / f"{recipe.name}-{k}", DEFAULT_SYNTHESIZER, workers=1,
+                                    progress=False)
+                runs.append((time.perf_counter() - t0, time.process_time() - c0, falls, manifest))
         finally:
             physics.simulate_fall = real
+    seconds, cpu, falls, manifest = min(runs, key=lambda r: r[0])
     counts = manifest["counts"]
     wall, stepped, clip = (sum(f[i] for f in falls) for i in range(3))
     return {"end_to_end_frames_per_second": counts["frames"] / seconds, "end_to_end_seconds": seconds,
+            "end_to_end_runs_seconds": [r[0] for r in runs],
             "end_to_end_cpu_seconds": cpu, "end_to_end_frames_per_cpu_second": counts["frames"] / cpu,
             "end_to_end_frames": int(counts["frames"]), "end_to_end_sequences": int(counts["sequences"]),
             "end_to_end_recipe": recipe.name, "end_to_end_failures": int(counts["failures"]),
@@ -256,6 +265,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU")
     ap.add_argument("--e2e-recipe", default="daily-living",
                     help="recipe of the end-to-end run (a built-in name or a file; 'none' skips it)")
+    ap.add_argument("--e2e-repeats", type=int, default=1,
+                    help="fastest of this many end-to-end runs (default 1; a shared machine wants 3 or more)")
     ap.add_argument("--json", type=Path, default=None, help="write the figures to this file")
     ap.add_argument("--force", action="store_true", help="overwrite --json even if this bench did not write it")
     args = ap.parse_args(argv)
@@ -322,7 +333,7 @@ def main(argv=None) -> dict:
     }
 
     if args.e2e_recipe != "none":
-        result.update(end_to_end(args.e2e_recipe))
+        result.update(end_to_end(args.e2e_recipe, args.e2e_repeats))
         print(f"end to end (harsim generate {args.e2e_recipe}, 1 worker): {result['end_to_end_frames']:,} frames of "
               f"{result['end_to_end_sequences']} sequences in {result['end_to_end_seconds']:.1f} s = "
               f"{result['end_to_end_frames_per_second']:,.0f} frames/s "
