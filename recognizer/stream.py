@@ -263,21 +263,17 @@ class StreamRecognizer:
         the answer at that frame."""
         n = self._n
         t = n / self.fps if t is None else float(t)
-        fall = None
         if self._motion is not None:        # this frame's signals, before the answer it may close
             state = int(self._motion.push(frame, confidence, t))
-            fall = state if self._motion_shared else None
             self._signals.append(self._motion.signal_row)
             self._armed.append(self._motion.armed)
         for event in self._keypose.push_events(frame, confidence, t):
             if event.kind == "steady" or self._use_kp:
                 self._from_event(event.shares)
-        armed = False
-        if self.fall_detector is not None:
-            if fall is None:
-                fall = int(self.fall_detector.push(frame, confidence, t))
+        fall, armed = 0, False
+        if self.fall_detector is not None:  # a shared detector has been pushed above, as the stacker's
+            fall = state if self._motion_shared else int(self.fall_detector.push(frame, confidence, t))
             armed = bool(getattr(self.fall_detector, "armed", False))
-        fall = 0 if fall is None else fall
         if n == 0:
             self._t_change = t
         self._n = n + 1

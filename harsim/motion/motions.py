@@ -171,18 +171,16 @@ class _Geometry:
         self.m = m
         root = m.body("pelvis").id
         self.ids = np.array([g for g in range(m.ngeom) if m.body_rootid[m.geom_bodyid[g]] == root])
-        self.type = m.geom_type[self.ids]
-        self.size = m.geom_size[self.ids].copy()
+        self.type = m.geom_type[self.ids].astype(np.int64)
+        self.size = np.ascontiguousarray(m.geom_size[self.ids], dtype=np.float64)
         name = [m.geom(int(g)).name for g in self.ids]
         self.foot = [name.index(n) for n in _FOOT_GEOMS]
         self.seat = [name.index(n) for n in _SEAT_GEOMS]
         self.thigh = [name.index(n) for n in _THIGH_GEOMS]
 
-        for g in self.ids:
-            if int(m.geom_type[g]) not in _BOUNDED:
-                raise ValueError(f"harsim.motion.motions cannot bound geom type {int(m.geom_type[g])}")
-        self.type = self.type.astype(np.int64)
-        self.size = np.ascontiguousarray(self.size, dtype=np.float64)
+        for gt in self.type:
+            if int(gt) not in _BOUNDED:
+                raise ValueError(f"harsim.motion.motions cannot bound geom type {int(gt)}")
         self._all = np.arange(self.ids.size, dtype=np.int64)
         self.poses = GeomPoses(m, self.ids)
         # the ankle sites L_FOOT, R_FOOT on the legs' bodies only: the same bits as the whole tree, less work
@@ -199,7 +197,7 @@ class _Geometry:
 
     def lowest(self, xpos: np.ndarray, xmat: np.ndarray, only=None) -> np.ndarray:
         """(T, G) lowest world z of every geom (of the geoms ``only`` lists, as (T, len(only)))."""
-        which = self._all if only is None else np.asarray(list(only), dtype=np.int64)
+        which = self._all if only is None else np.asarray(only, dtype=np.int64)
         low = np.empty((xpos.shape[0], which.size))
         _pk.lowest_z(self.type, self.size, which, np.ascontiguousarray(xpos), np.ascontiguousarray(xmat), low)
         return low
