@@ -31,7 +31,9 @@ run: venv
 	  echo " put data1..data4 there or run: make run CAD60_DIR=/path/to/cad60)"; \
 	fi
 
+# the kernels first, on every core (harsim warmup): the suite would compile them one after another
 test: venv
+	$(BIN)/harsim warmup --quiet
 	$(BIN)/python -m pytest -q
 
 # rerun the README's CAD-60 figures and write its table (docs/results.md, docs/results.json)

@@ -6,10 +6,10 @@ import importlib
 import os
 import sys
 
-from recognizer.cache import first_compile_notice
 from recognizer.exits import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 
 from harsim import __version__
+from harsim.studies.warmup import warm_if_cold
 
 #: name -> (module under harsim, entry function, one-line help): the one table the usage text and the dispatch read.
 COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -31,6 +31,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
                     "the stream benchmark: per-frame answers, falls and false fall alarms over seeded scenarios"),
     "sim2real": ("studies.sim2real", "main_sim2real", "synthetic-only vs real-trained recognizer on CAD-60 subjects 3-4, "
                  "and a real-vs-synthetic discriminator"),
+    "warmup": ("studies.warmup", "main_warmup", "compile the numba kernels now, on every core (a first run does it "
+               "on its own; HARSIM_NO_WARMUP=1 leaves them to compile on first use)"),
     "view": ("studies.view", "main_view", "a sequence or a scenario as a Rerun recording (.rrd: 3D skeleton, true / "
              "recognised activity, shares, alarms)"),
 }
@@ -63,10 +65,8 @@ def _dispatch(argv=None) -> int:
     if command in COMMANDS:
         module, function, _ = COMMANDS[command]
         entry = getattr(importlib.import_module(f"{__package__}.{module}"), function)
-        if not set(rest) & {"-h", "--help"}:
-            notice = first_compile_notice(f"harsim {command}")
-            if notice:
-                print(notice, file=sys.stderr)
+        if command != "warmup" and not set(rest) & {"-h", "--help"}:
+            warm_if_cold(command)
         return entry(rest)
     print(f"harsim: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
     return EXIT_BAD_INPUT

@@ -30,7 +30,7 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["CACHE_ENV", "cache_root", "cache_dir", "user_cache_root", "configure_numba", "LOCATORS", "first_compile_notice"]
+__all__ = ["CACHE_ENV", "cache_root", "cache_dir", "user_cache_root", "configure_numba", "LOCATORS", "cold_numba_cache", "first_compile_notice"]
 
 #: The environment variable that moves every cache.
 CACHE_ENV = "HARSIM_CACHE"
@@ -82,19 +82,28 @@ def configure_numba() -> None:
             config.CACHE_LOCATOR_CLASSES = os.environ["NUMBA_CACHE_LOCATOR_CLASSES"]
 
 
-def first_compile_notice(prog: str) -> str | None:
-    """A one-line notice when numba's cache holds no compiled kernel of the two packages yet
-    (a first run: numba compiles each kernel when it is first called, a minute or more in all,
-    then loads it from the cache), else None. The command lines print it on stderr."""
+def cold_numba_cache() -> str | None:
+    """numba's cache folder when it holds no compiled kernel of the two packages yet (a first run: numba
+    compiles each kernel when it is first called, then loads it from there), else None (also for a cache
+    layout other than ours, where nothing reliable can be said)."""
     import numba  # noqa: PLC0415  (heavy; and configured by then: recognizer imports this module before numba)
 
     config = numba.config
     folder = getattr(config, "CACHE_DIR", "") or ""
     if not folder or not str(getattr(config, "CACHE_LOCATOR_CLASSES", "")).startswith(LOCATORS[0]):
-        return None      # another cache layout: nothing reliable to say
+        return None
     for pkg in ("recognizer", "harsim"):
         sub = Path(folder) / f"pkg-{pkg}"
         if sub.is_dir() and any(sub.glob("*.nbi")):
             return None
+    return str(folder)
+
+
+def first_compile_notice(prog: str) -> str | None:
+    """A one-line notice on a first run (`cold_numba_cache`), else None. The command lines print it on
+    stderr (`recognizer.warmup.warm_if_cold`)."""
+    folder = cold_numba_cache()
+    if folder is None:
+        return None
     return (f"{prog}: first run with this cache: numba compiles its kernels as they are first used (a minute "
             f"or more in all, once) into {folder}; later runs load them")

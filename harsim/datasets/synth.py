@@ -144,6 +144,34 @@ def _fall(motion: Motion, p: perturb.Perturbation, rng: np.random.Generator) -> 
                                  duration_s=motion.duration, fps=motion.fps, furniture=furniture)
 
 
+def perform(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, perturb.Perturbation]:
+    """What one job's person does, before the sensor sees it: the motion played, perturbed and, for a
+    fall or a push, simulated (the ``motion`` of `simulate_clip`, bit for bit), the body and the drawn
+    perturbation."""
+    g_motion, g_perturb, g_physics, _ = np.random.default_rng(job.seed).spawn(4)
+    return _perform(job, recipe, g_motion, g_perturb, g_physics)
+
+
+def _perform(job: ClipJob, recipe: Recipe, g_motion, g_perturb, g_physics):
+    """`perform` with the job's generators for the motion, the perturbation and the physics."""
+    base_shape = variation.draw_shape(recipe.subjects, seed=job.subject_seed)
+    motion = source_motion(job, recipe, g_motion, base_shape)
+    # the activity's view (recipe [views]) replaces the recipe's heading / distance / camera ranges
+    p = variation.draw(recipe.perturb_for(job.activity), recipe.subjects, recipe.camera_for(job.activity), g_perturb,
+                     shape=base_shape)
+    if (motion.meta.get("physics") or {}).get("mode") == "fall":
+        p = p.replace(start_phase=0.0)    # a fall clip starts standing (or seated): its push time must hold
+    body = shared_body(perturb.body_shape(p))
+    motion = perturb.apply(motion, p, body=body)
+
+    wants_fall = (motion.meta.get("physics") or {}).get("mode") == "fall"
+    if wants_fall:
+        motion = _fall(motion, p, g_physics)
+    elif p.pushes:
+        motion = physics.track(motion, pushes=perturb.pushes_for(p, motion), rng=g_physics)
+    return motion, body, p
+
+
 def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPose, Sequence]:
     """Simulate one job and observe it with the Kinect model, keeping the intermediate results.
 
@@ -160,25 +188,8 @@ def simulate_clip(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, CameraPos
         What `synthesize_clip` returns (the same object; ``meta`` without the
         id / subject / source / seed that `harsim.datasets.generate.run_job` adds).
     """
-    rng = np.random.default_rng(job.seed)
-    g_motion, g_perturb, g_physics, g_sensor = rng.spawn(4)
-
-    base_shape = variation.draw_shape(recipe.subjects, seed=job.subject_seed)
-    motion = source_motion(job, recipe, g_motion, base_shape)
-    # the activity's view (recipe [views]) replaces the recipe's heading / distance / camera ranges
-    p = variation.draw(recipe.perturb_for(job.activity), recipe.subjects, recipe.camera_for(job.activity), g_perturb,
-                     shape=base_shape)
-    if (motion.meta.get("physics") or {}).get("mode") == "fall":
-        p = p.replace(start_phase=0.0)    # a fall clip starts standing (or seated): its push time must hold
-    body = shared_body(perturb.body_shape(p))
-    motion = perturb.apply(motion, p, body=body)
-
-    wants_fall = (motion.meta.get("physics") or {}).get("mode") == "fall"
-    if wants_fall:
-        motion = _fall(motion, p, g_physics)
-    elif p.pushes:
-        motion = physics.track(motion, pushes=perturb.pushes_for(p, motion), rng=g_physics)
-
+    g_motion, g_perturb, g_physics, g_sensor = np.random.default_rng(job.seed).spawn(4)
+    motion, body, p = _perform(job, recipe, g_motion, g_perturb, g_physics)
     camera = perturb.camera_pose(p)
     config = recipe.sensor.kinect_config()
     meta = {"perturbation": p.to_dict(), "clip": motion.meta.get("clip"),

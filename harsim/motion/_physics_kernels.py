@@ -256,7 +256,8 @@ def _fall_now(step, cause, by, hold, hinge_ref, gainprm, biasprm, kp0, kv0, g, i
     """`_Simulation._fall_now`: the onset; the servos hold the reference at ``step`` with ``fall_gain`` ``g``.
 
     Takes arrays, not the `Views` / `Control` / `Reference` tuples: each compiled function that takes
-    those costs about a second more of first-run compiling."""
+    those costs about a second more of first-run compiling. The callers pass ``cause`` and ``by`` as
+    ``np.int64``: the bare module constants are literal types, one compilation per constant."""
     ist[S_FALLEN] = 1
     ist[S_ONSET] = step
     ist[S_CAUSE] = cause
@@ -367,8 +368,8 @@ def _detect(i, v, c, ref, com_prev, hold, fst, ist):  # pragma: no cover - compi
         tilt_cos = u0 * r[0] + u1 * r[1] + u2 * r[2]
         if xcom_err > xcom_tol or math.hypot(e0, e1) > pos_tol or e2 > drop_tol or tilt_cos < cos_tilt:
             recent = _pushed_recently(c, i + 1, 0.5 / dt)
-            _fall_now(i + 1, CAUSE_PUSH if recent else CAUSE_LOST_BALANCE, BY_DETECTOR, hold, ref.hinge, v.gainprm,
-                      v.biasprm, c.kp0, c.kv0, c.consts[1], ist)
+            _fall_now(i + 1, np.int64(CAUSE_PUSH if recent else CAUSE_LOST_BALANCE), np.int64(BY_DETECTOR), hold,
+                      ref.hinge, v.gainprm, v.biasprm, c.kp0, c.kv0, c.consts[1], ist)
 
 
 @njit(cache=True)
@@ -417,11 +418,11 @@ def run(mj_step, subquat, m_ptr, d_ptr, v, c, ref, out, torso_z, com_prev, ist, 
             break
         if not fallen and release_step >= 0 and i >= release_step:                          # _release_if_due
             if released_by_push:
-                _fall_now(release_step, CAUSE_PUSH, BY_RELEASE, hold, ref.hinge, v.gainprm, v.biasprm, c.kp0, c.kv0,
-                          c.consts[1], ist)
+                _fall_now(release_step, np.int64(CAUSE_PUSH), np.int64(BY_RELEASE), hold, ref.hinge, v.gainprm,
+                          v.biasprm, c.kp0, c.kv0, c.consts[1], ist)
             else:
-                _fall_now(release_step, CAUSE_COLLAPSE, BY_LOSE_SUPPORT, hold, ref.hinge, v.gainprm, v.biasprm, c.kp0,
-                          c.kv0, c.consts[1], ist)
+                _fall_now(release_step, np.int64(CAUSE_COLLAPSE), np.int64(BY_LOSE_SUPPORT), hold, ref.hinge,
+                          v.gainprm, v.biasprm, c.kp0, c.kv0, c.consts[1], ist)
             fallen = True
         if c.flags[3] and i % n_sub == 0:                                                      # _draw_noise
             _copy(noise, c.noise[i // n_sub])
