@@ -47,6 +47,7 @@ bench: venv
 	$(BIN)/python bench/generate.py --json out/bench-generate.json
 	$(BIN)/python bench/online.py --json out/bench-online.json
 	$(BIN)/python bench/env.py --json out/bench-env.json
+	$(BIN)/python bench/compile.py --json out/bench-compile.json
 
 clean:
 	rm -rf $(VENV) .cache build *.egg-info
