@@ -133,7 +133,9 @@ def warm(groups: Sequence[Sequence[Probe]], workers: int | None = None, *, progr
     and ``"total"``, the wall time. With one worker the groups run here, one after another.
 
     A failing probe raises `WarmupError` (naming it) once the other groups have finished. ``progress``:
-    a tqdm bar of the groups on stderr.
+    a tqdm bar of the groups on stderr. The worker processes are spawned, so a script that calls this
+    with more than one worker must do so under ``if __name__ == "__main__":`` (Python's rule for
+    spawned processes); ``harsim warmup`` on the command line needs nothing of the kind.
     """
     groups = [tuple(g) for g in groups if len(g)]
     for g in groups:
