@@ -89,6 +89,8 @@ def cold_numba_cache() -> str | None:
     import numba  # noqa: PLC0415  (heavy; and configured by then: recognizer imports this module before numba)
 
     config = numba.config
+    if getattr(config, "DISABLE_JIT", False):
+        return None      # NUMBA_DISABLE_JIT: nothing is compiled
     folder = getattr(config, "CACHE_DIR", "") or ""
     if not folder or not str(getattr(config, "CACHE_LOCATOR_CLASSES", "")).startswith(LOCATORS[0]):
         return None

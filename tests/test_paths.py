@@ -99,3 +99,15 @@ def test_first_compile_is_announced_only_on_an_empty_cache(tmp_path, monkeypatch
     monkeypatch.setattr(numba.config, "CACHE_LOCATOR_CLASSES", "")   # another layout: says nothing
     (tmp_path / "pkg-harsim" / "x.nbi").unlink()
     assert first_compile_notice("harsim demo") is None
+
+
+def test_no_first_compile_without_the_jit(tmp_path, monkeypatch):
+    import numba
+
+    from recognizer.cache import cold_numba_cache
+
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(numba.config, "CACHE_LOCATOR_CLASSES", "recognizer.numba_cache.PackageLocator,InTreeCacheLocator")
+    assert cold_numba_cache() == str(tmp_path)
+    monkeypatch.setattr(numba.config, "DISABLE_JIT", True)       # NUMBA_DISABLE_JIT=1: nothing to warm up
+    assert cold_numba_cache() is None
