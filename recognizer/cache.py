@@ -30,7 +30,8 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["CACHE_ENV", "cache_root", "cache_dir", "user_cache_root", "configure_numba", "LOCATORS", "cold_numba_cache", "first_compile_notice"]
+__all__ = ["CACHE_ENV", "cache_root", "cache_dir", "user_cache_root", "configure_numba", "LOCATORS", "numba_cache_folder",
+           "cold_numba_cache", "first_compile_notice"]
 
 #: The environment variable that moves every cache.
 CACHE_ENV = "HARSIM_CACHE"
@@ -82,10 +83,10 @@ def configure_numba() -> None:
             config.CACHE_LOCATOR_CLASSES = os.environ["NUMBA_CACHE_LOCATOR_CLASSES"]
 
 
-def cold_numba_cache() -> str | None:
-    """numba's cache folder when it holds no compiled kernel of the two packages yet (a first run: numba
-    compiles each kernel when it is first called, then loads it from there), else None (also for a cache
-    layout other than ours, where nothing reliable can be said)."""
+def numba_cache_folder() -> str | None:
+    """numba's cache folder when it has our layout (`recognizer.numba_cache.PackageLocator` first, kernels
+    filed under ``pkg-recognizer``, ``pkg-harsim-<folder>``) and the JIT is on, else None (nothing
+    reliable to say about what is compiled)."""
     import numba  # noqa: PLC0415  (heavy; and configured by then: recognizer imports this module before numba)
 
     config = numba.config
@@ -94,11 +95,20 @@ def cold_numba_cache() -> str | None:
     folder = getattr(config, "CACHE_DIR", "") or ""
     if not folder or not str(getattr(config, "CACHE_LOCATOR_CLASSES", "")).startswith(LOCATORS[0]):
         return None
-    for pkg in ("recognizer", "harsim"):
-        sub = Path(folder) / f"pkg-{pkg}"
-        if sub.is_dir() and any(sub.glob("*.nbi")):
-            return None
     return str(folder)
+
+
+def cold_numba_cache() -> str | None:
+    """numba's cache folder when it holds no compiled kernel of the two packages yet (a first run: numba
+    compiles each kernel when it is first called, then loads it from there), else None (also when
+    `numba_cache_folder` is None)."""
+    folder = numba_cache_folder()
+    if folder is None:
+        return None
+    for pkg in ("recognizer", "harsim"):       # pkg-recognizer, pkg-harsim-world, pkg-harsim-motion, ...
+        if any(Path(folder).glob(f"pkg-{pkg}*/*.nbi")):
+            return None
+    return folder
 
 
 def first_compile_notice(prog: str) -> str | None:

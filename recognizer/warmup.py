@@ -29,10 +29,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .cache import cold_numba_cache, first_compile_notice
+from .cache import cold_numba_cache, first_compile_notice, numba_cache_folder
 
 __all__ = ["Probe", "PROBES", "probe_forest", "probe_stream", "probe_sequences", "warm", "warm_if_cold",
-           "default_workers", "WarmupError"]
+           "default_workers", "WarmupError", "compiles", "missing_groups"]
 
 #: A probe: a module-level function without arguments (it is called in a spawned process).
 Probe = Callable[[], object]
@@ -43,6 +43,29 @@ NO_WARMUP_ENV = "HARSIM_NO_WARMUP"
 
 class WarmupError(RuntimeError):
     """A probe failed: the message names it and carries the probe's error."""
+
+
+def compiles(*patterns: str):
+    """Decorator: the numba cache entries (glob patterns under numba's cache folder, such as
+    ``"pkg-recognizer/_forest_kernels.fit_trees-*.nbi"``) that are there once the probe has run: what
+    `missing_groups` looks for. A probe without them always counts as missing."""
+    def mark(probe):
+        probe.compiles = tuple(patterns)
+        return probe
+    return mark
+
+
+def missing_groups(groups: Sequence[Sequence[Probe]], folder) -> list[tuple[Probe, ...]]:
+    """The groups with a probe whose cache entries (`compiles`) are not all in numba's cache ``folder``."""
+    from pathlib import Path  # noqa: PLC0415
+
+    root = Path(folder)
+
+    def done(probe) -> bool:
+        patterns = getattr(probe, "compiles", ())
+        return bool(patterns) and all(any(root.glob(p)) for p in patterns)
+
+    return [tuple(g) for g in groups if not all(done(p) for p in g)]
 
 
 def probe_sequences(n_frames: int = 150, fps: float = 30.0):
@@ -69,6 +92,7 @@ def probe_sequences(n_frames: int = 150, fps: float = 30.0):
     return out
 
 
+@compiles("pkg-recognizer/_forest_kernels.fit_trees-*.nbi", "pkg-recognizer/_forest_kernels.predict_proba_batch-*.nbi")
 def probe_forest() -> None:
     """The DE forest: fit (unweighted, as the commands fit it), the fast layout, batch prediction."""
     from .forest import DEForestClassifier  # noqa: PLC0415  (numba kernels: imported in the probe's process)
@@ -80,6 +104,7 @@ def probe_forest() -> None:
     DEForestClassifier(n_estimators=4, random_state=0, n_jobs=1).fit(X, y).predict_proba(X)
 
 
+@compiles("pkg-recognizer/_online_kernels.stage2-*.nbi", "pkg-recognizer/_fall_kernels.*.nbi")
 def probe_stream() -> None:
     """The stream recognizer of the envs: an Approach II model with the causal selection, answered frame
     by frame with the fall detector attached (`recognizer.stream.StreamRecognizer`)."""
@@ -187,23 +212,30 @@ def warm(groups: Sequence[Sequence[Probe]], workers: int | None = None, *, progr
 
 
 def warm_if_cold(prog: str, groups: Sequence[Sequence[Probe]], *, workers: int | None = None) -> float | None:
-    """What the command lines do before their work: when numba's cache holds none of the two packages'
-    kernels yet (`recognizer.cache.first_compile_notice`), announce it on stderr and, with more than one
-    core, `warm` the probe `groups` on all of them; returns the seconds it took, None when nothing was
-    done. ``$HARSIM_NO_WARMUP`` set (not ``0``) keeps the announcement only: the kernels then compile on
-    first use, in the command's own process. A failed warm-up is reported and the command goes on."""
-    folder = cold_numba_cache()
+    """What the command lines do before their work: `warm` the probe `groups` whose kernels are not in
+    numba's cache yet (`missing_groups`) on every core, announced on stderr; returns the seconds it took,
+    None when nothing was done. With one core, or ``$HARSIM_NO_WARMUP`` set (not ``0``), only a first
+    run (`recognizer.cache.first_compile_notice`) is announced: the kernels then compile on first use,
+    in the command's own process. A failed warm-up is reported and the command goes on."""
+    folder = numba_cache_folder()
     if folder is None:
         return None
-    workers = default_workers() if workers is None else int(workers)
-    skip = os.environ.get(NO_WARMUP_ENV, "") not in ("", "0")
-    if skip or workers < 2:
-        print(first_compile_notice(prog), file=sys.stderr)
+    todo = missing_groups(groups, folder)
+    if not todo:
         return None
-    print(f"{prog}: first run with this cache: compiling the numba kernels on {workers} processes at once "
-          f"(once) into {folder}; later runs load them", file=sys.stderr)
+    first = cold_numba_cache() is not None
+    workers = default_workers() if workers is None else int(workers)
+    if os.environ.get(NO_WARMUP_ENV, "") not in ("", "0") or workers < 2:
+        if first:
+            print(first_compile_notice(prog), file=sys.stderr)
+        return None
+    what = "first run with this cache: compiling the numba kernels" if first else \
+        "compiling the numba kernels it needs that are not in the cache yet"
+    n = min(workers, len(todo))
+    where = f" on {n} processes at once" if n > 1 else ""
+    print(f"{prog}: {what}{where} (once) into {folder}; later runs load them", file=sys.stderr)
     try:
-        seconds = warm(groups, workers)["total"]
+        seconds = warm(todo, workers)["total"]
     except WarmupError as exc:
         print(f"{prog}: warning: the warm-up failed ({exc}); the kernels compile on first use instead",
               file=sys.stderr)

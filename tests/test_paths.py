@@ -109,5 +109,10 @@ def test_no_first_compile_without_the_jit(tmp_path, monkeypatch):
     monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(numba.config, "CACHE_LOCATOR_CLASSES", "recognizer.numba_cache.PackageLocator,InTreeCacheLocator")
     assert cold_numba_cache() == str(tmp_path)
+    (tmp_path / "pkg-harsim-world").mkdir()           # harsim's kernels are filed by subpackage
+    (tmp_path / "pkg-harsim-world" / "_fk_kernels.fk_sites-161.py311.nbi").write_bytes(b"")
+    assert cold_numba_cache() is None
+    (tmp_path / "pkg-harsim-world" / "_fk_kernels.fk_sites-161.py311.nbi").unlink()
+    assert cold_numba_cache() == str(tmp_path)
     monkeypatch.setattr(numba.config, "DISABLE_JIT", True)       # NUMBA_DISABLE_JIT=1: nothing to warm up
     assert cold_numba_cache() is None

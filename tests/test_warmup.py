@@ -62,24 +62,47 @@ def test_bad_arguments():
         rw.warm([(_ok,)], workers=0, progress=False)
 
 
-def test_warm_if_cold_leaves_a_warm_cache_alone(monkeypatch, capsys):
-    monkeypatch.setattr(rw, "cold_numba_cache", lambda: None)
-    assert rw.warm_if_cold("harsim demo", [(_boom,)]) is None
+@rw.compiles("pkg-recognizer/fake.fit-*.nbi")
+def _marked():
+    return None
+
+
+def test_missing_groups_reads_the_cache_entries(tmp_path):
+    groups = [(_marked,), (_ok,)]
+    assert rw.missing_groups(groups, tmp_path) == [(_marked,), (_ok,)]     # _ok names no entry: always missing
+    (tmp_path / "pkg-recognizer").mkdir()
+    (tmp_path / "pkg-recognizer" / "fake.fit-12.py311.nbi").write_bytes(b"")
+    assert rw.missing_groups(groups, tmp_path) == [(_ok,)]
+
+
+def test_warm_if_cold_leaves_a_warm_cache_alone(tmp_path, monkeypatch, capsys):
+    (tmp_path / "pkg-recognizer").mkdir()
+    (tmp_path / "pkg-recognizer" / "fake.fit-12.py311.nbi").write_bytes(b"")
+    monkeypatch.setattr(rw, "numba_cache_folder", lambda: str(tmp_path))
+    assert rw.warm_if_cold("harsim demo", [(_marked,)], workers=2) is None
+    monkeypatch.setattr(rw, "numba_cache_folder", lambda: None)        # NUMBA_DISABLE_JIT, another layout
+    assert rw.warm_if_cold("harsim demo", [(_boom,)], workers=2) is None
     assert capsys.readouterr().err == ""
 
 
 def test_warm_if_cold_announces_and_warms(monkeypatch, capsys):
+    monkeypatch.setattr(rw, "numba_cache_folder", lambda: "/somewhere/numba")
     monkeypatch.setattr(rw, "cold_numba_cache", lambda: "/somewhere/numba")
     monkeypatch.delenv(rw.NO_WARMUP_ENV, raising=False)
     assert rw.warm_if_cold("harsim demo", [(_ok,), (_ok,)], workers=2) >= 0.0
     err = capsys.readouterr().err
     assert "first run" in err and "2 processes" in err and "/somewhere/numba" in err and "compiled in" in err
+    # some kernels cached already (another command ran first): the missing ones are compiled, said so
+    monkeypatch.setattr(rw, "cold_numba_cache", lambda: None)
+    assert rw.warm_if_cold("harsim demo", [(_ok,)], workers=2) >= 0.0
+    assert "not in the cache yet (once) into /somewhere/numba" in capsys.readouterr().err
     # a failing warm-up is a warning: the command goes on and compiles on first use
     assert rw.warm_if_cold("harsim demo", [(_ok,), (_boom,)], workers=2) is None
     assert "warning: the warm-up failed" in capsys.readouterr().err
 
 
 def test_warm_if_cold_can_be_turned_off(monkeypatch, capsys):
+    monkeypatch.setattr(rw, "numba_cache_folder", lambda: "/somewhere/numba")
     monkeypatch.setattr(rw, "cold_numba_cache", lambda: "/somewhere/numba")
     monkeypatch.setattr(rw, "first_compile_notice", lambda prog: f"{prog}: first run (notice)")
     monkeypatch.setenv(rw.NO_WARMUP_ENV, "1")
@@ -156,6 +179,7 @@ def test_after_a_warmup_the_first_calls_compile_nothing(tmp_path):
                           capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
     assert list((tmp_path / "numba").glob("pkg-harsim*/*.nbi")), "the warm-up wrote no kernel into the cache"
+    assert rw.missing_groups(hw.GROUPS, tmp_path / "numba") == []    # every probe's cache entries are named right
     script = tmp_path / "first_calls.py"
     script.write_text(_FIRST_CALLS)
     done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=600,

@@ -51,6 +51,7 @@ def _smoke_jobs(activities: Sequence[str]):
     return recipe, chosen
 
 
+@_rw.compiles("pkg-harsim-world/_fk_kernels.geom_poses-*.nbi", "pkg-harsim-motion/_placement_kernels.seat_bisect-*.nbi")
 def probe_place() -> None:
     """The performances of the scene jobs (`harsim.datasets.synth.perform`): playback, perturbation and
     placement, the seated legs' bisection included, on the kinematics kernels."""
@@ -61,6 +62,8 @@ def probe_place() -> None:
         perform(job, recipe)
 
 
+@_rw.compiles("pkg-harsim-sensing/_occlusion_kernels.occlusion_mask-*.nbi",
+              "pkg-harsim-sensing/_sensor_kernels.perturb_inplace-*.nbi")
 def probe_scene() -> None:
     """The scene jobs through the whole generation path (`harsim.datasets.generate.run_job`): after
     `probe_place`, the body's and the furniture's occlusion, the Kinect model, a dataset part."""
@@ -73,6 +76,7 @@ def probe_scene() -> None:
             raise RuntimeError(f"the smoke job {job.sequence_id}: {done['error']}")
 
 
+@_rw.compiles("pkg-harsim-motion/_physics_kernels.run-*.nbi")
 def probe_fall() -> None:
     """The smoke recipe's fall: perturbation and MuJoCo's simulation (`harsim.datasets.synth.perform`),
     not the sensor (`probe_scene` compiles that)."""
