@@ -361,11 +361,11 @@ def decide(S, P, hh, hc, vs, vh, axis, speed, back, armed, t):
             S[DOWN] = 1.0
             S[DOWNSINCE] = t
             S[SLUMPED] = 0.0
-        elif _slumped(P, hh, hc, 0.0, 1) and t - S[LASTTILT] <= P[P_WINDOW]:
+        elif _slumped(P, hh, hc, 0.0, np.int64(1)) and t - S[LASTTILT] <= P[P_WINDOW]:
             S[DOWN] = 1.0
             S[DOWNSINCE] = t
             S[SLUMPED] = 1.0
-        elif _slumped(P, hh, hc, 0.0, 2) and t - S[LASTBACK] <= P[P_WINDOW]:
+        elif _slumped(P, hh, hc, 0.0, np.int64(2)) and t - S[LASTBACK] <= P[P_WINDOW]:
             S[DOWN] = 1.0
             S[DOWNSINCE] = t
             S[SLUMPED] = 2.0

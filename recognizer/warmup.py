@@ -25,6 +25,7 @@ import os
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
@@ -57,8 +58,6 @@ def compiles(*patterns: str):
 
 def missing_groups(groups: Sequence[Sequence[Probe]], folder) -> list[tuple[Probe, ...]]:
     """The groups with a probe whose cache entries (`compiles`) are not all in numba's cache ``folder``."""
-    from pathlib import Path  # noqa: PLC0415
-
     root = Path(folder)
 
     def done(probe) -> bool:

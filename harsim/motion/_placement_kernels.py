@@ -81,6 +81,7 @@ def seat_bisect(qs, sel, raise_knee, hip, knee, ankle, lo, hi, top, steps,
     # the first body that the search moves (the hip's, or the ankle's): the bodies before it keep their
     # poses from the one whole-tree pass of each frame (the same values: the same operations on the same inputs)
     moved = hip if raise_knee else ankle
+    root = np.int64(0)      # not the literal 0: one compilation of fk_frame_from for both of its calls
     b0 = nb
     for b in range(nb):
         for j in range(jnt_start[b], jnt_start[b] + jnt_count[b]):
@@ -90,7 +91,7 @@ def seat_bisect(qs, sel, raise_knee, hip, knee, ankle, lo, hi, top, steps,
         src = qs[sel[k]]
         for i in range(nq):
             row[i] = src[i]
-        fk.fk_frame_from(row, 0, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
+        fk.fk_frame_from(row, root, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
                          jnt_qadr, qpos0, xpos, xmat, rloc, tmp, anchor)
         a, b = 0.0, top
         for _ in range(steps):

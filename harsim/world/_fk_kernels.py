@@ -107,7 +107,7 @@ def fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jn
     rloc = np.zeros((3, 3))
     tmp = np.zeros((3, 3))
     anchor = np.zeros(3)
-    root = np.int64(0)      # not the literal 0: that would compile fk_frame_from a second time (seat_bisect's b0)
+    root = np.int64(0)      # not the literal 0: fk_frame_from is compiled once, for every caller
     for t in range(t0, t1):
         fk_frame_from(qpos[t], root, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
                       jnt_qadr, qpos0, xpos_out[t - t0], xmat_out[t - t0], rloc, tmp, anchor)
