@@ -261,6 +261,33 @@ def test_contact_lenses_bring_both_hands_to_the_eyes(body):
     assert both.mean() > 0.3
 
 
+def lean_deg(points: np.ndarray, a: int, b: int) -> np.ndarray:
+    """(T,) angle (deg) of the segment from joint ``a`` (or the hip centre, a = -1) to joint ``b`` off the vertical."""
+    lo = (points[:, J.L_HIP] + points[:, J.R_HIP]) / 2 if a < 0 else points[:, a]
+    v = points[:, b] - lo
+    return np.degrees(np.arccos(np.clip(v[:, 2] / np.linalg.norm(v, axis=1), -1.0, 1.0)))
+
+
+def test_chopping_leans_over_the_table_from_the_hips(body):
+    # CAD-60 subjects 1-2 chop with the hip centre -> neck line 31 and 44 degrees off vertical
+    # (Kinect frame) and their legs upright: the clip leans from the hips, not from the knees.
+    p = body.joints_batch(play("cooking-chopping", body, 6.0, variation=0.0).qpos)[45:]
+    assert 24.0 < np.median(lean_deg(p, -1, J.NECK)) < 36.0
+    for hip, knee in ((J.L_HIP, J.L_KNEE), (J.R_HIP, J.R_KNEE)):
+        assert (180.0 - lean_deg(p, hip, knee)).max() < 10.0
+
+
+def test_rinsing_bends_over_the_basin_then_holds_the_hand_at_the_mouth(body):
+    # Subjects 1-2 lean over 40 degrees in 18% of their rinsing frames (to scoop water) and
+    # stand upright otherwise, the hand at the mouth while the water swirls.
+    p = np.concatenate([body.joints_batch(play("rinsing-mouth-with-water", body, 12.0, seed=s).qpos)[30:]
+                        for s in range(4)])
+    lean = lean_deg(p, -1, J.NECK)
+    assert 0.08 < (lean > 40.0).mean() < 0.3 and (lean < 15.0).mean() > 0.5
+    mouth = np.linalg.norm(p[:, J.R_HAND] - p[:, J.HEAD], axis=1) < 0.2
+    assert 0.15 < (mouth & (lean < 15.0)).mean() < 0.5
+
+
 @pytest.mark.parametrize("name", ["cooking-chopping", "cooking-stirring"])
 def test_cooking_hands_stay_at_table_height_in_front(name, body):
     table = C.table_height()
