@@ -15,7 +15,7 @@ probe misses is compiled on first use as before; a warm-up never changes a
 result, only when the compiling happens.
 
 `recognizer` has its probes here (`PROBES`: the forest, the stream recognizer
-with its fall detector); ``harsim.warmup`` adds the simulator's.
+with its fall detector); ``harsim.studies.warmup`` adds the simulator's.
 """
 
 from __future__ import annotations

@@ -11,8 +11,9 @@ ordered for that: `probe_place` compiles the forward kinematics first, and the
 fall comes after the forest, by when the kinematics are in the cache.
 
 The command line (`harsim.cli`) calls `warm_if_cold` before a command that
-computes: on a first run (no compiled kernel in numba's cache) with more than one
-core, the command's groups (`FOR_COMMAND`) are compiled first, on every core.
+computes: with more than one core, the command's groups (`FOR_COMMAND`) whose
+kernels are not in numba's cache yet are compiled first, on every core (all of
+them on a first run; a `harsim demo` after a `harsim generate`, only the forest).
 ``HARSIM_NO_WARMUP=1`` turns that off (the kernels then compile on first use);
 ``harsim warmup`` runs it on demand (a Docker image's build, a CI step before
 the tests). In Python, call `warm` once before the first ``gym.make(...).reset()``.
@@ -99,7 +100,7 @@ TRAINING: tuple[tuple[_rw.Probe, ...], ...] = ((probe_place, probe_scene), (_rw.
 GROUPS: tuple[tuple[_rw.Probe, ...], ...] = ((probe_place, probe_scene, probe_fall),
                                               (_rw.probe_forest, _rw.probe_stream))
 
-#: The commands that warm up on a first run (`warm_if_cold`), and the groups each one compiles.
+#: The commands that warm up before their work (`warm_if_cold`), and the groups each one compiles.
 FOR_COMMAND: dict[str, tuple[tuple[_rw.Probe, ...], ...]] = {
     "generate": GENERATION,
     "demo": TRAINING,
@@ -120,8 +121,8 @@ def warm(workers: int | None = None, *, progress: bool = True,
 
 
 def warm_if_cold(command: str) -> float | None:
-    """On a first run, warm up what ``harsim <command>`` compiles (`FOR_COMMAND`;
-    `recognizer.warmup.warm_if_cold`): the seconds it took, or None (a warm cache, one core,
+    """Warm up the groups of ``harsim <command>`` (`FOR_COMMAND`) that are not in numba's cache yet
+    (`recognizer.warmup.warm_if_cold`): the seconds it took, or None (nothing missing, one core,
     ``HARSIM_NO_WARMUP``). A command not in `FOR_COMMAND` only gets the first-run notice."""
     if command not in FOR_COMMAND:
         notice = first_compile_notice(f"harsim {command}")
