@@ -40,7 +40,10 @@ sequence (no agent cost), resets included:
 ``fresh_reset_ms`` (issue 11): the median milliseconds of a reset on a
 scenario never simulated before (a new env each time, so no cache), also
 apart for scenarios without a fall (``fresh_reset_ms_no_fall``, target <= 50)
-and with one (``fresh_reset_ms_fall``, target <= 150).
+and with one (``fresh_reset_ms_fall``, target <= 150). ``fresh_reset_observe_ms`` is the
+median time of the one step of a reset that runs only kernels over every frame of the 60 s (forward
+kinematics, occlusion, the Kinect model: `harsim.datasets.synth.observe`): a reset cannot take less
+on this machine, and what is above it is clip playback, perturbation and blending.
 
 Targets (issue): >= 20,000 steps/s for ActivityStream, >= 5,000 for AssistiveRobot,
 >= 1,000,000 for the native vector env (64 streams), async_fork_ok true.
@@ -176,24 +179,40 @@ def fresh_costs(duration_s: float, seeds=(101, 102, 103)) -> dict[str, float]:
 def fresh_resets(duration_s: float, per_kind: int = 3, first_seed: int = 900_000) -> dict:
     """Milliseconds of ``ActivityStream.reset`` on a scenario seed never simulated (no cache: a new
     env per reset, seeds of the training split above the pools'), with and without a fall."""
+    from harsim.datasets import synth
     from harsim.envs.env import ActivityStreamEnv
     from harsim.envs.scenario import FALLING, draw_scenario
 
     times: dict[str, list[float]] = {"fall": [], "no_fall": []}
+    observe_ms: list[float] = []
+    real_observe = synth.observe
+
+    def timed_observe(*args, **kwargs):   # the reset's own observation (kinematics, occlusion, Kinect model)
+        t0 = time.perf_counter()
+        try:
+            return real_observe(*args, **kwargs)
+        finally:
+            observe_ms.append(1000 * (time.perf_counter() - t0))
+
     seed = first_seed
-    while min(len(v) for v in times.values()) < per_kind:
-        kind = "fall" if any(seg.activity == FALLING for seg in draw_scenario(seed, duration_s=duration_s).segments) \
-            else "no_fall"
-        if len(times[kind]) < per_kind:
-            env = ActivityStreamEnv(duration_s=duration_s)
-            t0 = time.perf_counter()
-            env.reset(options={"scenario": seed})
-            times[kind].append(1000 * (time.perf_counter() - t0))
-            env.close()
-        seed += 1
+    synth.observe = timed_observe
+    try:
+        while min(len(v) for v in times.values()) < per_kind:
+            kind = "fall" if any(seg.activity == FALLING
+                                 for seg in draw_scenario(seed, duration_s=duration_s).segments) else "no_fall"
+            if len(times[kind]) < per_kind:
+                env = ActivityStreamEnv(duration_s=duration_s)
+                t0 = time.perf_counter()
+                env.reset(options={"scenario": seed})
+                times[kind].append(1000 * (time.perf_counter() - t0))
+                env.close()
+            seed += 1
+    finally:
+        synth.observe = real_observe
     allv = times["fall"] + times["no_fall"]
     return {"fresh_reset_ms": float(np.median(allv)), "fresh_reset_ms_no_fall": float(np.median(times["no_fall"])),
-            "fresh_reset_ms_fall": float(np.median(times["fall"])), "fresh_reset_seeds": [first_seed, seed - 1]}
+            "fresh_reset_ms_fall": float(np.median(times["fall"])), "fresh_reset_seeds": [first_seed, seed - 1],
+            "fresh_reset_observe_ms": float(np.median(observe_ms)) if observe_ms else None}
 
 
 def time_native(env_id: str, n_envs: int, n_scenarios: int, duration_s: float, steps: int) -> dict:
@@ -332,7 +351,8 @@ def main(argv=None) -> int:
           f"{out['recognizer_pass_s']:.3f} s for the recognizer; default model {out['default_model_s']:.1f} s")
     print(f"  fresh_reset_ms (a new {args.duration_s:g} s scenario, no cache): {out['fresh_reset_ms']:.0f} ms median; "
           f"without a fall {out['fresh_reset_ms_no_fall']:.0f} ms (target 50), with one "
-          f"{out['fresh_reset_ms_fall']:.0f} ms (target 150)")
+          f"{out['fresh_reset_ms_fall']:.0f} ms (target 150); of a reset, the Kinect's view of the scenario "
+          f"alone (kinematics, occlusion, sensor model: `harsim.datasets.synth.observe`) {out['fresh_reset_observe_ms']:.0f} ms")
     print(f"  Humanoid-v5: {out['humanoid_v5_note']}")
     if args.json:
         write_report(args.json, out, "bench/env.py")

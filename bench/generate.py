@@ -45,6 +45,15 @@ Its ratio to ``frames_per_second`` is what the per-clip Python around the
 kernels costs. ``end_to_end_frames_per_cpu_second`` divides the same frames by
 the process's CPU time instead (``end_to_end_cpu_seconds``), leaving out the
 time spent waiting for the disk (fsync of every part).
+
+The physics peer (`bare_mj_step`): MuJoCo's ``mj_step`` alone, in C, on each
+fall's own model and step size, from poses of that fall. ``physics_us_per_step``
+(the path) over ``physics_bare_mj_step_us`` (the peer) is what the controller,
+harness, detector and Python around MuJoCo cost; ``physics_bare_real_time_factor``
+is the most a stepped second can reach on this machine, and
+``end_to_end_ceiling_frames_per_second`` the most the end-to-end run could reach
+if nothing but the kernels (at ``frames_per_second``) and ``mj_step`` ran: a
+target above it is out of this machine's reach, whatever the code around them.
 """
 
 from __future__ import annotations
@@ -207,6 +216,46 @@ def _rates(n: int, seconds: dict[str, float]) -> dict[str, float]:
     return out
 
 
+def bare_mj_step(falls, every: int = 10) -> dict:
+    """The physics peer: MuJoCo's ``mj_step`` alone (no controller, harness, detector or recording) on
+    each fall's own model and step, from every ``every``-th frame it stepped (its pose, zero velocity),
+    one frame's steps each, in C (``mj_step(m, d, nstep)``). ``falls``: (motion, frames stepped) pairs.
+
+    Returns ``physics_bare_mj_step_us`` (mean microseconds per step), ``physics_steps`` (steps the
+    falls took) and ``physics_bare_real_time_factor``, the most a stepped second can gain on this
+    machine: 1 / (bare seconds per step x steps per second)."""
+    import copy
+
+    from harsim.motion import physics
+    from harsim.world.body import build_model
+
+    if not falls:
+        return {"physics_bare_mj_step_us": None, "physics_steps": 0, "physics_bare_real_time_factor": None}
+    total_s, total_steps, steps_taken, dts = 0.0, 0, 0, []
+    for motion, stepped in falls:
+        info = motion.meta["simulation"]
+        dt = float(info["timestep_s"])
+        n_sub = max(1, int(round(1.0 / (motion.fps * dt))))
+        steps_taken += int(stepped) * n_sub
+        m = copy.copy(build_model(motion.shape, scene=True))
+        m.opt.timestep = dt
+        layout = info.get("furniture")
+        physics.place_furniture(m, layout if isinstance(layout, dict) else {})
+        d = mujoco.MjData(m)
+        for k in range(0, max(1, int(stepped)), every):
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = motion.qpos[k]
+            mujoco.mj_forward(m, d)
+            t0 = time.perf_counter()
+            mujoco.mj_step(m, d, n_sub)
+            total_s += time.perf_counter() - t0
+            total_steps += n_sub
+        dts.append(dt)
+    us = 1e6 * total_s / total_steps
+    return {"physics_bare_mj_step_us": us, "physics_steps": steps_taken,
+            "physics_bare_real_time_factor": float(np.mean(dts)) / (us * 1e-6)}
+
+
 def end_to_end(recipe_name: str, repeats: int = 1) -> dict:
     """The real ``harsim generate`` path, one worker, timed after a warm-up run of the smoke recipe; with
     ``repeats`` > 1 the fastest of that many runs (each into a fresh folder), every run's seconds kept."""
@@ -227,7 +276,7 @@ def end_to_end(recipe_name: str, repeats: int = 1) -> dict:
         wall = time.perf_counter() - t0
         info = motion.meta["simulation"]
         stepped = info["rest_from_frame"] if info["rest_from_frame"] is not None else len(motion) - 1
-        falls.append((wall, stepped / motion.fps, (len(motion) - 1) / motion.fps))
+        falls.append((wall, stepped / motion.fps, (len(motion) - 1) / motion.fps, motion, stepped))
         return motion
 
     with tempfile.TemporaryDirectory(prefix="harsim-bench-") as tmp:
@@ -246,12 +295,14 @@ def end_to_end(recipe_name: str, repeats: int = 1) -> dict:
     seconds, cpu, falls, manifest = min(runs, key=lambda r: r[0])
     counts = manifest["counts"]
     wall, stepped, clip = (sum(f[i] for f in falls) for i in range(3))
-    return {"end_to_end_frames_per_second": counts["frames"] / seconds, "end_to_end_seconds": seconds,
+    bare = bare_mj_step([(f[3], f[4]) for f in falls])
+    return {**bare, "end_to_end_frames_per_second": counts["frames"] / seconds, "end_to_end_seconds": seconds,
             "end_to_end_runs_seconds": [r[0] for r in runs],
             "end_to_end_cpu_seconds": cpu, "end_to_end_frames_per_cpu_second": counts["frames"] / cpu,
             "end_to_end_frames": int(counts["frames"]), "end_to_end_sequences": int(counts["sequences"]),
             "end_to_end_recipe": recipe.name, "end_to_end_failures": int(counts["failures"]),
             "physics_falls": len(falls), "physics_seconds": wall,
+            "physics_us_per_step": 1e6 * wall / bare["physics_steps"] if bare["physics_steps"] else None,
             "physics_real_time_factor": stepped / wall if wall else float("nan"),
             "physics_clip_real_time_factor": clip / wall if wall else float("nan")}
 
@@ -343,6 +394,16 @@ def main(argv=None) -> dict:
         print(f"physics for falls inside it: {result['physics_falls']} falls, {result['physics_seconds']:.1f} s; "
               f"{result['physics_real_time_factor']:.1f}x real time over the seconds MuJoCo stepped, "
               f"{result['physics_clip_real_time_factor']:.1f}x over the fall clips' length (target 100x)")
+        if result["physics_steps"]:
+            print(f"  per MuJoCo step: {result['physics_us_per_step']:.1f} us on the path against "
+                  f"{result['physics_bare_mj_step_us']:.1f} us for mj_step alone (the peer, same models and poses): "
+                  f"{result['physics_us_per_step'] / result['physics_bare_mj_step_us']:.2f}x; mj_step alone "
+                  f"allows at most {result['physics_bare_real_time_factor']:.0f}x real time per stepped second here")
+        floor = result["end_to_end_frames"] / (result["end_to_end_frames"] / result["frames_per_second"]
+                                                + 1e-6 * result["physics_steps"] * (result["physics_bare_mj_step_us"] or 0.0))
+        result["end_to_end_ceiling_frames_per_second"] = floor
+        print(f"  ceiling of this machine for that run: the kernels' rate for every frame plus mj_step alone for "
+              f"the falls' steps = {floor:,.0f} frames/s (target 30,000)")
 
     print(f"replay: {T} frames ({T / FPS:.0f} s at 30 fps) of {len(CLIPS)} perturbed clips; "
           f"occluded {result['occluded_share']:.1%} of joint-frames; one core "

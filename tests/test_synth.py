@@ -59,6 +59,24 @@ def test_falls_come_from_physics(smoke, jobs):
     assert head_y[-5:].mean() < head_y[:5].mean() - 0.8
 
 
+def test_a_fall_holds_the_lying_pose_once_still(smoke):
+    # physics only for the frames that need it: once the person has lain still for REST_STOP_S, the
+    # clip's remaining frames hold that pose (as the env's scenarios do)
+    from harsim.datasets.synth import perform
+    from harsim.motion.physics import REST_STOP_S
+
+    recipe = parse_recipe({**smoke.to_dict(), "clips": {"per_activity": 1, "duration_s": [7.0, 7.0]}})
+    job = next(j for j in plan_jobs(recipe, discover_sources(recipe)) if j.activity == "falling")
+    motion, _, _ = perform(job, recipe)
+    sim = motion.meta["simulation"]
+    k = sim["rest_from_frame"]
+    assert sim["fall"] and sim["on_floor"] and k is not None
+    onset = sim["fall_onset_frame"]
+    assert onset + REST_STOP_S * motion.fps <= k < len(motion) - 1
+    assert (motion.qpos[k:] == motion.qpos[k]).all()
+    assert not (motion.qpos[onset:k] == motion.qpos[k]).all(axis=1).all()   # it moved until then
+
+
 def _sha(path):
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 

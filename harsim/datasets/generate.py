@@ -95,7 +95,8 @@ BUILTIN_CLIPS = "harsim.motion.clips:list_clips"
 #: fingerprint and a run's claim hold it, so caches and resumed runs of older code are not reused).
 #: 2: NiTE's kept thigh and head lengths (`harsim.sensing.sensor.keep_lengths`).
 #: 3: physics (pushes, falls) steps of 3.70 ms instead of 1.96 ms.
-DATA_VERSION = 3
+#: 4: a fall holds the lying pose once the person has lain still (`harsim.motion.physics.REST_STOP_S`).
+DATA_VERSION = 4
 RUN_FILE = "run.json"
 LOCK_FILE = ".harsim.lock"
 

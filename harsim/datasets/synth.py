@@ -129,7 +129,9 @@ def _fall(motion: Motion, p: perturb.Perturbation, rng: np.random.Generator) -> 
     from a seat (a clip with ``posture = "sitting"``: sliding off a chair) gets
     that one piece, put under the person (`seat_under`). ``fall_mode =
     "faint"`` clips collapse (`harsim.motion.physics.simulate_fall`'s ``mode``) and
-    topple to any side.
+    topple to any side. Physics stops once the person has lain still for
+    `harsim.motion.physics.REST_STOP_S` (as in the env's scenarios): the rest of the clip holds that
+    pose (``meta["simulation"]["rest_from_frame"]``).
     """
     req = motion.meta.get("physics") or {}
     t_push = float(req.get("push_time_s", 0.5 * motion.duration)) / max(p.speed, 1e-6)
@@ -141,7 +143,8 @@ def _fall(motion: Motion, p: perturb.Perturbation, rng: np.random.Generator) -> 
     furniture = seat_under(motion, seat) if clips.FURNITURE.get(seat, {}).get("seat") and \
         motion.meta.get("posture") == "sitting" else False
     return physics.simulate_fall(motion, rng, direction_deg=direction, t_push=t_push, mode=mode,
-                                 duration_s=motion.duration, fps=motion.fps, furniture=furniture)
+                                 duration_s=motion.duration, fps=motion.fps, furniture=furniture,
+                                 rest_stop_s=physics.REST_STOP_S)
 
 
 def perform(job: ClipJob, recipe: Recipe) -> tuple[Motion, Body, perturb.Perturbation]:

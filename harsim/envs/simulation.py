@@ -86,7 +86,6 @@ DEFAULT_RECIPE = data_path("datasets/daily-living.toml")
 #: 3: physics steps of 3.70 ms instead of 1.96 ms (`harsim.motion.physics.TrackSettings.timestep`).
 SIM_VERSION = 3
 _FALL_LEAD_S = (0.3, 0.7)            # standing time of the fall segment before the push
-_REST_STOP_S = 0.5                   # physics stops once the fallen person has lain still this long
 _SIM_STREAM = 0x5CE7A210             # derives simulate's generator from the scenario seed
 
 
@@ -276,7 +275,7 @@ def _fall(motion: Motion, clip: clips.Clip, rng: np.random.Generator, layout) ->
     t_push = float(motion.meta["physics"]["push_time_s"])
     return physics.simulate_fall(motion, rng, direction_deg=direction, t_push=t_push, mode=clip.fall_mode,
                                  duration_s=motion.duration, fps=motion.fps,
-                                 furniture=dict(layout) if layout else False, rest_stop_s=_REST_STOP_S)
+                                 furniture=dict(layout) if layout else False, rest_stop_s=physics.REST_STOP_S)
 
 
 def simulate(scenario: Scenario, recipe_or_settings=None, rng: np.random.Generator | None = None, *,

@@ -121,7 +121,7 @@ from harsim.motion import _physics_kernels as _pk
 from harsim.motion.trajectory import Motion
 
 __all__ = [
-    "Assist", "Push", "PhysicsError", "TrackSettings", "track", "simulate_fall", "FALL_LABEL", "FLOOR_TORSO_M",
+    "Assist", "Push", "PhysicsError", "TrackSettings", "track", "simulate_fall", "FALL_LABEL", "FLOOR_TORSO_M", "REST_STOP_S",
     "standing_motion", "FURNITURE_BODIES", "place_furniture", "furniture_geoms",
 ]
 
@@ -133,6 +133,11 @@ _AWAY_Z = -50.0            # where furniture missing from a layout is put (below
 FALL_LABEL = "falling"
 #: Torso site (waist pivot) height below which the person counts as on the floor (m).
 FLOOR_TORSO_M = 0.5
+#: The ``rest_stop_s`` of the falls that datasets and scenarios simulate: once the fallen person has
+#: lain still this long, the rest of the clip holds that pose instead of stepping MuJoCo (measured on
+#: the daily-living falls: 2.06 -> 1.50 s of physics for 18 falls, the held frames within 12.5 mm of
+#: the simulated ones, median 3.9 mm).
+REST_STOP_S = 0.5
 #: Joints (by name prefix) that get gravity compensation: the upper body.
 _UPPER_BODY = ("waist_", "neck_", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow")
 _MAX_QVEL = 200.0          # rad/s or m/s: anything above is an explosion
