@@ -18,10 +18,23 @@ the two packages: unless the user chose otherwise in the environment it sets
   checks a cached kernel against a hash of its source file's content, so the
   same code installed at another path (a wheel in a fresh virtual environment,
   a second checkout) reuses the compiled kernels instead of compiling them
-  again, and changed code is still recompiled.
+  again, and changed code is still recompiled;
+- ``NUMBA_OPT`` to `NUMBA_OPT_LEVEL` (1): LLVM's light optimisation instead of
+  numba's default 3. Measured on the two packages' kernels (issue 11): every
+  kernel compiles in 57.5 s of CPU instead of 70.9 s in one process, a cold
+  ``harsim warmup`` on 2 cores takes 39.1 / 44.6 s instead of 48.6 / 52.3 s,
+  and the kernels run as fast (forward kinematics, occlusion and the Kinect
+  model 62,000-64,000 frames/s against 62,000-66,000; a DE forest fit, the
+  physics of 8 falls and a stream pass within 5%). Without fast-math LLVM may
+  not reorder floating-point arithmetic at any level, so the results are the
+  same bit for bit (the daily-living dataset's ``frames.parquet`` is
+  byte-identical). numba reads the variable once, when it is imported, so it
+  also applies to other numba code of the same process; set ``NUMBA_OPT=3``
+  to have numba's default back.
 
-If numba was imported before `recognizer`, the same values are set on
-``numba.config`` (read when a kernel is first compiled).
+If numba was imported before `recognizer`, the cache values are set on
+``numba.config`` (read when a kernel is first compiled); the optimisation level
+is then left as numba has it.
 """
 
 from __future__ import annotations
@@ -30,11 +43,14 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["CACHE_ENV", "cache_root", "cache_dir", "user_cache_root", "configure_numba", "LOCATORS", "numba_cache_folder",
+__all__ = ["CACHE_ENV", "NUMBA_OPT_LEVEL", "cache_root", "cache_dir", "user_cache_root", "configure_numba", "LOCATORS", "numba_cache_folder",
            "cold_numba_cache", "first_compile_notice"]
 
 #: The environment variable that moves every cache.
 CACHE_ENV = "HARSIM_CACHE"
+
+#: The ``NUMBA_OPT`` that `configure_numba` sets when the user has not (see the module docstring).
+NUMBA_OPT_LEVEL = "1"
 
 #: numba's cache locators, ours first (`recognizer.numba_cache`): the value given to
 #: ``NUMBA_CACHE_LOCATOR_CLASSES`` (numba's own names as its caching module spells them).
@@ -68,13 +84,16 @@ def cache_dir(name: str) -> Path:
 
 
 def configure_numba() -> None:
-    """Point numba's cache at ``cache_dir("numba")`` with relocatable entries, unless the
-    user set ``NUMBA_CACHE_DIR`` / ``NUMBA_CACHE_LOCATOR_CLASSES`` (see the module docstring)."""
+    """Point numba's cache at ``cache_dir("numba")`` with relocatable entries and set its
+    optimisation level, unless the user set ``NUMBA_CACHE_DIR`` / ``NUMBA_CACHE_LOCATOR_CLASSES`` /
+    ``NUMBA_OPT`` (see the module docstring)."""
     if not os.environ.get("NUMBA_CACHE_DIR"):
         os.environ["NUMBA_CACHE_DIR"] = str(cache_dir("numba"))
     if not os.environ.get("NUMBA_CACHE_LOCATOR_CLASSES"):
         os.environ["NUMBA_CACHE_LOCATOR_CLASSES"] = ",".join(LOCATORS)
     numba = sys.modules.get("numba")
+    if numba is None and not os.environ.get("NUMBA_OPT"):
+        os.environ["NUMBA_OPT"] = NUMBA_OPT_LEVEL
     config = getattr(numba, "config", None)
     if config is not None:     # imported already: its config was read before we set the variables
         if not getattr(config, "CACHE_DIR", ""):

@@ -83,6 +83,22 @@ def test_numba_cache_is_configured_before_numba_and_relocatable(tmp_path):
     assert package_subpath(str(tmp_path / "loose.py")) is None
 
 
+def test_numba_compiles_at_the_light_level_unless_the_user_chose():
+    from recognizer.cache import NUMBA_OPT_LEVEL
+
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_OPT"}
+    probe = "import recognizer, numba; print(int(numba.config.OPT))"
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [NUMBA_OPT_LEVEL]
+    out = subprocess.run([sys.executable, "-c", probe], env={**env, "NUMBA_OPT": "3"}, capture_output=True,
+                         text=True, check=True)
+    assert out.stdout.split() == ["3"]
+    # numba imported first: its level (read at its import) is left alone
+    out = subprocess.run([sys.executable, "-c", "import numba, recognizer; print(int(numba.config.OPT))"], env=env,
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["3"]
+
+
 
 def test_first_compile_is_announced_only_on_an_empty_cache(tmp_path, monkeypatch):
     import numba
