@@ -68,19 +68,23 @@ def check_output(path: str | os.PathLike, *, force: bool = False, ours=None,
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, *, suffix: str = ".tmp") -> Iterator[str]:
+def atomic_path(path: str | os.PathLike, *, suffix: str = ".tmp", durable: bool = True) -> Iterator[str]:
     """A temporary file name beside ``path`` (parents created) for a writer that wants a path
     (Parquet, an encoder); when the block succeeds the file is fsynced, given the usual
     permissions and renamed over ``path``; when it fails the temporary file is removed.
-    ``suffix`` ends the temporary name (a video encoder picks its container by it)."""
+    ``suffix`` ends the temporary name (a video encoder picks its container by it).
+    ``durable=False`` skips the fsync: the file is still whole or absent for every reader while the
+    machine runs, but a power cut may leave it empty or short, so only for files whose every read
+    checks a checksum and that can be made again (a dataset's parts)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     os.close(fd)
     try:
         yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        if durable:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
@@ -89,9 +93,10 @@ def atomic_path(path: str | os.PathLike, *, suffix: str = ".tmp") -> Iterator[st
         raise
 
 
-def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (parents created); returns the path."""
-    with atomic_path(path) as tmp:
+def atomic_write(path: str | os.PathLike, data: bytes, *, durable: bool = True) -> Path:
+    """Write ``data`` to ``path`` atomically (parents created); returns the path. ``durable``: as
+    `atomic_path`'s."""
+    with atomic_path(path, durable=durable) as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
     return Path(path)

@@ -94,10 +94,10 @@ def test_write_part_is_atomic(tmp_path, monkeypatch):
     assert D.checksum_path(path).read_text() == f"{sha(path)}  seq-00.parquet\n"
     before = path.read_bytes()
 
-    def crash(fd):  # the process dies after writing the bytes, before the rename
+    def crash(src, dst):  # the process dies after writing the bytes, before the rename
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(D.os, "fsync", crash)
+    monkeypatch.setattr(D.os, "replace", crash)
     with pytest.raises(KeyboardInterrupt):
         D.write_part(make_seq(1), tmp_path)
     with pytest.raises(KeyboardInterrupt):

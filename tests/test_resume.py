@@ -7,8 +7,9 @@ flipped bit anywhere in ``frames.parquet`` (or in ``manifest.json``) is caught b
 The kills run `harsim generate` in a subprocess (a tiny recipe, the test synthesizer). Two
 kinds of kill points: *events* (the child stops itself with SIGSTOP at its k-th ``os.fsync``
 / ``os.replace`` / final ``ParquetWriter.write_table`` call, i.e. with a temporary file
-complete but not renamed, about to be renamed, or half written, and the parent kills it
-with SIGKILL) and *times* (SIGKILL after a seeded random delay once the child is ready).
+complete but not renamed (run.json, frames.parquet, manifest.json: parts are not fsynced),
+about to be renamed (any file), or half written, and the parent kills it with SIGKILL) and
+*times* (SIGKILL after a seeded random delay once the child is ready).
 """
 
 from __future__ import annotations
@@ -145,7 +146,7 @@ def kill_points(counts: dict[str, int], elapsed: float, n_random: int, seed: int
              ("replace", counts["replace"])]          # manifest.json about to be renamed
     points = list(fixed)
     for i in range(n_random):
-        kind = ("fsync", "replace", "time")[i % 3]
+        kind = ("replace", "time")[i % 2]          # (the only fsyncs are the fixed points' files)
         if kind == "time":
             points.append(("time", float(rng.uniform(0.0, 1.1 * elapsed))))
         else:
@@ -156,7 +157,8 @@ def kill_points(counts: dict[str, int], elapsed: float, n_random: int, seed: int
 def run_kills(tmp_path: Path, n_random: int, seed: int) -> dict:
     recipe = tiny_recipe(tmp_path)
     ref, counts, elapsed = reference(recipe, tmp_path / "reference")
-    assert counts["write_table"] >= 1 and counts["fsync"] == counts["replace"] >= 27  # 12 jobs: 2 writes each
+    # 12 jobs: 2 renames each (a part and its sidecar, not fsynced); fsync: run.json, frames.parquet, manifest
+    assert counts["write_table"] >= 1 and counts["replace"] >= 27 and counts["fsync"] == 3
     outcome = {"points": 0, "killed": 0, "during_final_write": 0, "with_temporaries": 0, "identical": 0}
     for i, (kind, k) in enumerate(kill_points(counts, elapsed, n_random, seed)):
         out = tmp_path / f"run{i}"

@@ -353,12 +353,17 @@ def write_part_bytes(folder: str | os.PathLike, sequence_id: str, data: bytes) -
 
     The sha256 sidecar (`checksum_path`) is written first, then the part: a
     part on disk always has its sidecar, and a run killed between the two
-    leaves a sidecar without a part (the job is simply redone).
+    leaves a sidecar without a part (the job is simply redone). Neither is
+    fsynced (`recognizer.files.atomic_path`'s ``durable=False``: writing the
+    432 parts of daily-living took 1.3-1.6 s with them, 0.4-0.5 s without): every read
+    of a part checks it against its sidecar, so a part that a power cut left
+    empty or short is found damaged and made again on resume, never used.
+    ``frames.parquet`` and ``manifest.json`` are fsynced.
     """
     path = part_path(folder, sequence_id)
     digest = hashlib.sha256(data).hexdigest()
-    atomic_write(checksum_path(path), f"{digest}  {path.name}\n".encode("ascii"))
-    atomic_write(path, data)
+    atomic_write(checksum_path(path), f"{digest}  {path.name}\n".encode("ascii"), durable=False)
+    atomic_write(path, data, durable=False)
     return path
 
 
