@@ -335,10 +335,15 @@ def _geom_vertical_extent(geom, origin_z: np.ndarray, c: np.ndarray, ncol: int):
     raise ValueError(f"{HUMANOID_XML.name}: geom {geom.name!r} has a type ({t}) harsim.world.body cannot scale")
 
 
+_IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
+
+
 def _check_axis_aligned(element) -> None:
     alt = getattr(element, "alt", None)
+    # np.allclose's test (rtol 1e-5, atol 1e-8) on the 4 numbers, in plain Python: a Body is built per
+    # new shape (every fresh scenario), and np.allclose on 4 numbers took a quarter of that
     if (alt is not None and alt.type != mujoco.mjtOrientation.mjORIENTATION_QUAT) or \
-            not np.allclose(element.quat, [1.0, 0.0, 0.0, 0.0]):
+            not all(abs(float(a) - b) <= 1e-8 + 1e-5 * abs(b) for a, b in zip(element.quat, _IDENTITY_QUAT)):
         raise ValueError(f"{HUMANOID_XML.name}: {element.name!r} is rotated; harsim.world.body scales the "
                          "humanoid along body axes and needs every body and geom axis-aligned")
 
