@@ -87,11 +87,11 @@ def test_bad_ids_are_refused(tmp_path):
 
 def test_write_part_is_atomic(tmp_path, monkeypatch):
     path = D.write_part(make_seq(0), tmp_path)
-    assert path == tmp_path / "parts" / "seq-00.parquet"
-    listing = ["seq-00.parquet", "seq-00.parquet.sha256"]
+    assert path == tmp_path / "parts" / "seq-00.arrow"
+    listing = ["seq-00.arrow", "seq-00.arrow.sha256"]
     assert sorted(p.name for p in (tmp_path / "parts").iterdir()) == listing  # no temp left
     assert D.read_part_info(path)["seed"] == 1000
-    assert D.checksum_path(path).read_text() == f"{sha(path)}  seq-00.parquet\n"
+    assert D.checksum_path(path).read_text() == f"{sha(path)}  seq-00.arrow\n"
     before = path.read_bytes()
 
     def crash(src, dst):  # the process dies after writing the bytes, before the rename
@@ -129,26 +129,30 @@ def test_finalize_is_byte_identical(tmp_path, monkeypatch):
     assert not [p for p in (tmp_path / "a").iterdir() if p.name.endswith(".tmp")]
 
 
-def test_parts_written_either_way_join_into_the_same_frames_file(tmp_path, monkeypatch):
-    """Parts are LZ4 without statistics (fast); those of earlier versions (zstd, dictionaries, statistics)
-    resume into the same frames.parquet bytes, which keep zstd."""
+def test_parts_are_lz4_arrow_files_and_frames_keep_zstd(tmp_path):
+    """Parts are Arrow IPC files with LZ4 frames (fast to write and read back); frames.parquet keeps
+    zstd and statistics and holds exactly the sequences' frame tables, in order."""
+    import pyarrow as pa
+
     seqs = [make_seq(i, subject=f"s{i % 2}") for i in range(5)]
     build(tmp_path / "new", seqs)
-    part = pq.ParquetFile(D.part_path(tmp_path / "new", "seq-00")).metadata.row_group(0).column(3)
-    assert part.compression.startswith("LZ4") and not part.is_stats_set
-    frames = pq.ParquetFile(tmp_path / "new" / "frames.parquet").metadata.row_group(0).column(3)
-    assert frames.compression == "ZSTD" and frames.is_stats_set
-    old = dict(D._WRITE_OPTIONS, compression="zstd", compression_level=3, use_dictionary=True,
-               write_statistics=True)
-    for k, s in enumerate(seqs):                 # a resumed folder: old parts and new ones side by side
-        if k % 2:
-            monkeypatch.setattr(D, "_WRITE_OPTIONS", old)
-        D.write_part(s, tmp_path / "mixed")
-        monkeypatch.undo()
-    D.finalize(tmp_path / "mixed", [s.meta["id"] for s in seqs], {"name": "t", "seed": 1})
-    assert pq.ParquetFile(D.part_path(tmp_path / "mixed", "seq-01")).metadata.row_group(0).column(3) \
-        .compression == "ZSTD"
-    assert sha(tmp_path / "mixed" / "frames.parquet") == sha(tmp_path / "new" / "frames.parquet")
+    part = D.part_path(tmp_path / "new", "seq-00")
+    data = part.read_bytes()
+    assert part.suffix == D.PART_SUFFIX and data[:6] == b"ARROW1"
+    assert D.read_part_info(part)["id"] == "seq-00"
+    still = make_seq(9, T=300)                                   # a person standing still compresses
+    still.positions[:] = still.positions[0]
+    still.confidence[:] = 1.0
+    table = D.sequence_to_arrow(still)
+    plain = pa.BufferOutputStream()
+    with pa.ipc.new_file(plain, table.schema) as w:
+        w.write_table(table)
+    assert len(D.part_bytes(still)) < 0.5 * plain.getvalue().size
+    frames = pq.ParquetFile(tmp_path / "new" / "frames.parquet")
+    col = frames.metadata.row_group(0).column(3)
+    assert col.compression == "ZSTD" and col.is_stats_set
+    want = pa.concat_tables([D.sequence_to_arrow(s) for s in seqs])
+    assert frames.read().replace_schema_metadata(None).equals(want.replace_schema_metadata(None))
 
 
 def test_finalize_order_follows_the_given_ids(tmp_path):
@@ -157,7 +161,7 @@ def test_finalize_order_follows_the_given_ids(tmp_path):
         D.write_part(s, tmp_path)
     D.finalize(tmp_path, ["seq-02", "seq-00"], {})
     assert [s.meta["id"] for s in D.read_dataset(tmp_path)] == ["seq-02", "seq-00"]
-    with pytest.raises(D.DatasetError, match=r"seq-09\.parquet: part of sequence 'seq-09' not found"):
+    with pytest.raises(D.DatasetError, match=r"seq-09\.arrow: part of sequence 'seq-09' not found"):
         D.finalize(tmp_path, ["seq-09"], {})
 
 

@@ -130,10 +130,10 @@ def test_resume_reruns_only_the_missing_job(smoke, tmp_path, monkeypatch):
     first = digest(out)
     assert len(list(markers.iterdir())) == 6
     victim = "drinking-water-s02-c01"
-    (out / "parts" / f"{victim}.parquet").unlink()
+    (out / "parts" / f"{victim}.arrow").unlink()
     (out / D.FRAMES_FILE).unlink()
     (out / D.MANIFEST_FILE).unlink()
-    (out / "parts" / ".left-by-a-kill.parquet.x.tmp").write_bytes(b"half")
+    (out / "parts" / ".left-by-a-kill.arrow.x.tmp").write_bytes(b"half")
     run(smoke, out, gen_support.counting_synthesize, workers=2)
     calls = sorted(p.name for p in markers.iterdir())
     assert len(calls) == 7 and f"{victim}.1" in calls  # only the missing job ran again

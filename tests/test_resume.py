@@ -228,18 +228,18 @@ def test_damaged_parts_are_detected_redone_and_reported(tmp_path, monkeypatch, c
     ids = json.loads((out / "manifest.json").read_text())["sequence_ids"]
     a, b, c, d, e = ids[:5]
     # a: bytes flipped in the middle, where the footer still reads (the case the issue found)
-    size = (parts / f"{a}.parquet").stat().st_size
-    flip(parts / f"{a}.parquet", size // 2, 3)
-    assert D.read_part_info(parts / f"{a}.parquet")["id"] == a
+    size = (parts / f"{a}.arrow").stat().st_size
+    flip(parts / f"{a}.arrow", size // 2, 3)
+    assert D.read_part_info(parts / f"{a}.arrow")["id"] == a
     # b: its sidecar lost; c: truncated; d: another sequence's part under its name (sidecar made to match)
-    D.checksum_path(parts / f"{b}.parquet").unlink()
-    (parts / f"{c}.parquet").write_bytes((parts / f"{c}.parquet").read_bytes()[:size // 3])
-    (parts / f"{d}.parquet").write_bytes((parts / f"{e}.parquet").read_bytes())
-    digest = hashlib.sha256((parts / f"{e}.parquet").read_bytes()).hexdigest()
-    D.checksum_path(parts / f"{d}.parquet").write_text(f"{digest}  {d}.parquet\n")
+    D.checksum_path(parts / f"{b}.arrow").unlink()
+    (parts / f"{c}.arrow").write_bytes((parts / f"{c}.arrow").read_bytes()[:size // 3])
+    (parts / f"{d}.arrow").write_bytes((parts / f"{e}.arrow").read_bytes())
+    digest = hashlib.sha256((parts / f"{e}.arrow").read_bytes()).hexdigest()
+    D.checksum_path(parts / f"{d}.arrow").write_text(f"{digest}  {d}.arrow\n")
     # and what killed atomic writes leave behind, plus a damaged final file
     (out / ".frames.parquet.abc123.tmp").write_bytes(b"PAR1 half")
-    (parts / f".{e}.parquet.x1y2.tmp").write_bytes(b"")
+    (parts / f".{e}.arrow.x1y2.tmp").write_bytes(b"")
     flip(out / "frames.parquet", 100)
     capsys.readouterr()
     run()
@@ -261,8 +261,8 @@ def test_finalize_refuses_a_part_that_does_not_match_its_checksum(tmp_path):
     seq.meta.update(id="w-1", subject="s01")
     path = D.write_part(seq, tmp_path)
     flip(path, path.stat().st_size // 2)
-    with pytest.raises(D.DatasetError, match=r"w-1\.parquet: damaged: its sha256 .* does not match "
-                                             r"w-1\.parquet\.sha256"):
+    with pytest.raises(D.DatasetError, match=r"w-1\.arrow: damaged: its sha256 .* does not match "
+                                             r"w-1\.arrow\.sha256"):
         D.finalize(tmp_path, ["w-1"], {})
     assert not (tmp_path / "frames.parquet").exists() and not (tmp_path / "manifest.json").exists()
     with pytest.raises(D.DatasetError, match="never written"):

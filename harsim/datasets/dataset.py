@@ -6,8 +6,8 @@ A dataset is a folder::
         frames.parquet      every frame of every sequence, in job order
         manifest.json       recipe, seed, versions, counts, ordered sequence ids,
                             per-sequence entries, failures (see harsim.datasets.generate)
-        parts/<id>.parquet  one finished sequence each (what a rerun resumes from)
-        parts/<id>.parquet.sha256
+        parts/<id>.arrow    one finished sequence each (what a rerun resumes from)
+        parts/<id>.arrow.sha256
                             the part's sha256 (``sha256sum -c`` format), written
                             before the part; a rerun redoes a part that does not match
         run.json            the recipe fingerprint of the run that owns the folder
@@ -45,11 +45,14 @@ float32 rounding of positions and confidences. Of ``Sequence.meta``, ``id``,
 numbers, bools, lists, dicts) go to the manifest's per-sequence ``meta``;
 array-valued metadata (e.g. CAD-60 orientations) is not stored.
 
-Parts (``parts/<id>.parquet``, one per sequence, the unit of resuming) are
-written for speed (LZ4, dictionaries for the string columns only, no
-statistics), ``frames.parquet`` for its readers (zstd level 3, dictionaries,
-statistics); parts of either kind, or of earlier versions, join into the same
-``frames.parquet`` bytes.
+Parts (``parts/<id>.arrow``, one per sequence, the unit of resuming) are the
+run's own intermediate files, written and read back for speed: the frame table
+as an Arrow IPC file (LZ4 frames; `PART_FORMAT`), its manifest entry in the
+schema metadata. ``frames.parquet`` is written for its readers (zstd level 3,
+dictionaries, statistics); its bytes do not depend on how the parts were
+written (parts of earlier versions were Parquet files, ``<id>.parquet``; a
+folder holding those belongs to an older `harsim.datasets.generate.DATA_VERSION`
+and is refused, not resumed).
 
 Every file is written under a temporary name and renamed when complete, so an
 interrupted write never leaves a partial file (a leftover ``.<name>.*.tmp`` is
@@ -91,7 +94,8 @@ from recognizer.files import atomic_path, atomic_write
 from recognizer.skeleton import JOINTS, N_JOINTS, Sequence
 
 __all__ = [
-    "FORMAT_VERSION", "FRAMES_FILE", "FRAME_COLUMNS", "FRAME_SCHEMA", "MANIFEST_FILE", "PARTS_DIR",
+    "FORMAT_VERSION", "FRAMES_FILE", "FRAME_COLUMNS", "FRAME_SCHEMA", "MANIFEST_FILE", "PARTS_DIR", "PART_FORMAT",
+    "PART_SUFFIX",
     "DatasetError", "as_sequences", "checksum_path", "finalize", "frames_to_sequences", "is_temp_name",
     "is_dataset_folder", "part_bytes", "part_path", "read_dataset", "read_manifest", "read_part_info",
     "sequence_to_frame_table", "verify_part", "write_part",
@@ -268,8 +272,8 @@ def frames_to_sequences(frames: pd.DataFrame | pa.Table, *, where: str = "frame 
 
 # --- Parts --------------------------------------------------------------------------
 def part_path(folder: str | os.PathLike, sequence_id: str) -> Path:
-    """``<folder>/parts/<sequence_id>.parquet``."""
-    return Path(folder) / PARTS_DIR / f"{sequence_id}.parquet"
+    """``<folder>/parts/<sequence_id>.arrow``."""
+    return Path(folder) / PARTS_DIR / f"{sequence_id}{PART_SUFFIX}"
 
 
 def sequence_entry(seq: Sequence) -> dict[str, Any]:
@@ -308,27 +312,29 @@ def _jsonable(value: Any) -> Any:
 
 
 def part_bytes(seq: Sequence) -> bytes:
-    """The Parquet bytes of one part: the frame table of `seq` with its manifest entry as metadata."""
+    """The bytes of one part: the frame table of `seq` as an Arrow IPC file (`PART_FORMAT`), its
+    manifest entry in the schema metadata."""
     table = sequence_to_arrow(seq)
     entry = json.dumps(sequence_entry(seq), sort_keys=True, separators=(",", ":"))
     table = table.replace_schema_metadata({**FRAME_SCHEMA.metadata, _PART_KEY: entry.encode("utf-8")})
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink, **_WRITE_OPTIONS)
+    with pa.ipc.new_file(sink, table.schema, options=_IPC_OPTIONS) as writer:
+        writer.write_table(table)
     return sink.getvalue().to_pybytes()
 
 
-#: How a part is written: parts are the run's own intermediate files (read back by `finalize` and on resume),
-#: so they are written for speed, 2.4x faster than ``frames.parquet``'s settings for 12% more bytes: LZ4,
-#: dictionaries for the string columns only, no statistics. ``frames.parquet`` keeps zstd, dictionaries
-#: and statistics; its bytes do not depend on how the parts were written.
-PART_COMPRESSION = "lz4"
-_STRING_COLUMNS = [f.name for f in FRAME_SCHEMA if f.type == pa.string()]
-_WRITE_OPTIONS = dict(row_group_size=ROW_GROUP_SIZE, compression=PART_COMPRESSION,
-                      use_dictionary=_STRING_COLUMNS, write_statistics=False)
+#: How a part is stored. Parts are the run's own intermediate files (read back by `finalize` and on
+#: resume): an Arrow IPC file with LZ4 frames is written and read back in 1.0 + 1.3 ms a sequence
+#: against 3.6 + 4.3 ms for the LZ4 Parquet parts of earlier versions (67 columns: Parquet's per-column
+#: pages and Thrift footer dominate at a few hundred rows), for 8% more bytes (22.9 against 21.3 MB for
+#: daily-living's 432 parts). ``frames.parquet`` keeps zstd, dictionaries and statistics.
+PART_FORMAT = "arrow-ipc-lz4"
+PART_SUFFIX = ".arrow"
+_IPC_OPTIONS = pa.ipc.IpcWriteOptions(compression="lz4")
 
 
 def write_part(seq: Sequence, folder: str | os.PathLike) -> Path:
-    """Write one sequence as ``<folder>/parts/<id>.parquet``, atomically.
+    """Write one sequence as ``<folder>/parts/<id>.arrow``, atomically.
 
     Parameters
     ----------
@@ -368,7 +374,7 @@ def write_part_bytes(folder: str | os.PathLike, sequence_id: str, data: bytes) -
 
 
 def checksum_path(part: str | os.PathLike) -> Path:
-    """The sha256 sidecar of a part: ``parts/<id>.parquet.sha256``."""
+    """The sha256 sidecar of a part: ``parts/<id>.arrow.sha256``."""
     part = Path(part)
     return part.with_name(part.name + CHECKSUM_SUFFIX)
 
@@ -414,6 +420,24 @@ def _verified_part_bytes(path: Path) -> tuple[bytes, str]:
     return data, got
 
 
+def _part_reader(source: Any, path: str | os.PathLike) -> pa.ipc.RecordBatchFileReader:
+    """An open part (bytes in a ``pyarrow.BufferReader``, or a path): its ``schema`` and
+    ``read_all``; a file that is not a complete Arrow IPC file is a DatasetError naming it."""
+    try:
+        return pa.ipc.open_file(source)
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: not found") from None
+    except Exception as exc:  # noqa: BLE001 - pyarrow raises many kinds on a damaged file
+        raise DatasetError(f"{path}: not a readable part (an Arrow IPC file; {_one_line(exc)})") from None
+
+
+def _read_part_table(reader: pa.ipc.RecordBatchFileReader, path: str | os.PathLike) -> pa.Table:
+    try:
+        return reader.read_all()
+    except Exception as exc:  # noqa: BLE001 - e.g. an LZ4 error inside a damaged batch
+        raise DatasetError(f"{path}: damaged part data ({_one_line(exc)})") from None
+
+
 def _parquet_file(source: Any, path: str | os.PathLike) -> pq.ParquetFile:
     try:
         return pq.ParquetFile(source)
@@ -456,8 +480,9 @@ def read_part_info(path: str | os.PathLike) -> dict[str, Any]:
     DatasetError
         The file is not a complete part of this format (the message names it).
     """
-    pf = _parquet_file(str(path), path)
-    return _part_entry(pf.schema_arrow, path)
+    if Path(path).is_dir():
+        raise DatasetError(f"{path}: is a folder, not a file")
+    return _part_entry(_part_reader(str(path), path).schema, path)
 
 
 def verify_part(path: str | os.PathLike) -> dict[str, Any]:
@@ -476,7 +501,7 @@ def verify_part(path: str | os.PathLike) -> dict[str, Any]:
     """
     path = Path(path)
     data, _ = _verified_part_bytes(path)
-    return _part_entry(_parquet_file(pa.BufferReader(data), path).schema_arrow, path)
+    return _part_entry(_part_reader(pa.BufferReader(data), path).schema, path)
 
 
 def _check_schema(schema: pa.Schema, path: str | os.PathLike) -> None:
@@ -546,11 +571,11 @@ def finalize(folder: str | os.PathLike, sequence_ids: Iterable[str],
                 if not path.is_file():
                     raise DatasetError(f"{path}: part of sequence {seq_id!r} not found")
                 data, part_digests[seq_id] = _verified_part_bytes(path)
-                pf = _parquet_file(pa.BufferReader(data), path)
-                entries.append(_part_entry(pf.schema_arrow, path))
+                reader = _part_reader(pa.BufferReader(data), path)
+                entries.append(_part_entry(reader.schema, path))
                 if entries[-1].get("id") != seq_id:
                     raise DatasetError(f"{path}: holds sequence {entries[-1].get('id')!r}, not {seq_id!r}")
-                table = _read_table(pf, path)
+                table = _read_part_table(reader, path)
                 if table.num_rows != entries[-1]["frames"]:
                     raise DatasetError(f"{path}: {table.num_rows} rows, its metadata says "
                                        f"{entries[-1]['frames']} frames")

@@ -4,7 +4,7 @@ A recipe (`harsim.datasets.recipe`) expands into a deterministic list of `ClipJo
 (`plan_jobs`); each job is turned into one `Sequence` by a *synthesizer*, a
 plain function ``synthesize(job, recipe) -> Sequence`` (the simulator's
 ``harsim.datasets.synth:synthesize_clip`` by default), run in a process pool or on Ray.
-Each finished sequence is stored at once as ``parts/<id>.parquet``; when all
+Each finished sequence is stored at once as ``parts/<id>.arrow``; when all
 jobs have run, the parts are joined in job order into ``frames.parquet`` and
 ``manifest.json`` is written (`harsim.datasets.dataset.finalize`).
 
@@ -613,7 +613,8 @@ def _claim(out: Path, recipe: Recipe, synth_name: str, n_jobs: int) -> None:
             raise OtherRunError(out, "another recipe, seed, clip library, synthesis code or synthesizer"
                                 if isinstance(old, dict) else "an unreadable run.json")
         return
-    if (out / dataset.PARTS_DIR).is_dir() and any((out / dataset.PARTS_DIR).glob("*.parquet")):
+    parts = out / dataset.PARTS_DIR
+    if parts.is_dir() and any(next(parts.glob(f"*{suffix}"), None) for suffix in (dataset.PART_SUFFIX, ".parquet")):
         raise GenerateError(f"{out}: has parts but no {RUN_FILE}; use another --out or delete the folder")
     atomic_write(path, (json.dumps(claim, indent=2) + "\n").encode("utf-8"))
 
