@@ -44,7 +44,11 @@ run's rate can move by 1.5x from the next.
 Its ratio to ``frames_per_second`` is what the per-clip Python around the
 kernels costs. ``end_to_end_frames_per_cpu_second`` divides the same frames by
 the process's CPU time instead (``end_to_end_cpu_seconds``), leaving out the
-time spent waiting for the disk (fsync of every part).
+time spent waiting for the disk (the fsyncs of the final files).
+``end_to_end_stage_seconds`` splits the fastest run by step (`stage_timers`:
+playback, perturbation draws, perturbation, physics of the falls, observation,
+part encoding, part writing, finalize), wall-clock timers around the path's own
+calls.
 
 The physics peer (`bare_mj_step`): MuJoCo's ``mj_step`` alone, in C, on each
 fall's own model and step size, from poses of that fall. ``physics_us_per_step``
@@ -65,6 +69,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -218,8 +223,11 @@ def _rates(n: int, seconds: dict[str, float]) -> dict[str, float]:
 
 def bare_mj_step(falls, every: int = 10) -> dict:
     """The physics peer: MuJoCo's ``mj_step`` alone (no controller, harness, detector or recording) on
-    each fall's own model and step, from every ``every``-th frame it stepped (its pose, zero velocity),
-    one frame's steps each, in C (``mj_step(m, d, nstep)``). ``falls``: (motion, frames stepped) pairs.
+    each fall's own model and step, from every ``every``-th frame it stepped (its pose, and its velocity
+    from the next frame), one frame's steps timed after one untimed (the solver's warm start), in C
+    (``mj_step(m, d, nstep)``); zero controls, so the
+    contacts and the solver's work are those of the fall's states, approximately. ``falls``: (motion,
+    frames stepped) pairs.
 
     Returns ``physics_bare_mj_step_us`` (mean microseconds per step), ``physics_steps`` (steps the
     falls took) and ``physics_bare_real_time_factor``, the most a stepped second can gain on this
@@ -245,7 +253,10 @@ def bare_mj_step(falls, every: int = 10) -> dict:
         for k in range(0, max(1, int(stepped)), every):
             mujoco.mj_resetData(m, d)
             d.qpos[:] = motion.qpos[k]
+            if k + 1 < len(motion.qpos):      # the frame's velocity, from the next frame
+                mujoco.mj_differentiatePos(m, d.qvel, 1.0 / motion.fps, motion.qpos[k], motion.qpos[k + 1])
             mujoco.mj_forward(m, d)
+            mujoco.mj_step(m, d, n_sub)       # one frame untimed: the solver's warm start settles
             t0 = time.perf_counter()
             mujoco.mj_step(m, d, n_sub)
             total_s += time.perf_counter() - t0
@@ -254,6 +265,39 @@ def bare_mj_step(falls, every: int = 10) -> dict:
     us = 1e6 * total_s / total_steps
     return {"physics_bare_mj_step_us": us, "physics_steps": steps_taken,
             "physics_bare_real_time_factor": float(np.mean(dts)) / (us * 1e-6)}
+
+
+@contextlib.contextmanager
+def stage_timers():
+    """Wall-clock seconds of the steps of the ``harsim generate`` path (the functions the path calls
+    through their modules, wrapped while the block runs), summed per step into the yielded dict:
+    clip playback, drawing the perturbation, perturbation, observation (kinematics, occlusion, Kinect
+    model), part encoding and writing, finalize. Physics is timed by `end_to_end` itself."""
+    from harsim.datasets import dataset, synth
+
+    steps = [(synth.motions, "play", "playback"), (synth.variation, "draw", "perturbation draws"),
+             (synth.perturb, "apply", "perturbation"), (synth, "observe", "observation"),
+             (dataset, "part_bytes", "part encoding"), (dataset, "write_part_bytes", "part writing"),
+             (dataset, "finalize", "finalize")]
+    seconds: dict[str, float] = {}
+    originals = [(owner, name, getattr(owner, name)) for owner, name, _ in steps]
+
+    def timed(fn, label):
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                seconds[label] = seconds.get(label, 0.0) + time.perf_counter() - t0
+        return wrapper
+
+    for (owner, name, label), (_, _, fn) in zip(steps, originals):
+        setattr(owner, name, timed(fn, label))
+    try:
+        yield seconds
+    finally:
+        for owner, name, fn in originals:
+            setattr(owner, name, fn)
 
 
 def end_to_end(recipe_name: str, repeats: int = 1) -> dict:
@@ -282,17 +326,20 @@ def end_to_end(recipe_name: str, repeats: int = 1) -> dict:
     with tempfile.TemporaryDirectory(prefix="harsim-bench-") as tmp:
         generate(load_recipe("smoke"), Path(tmp) / "warm-up", DEFAULT_SYNTHESIZER, workers=1, progress=False)
         physics.simulate_fall = timed
-        runs = []                   # (wall seconds, CPU seconds, the run's falls, manifest) per run
+        runs = []                   # (wall seconds, CPU seconds, the run's falls, manifest, stages) per run
         try:
-            for k in range(max(1, int(repeats))):
-                falls = []
-                t0, c0 = time.perf_counter(), time.process_time()
-                manifest = generate(recipe, Path(tmp) / f"{recipe.name}-{k}", DEFAULT_SYNTHESIZER, workers=1,
-                                    progress=False)
-                runs.append((time.perf_counter() - t0, time.process_time() - c0, falls, manifest))
+            with stage_timers() as stages:
+                for k in range(max(1, int(repeats))):
+                    falls = []
+                    stages.clear()
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    manifest = generate(recipe, Path(tmp) / f"{recipe.name}-{k}", DEFAULT_SYNTHESIZER, workers=1,
+                                        progress=False)
+                    runs.append((time.perf_counter() - t0, time.process_time() - c0, falls, manifest, dict(stages)))
         finally:
             physics.simulate_fall = real
-    seconds, cpu, falls, manifest = min(runs, key=lambda r: r[0])
+    seconds, cpu, falls, manifest, stage_s = min(runs, key=lambda r: r[0])
+    stage_s["physics (falls)"] = sum(f[0] for f in falls)
     counts = manifest["counts"]
     wall, stepped, clip = (sum(f[i] for f in falls) for i in range(3))
     bare = bare_mj_step([(f[3], f[4]) for f in falls])
@@ -303,6 +350,7 @@ def end_to_end(recipe_name: str, repeats: int = 1) -> dict:
             "end_to_end_recipe": recipe.name, "end_to_end_failures": int(counts["failures"]),
             "physics_falls": len(falls), "physics_seconds": wall,
             "physics_us_per_step": 1e6 * wall / bare["physics_steps"] if bare["physics_steps"] else None,
+            "end_to_end_stage_seconds": dict(sorted(stage_s.items(), key=lambda kv: -kv[1])),
             "physics_real_time_factor": stepped / wall if wall else float("nan"),
             "physics_clip_real_time_factor": clip / wall if wall else float("nan")}
 
@@ -394,6 +442,10 @@ def main(argv=None) -> dict:
         print(f"physics for falls inside it: {result['physics_falls']} falls, {result['physics_seconds']:.1f} s; "
               f"{result['physics_real_time_factor']:.1f}x real time over the seconds MuJoCo stepped, "
               f"{result['physics_clip_real_time_factor']:.1f}x over the fall clips' length (target 100x)")
+        st = result["end_to_end_stage_seconds"]
+        print("  where its time went: " + ", ".join(f"{k} {v:.2f} s ({v / result['end_to_end_seconds']:.0%})"
+                                                  for k, v in st.items())
+              + f"; the rest {result['end_to_end_seconds'] - sum(st.values()):.2f} s")
         if result["physics_steps"]:
             print(f"  per MuJoCo step: {result['physics_us_per_step']:.1f} us on the path against "
                   f"{result['physics_bare_mj_step_us']:.1f} us for mj_step alone (the peer, same models and poses): "
