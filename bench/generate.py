@@ -433,6 +433,10 @@ def main(argv=None) -> dict:
 
     if args.e2e_recipe != "none":
         result.update(end_to_end(args.e2e_recipe, args.e2e_repeats))
+        # the kernels' rate for every frame plus mj_step alone for the falls' steps, nothing else
+        result["end_to_end_ceiling_frames_per_second"] = result["end_to_end_frames"] / (
+            result["end_to_end_frames"] / result["frames_per_second"]
+            + 1e-6 * result["physics_steps"] * (result["physics_bare_mj_step_us"] or 0.0))
         print(f"end to end (harsim generate {args.e2e_recipe}, 1 worker): {result['end_to_end_frames']:,} frames of "
               f"{result['end_to_end_sequences']} sequences in {result['end_to_end_seconds']:.1f} s = "
               f"{result['end_to_end_frames_per_second']:,.0f} frames/s "
@@ -451,11 +455,8 @@ def main(argv=None) -> dict:
                   f"{result['physics_bare_mj_step_us']:.1f} us for mj_step alone (the peer, same models and poses): "
                   f"{result['physics_us_per_step'] / result['physics_bare_mj_step_us']:.2f}x; mj_step alone "
                   f"allows at most {result['physics_bare_real_time_factor']:.0f}x real time per stepped second here")
-        floor = result["end_to_end_frames"] / (result["end_to_end_frames"] / result["frames_per_second"]
-                                                + 1e-6 * result["physics_steps"] * (result["physics_bare_mj_step_us"] or 0.0))
-        result["end_to_end_ceiling_frames_per_second"] = floor
         print(f"  ceiling of this machine for that run: the kernels' rate for every frame plus mj_step alone for "
-              f"the falls' steps = {floor:,.0f} frames/s (target 30,000)")
+              f"the falls' steps = {result['end_to_end_ceiling_frames_per_second']:,.0f} frames/s (target 30,000)")
 
     print(f"replay: {T} frames ({T / FPS:.0f} s at 30 fps) of {len(CLIPS)} perturbed clips; "
           f"occluded {result['occluded_share']:.1%} of joint-frames; one core "
