@@ -177,6 +177,11 @@ def test_joints_default_to_the_forward_kinematics(body, caster):
     joints, occ2 = caster.joints_and_mask(q, cams)
     np.testing.assert_array_equal(joints, world)
     assert (occ2 == occ).all()
+    own = caster.mask(q, cams, world, own_limbs=True)          # what `harsim.datasets.synth.observe` asks
+    assert (own != occ).any()
+    joints, occ3 = caster.joints_and_mask(q, cams, own_limbs=True)
+    np.testing.assert_array_equal(joints, world)
+    assert (occ3 == own).all()
 
 
 def test_deterministic_and_thread_independent(body, caster):

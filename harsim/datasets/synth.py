@@ -61,9 +61,11 @@ def observe(body: Body, qpos: np.ndarray, camera: CameraPose, config: KinectConf
     Occlusion is by the body itself and, when given, by ``static`` geoms
     (furniture: `harsim.sensing.occlusion.StaticGeoms.from_layout`).
     """
-    world = body.joints_batch(qpos)
-    occluded = (_occlusion(body).mask(qpos, camera.position, world, static=static, own_limbs=config.own_limbs)
-                if config.occlusion else None)
+    if config.occlusion:     # the joints come out of the occlusion's own kinematics pass (the same bits)
+        world, occluded = _occlusion(body).joints_and_mask(qpos, camera.position, static=static,
+                                                           own_limbs=config.own_limbs)
+    else:
+        world, occluded = body.joints_batch(qpos), None
     return KinectSensor(config, camera).observe(world, rng, labels=labels, occluded=occluded, fps=fps, meta=meta)
 
 

@@ -410,20 +410,37 @@ def _channel_variation(clip: Clip, body: Body, draws: _Draws, variation: float) 
                              lag=lag_ch)
 
 
+@functools.lru_cache(maxsize=256)
+def _amplitude_keys(clip: Clip) -> tuple[tuple[np.ndarray, float], ...]:
+    """Per channel of a clip (clips hash by identity): the keys an amplitude scales (from the loop's start on,
+    or all of them) and the centre it scales about (the mean of the loop's keys, or the first value)."""
+    out = []
+    for c in clip.channels:
+        tt, vv = clip.tracks[c].times, clip.tracks[c].values
+        if clip.loop is not None:
+            sel = tt >= clip.loop[0] - 1e-9
+            out.append((sel, float(vv[sel & (tt < clip.loop[1] - 1e-9)].mean())))
+        else:
+            out.append((np.ones(tt.size, dtype=bool), float(vv[0])))
+    return tuple(out)
+
+
+@functools.lru_cache(maxsize=256)
+def _key_times_group(clip: Clip) -> tuple[int, ...]:
+    """Per channel of a clip, the index of its key times among the clip's distinct ones (channels keyed at the
+    same times are interpolated together, `_channel_curves`)."""
+    seen: dict[bytes, int] = {}
+    return tuple(seen.setdefault(clip.tracks[c].times.tobytes(), len(seen)) for c in clip.channels)
+
+
 def _varied_keys(clip: Clip, nh: int, cv: _ChannelVariation) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per channel the keys (times, values) with the amplitude (about the loop mean or the first value) and
     the hinge offsets applied."""
     tracks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for j, c in enumerate(clip.channels):
+    for j, (c, (sel, center)) in enumerate(zip(clip.channels, _amplitude_keys(clip))):
         tr = clip.tracks[c]
         tt, vv = tr.times.copy(), tr.values.copy()
         if cv.amplitude[j] != 1.0:
-            if clip.loop is not None:
-                sel = tt >= clip.loop[0] - 1e-9
-                center = vv[sel & (tt < clip.loop[1] - 1e-9)].mean()
-            else:
-                sel = np.ones(tt.size, dtype=bool)
-                center = vv[0]
             vv[sel] = center + cv.amplitude[j] * (vv[sel] - center)
         if j < nh:
             vv = vv + math.radians(cv.offset_deg[j])
@@ -445,9 +462,9 @@ def _channel_curves(clip: Clip, tracks: Mapping[str, tuple[np.ndarray, np.ndarra
         first_cycle = -1 if clip.loop[0] <= 0 else 0
     tc_frames = t_out * speed + shift                                # clip time of each frame
     curves = np.empty((t_out.size, len(clip.channels)))
-    groups: dict[tuple[bytes, float], list[int]] = {}     # channels with the same key times and lag
-    for j, c in enumerate(clip.channels):
-        groups.setdefault((tracks[c][0].tobytes(), float(lag[j])), []).append(j)
+    groups: dict[tuple[int, float], list[int]] = {}       # channels with the same key times and lag
+    for j, g in enumerate(_key_times_group(clip)):
+        groups.setdefault((g, float(lag[j])), []).append(j)
     for (_, lag_j), cols in groups.items():
         tq = tc_frames + lag_j
         if first_cycle == 0:
@@ -524,11 +541,17 @@ def _plant_feet(q: np.ndarray, foot_low: np.ndarray, ankles: np.ndarray, sit: np
     rel = ankles[:, :, :2] - q[:, None, :2]                      # ankles relative to the root
     auth = q[:, :2].copy()
     locked = auth.copy()          # the root that keeps the support foot where it was
-    for k in range(1, q.shape[0]):
-        if sit[k] >= 1.0:
-            continue
-        f = support[k]
-        locked[k] = locked[k - 1] - (rel[k, f] - rel[k - 1, f])
+    T = q.shape[0]
+    if T > 1:
+        k, f = np.arange(1, T), support[1:]
+        step = rel[k, f] - rel[k - 1, f]                         # the support foot's move, frame k - 1 -> k
+        # frame k = frame k - 1 minus that move; a fully seated frame starts again from the authored root.
+        # Each run from such a frame (or frame 0) on is one running sum: add.accumulate adds in order, the
+        # same bits as the frame-by-frame loop
+        restart = np.r_[0, np.flatnonzero(sit[1:] >= 1.0) + 1, T]
+        for a, b in zip(restart[:-1], restart[1:]):
+            if b - a > 1:
+                locked[a:b] = np.add.accumulate(np.concatenate([auth[a:a + 1], -step[a:b - 1]]), axis=0)
     q[:, :2] = sit[:, None] * auth + (1.0 - sit[:, None]) * locked
 
 

@@ -368,11 +368,14 @@ def _labels(labels: np.ndarray, x: np.ndarray, loop: bool) -> tuple[np.ndarray, 
         i = np.clip(u, 0, T - 1)
         uid = run_id[i]
     own = uid.copy()
-    counts: dict[int, int] = {}
-    for r in own:
-        counts[int(r)] = counts.get(int(r), 0) + 1
     dropped = 0
-    for j in range(len(own) - 1):
+    gaps = np.flatnonzero(np.diff(own) > 1)
+    # the loop below changes only frames next to a gap of more than one segment, and it starts at the
+    # first one: none (a clip's one activity, the usual case) leaves every label as it is
+    start = int(gaps[0]) if gaps.size else len(own)
+    values, n_frames = np.unique(own, return_counts=True)
+    counts: dict[int, int] = dict(zip(values.tolist(), n_frames.tolist()))
+    for j in range(start, len(own) - 1):
         gap = int(own[j + 1] - own[j])
         if gap <= 1:
             continue

@@ -395,10 +395,11 @@ class BodyOcclusion:
         return self._run(qpos, camera_pos_world, joints_world, margin, contain_tol, False, static, own_limbs)[0]
 
     def joints_and_mask(self, qpos, camera_pos_world, *, margin: float = 0.03,
-                        contain_tol: float = CONTAIN_TOL, static: StaticGeoms | None = None
-                        ) -> tuple[np.ndarray, np.ndarray]:
-        """World joints (T, 15, 3) (= `Body.joints_batch`) and the occlusion mask (T, 15) in one pass."""
-        occ, joints = self._run(qpos, camera_pos_world, None, margin, contain_tol, True, static)
+                        contain_tol: float = CONTAIN_TOL, static: StaticGeoms | None = None,
+                        own_limbs: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """World joints (T, 15, 3) (the same bits as `Body.joints_batch`) and the occlusion mask (T, 15) in one
+        pass of the kinematics (the arguments as in `mask`)."""
+        occ, joints = self._run(qpos, camera_pos_world, None, margin, contain_tol, True, static, own_limbs)
         return joints, occ
 
     def geom_poses(self, qpos) -> tuple[np.ndarray, np.ndarray]:
