@@ -352,7 +352,8 @@ class ActivityStreamEnv(gym.Env):
         seg = scenario.segment_index()
         self._labels = [str(v) for v in seq.labels]
         self._seg = seg.tolist()
-        self._resp = [ACTIONS.index(response_for(a)) for a in self._labels]
+        resp = {a: ACTIONS.index(response_for(a)) for a in set(self._labels)}    # a few activities, 1,800 frames
+        self._resp = [resp[a] for a in self._labels]
         onset_of_seg = []
         for s in segments:
             f = s.get("fall_onset_frame")

@@ -301,7 +301,7 @@ def play(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: f
     flight_h = _flight_height(clip, tc_frames, draws.speed)
 
     q = _assemble_qpos(body, hinge, root)
-    seat_h, low, ankles, geo = _place_root(body, clip, q, sit, root["dz"], flight_h)
+    seat_h, low, ankles, geo = _place_root(body, clip, q, sit, root["dz"], flight_h, ankles=clip.feet == "planted")
     if clip.feet == "planted":
         _plant_feet(q, low[:, geo.foot], ankles, sit)
     origin, yaw0 = np.zeros(2), 0.0
@@ -511,19 +511,21 @@ def _assemble_qpos(body: Body, hinge: np.ndarray, root: Mapping[str, np.ndarray]
     return q
 
 
-def _place_root(body: Body, clip: Clip, q: np.ndarray, sit: np.ndarray, dz: np.ndarray, flight_h: np.ndarray):
+def _place_root(body: Body, clip: Clip, q: np.ndarray, sit: np.ndarray, dz: np.ndarray, flight_h: np.ndarray,
+                *, ankles: bool = True):
     """Set the pelvis height of ``q`` (in place; seated frames also get their legs, `_seat_legs`): on the floor,
     on the seat, blended by ``sit``, never through the floor.
 
-    Returns the seat height (or None), the lowest z of every geom (T, G), the ankles (T, 2, 3) and the
-    `_Geometry`, all of the pose before the height is set (what `_plant_feet` needs).
+    Returns the seat height (or None), the lowest z of every geom (T, G), the ankles (T, 2, 3; None when
+    ``ankles`` is False) and the `_Geometry`, all of the pose before the height is set (what `_plant_feet`
+    needs).
     """
     geo = _geometry(body)
     _, _, seat_h = furniture_anchor(clip.furniture)
     seated = sit > 0
     if seated.any():
         _seat_legs(body, geo, q, sit, dz, seat_h)
-    xpos, xmat, ankles = geo.run(q)
+    xpos, xmat, ankles = geo.run(q, ankles=ankles)
     low = geo.lowest(xpos, xmat)
     z_floor = q[:, 2] - low.min(axis=1) + dz + flight_h
     z = z_floor
