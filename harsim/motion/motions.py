@@ -185,7 +185,8 @@ class _Geometry:
         self.poses = GeomPoses(m, self.ids)
         # the ankle sites L_FOOT, R_FOOT on the legs' bodies only: the same bits as the whole tree, less work
         self._ankles = KinematicTree(m, body.site_ids[13:15])
-        self._foot_poses: list[GeomPoses] = []    # built by `foot_lowest` when first needed
+        self._foot_poses: list[GeomPoses] = []    # built by `sole_change` when first needed
+        self._some: dict[tuple[int, ...], tuple[GeomPoses, np.ndarray, np.ndarray]] = {}   # by `_poses_of`
 
     def run(self, qpos: np.ndarray, ankles: bool = True):
         """Geom positions (T, G, 3), rotations (T, G, 3, 3) and ankles (T, 2, 3): numba forward kinematics
@@ -219,14 +220,48 @@ class _Geometry:
                         int(self.type[g]), self.size[g], out)
         return out
 
-    def seat_contact(self, xpos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
-        """(T,) lowest z of the pelvis and of the hip-end spheres of the thighs."""
-        low = self.lowest(xpos, xmat, self.seat).min(axis=1)
-        for g in self.thigh:
-            axis = xmat[:, g, :, 2]
-            top = xpos[:, g] + axis * self.size[g, 1] * np.sign(axis[:, 2:3] + 1e-12)   # upper end
+    def _poses_of(self, which: tuple[int, ...]) -> tuple[GeomPoses, np.ndarray, np.ndarray]:
+        """The kinematics of the geoms ``which`` alone (their bodies and the bodies' ancestors: the same bits
+        as the whole tree's) and their types and sizes, built once per set."""
+        got = self._some.get(which)
+        if got is None:
+            sel = list(which)
+            got = self._some[which] = (GeomPoses(self.m, self.ids[sel]), self.type[sel].copy(),
+                                       np.ascontiguousarray(self.size[sel]))
+        return got
+
+    def _lowest_of(self, which: tuple[int, ...], qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(T, len(which)) lowest world z of the geoms ``which`` over qpos, with their positions and rotations
+        (as `lowest` on `run`'s poses, from the kinematics of those geoms only)."""
+        poses, gtype, size = self._poses_of(which)
+        xpos, xmat = poses(qpos)
+        low = np.empty((xpos.shape[0], len(which)))
+        _pk.lowest_z(gtype, size, np.arange(len(which), dtype=np.int64), xpos, xmat, low)
+        return low, xpos, xmat
+
+    def seat_contact_of(self, qpos: np.ndarray) -> np.ndarray:
+        """`seat_contact` of qpos (T, nq), from the kinematics of the pelvis and the thighs only."""
+        ns = len(self.seat)
+        low, xpos, xmat = self._lowest_of((*self.seat, *self.thigh), qpos)
+        return self._seat_low(low[:, :ns].min(axis=1), xpos[:, ns:], xmat[:, ns:])
+
+    def foot_lowest_of(self, qpos: np.ndarray) -> np.ndarray:
+        """(T, 2) lowest z of the soles (left, right) over qpos (T, nq), from the legs' kinematics only."""
+        return self._lowest_of(tuple(self.foot), qpos)[0]
+
+    def _seat_low(self, low: np.ndarray, thigh_pos: np.ndarray, thigh_mat: np.ndarray) -> np.ndarray:
+        """The seat contact: ``low`` (the pelvis) or the hip-end spheres of the thighs (poses (T, 2, ...)) if
+        lower."""
+        for k, g in enumerate(self.thigh):
+            axis = thigh_mat[:, k, :, 2]
+            top = thigh_pos[:, k] + axis * self.size[g, 1] * np.sign(axis[:, 2:3] + 1e-12)   # upper end
             low = np.minimum(low, top[:, 2] - self.size[g, 0])
         return low
+
+    def seat_contact(self, xpos: np.ndarray, xmat: np.ndarray) -> np.ndarray:
+        """(T,) lowest z of the pelvis and of the hip-end spheres of the thighs."""
+        return self._seat_low(self.lowest(xpos, xmat, self.seat).min(axis=1), xpos[:, self.thigh],
+                              xmat[:, self.thigh])
 
 
 @functools.lru_cache(maxsize=32)
@@ -624,13 +659,11 @@ def _seat_legs(body: Body, geo: _Geometry, q: np.ndarray, sit: np.ndarray, dz: n
     rows = np.flatnonzero(sit > 0)
     qs = q[rows].copy()
 
-    def place(qq):
-        xpos, xmat, _ = geo.run(qq, ankles=False)
-        z0 = qq[:, 2] - geo.seat_contact(xpos, xmat) + seat_h + dz[rows]
+    def place(qq):    # the kinematics of the geoms each step reads only (the same bits as the whole tree's)
+        z0 = qq[:, 2] - geo.seat_contact_of(qq) + seat_h + dz[rows]
         qq = qq.copy()
         qq[:, 2] = z0
-        xpos, xmat, _ = geo.run(qq, ankles=False)
-        return qq, geo.lowest(xpos, xmat, geo.foot)
+        return qq, geo.foot_lowest_of(qq)
 
     qs, foot = place(qs)
     lo, hi = body.qpos_lower, body.qpos_upper
