@@ -153,6 +153,13 @@ def _draw(rng: np.random.Generator, rng_range: tuple[float, float], neutral: flo
     return neutral + scale * (u - neutral)
 
 
+def _draws(rng: np.random.Generator, rng_range: tuple[float, float], neutral: float, scale: float,
+           n: int) -> np.ndarray:
+    """``n`` `_draw` at once: one ``uniform(size=n)`` gives the numbers of n scalar draws in turn, bit for bit."""
+    u = rng.uniform(rng_range[0], rng_range[1], size=n) if rng_range[1] > rng_range[0] else np.full(n, rng_range[0])
+    return neutral + scale * (u - neutral)
+
+
 def _smooth_noise(rng: np.random.Generator, t: np.ndarray, n: int) -> np.ndarray:
     """(len(t), n) smooth zero-mean drifts of unit standard deviation (three slow sinusoids each)."""
     f = rng.uniform(0.08, 0.6, size=(3, n))
@@ -327,8 +334,8 @@ def play(clip: Clip | str, body_or_shape: Body | BodyShape | None, duration_s: f
 
     draws = _draw_variations(rng, clip.variation, nh, variation, t_out)
     cv = _channel_variation(clip, body, draws, variation)
-    tracks = _varied_keys(clip, nh, cv)
-    tc_frames, curves = _channel_curves(clip, tracks, t_out, draws.speed, draws.phase, cv.lag)
+    keys = _varied_keys(clip, nh, cv)
+    tc_frames, curves = _channel_curves(clip, keys, t_out, draws.speed, draws.phase, cv.lag)
     ch = {c: i for i, c in enumerate(clip.channels)}
     hinge = _hinge_angles(body, curves[:, :nh], cv.noise_deg, draws.noise_shape)
     root = {c: curves[:, ch[c]] for c in ROOT_CHANNELS}
@@ -399,11 +406,11 @@ def _draw_variations(rng: np.random.Generator, var: Variation, nh: int, variatio
     speed = max(speed, 0.05)
     phase = _draw(rng, var.phase, 0.0, variation)
     amp = _draw(rng, var.amplitude, 1.0, variation)
-    offsets = np.array([_draw(rng, var.offset, 0.0, variation) for _ in range(nh)])
+    offsets = _draws(rng, var.offset, 0.0, variation, nh)
     gdraws = []
     for g in var.groups:
         ga = _draw(rng, g.amplitude, 1.0, variation)
-        go = np.array([_draw(rng, g.offset, 0.0, variation) for _ in g.channels])
+        go = _draws(rng, g.offset, 0.0, variation, len(g.channels))
         gl = _draw(rng, g.lag, 0.0, variation)
         gdraws.append((ga, go, gl))
     noise_shape = _smooth_noise(rng, t_out, nh)
@@ -445,48 +452,64 @@ def _channel_variation(clip: Clip, body: Body, draws: _Draws, variation: float) 
                              lag=lag_ch)
 
 
+@dataclass(frozen=True, eq=False)
+class _KeyGroup:
+    """The channels of a clip keyed at the same times: their keys as one matrix, and what an amplitude
+    scales (the keys from the loop's start on, or all of them, about the mean of the loop's keys or the
+    first value)."""
+
+    times: np.ndarray       # (K,)
+    cols: np.ndarray        # (C,) int64: the channels, in the clip's order
+    values: np.ndarray      # (K, C), as written (radians, metres, sit)
+    scaled: np.ndarray      # (K, C) bool: the keys an amplitude scales
+    centre: np.ndarray      # (C,) what it scales them about
+
+
 @functools.lru_cache(maxsize=256)
-def _amplitude_keys(clip: Clip) -> tuple[tuple[np.ndarray, float], ...]:
-    """Per channel of a clip (clips hash by identity): the keys an amplitude scales (from the loop's start on,
-    or all of them) and the centre it scales about (the mean of the loop's keys, or the first value)."""
+def _key_groups(clip: Clip) -> tuple[_KeyGroup, ...]:
+    """The `_KeyGroup` of a clip (clips hash by identity), in the order their first channel comes."""
+    seen: dict[bytes, list[int]] = {}
+    for j, c in enumerate(clip.channels):
+        seen.setdefault(clip.tracks[c].times.tobytes(), []).append(j)
     out = []
-    for c in clip.channels:
-        tt, vv = clip.tracks[c].times, clip.tracks[c].values
+    for cols in seen.values():
+        times = clip.tracks[clip.channels[cols[0]]].times
+        values = np.stack([clip.tracks[clip.channels[j]].values for j in cols], axis=1)
         if clip.loop is not None:
-            sel = tt >= clip.loop[0] - 1e-9
-            out.append((sel, float(vv[sel & (tt < clip.loop[1] - 1e-9)].mean())))
+            sel = times >= clip.loop[0] - 1e-9
+            loop = sel & (times < clip.loop[1] - 1e-9)
+            # one channel's mean at a time: numpy sums a column of a matrix in another order than a vector
+            centre = np.array([values[loop, k].mean() for k in range(len(cols))])
         else:
-            out.append((np.ones(tt.size, dtype=bool), float(vv[0])))
+            sel = np.ones(times.size, dtype=bool)
+            centre = values[0].copy()
+        out.append(_KeyGroup(times=times, cols=np.array(cols, dtype=np.int64), values=values,
+                             scaled=np.repeat(sel[:, None], len(cols), axis=1), centre=centre))
     return tuple(out)
 
 
-@functools.lru_cache(maxsize=256)
-def _key_times_group(clip: Clip) -> tuple[int, ...]:
-    """Per channel of a clip, the index of its key times among the clip's distinct ones (channels keyed at the
-    same times are interpolated together, `_channel_curves`)."""
-    seen: dict[bytes, int] = {}
-    return tuple(seen.setdefault(clip.tracks[c].times.tobytes(), len(seen)) for c in clip.channels)
+def _varied_keys(clip: Clip, nh: int, cv: _ChannelVariation) -> list[tuple[_KeyGroup, np.ndarray]]:
+    """Per group of key times (`_key_groups`) the keys (K, C) with the amplitude (about the loop mean or the
+    first value) and the hinge offsets applied: element by element the arithmetic of one channel at a time."""
+    out = []
+    for grp in _key_groups(clip):
+        vv = grp.values.copy()
+        amp = cv.amplitude[grp.cols]
+        if (amp != 1.0).any():
+            mask = grp.scaled & (amp != 1.0)[None, :]
+            vv[mask] = (grp.centre + amp * (vv - grp.centre))[mask]
+        hinge = np.flatnonzero(grp.cols < nh)
+        if hinge.size:
+            vv[:, hinge] = vv[:, hinge] + np.array([math.radians(cv.offset_deg[j]) for j in grp.cols[hinge]])
+        out.append((grp, vv))
+    return out
 
 
-def _varied_keys(clip: Clip, nh: int, cv: _ChannelVariation) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per channel the keys (times, values) with the amplitude (about the loop mean or the first value) and
-    the hinge offsets applied."""
-    tracks: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for j, (c, (sel, center)) in enumerate(zip(clip.channels, _amplitude_keys(clip))):
-        tr = clip.tracks[c]
-        tt, vv = tr.times.copy(), tr.values.copy()
-        if cv.amplitude[j] != 1.0:
-            vv[sel] = center + cv.amplitude[j] * (vv[sel] - center)
-        if j < nh:
-            vv = vv + math.radians(cv.offset_deg[j])
-        tracks[c] = (tt, vv)
-    return tracks
-
-
-def _channel_curves(clip: Clip, tracks: Mapping[str, tuple[np.ndarray, np.ndarray]], t_out: np.ndarray,
+def _channel_curves(clip: Clip, keys: list[tuple[_KeyGroup, np.ndarray]], t_out: np.ndarray,
                     speed: float, phase: float, lag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The timeline: clip time of every frame (speed, phase) and every channel evaluated there (T, C), the
-    loop repeated as often as needed (turning loops composed exactly, `_compose_planar`)."""
+    loop repeated as often as needed (turning loops composed exactly, `_compose_planar`); ``keys`` from
+    `_varied_keys`."""
     shift = 0.0                                                     # clip time skipped at the start
     n_cycles, first_cycle = 0, 0
     if clip.loop is not None:
@@ -497,20 +520,24 @@ def _channel_curves(clip: Clip, tracks: Mapping[str, tuple[np.ndarray, np.ndarra
         first_cycle = -1 if clip.loop[0] <= 0 else 0
     tc_frames = t_out * speed + shift                                # clip time of each frame
     curves = np.empty((t_out.size, len(clip.channels)))
-    groups: dict[tuple[int, float], list[int]] = {}       # channels with the same key times and lag
-    for j, g in enumerate(_key_times_group(clip)):
-        groups.setdefault((g, float(lag[j])), []).append(j)
-    for (_, lag_j), cols in groups.items():
-        tq = tc_frames + lag_j
-        if first_cycle == 0:
-            tq = np.maximum(tq, 0.0)
-        times = tracks[clip.channels[cols[0]]][0]
-        values = np.stack([tracks[clip.channels[j]][1] for j in cols], axis=1)
-        curves[:, cols] = _track_curve(clip, times, values, tq, n_cycles, first_cycle)
+    for grp, vv in keys:
+        lags = lag[grp.cols]
+        for lag_j in dict.fromkeys(lags.tolist()):                  # channels with the same times and lag
+            sub = np.flatnonzero(lags == lag_j)
+            tq = tc_frames + lag_j
+            if first_cycle == 0:
+                tq = np.maximum(tq, 0.0)
+            values = vv if sub.size == grp.cols.size else vv[:, sub]
+            curves[:, grp.cols[sub]] = _track_curve(clip, grp.times, values, tq, n_cycles, first_cycle)
     if clip.loop is not None:
         ch = {c: i for i, c in enumerate(clip.channels)}
+        root = {}
+        for grp, vv in keys:
+            for k, j in enumerate(grp.cols):
+                if clip.channels[j] in ("dx", "dy", "dyaw"):
+                    root[clip.channels[j]] = (grp.times, vv[:, k])
         curves[:, ch["dx"]], curves[:, ch["dy"]] = _compose_planar(
-            clip, tracks, tc_frames, curves[:, ch["dx"]], curves[:, ch["dy"]], curves[:, ch["dyaw"]])
+            clip, root, tc_frames, curves[:, ch["dx"]], curves[:, ch["dy"]], curves[:, ch["dyaw"]])
     return tc_frames, curves
 
 
