@@ -445,10 +445,17 @@ def _subtree_joints(body) -> list:
     return [*body.joints, *(j for child in body.bodies for j in _subtree_joints(child))]
 
 
+@functools.lru_cache(maxsize=2)
+def _parsed(path: str) -> mujoco.MjSpec:
+    """The spec of a model file, parsed once: `_build_cached` scales a copy (the same compiled bytes as a
+    spec read from the file, a quarter of the time)."""
+    return mujoco.MjSpec.from_file(path)
+
+
 @functools.lru_cache(maxsize=64)
 def _build_cached(shape: BodyShape, scene: bool) -> mujoco.MjModel:
     path = SCENE_XML if scene else HUMANOID_XML
-    spec = mujoco.MjSpec.from_file(str(path))
+    spec = _parsed(str(path)).copy()
     _scale_humanoid(spec, shape)
     try:
         return spec.compile()
