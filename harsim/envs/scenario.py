@@ -883,7 +883,8 @@ def _weighted(g: np.random.Generator, weights: SequenceABC[float]) -> int:
     w = np.asarray(weights, dtype=float)
     if w.sum() <= 0:
         return int(g.integers(len(w)))
-    return int(np.searchsorted(np.cumsum(w) / w.sum(), g.random(), side="right").clip(0, len(w) - 1))
+    i = int(np.searchsorted(np.cumsum(w) / w.sum(), g.random(), side="right"))
+    return min(max(i, 0), len(w) - 1)       # numpy's clip of one integer costs more than the draw
 
 
 def facing_camera(xy: np.ndarray, heading_deg: float) -> float:

@@ -21,6 +21,7 @@ import functools
 import hashlib
 import math
 import os
+import stat
 import tomllib
 import types
 from collections.abc import Mapping
@@ -706,11 +707,15 @@ def get_clip(name: str, folder=None) -> Clip:
     if name.startswith("builtin:"):
         name = name[len("builtin:"):]
     path = _folder(folder) / f"{name}.toml"
-    if not path.is_file():
+    try:
+        st = path.stat()        # one stat: is it a file, and its stamp for the cache (edited clips reload)
+    except OSError:
+        st = None
+    if st is None or not stat.S_ISREG(st.st_mode):
         known = sorted(p.stem for p in _folder(folder).glob("*.toml"))
         close = difflib.get_close_matches(name, known, n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
         raise KeyError(f"no clip {name!r} in {_folder(folder)}{hint}")
-    return _load(path)
+    return _load_cached(str(path), st.st_mtime_ns)
 
 
