@@ -108,7 +108,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import functools
 import math
 import types
 from collections.abc import Mapping, Sequence as SequenceABC
@@ -379,16 +378,6 @@ def furniture_geoms(layout, shape: BodyShape | None = None) -> dict[str, np.ndar
     rotation, ``piece`` (G,) the piece's name. Empty arrays for an empty layout.
     """
     lay = _check_layout(layout)
-    cached = _furniture_geoms(tuple(sorted(lay.items())), shape)
-    return {k: v.copy() for k, v in cached.items()}
-
-
-@functools.lru_cache(maxsize=256)
-def _furniture_geoms(layout: tuple[tuple[str, tuple[float, float, float]], ...],
-                     shape: BodyShape | None) -> dict[str, np.ndarray]:
-    """`furniture_geoms` of a checked layout (its sorted items), computed once per layout and shape (a
-    scenario's furniture is cast against at every reset; `furniture_geoms` hands out copies)."""
-    lay = dict(layout)
     m = copy.copy(build_model(shape, scene=True))
     place_furniture(m, lay)
     d = mujoco.MjData(m)
