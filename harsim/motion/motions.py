@@ -192,7 +192,6 @@ class _Geometry:
         self.poses = GeomPoses(m, self.ids)
         # the ankle sites L_FOOT, R_FOOT on the legs' bodies only: the same bits as the whole tree, less work
         self._ankles = KinematicTree(m, body.site_ids[13:15])
-        self._foot_poses: list[GeomPoses] = []    # built by `sole_change` when first needed
         self._some: dict[tuple[int, ...], tuple[GeomPoses, np.ndarray, np.ndarray]] = {}   # by `_poses_of`
 
     def run(self, qpos: np.ndarray, ankles: bool = True):
@@ -216,9 +215,8 @@ class _Geometry:
         ``qs[sel]`` to the floor, by ``steps`` bisections in [0, top] (see `_seat_legs`); ``joints`` the qpos
         indices of its hip swing, knee and ankle flexion. One kernel call on the forward kinematics of that
         leg alone (`harsim.motion._placement_kernels.seat_bisect`)."""
-        if not self._foot_poses:    # one foot's geom alone: its kinematics runs over the leg's bodies only
-            self._foot_poses = [GeomPoses(self.m, self.ids[[g]]) for g in self.foot]
-        poses, g = self._foot_poses[f], self.foot[f]
+        g = self.foot[f]
+        poses = self._poses_of((g,))[0]    # one foot's geom alone: its kinematics runs over the leg's bodies only
         out = np.empty(sel.size)
         hip, knee, ankle = joints
         _pk.seat_bisect(np.ascontiguousarray(qs, dtype=np.float64), np.ascontiguousarray(sel, dtype=np.int64),
@@ -461,7 +459,7 @@ class _KeyGroup:
     times: np.ndarray       # (K,)
     cols: np.ndarray        # (C,) int64: the channels, in the clip's order
     values: np.ndarray      # (K, C), as written (radians, metres, sit)
-    scaled: np.ndarray      # (K, C) bool: the keys an amplitude scales
+    scaled: np.ndarray      # (K,) bool: the keys an amplitude scales (the same for every channel)
     centre: np.ndarray      # (C,) what it scales them about
 
 
@@ -484,7 +482,7 @@ def _key_groups(clip: Clip) -> tuple[_KeyGroup, ...]:
             sel = np.ones(times.size, dtype=bool)
             centre = values[0].copy()
         out.append(_KeyGroup(times=times, cols=np.array(cols, dtype=np.int64), values=values,
-                             scaled=np.repeat(sel[:, None], len(cols), axis=1), centre=centre))
+                             scaled=sel, centre=centre))
     return tuple(out)
 
 
@@ -496,7 +494,7 @@ def _varied_keys(clip: Clip, nh: int, cv: _ChannelVariation) -> list[tuple[_KeyG
         vv = grp.values.copy()
         amp = cv.amplitude[grp.cols]
         if (amp != 1.0).any():
-            mask = grp.scaled & (amp != 1.0)[None, :]
+            mask = grp.scaled[:, None] & (amp != 1.0)[None, :]
             vv[mask] = (grp.centre + amp * (vv - grp.centre))[mask]
         hinge = np.flatnonzero(grp.cols < nh)
         if hinge.size:
