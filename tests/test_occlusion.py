@@ -97,8 +97,7 @@ def test_geom_poses_match_mujoco_kinematics(body, caster):
     t = body._tree
     nb = t.parent.size
     xpos, xmat = np.empty((len(q), nb, 3)), np.empty((len(q), nb, 3, 3))
-    _fk_kernels.fk_bodies(q, 0, len(q), t.parent, t.body_pos, t.body_mat, t.jnt_start, t.jnt_count, t.jnt_type,
-                          t.jnt_axis, t.jnt_pos, t.jnt_qadr, t.qpos0, xpos, xmat)
+    _fk_kernels.fk_bodies(q, 0, len(q), t.fk_tree, xpos, xmat)
     sites = np.einsum("tsij,sj->tsi", xmat[:, t.site_body], t.site_pos) + xpos[:, t.site_body]
     np.testing.assert_allclose(sites, body.joints_batch(q), atol=1e-12)
 

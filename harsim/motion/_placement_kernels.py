@@ -59,16 +59,16 @@ def lowest_z(gtype, size, which, xpos, xmat, out):
 
 
 @njit(cache=True)
-def seat_bisect(qs, sel, raise_knee, hip, knee, ankle, lo, hi, top, steps,
-                parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos, jnt_qadr, qpos0,
-                foot_body, foot_pos, foot_mat, foot_type, foot_size, out):
+def seat_bisect(qs, sel, raise_knee, hip, knee, ankle, lo, hi, top, steps, tree, foot_body, foot_pos, foot_mat,
+                foot_type, foot_size, out):
     """out (len(sel),): the smallest change of one leg, found by ``steps`` bisections in [0, top], that
     brings the sole of frames ``qs[sel]`` to the floor: with ``raise_knee`` hip and knee flex together
     while the sole is below the floor, else the ankle flexes (toes down) while it is above it.
 
-    The tree arrays are the foot geom's `harsim.world.body.GeomPoses` tree; ``foot_*`` its one geom.
+    ``tree`` (`harsim.world._fk_kernels.FKTree`) is the foot geom's `harsim.world.body.GeomPoses` tree;
+    ``foot_*`` its one geom.
     """
-    nb = parent.shape[0]
+    nb = tree.parent.shape[0]
     nq = qs.shape[1]
     row = np.empty(nq)
     xpos = np.empty((nb, 3))
@@ -84,15 +84,14 @@ def seat_bisect(qs, sel, raise_knee, hip, knee, ankle, lo, hi, top, steps,
     root = np.int64(0)      # not the literal 0: one compilation of fk_frame_from for both of its calls
     b0 = nb
     for b in range(nb):
-        for j in range(jnt_start[b], jnt_start[b] + jnt_count[b]):
-            if jnt_qadr[j] == moved:
+        for j in range(tree.jnt_start[b], tree.jnt_start[b] + tree.jnt_count[b]):
+            if tree.jnt_qadr[j] == moved:
                 b0 = min(b0, b)
     for k in range(sel.shape[0]):
         src = qs[sel[k]]
         for i in range(nq):
             row[i] = src[i]
-        fk.fk_frame_from(row, root, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                         jnt_qadr, qpos0, xpos, xmat, rloc, tmp, anchor)
+        fk.fk_frame_from(row, root, tree, xpos, xmat, rloc, tmp, anchor)
         a, b = 0.0, top
         for _ in range(steps):
             mid = 0.5 * (a + b)
@@ -101,8 +100,7 @@ def seat_bisect(qs, sel, raise_knee, hip, knee, ankle, lo, hi, top, steps,
                 row[knee] = min(max(src[knee] + mid, lo[knee]), hi[knee])
             else:
                 row[ankle] = min(max(src[ankle] - mid, lo[ankle]), hi[ankle])
-            fk.fk_frame_from(row, b0, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis,
-                             jnt_pos, jnt_qadr, qpos0, xpos, xmat, rloc, tmp, anchor)
+            fk.fk_frame_from(row, b0, tree, xpos, xmat, rloc, tmp, anchor)
             fk.geoms_world(xpos, xmat, foot_body, foot_pos, foot_mat, gpos, gmat)
             h = geom_bottom(foot_type, foot_size, gpos[0, 2], gmat[0, 2, 0], gmat[0, 2, 1], gmat[0, 2, 2])
             more = (h < 0.0) if raise_knee else (h > 0.0)

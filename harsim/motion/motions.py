@@ -221,7 +221,7 @@ class _Geometry:
         hip, knee, ankle = joints
         _pk.seat_bisect(np.ascontiguousarray(qs, dtype=np.float64), np.ascontiguousarray(sel, dtype=np.int64),
                         bool(raise_knee), int(hip), int(knee), int(ankle), lo, hi, float(top), int(steps),
-                        *poses.tree.fk_arrays, poses.geom_body, poses.geom_pos, poses.geom_mat,
+                        poses.tree.fk_tree, poses.geom_body, poses.geom_pos, poses.geom_mat,
                         int(self.type[g]), self.size[g], out)
         return out
 

@@ -17,6 +17,8 @@ ignored. Small free functions with explicit loops, ``cache=True``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -31,6 +33,17 @@ BOX = 6
 
 #: MuJoCo's mjMINVAL: a quadratic with a smaller discriminant is a miss (tangent ray).
 MINVAL = 1e-15
+
+
+class Geoms(NamedTuple):
+    """G geoms the rays are cast against (contiguous arrays): the body's own, posed in their bodies' frames
+    (their bodies are a separate (G,) array of tree indices), or static ones (furniture), posed in the world."""
+
+    type: np.ndarray     #: (G,) int64 mjtGeom
+    pos: np.ndarray      #: (G, 3) position
+    mat: np.ndarray      #: (G, 3, 3) rotation
+    size: np.ndarray     #: (G, 3) MuJoCo geom size
+    rbound: np.ndarray   #: (G,) bounding-sphere radius
 
 
 @njit(cache=True)
@@ -214,12 +227,12 @@ def _segment_hits(ux, uy, uz, d, limit, gmat, w, w2, lp, geom_type, geom_size, g
 
 
 @njit(cache=True)
-def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                 jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
-                 geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
-                 contain_tol, own, out, out_joints):
+def _mask_frames(t0, t1, qpos, tree, site_body, site_pos, geom_body, geoms, static, cams, joints, have_joints,
+                 margin, contain_tol, own, out, out_joints):
     """Frames t0 .. t1 - 1 (at most CHUNK) of `occlusion_mask`."""
-    nb = parent.shape[0]
+    geom_type, geom_pos, geom_mat, geom_size, geom_rbound = geoms.type, geoms.pos, geoms.mat, geoms.size, geoms.rbound
+    st_type, st_pos, st_mat, st_size, st_rbound = static.type, static.pos, static.mat, static.size, static.rbound
+    nb = tree.parent.shape[0]
     ns = site_body.shape[0]
     ng = geom_body.shape[0]
     nst = st_type.shape[0]
@@ -235,8 +248,7 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
     slp = np.empty((nst, 3))
     J = np.empty((ns, 3))
     no_skip = np.zeros(0, dtype=np.bool_)
-    fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-              jnt_qadr, qpos0, xpos, xmat)
+    fk_bodies(qpos, t0, t1, tree, xpos, xmat)
     write_joints = out_joints.shape[0] == qpos.shape[0]
     for t in range(t0, t1):
         k = t - t0
@@ -278,18 +290,14 @@ def _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count,
 
 
 @njit(cache=True, nogil=True)
-def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                   jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
-                   geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
+def occlusion_mask(qpos, tree, site_body, site_pos, geom_body, geoms, static, cams, joints, have_joints, margin,
                    contain_tol, own, out, out_joints):
     """Self-occlusion mask of every frame of `qpos`, in place.
 
-    qpos (T, nq) and the tree arrays as in `harsim.world._fk_kernels.fk_sites`;
-    geom_body (G,) tree index, geom_type (G,) mjtGeom, geom_pos (G, 3) /
-    geom_mat (G, 3, 3) the pose in the body frame, geom_size (G, 3),
-    geom_rbound (G,) a bounding-sphere radius; st_* the same for S static
-    geoms (furniture) with their world poses st_pos (S, 3) / st_mat (S, 3, 3)
-    (S may be 0); cams (T, 3) or (1, 3) camera
+    qpos (T, nq), tree (`harsim.world._fk_kernels.FKTree`), site_body / site_pos as in
+    `harsim.world._fk_kernels.fk_sites`; geom_body (G,) tree index of each geom of ``geoms``
+    (`Geoms`, posed in their bodies' frames); ``static`` the `Geoms` of S static geoms (furniture)
+    posed in the world (S may be 0); cams (T, 3) or (1, 3) camera
     positions; joints (T, ns, 3) the ray targets when ``have_joints`` (else the
     sites from this kernel's forward kinematics, also written to out_joints
     when it has T rows); margin >= 0; contain_tol >= 0 (see `contains`);
@@ -303,7 +311,5 @@ def occlusion_mask(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_t
     for c in range(n):
         t0 = c * CHUNK
         t1 = min(T, t0 + CHUNK)
-        _mask_frames(t0, t1, qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                     jnt_qadr, qpos0, site_body, site_pos, geom_body, geom_type, geom_pos, geom_mat, geom_size,
-                     geom_rbound, st_type, st_pos, st_mat, st_size, st_rbound, cams, joints, have_joints, margin,
-                     contain_tol, own, out, out_joints)
+        _mask_frames(t0, t1, qpos, tree, site_body, site_pos, geom_body, geoms, static, cams, joints, have_joints,
+                     margin, contain_tol, own, out, out_joints)

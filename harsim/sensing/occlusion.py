@@ -150,6 +150,7 @@ class StaticGeoms:
             raise ValueError("StaticGeoms: sizes, positions and rotations must be finite")
         self.types, self.sizes, self.pos, self.mat = t, sz, ps, mt
         self.rbound = np.array([_rbound(int(a), b) for a, b in zip(t, sz)], dtype=np.float64)
+        self.kernel_geoms = _k.Geoms(self.types, self.pos, self.mat, self.sizes, self.rbound)  # for the kernel
 
     def __len__(self) -> int:
         return int(self.types.size)
@@ -253,6 +254,7 @@ class BodyOcclusion:
         self._geom_pos, self._geom_mat = self._poses.geom_pos, self._poses.geom_mat   # in the body frame
         self._geom_size = np.ascontiguousarray(model.geom_size[ids].reshape(-1, 3), dtype=np.float64)
         self._geom_rbound = np.array([_rbound(int(t), s) for t, s in zip(self.geom_types, self._geom_size)])
+        self._geoms = _k.Geoms(self.geom_types, self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound)
         self._own = self._own_limbs_mask()      # fixed by the tree: computed once, not per clip
         self._no_own = np.zeros((0, len(ids)), dtype=np.bool_)
 
@@ -345,9 +347,8 @@ class BodyOcclusion:
         own = self._own if own_limbs else self._no_own
         def frames(t0: int, t1: int) -> None:     # per-frame arrays sliced; (1, ...) and (0, ...) ones shared
             rows = slice(t0, t1)
-            _k.occlusion_mask(q[rows], *t.fk_arrays, t.site_body, t.site_pos, self._geom_body, self.geom_types,
-                              self._geom_pos, self._geom_mat, self._geom_size, self._geom_rbound, static.types,
-                              static.pos, static.mat, static.sizes, static.rbound, _rows(cams, T, rows),
+            _k.occlusion_mask(q[rows], t.fk_tree, t.site_body, t.site_pos, self._geom_body, self._geoms,
+                              static.kernel_geoms, _rows(cams, T, rows),
                               _rows(joints, T, rows), have, margin, contain_tol, own, out[rows],
                               _rows(out_joints, T, rows))
 

@@ -5,8 +5,9 @@ frames: the one tree walk, which `fk_sites` (site positions, for
 `Body.joints_batch`), `geom_poses` (geom poses, for `harsim.world.body.GeomPoses`)
 and `harsim.sensing._occlusion_kernels` build on.
 
-The kinematic tree is passed as flat arrays extracted from a compiled
-`mujoco.MjModel` (see `harsim.world.body.KinematicTree`); the arithmetic follows
+The kinematic tree reaches the kernels as one structure, an `FKTree` (a NamedTuple of flat
+arrays extracted from a compiled `mujoco.MjModel`, built by `harsim.world.body.KinematicTree`;
+numba compiles a NamedTuple of arrays as plain arguments); the arithmetic follows
 MuJoCo's `mj_kinematics` step by step (free joint: position and normalised
 quaternion straight from qpos; otherwise parent frame * body offset, then each
 joint of the body in order, rotating about its anchor), with rotation matrices
@@ -14,6 +15,8 @@ in place of quaternions.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -23,6 +26,22 @@ FREE = 0
 BALL = 1
 SLIDE = 2
 HINGE = 3
+
+
+class FKTree(NamedTuple):
+    """A kinematic tree as the kernels take it (nb bodies in topological order, parents first; nj joints;
+    int arrays int64, float arrays float64, all contiguous)."""
+
+    parent: np.ndarray      #: (nb,) index of the parent in this tree, -1 for the world
+    body_pos: np.ndarray    #: (nb, 3) offset from the parent (the model's body_pos)
+    body_mat: np.ndarray    #: (nb, 3, 3) rotation from the parent (the model's body_quat)
+    jnt_start: np.ndarray   #: (nb,) first joint of the body: its joints are jnt_start[b] .. + jnt_count[b]
+    jnt_count: np.ndarray   #: (nb,) number of joints of the body
+    jnt_type: np.ndarray    #: (nj,) mjtJoint
+    jnt_axis: np.ndarray    #: (nj, 3) axis in the body's frame
+    jnt_pos: np.ndarray     #: (nj, 3) anchor in the body's frame
+    jnt_qadr: np.ndarray    #: (nj,) first qpos index
+    qpos0: np.ndarray       #: (nq,) the reference configuration (hinge and slide angles are relative to it)
 
 
 @njit(cache=True)
@@ -95,9 +114,8 @@ def place_body(b, p, body_pos, body_mat, xpos, xmat):
 
 
 @njit(cache=True)
-def fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-              jnt_qadr, qpos0, xpos_out, xmat_out):
-    """World poses of the tree's bodies for frames ``t0 .. t1 - 1`` of `qpos` (arrays as in `fk_sites`).
+def fk_bodies(qpos, t0, t1, tree, xpos_out, xmat_out):
+    """World poses of the bodies of ``tree`` (an `FKTree`) for frames ``t0 .. t1 - 1`` of `qpos`.
 
     xpos_out : (>= t1 - t0, nb, 3), xmat_out : (>= t1 - t0, nb, 3, 3) float64: row ``t - t0`` receives
     frame t (body origins and orientations), written in place. Callers that need
@@ -109,16 +127,18 @@ def fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jn
     anchor = np.zeros(3)
     root = np.int64(0)      # not the literal 0: fk_frame_from is compiled once, for every caller
     for t in range(t0, t1):
-        fk_frame_from(qpos[t], root, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                      jnt_qadr, qpos0, xpos_out[t - t0], xmat_out[t - t0], rloc, tmp, anchor)
+        fk_frame_from(qpos[t], root, tree, xpos_out[t - t0], xmat_out[t - t0], rloc, tmp, anchor)
 
 
 @njit(cache=True)
-def fk_frame_from(q, b0, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                  jnt_qadr, qpos0, xpos, xmat, rloc, tmp, anchor):
-    """One frame's body poses from body ``b0`` on (xpos (nb, 3), xmat (nb, 3, 3), in place); the bodies
+def fk_frame_from(q, b0, tree, xpos, xmat, rloc, tmp, anchor):
+    """One frame's body poses of ``tree`` (an `FKTree`) from body ``b0`` on (xpos (nb, 3), xmat (nb, 3, 3),
+    in place); the bodies
     before ``b0`` must hold this frame's poses already (parents come first). ``rloc``, ``tmp`` (3, 3) and
     ``anchor`` (3,) are scratch. With ``b0 = 0`` the whole tree (`fk_bodies`)."""
+    parent, body_pos, body_mat = tree.parent, tree.body_pos, tree.body_mat
+    jnt_start, jnt_count, jnt_type, jnt_axis = tree.jnt_start, tree.jnt_count, tree.jnt_type, tree.jnt_axis
+    jnt_pos, jnt_qadr, qpos0 = tree.jnt_pos, tree.jnt_qadr, tree.qpos0
     nb = parent.shape[0]
     for b in range(b0, nb):
         j0 = jnt_start[b]
@@ -159,30 +179,24 @@ CHUNK = 64
 
 
 @njit(cache=True)
-def fk_sites(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis,
-             jnt_pos, jnt_qadr, qpos0, site_body, site_pos, out):
+def fk_sites(qpos, tree, site_body, site_pos, out):
     """World positions of sites for every frame of `qpos`.
 
-    Parameters (all contiguous; bodies in topological order, parents first)
+    Parameters (all contiguous)
     ----------
     qpos : (T, nq) float64
-    parent : (nb,) int64, index of the parent in this tree, -1 for the world
-    body_pos : (nb, 3), body_mat : (nb, 3, 3)  -- offset from the parent (model body_pos / body_quat)
-    jnt_start, jnt_count : (nb,) int64  -- joints of body b are jnt_start[b] .. + jnt_count[b]
-    jnt_type : (nj,) int64, jnt_axis : (nj, 3), jnt_pos : (nj, 3), jnt_qadr : (nj,) int64
-    qpos0 : (nq,)  -- reference configuration (hinge and slide angles are relative to it)
+    tree : `FKTree`
     site_body : (ns,) int64 (index into this tree), site_pos : (ns, 3)
     out : (T, ns, 3) float64, written in place
     """
-    nb = parent.shape[0]
+    nb = tree.parent.shape[0]
     ns = site_body.shape[0]
     T = qpos.shape[0]
     xpos = np.zeros((CHUNK, nb, 3))
     xmat = np.zeros((CHUNK, nb, 3, 3))
     for t0 in range(0, T, CHUNK):
         t1 = min(T, t0 + CHUNK)
-        fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                  jnt_qadr, qpos0, xpos, xmat)
+        fk_bodies(qpos, t0, t1, tree, xpos, xmat)
         for t in range(t0, t1):
             k = t - t0
             for s in range(ns):
@@ -206,16 +220,14 @@ def geoms_world(xpos, xmat, geom_body, geom_pos, geom_mat, gpos, gmat):
 
 
 @njit(cache=True)
-def geom_poses(qpos, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos, jnt_qadr,
-               qpos0, geom_body, geom_pos, geom_mat, gpos_out, gmat_out):
+def geom_poses(qpos, tree, geom_body, geom_pos, geom_mat, gpos_out, gmat_out):
     """World poses of the geoms for every frame: gpos_out (T, G, 3), gmat_out (T, G, 3, 3), in place."""
     T = qpos.shape[0]
-    nb = parent.shape[0]
+    nb = tree.parent.shape[0]
     xpos = np.empty((CHUNK, nb, 3))
     xmat = np.empty((CHUNK, nb, 3, 3))
     for t0 in range(0, T, CHUNK):
         t1 = min(T, t0 + CHUNK)
-        fk_bodies(qpos, t0, t1, parent, body_pos, body_mat, jnt_start, jnt_count, jnt_type, jnt_axis, jnt_pos,
-                  jnt_qadr, qpos0, xpos, xmat)
+        fk_bodies(qpos, t0, t1, tree, xpos, xmat)
         for t in range(t0, t1):
             geoms_world(xpos[t - t0], xmat[t - t0], geom_body, geom_pos, geom_mat, gpos_out[t], gmat_out[t])

@@ -521,17 +521,14 @@ class KinematicTree:
         for b in bodies:
             if int(model.body_mocapid[b]) >= 0:
                 raise ValueError("a site hangs on a mocap body; batch kinematics does not model mocap")
-
-    @property
-    def fk_arrays(self) -> tuple:
-        """The tree as the `_fk_kernels` take it: parent, body_pos, body_mat, jnt_start, jnt_count,
-        jnt_type, jnt_axis, jnt_pos, jnt_qadr, qpos0."""
-        return (self.parent, self.body_pos, self.body_mat, self.jnt_start, self.jnt_count, self.jnt_type,
-                self.jnt_axis, self.jnt_pos, self.jnt_qadr, self.qpos0)
+        #: the tree as the `_fk_kernels` take it (one structure of the arrays above)
+        self.fk_tree = _fk_kernels.FKTree(self.parent, self.body_pos, self.body_mat, self.jnt_start,
+                                          self.jnt_count, self.jnt_type, self.jnt_axis, self.jnt_pos,
+                                          self.jnt_qadr, self.qpos0)
 
     def sites(self, qpos: np.ndarray) -> np.ndarray:
         out = np.empty((qpos.shape[0], self.site_body.shape[0], 3))
-        _fk_kernels.fk_sites(qpos, *self.fk_arrays, self.site_body, self.site_pos, out)
+        _fk_kernels.fk_sites(qpos, self.fk_tree, self.site_body, self.site_pos, out)
         return out
 
 
@@ -567,7 +564,7 @@ class GeomPoses:
             raise ValueError(f"GeomPoses: qpos must have shape (T, nq) with nq={self.nq}, got {np.shape(qpos)}")
         gpos = np.empty((q.shape[0], self.geom_ids.size, 3))
         gmat = np.empty((q.shape[0], self.geom_ids.size, 3, 3))
-        _fk_kernels.geom_poses(q, *self.tree.fk_arrays, self.geom_body, self.geom_pos, self.geom_mat, gpos, gmat)
+        _fk_kernels.geom_poses(q, self.tree.fk_tree, self.geom_body, self.geom_pos, self.geom_mat, gpos, gmat)
         return gpos, gmat
 
 
