@@ -554,329 +554,382 @@ def draw_scenario(rng, *, duration_s: float = 60.0, activities: SequenceABC[str]
     Scenario
     """
     seed, g = _seed_and_rng(rng)
-    tr = Transitions() if transitions is None else transitions
-    cat = catalogue()
-    known = set(cat.activities)
-    allowed = set(known if activities is None else activities)
-    unknown = sorted(allowed - known)
-    if unknown:
-        raise ValueError(f"draw_scenario: unknown activities {unknown}; known: {', '.join(sorted(known))}")
-    furn_on = bool(tr.furniture)
+    planner = _Planner(g, Transitions() if transitions is None else transitions, activities, duration_s, fps)
+    return planner.plan(seed)
 
-    kinds_seen: dict[str, str] = {}
 
-    def kind_of(clip_name: str) -> str:
-        if clip_name not in kinds_seen:
-            kinds_seen[clip_name] = clips.get_clip(clip_name).furniture
-        return kinds_seen[clip_name]
+class _Planner:
+    """The drawing of one scenario (`draw_scenario`), as steps that draw from ``g`` in a fixed order
+    (`plan`): the fall, the seat, the table, the room, the fall's timing, then the time around it
+    segment by segment (`_fill`, the state below), then the furniture the plan uses."""
 
-    seated_all = [a for a in sorted(cat.seated) if a in allowed and tr.weight(a) > 0]
-    lie_ok = bool(cat.lie_down) and LYING_DOWN in allowed and tr.weight(LYING_DOWN) > 0
-    if seated_all or lie_ok:
-        allowed |= {STANDING_UP}
-    else:
-        allowed -= {STANDING_UP}
-    if seated_all:
-        allowed |= {SITTING_DOWN}
-    else:
-        allowed -= {SITTING_DOWN}
-    if not cat.stand_up:
-        lie_ok = False
-    can_walk = WALKING in allowed and tr.weight(WALKING) > 0 and tr.n_places > 1
-    if not allowed:
-        raise ValueError("draw_scenario: no activity to choose")
-    fps = float(fps)
-    T = int(round(duration_s * fps))
-    if T < 1:
-        raise ValueError(f"draw_scenario: duration_s must give at least one frame, got {duration_s!r}")
-    sec = lambda s: max(1, int(round(s * fps)))  # noqa: E731
-    min_seg = sec(2.0)
-
-    def clip_for(options: SequenceABC[str]) -> str:
-        options = list(options)
-        return str(options[_weighted(g, [tr.clip_weight(c) for c in options])])
-
-    def one_shot(clip_name: str) -> int:
-        return sec(clips.get_clip(clip_name).duration / g.uniform(*tr.one_shot_speed))
-
-    # ---- the fall first: it fixes how much time the rest has
-    fall_clip, get_up, gu_clip = None, False, None
-    if FALLING in allowed and cat.fall and g.random() < tr.fall_probability:
-        chair_seated = [a for a in seated_all if any(kind_of(c) == "chair" for c in cat.seated[a])]
-        options = [c for c in cat.fall if c not in cat.seat_fall or
-                   (chair_seated and tr.weight(SITTING_DOWN) > 0 and (not furn_on or kind_of(c) == "chair"))]
-        if options:
-            fall_clip = clip_for(options)
-            get_up = bool(cat.get_up) and GETTING_UP in allowed and g.random() < tr.get_up_probability
-    seat_fall = fall_clip in cat.seat_fall
-
-    # ---- the seat: chair or couch, by the weights of what is done on each
-    seat_kind = None
-    if furn_on and (seated_all or lie_ok):
-        if seat_fall:
-            seat_kind = "chair"
+    def __init__(self, g: np.random.Generator, tr: Transitions, activities: SequenceABC[str] | None,
+                 duration_s: float, fps: float) -> None:
+        self.g, self.tr = g, tr
+        self.cat = cat = catalogue()
+        known = set(cat.activities)
+        allowed = set(known if activities is None else activities)
+        unknown = sorted(allowed - known)
+        if unknown:
+            raise ValueError(f"draw_scenario: unknown activities {unknown}; known: {', '.join(sorted(known))}")
+        self.furn_on = bool(tr.furniture)
+        self._kinds: dict[str, str] = {}
+        self.seated_all = [a for a in sorted(cat.seated) if a in allowed and tr.weight(a) > 0]
+        lie_ok = bool(cat.lie_down) and LYING_DOWN in allowed and tr.weight(LYING_DOWN) > 0
+        if self.seated_all or lie_ok:
+            allowed |= {STANDING_UP}
         else:
-            w = {k: 0.0 for k in SEATS}
-            for a in seated_all:
-                ks = {kind_of(c) for c in cat.seated[a]} & set(SEATS)
-                for k in ks:
-                    w[k] += tr.weight(a) / len(ks)
-            if lie_ok:
-                w["couch"] += tr.weight(LYING_DOWN)
-            kinds = [k for k in SEATS if w[k] > 0]
-            seat_kind = kinds[_weighted(g, [w[k] for k in kinds])] if kinds else None
+            allowed -= {STANDING_UP}
+        if self.seated_all:
+            allowed |= {SITTING_DOWN}
+        else:
+            allowed -= {SITTING_DOWN}
+        self.lie_ok = lie_ok and bool(cat.stand_up)
+        self.can_walk = WALKING in allowed and tr.weight(WALKING) > 0 and tr.n_places > 1
+        if not allowed:
+            raise ValueError("draw_scenario: no activity to choose")
+        self.allowed = allowed
+        self.fps = float(fps)
+        self.T = int(round(duration_s * self.fps))
+        if self.T < 1:
+            raise ValueError(f"draw_scenario: duration_s must give at least one frame, got {duration_s!r}")
+        self.min_seg = self.sec(2.0)
+        # the plan so far (`_add`) and where the person is in it
+        self.segs: list[Segment] = []
+        self.t, self.place, self.posture, self.prev, self.left, self.pending = 0, 0, "standing", None, 0, None
 
-    def seat_clips(activity: str) -> tuple[str, ...]:
-        cs = cat.seated[activity]
-        return tuple(c for c in cs if kind_of(c) == seat_kind) if seat_kind else cs
+    # ---- small helpers
+    def sec(self, s: float) -> int:
+        return max(1, int(round(s * self.fps)))
 
-    seated_ok = [a for a in seated_all if seat_clips(a)]
-    lie_here = lie_ok and seat_kind in (None, "couch")
-    if seat_fall and not seated_ok:             # pragma: no cover - the fall options guarantee one
-        seat_fall = False
+    def kind_of(self, clip_name: str) -> str:
+        if clip_name not in self._kinds:
+            self._kinds[clip_name] = clips.get_clip(clip_name).furniture
+        return self._kinds[clip_name]
 
-    # ---- a table: a desk in front of the chair, or a kitchen table at a place of its own
-    standing_all = [a for a in sorted(cat.standing) if a in allowed and tr.weight(a) > 0]
-    cook = [a for a in standing_all if any(kind_of(c) == "table" for c in cat.standing[a])]
-    desk_ok = furn_on and seat_kind == "chair" and any(a in DESK_ACTIVITIES for a in seated_ok)
-    use_desk = desk_ok and (not cook or g.random() < 0.5)
-    if furn_on and desk_ok and not use_desk:
-        seated_ok = [a for a in seated_ok if a not in DESK_ACTIVITIES] or seated_ok
+    def clip_for(self, options: SequenceABC[str]) -> str:
+        options = list(options)
+        return str(options[_weighted(self.g, [self.tr.clip_weight(c) for c in options])])
 
-    n_places = tr.n_places if can_walk else 1
-    uses_seat = bool(seated_ok or lie_here)
-    for _attempt in range(100):
-        places = _draw_places(g, n_places)
-        seat = int(g.integers(n_places))
-        table_place = None
-        if furn_on and cook and not use_desk:
-            free = [i for i in range(n_places) if not (uses_seat and i == seat)]
-            table_place = free[int(g.integers(len(free)))] if free else None
-        start_place = 0
-        walk_in = can_walk and g.random() < tr.walk_in_probability
-        if walk_in:
-            places.append(_draw_entrance(g))
-            start_place = len(places) - 1
-        pieces: dict[str, Furniture] = {}
-        if seat_kind is not None and uses_seat:
-            sx, sy = places[seat]
-            yaw = facing_camera(np.array([sx, sy]), float(g.uniform(-_SEAT_HEADING_DEG, _SEAT_HEADING_DEG)))
-            anchor = (sx - _SEAT_FRONT_M * math.cos(yaw), sy - _SEAT_FRONT_M * math.sin(yaw))
-            pieces[seat_kind] = _piece_at_anchor(seat_kind, anchor, yaw, seat)
-            if use_desk:
-                pieces["table"] = _desk_for(pieces[seat_kind])
-        if table_place is not None:
-            tp = np.asarray(places[table_place])
-            yaw = facing_camera(tp, float(g.uniform(-_TABLE_HEADING_DEG, _TABLE_HEADING_DEG)))
-            pieces["table"] = _piece_at_anchor("table", tp, yaw, table_place)
-        if _layout_ok(list(pieces.values()), places, use_desk):
-            break
-    else:                                       # pragma: no cover - a crowded room: go without furniture
-        pieces, table_place = {}, None
+    def one_shot(self, clip_name: str) -> int:
+        return self.sec(clips.get_clip(clip_name).duration / self.g.uniform(*self.tr.one_shot_speed))
 
-    def standing_clips(activity: str, where: int) -> tuple[str, ...]:
-        cs = cat.standing[activity]
-        if not furn_on:
+    def longest(self, names: SequenceABC[str]) -> int:
+        return self.sec(max(clips.get_clip(c).duration for c in names) / self.tr.one_shot_speed[0]) if names else 0
+
+    def walk_frames(self, a: int, b: int) -> int:
+        return self.sec(math.dist(self.places[a], self.places[b]) / self.tr.walk_speed_mps)
+
+    def seat_clips(self, activity: str) -> tuple[str, ...]:
+        cs = self.cat.seated[activity]
+        return tuple(c for c in cs if self.kind_of(c) == self.seat_kind) if self.seat_kind else cs
+
+    def standing_clips(self, activity: str, where: int) -> tuple[str, ...]:
+        cs = self.cat.standing[activity]
+        if not self.furn_on:
             return cs
-        return tuple(c for c in cs if kind_of(c) != "table" or where == table_place)
+        return tuple(c for c in cs if self.kind_of(c) != "table" or where == self.table_place)
 
-    def fillers_at(where: int) -> list[str]:
-        return [a for a in standing_all if standing_clips(a, where)] or ["still"]
+    def fillers_at(self, where: int) -> list[str]:
+        return [a for a in self.standing_all if self.standing_clips(a, where)] or ["still"]
 
-    def walk_frames(a: int, b: int) -> int:
-        return sec(math.dist(places[a], places[b]) / tr.walk_speed_mps)
+    # ---- the steps, in the order they draw
+    def plan(self, seed: int) -> Scenario:
+        self._choose_fall()
+        self._choose_seat()
+        self._choose_table()
+        self._lay_out_room()
+        self.stand_up_frames = self.longest(self.cat.stand_up)
+        self.sit_down_frames = self.longest(self.cat.sit_down)
+        self.lie_frames = self.longest(self.cat.lie_down)
+        self._time_fall()
+        self.place = self.start_place
+        if self.walk_in:
+            self._add(WALKING, self.clip_for(self.cat.walk), min(self.walk_frames(self.start_place, 0),
+                                                                 max(self.t_fall, 1)), 0)
+            self.place = 0
+        if self.fall_clip is None:
+            self._fill(self.T, "any")
+        else:
+            self._fall_and_after()
+        return Scenario(tuple(self.segs), fps=self.fps, seed=seed, places=tuple(self.places),
+                        start_place=self.start_place, seat=self.seat, furniture=tuple(self._kept_furniture()))
 
-    def longest(names: SequenceABC[str]) -> int:
-        return sec(max(clips.get_clip(c).duration for c in names) / tr.one_shot_speed[0]) if names else 0
+    def _choose_fall(self) -> None:
+        """The fall first: it fixes how much time the rest has."""
+        g, tr, cat = self.g, self.tr, self.cat
+        self.fall_clip, self.get_up, self.gu_clip = None, False, None
+        if FALLING in self.allowed and cat.fall and g.random() < tr.fall_probability:
+            chair_seated = [a for a in self.seated_all if any(self.kind_of(c) == "chair" for c in cat.seated[a])]
+            options = [c for c in cat.fall if c not in cat.seat_fall or
+                       (chair_seated and tr.weight(SITTING_DOWN) > 0 and
+                        (not self.furn_on or self.kind_of(c) == "chair"))]
+            if options:
+                self.fall_clip = self.clip_for(options)
+                self.get_up = bool(cat.get_up) and GETTING_UP in self.allowed and g.random() < tr.get_up_probability
+        self.seat_fall = self.fall_clip in cat.seat_fall
 
-    stand_up_frames = longest(cat.stand_up)
-    sit_down_frames = longest(cat.sit_down)
-    lie_frames = longest(cat.lie_down)
+    def _choose_seat(self) -> None:
+        """The seat: chair or couch, by the weights of what is done on each."""
+        tr = self.tr
+        self.seat_kind = None
+        if self.furn_on and (self.seated_all or self.lie_ok):
+            if self.seat_fall:
+                self.seat_kind = "chair"
+            else:
+                w = {k: 0.0 for k in SEATS}
+                for a in self.seated_all:
+                    ks = {self.kind_of(c) for c in self.cat.seated[a]} & set(SEATS)
+                    for k in ks:
+                        w[k] += tr.weight(a) / len(ks)
+                if self.lie_ok:
+                    w["couch"] += tr.weight(LYING_DOWN)
+                kinds = [k for k in SEATS if w[k] > 0]
+                self.seat_kind = kinds[_weighted(self.g, [w[k] for k in kinds])] if kinds else None
+        self.seated_ok = [a for a in self.seated_all if self.seat_clips(a)]
+        self.lie_here = self.lie_ok and self.seat_kind in (None, "couch")
+        if self.seat_fall and not self.seated_ok:    # pragma: no cover - the fall options guarantee one
+            self.seat_fall = False
 
-    # ---- where the fall goes
-    n_fall = n_gu = 0
-    if fall_clip is not None:
-        if get_up:
-            n_fall = sec(_FALL_TO_FLOOR_S + g.uniform(*tr.fall_lying_s))
-            gu_clip = clip_for(cat.get_up)
-            n_gu = one_shot(gu_clip)
-            if T - n_fall - n_gu < sec(6.0):
-                get_up = False
-        if not get_up:
-            n_fall = min(sec(g.uniform(*tr.fall_s)), T - sec(2.0))
-            if n_fall < sec(min(tr.fall_s[0], 6.0)):
-                fall_clip = None                    # too short a scenario for a fall
-    if fall_clip is not None and seat_fall:
-        need = sit_down_frames + min_seg + max((walk_frames(start_place, seat) if can_walk else 0), 0) + sec(2.0)
-        if (T - n_fall - n_gu) < need:
-            standing = [c for c in cat.fall if c not in cat.seat_fall]
-            fall_clip = clip_for(standing) if standing else None
-            seat_fall = False
-    if fall_clip is None:
-        get_up, n_fall, n_gu = False, 0, 0
-    if get_up:
-        t_fall = int(round(g.uniform(*tr.fall_at) * T))
-        t_fall = min(max(t_fall, sec(4.0)), T - n_fall - n_gu)
-        if T - (t_fall + n_fall + n_gu) < min_seg:
-            n_gu = T - t_fall - n_fall                # the person stands to the end
-    else:
-        t_fall = T - n_fall
+    def _choose_table(self) -> None:
+        """A table: a desk in front of the chair, or a kitchen table at a place of its own."""
+        cat = self.cat
+        self.standing_all = [a for a in sorted(cat.standing) if a in self.allowed and self.tr.weight(a) > 0]
+        self.cook = [a for a in self.standing_all if any(self.kind_of(c) == "table" for c in cat.standing[a])]
+        desk_ok = self.furn_on and self.seat_kind == "chair" and any(a in DESK_ACTIVITIES for a in self.seated_ok)
+        self.use_desk = desk_ok and (not self.cook or self.g.random() < 0.5)
+        if self.furn_on and desk_ok and not self.use_desk:
+            self.seated_ok = [a for a in self.seated_ok if a not in DESK_ACTIVITIES] or self.seated_ok
 
-    # ---- fill the time around it
-    segs: list[Segment] = []
-    st = {"t": 0, "place": start_place, "posture": "standing", "prev": None, "left": 0, "pending": None}
+    def _lay_out_room(self) -> None:
+        """The places, the seat's place, the table's, a walk-in, and the pieces (redrawn until they fit)."""
+        g = self.g
+        self.n_places = n_places = self.tr.n_places if self.can_walk else 1
+        uses_seat = bool(self.seated_ok or self.lie_here)
+        for _attempt in range(100):
+            places = _draw_places(g, n_places)
+            seat = int(g.integers(n_places))
+            table_place = None
+            if self.furn_on and self.cook and not self.use_desk:
+                free = [i for i in range(n_places) if not (uses_seat and i == seat)]
+                table_place = free[int(g.integers(len(free)))] if free else None
+            start_place = 0
+            walk_in = self.can_walk and g.random() < self.tr.walk_in_probability
+            if walk_in:
+                places.append(_draw_entrance(g))
+                start_place = len(places) - 1
+            pieces: dict[str, Furniture] = {}
+            if self.seat_kind is not None and uses_seat:
+                sx, sy = places[seat]
+                yaw = facing_camera(np.array([sx, sy]), float(g.uniform(-_SEAT_HEADING_DEG, _SEAT_HEADING_DEG)))
+                anchor = (sx - _SEAT_FRONT_M * math.cos(yaw), sy - _SEAT_FRONT_M * math.sin(yaw))
+                pieces[self.seat_kind] = _piece_at_anchor(self.seat_kind, anchor, yaw, seat)
+                if self.use_desk:
+                    pieces["table"] = _desk_for(pieces[self.seat_kind])
+            if table_place is not None:
+                tp = np.asarray(places[table_place])
+                yaw = facing_camera(tp, float(g.uniform(-_TABLE_HEADING_DEG, _TABLE_HEADING_DEG)))
+                pieces["table"] = _piece_at_anchor("table", tp, yaw, table_place)
+            if _layout_ok(list(pieces.values()), places, self.use_desk):
+                break
+        else:                                       # pragma: no cover - a crowded room: go without furniture
+            pieces, table_place = {}, None
+        self.places, self.seat, self.table_place = places, seat, table_place
+        self.start_place, self.walk_in, self.pieces = start_place, walk_in, pieces
 
-    def add(activity: str, clip: str, n: int, where: int) -> None:
-        segs.append(Segment(activity, clip, st["t"], st["t"] + n, where))
-        st["t"] += n
-        st["prev"] = activity
+    def _time_fall(self) -> None:
+        """Where the fall goes: its length, the getting up's, and its start ``t_fall``."""
+        g, tr, cat, T, sec = self.g, self.tr, self.cat, self.T, self.sec
+        n_fall = n_gu = 0
+        if self.fall_clip is not None:
+            if self.get_up:
+                n_fall = sec(_FALL_TO_FLOOR_S + g.uniform(*tr.fall_lying_s))
+                self.gu_clip = self.clip_for(cat.get_up)
+                n_gu = self.one_shot(self.gu_clip)
+                if T - n_fall - n_gu < sec(6.0):
+                    self.get_up = False
+            if not self.get_up:
+                n_fall = min(sec(g.uniform(*tr.fall_s)), T - sec(2.0))
+                if n_fall < sec(min(tr.fall_s[0], 6.0)):
+                    self.fall_clip = None                    # too short a scenario for a fall
+        if self.fall_clip is not None and self.seat_fall:
+            walk = max((self.walk_frames(self.start_place, self.seat) if self.can_walk else 0), 0)
+            need = self.sit_down_frames + self.min_seg + walk + sec(2.0)
+            if (T - n_fall - n_gu) < need:
+                standing = [c for c in cat.fall if c not in cat.seat_fall]
+                self.fall_clip = self.clip_for(standing) if standing else None
+                self.seat_fall = False
+        if self.fall_clip is None:
+            self.get_up, n_fall, n_gu = False, 0, 0
+        if self.get_up:
+            t_fall = int(round(g.uniform(*tr.fall_at) * T))
+            t_fall = min(max(t_fall, sec(4.0)), T - n_fall - n_gu)
+            if T - (t_fall + n_fall + n_gu) < self.min_seg:
+                n_gu = T - t_fall - n_fall                # the person stands to the end
+        else:
+            t_fall = T - n_fall
+        self.n_fall, self.n_gu, self.t_fall = n_fall, n_gu, t_fall
 
-    def extend_last(t_end: int) -> None:
-        s = segs[-1]
-        segs[-1] = Segment(s.activity, s.clip, s.start, t_end, s.place)
-        st["t"] = t_end
+    def _fall_and_after(self) -> None:
+        """The time before the fall (walking away from the furniture first), the fall, and what follows."""
+        T, sec, pieces = self.T, self.sec, self.pieces
+        served = {f.place for f in pieces.values()}
+        free = [i for i in range(self.n_places) if i not in served]
+        away = not self.seat_fall and self.can_walk and bool(free) and bool(pieces)
+        reserve = sec(3.5) if away else 0                 # time to walk away from the furniture first
+        if self.t_fall - reserve > self.t:
+            self._fill(self.t_fall - reserve, "seated" if self.seat_fall else "standing")
+        if away and self.place in served:                 # fall away from the furniture
+            dest = max(free, key=lambda i: min(_rect_distance(f, self.places[i]) for f in pieces.values()))
+            n = self.walk_frames(self.place, dest)
+            if T - self.t - n >= (self.n_fall + self.n_gu if self.get_up else sec(min(self.tr.fall_s[0], 6.0))):
+                self._add(WALKING, self.clip_for(self.cat.walk), n, dest)
+                self.place = dest
+        t_fall = self.t
+        n_fall = T - t_fall if not self.get_up else min(self.n_fall, T - t_fall)
+        self._add(FALLING, self.fall_clip, n_fall, self.place)
+        self.posture = "down"
+        if self.get_up and self.t < T:
+            self._add(GETTING_UP, self.gu_clip, min(self.n_gu, T - self.t), self.place)
+            self.posture = "standing"
+            self._fill(T, "any")
 
-    def looping(options: SequenceABC[str], clips_of, cap: int, t_end: int, stretch: bool = True) -> None:
-        choices = [a for a in options if a != st["prev"]]
-        n = min(sec(g.uniform(*tr.segment_s)), max(cap, 1))
-        if stretch and t_end - st["t"] - n < min_seg:
-            n = t_end - st["t"]
-        if not choices and segs and segs[-1].activity in options:  # the only choice: it goes on
-            extend_last(st["t"] + n)
+    def _kept_furniture(self) -> list[Furniture]:
+        """The pieces the segments use (the seat if sat or lain on, the desk with it, the table if cooked at)."""
+        used = {s.activity for s in self.segs}
+        keep = []
+        for kind, f in self.pieces.items():
+            if kind in SEATS and (used & {SITTING_DOWN, LYING_DOWN} or self.seat_fall):
+                keep.append(f)
+            elif kind == "table" and self.use_desk and any(k in SEATS for k in self.pieces) and \
+                    (used & {SITTING_DOWN} or self.seat_fall):
+                keep.append(f)
+            elif kind == "table" and not self.use_desk and any(
+                    s.place == self.table_place and self.kind_of(s.clip) == "table" for s in self.segs):
+                keep.append(f)
+        keep.sort(key=lambda f: physics.FURNITURE_BODIES.index(f.kind))
+        return keep
+
+    # ---- filling the time, segment by segment
+    def _add(self, activity: str, clip: str, n: int, where: int) -> None:
+        self.segs.append(Segment(activity, clip, self.t, self.t + n, where))
+        self.t += n
+        self.prev = activity
+
+    def _extend_last(self, t_end: int) -> None:
+        s = self.segs[-1]
+        self.segs[-1] = Segment(s.activity, s.clip, s.start, t_end, s.place)
+        self.t = t_end
+
+    def _looping(self, options: SequenceABC[str], clips_of, cap: int, t_end: int, stretch: bool = True) -> None:
+        """One looping activity among ``options`` (not the previous one), at most ``cap`` frames long."""
+        choices = [a for a in options if a != self.prev]
+        n = min(self.sec(self.g.uniform(*self.tr.segment_s)), max(cap, 1))
+        if stretch and t_end - self.t - n < self.min_seg:
+            n = t_end - self.t
+        if not choices and self.segs and self.segs[-1].activity in options:  # the only choice: it goes on
+            self._extend_last(self.t + n)
             return
         choices = choices or list(options)
-        a = choices[_weighted(g, [tr.weight(c) for c in choices])]
-        add(a, clip_for(clips_of(a)), n, st["place"])
+        a = choices[_weighted(self.g, [self.tr.weight(c) for c in choices])]
+        self._add(a, self.clip_for(clips_of(a)), n, self.place)
 
-    def fill(t_end: int, final: str) -> None:
+    def _fill(self, t_end: int, final: str) -> None:
         """Segments up to ``t_end``, ending standing (``final="standing"``), seated or anyhow ("any")."""
-        while st["t"] < t_end:
-            t, place, posture = st["t"], st["place"], st["posture"]
-            remaining = t_end - t
-            if posture == "seated" and final == "seated":          # stays seated until the fall
-                looping(seated_ok, seat_clips, remaining, t_end)
-                continue
-            if posture in ("seated", "lying"):
-                cap = remaining - (stand_up_frames + sec(1.0) if final == "standing" else 0)
-                stand = posture == "lying" or st["left"] <= 0 or cap < min_seg
-                if stand and (final != "any" or remaining >= stand_up_frames + min_seg):
-                    clip = clip_for(cat.stand_up)
-                    add(STANDING_UP, clip, min(one_shot(clip), remaining), place)
-                    st["posture"] = "standing"
-                elif posture == "lying":                          # stays on the couch to the end
-                    extend_last(t_end)
-                else:                                             # at the end of the stream one may stay seated
-                    looping(seated_ok, seat_clips, remaining if stand else cap, t_end)
-                    st["left"] -= 1
-                continue
-            after = stand_up_frames + sec(3.0) if final == "standing" else 0
-            if final == "seated":
-                need = (walk_frames(place, seat) if place != seat else 0) + sit_down_frames + min_seg
-                if remaining <= need + 2 * min_seg:               # time to go and sit down
-                    if place != seat:
-                        add(WALKING, clip_for(cat.walk), min(walk_frames(place, seat), remaining), seat)
-                        st["place"] = seat
-                        continue
-                    clip = clip_for(cat.sit_down)
-                    add(SITTING_DOWN, clip, min(one_shot(clip), remaining), place)
-                    st["posture"], st["pending"] = "seated", None
-                    continue
-                budget = remaining - need - min_seg
+        while self.t < t_end:
+            if self.posture == "seated" and final == "seated":      # stays seated until the fall
+                self._looping(self.seated_ok, self.seat_clips, t_end - self.t, t_end)
+            elif self.posture in ("seated", "lying"):
+                self._seated_step(t_end, final)
             else:
-                budget = remaining
-            pending = st["pending"]
-            if pending and place == seat:
-                st["pending"] = None
-                if pending == "sit" and remaining >= sit_down_frames + min_seg + after:
-                    clip = clip_for(cat.sit_down)
-                    add(SITTING_DOWN, clip, one_shot(clip), place)
-                    st["posture"] = "seated"
-                    st["left"] = int(g.integers(tr.seated_run[0], tr.seated_run[1] + 1))
-                    continue
-                if pending == "lie" and remaining >= lie_frames + min_seg + after:
-                    clip = clip_for(cat.lie_down)
-                    n = min(one_shot(clip) + sec(g.uniform(*tr.segment_s)), remaining - after)
-                    if final == "any" and remaining - n < stand_up_frames + min_seg:
-                        n = remaining                             # lies on the couch to the end
-                    add(LYING_DOWN, clip, n, place)
-                    st["posture"] = "lying"
-                    continue
-            fillers = fillers_at(place)
-            cand = [a for a in fillers if a != st["prev"]]
-            reach = st["prev"] != STANDING_UP and (place == seat or st["prev"] != WALKING)
-            if seated_ok and reach and tr.weight(SITTING_DOWN) > 0 and \
-                    remaining >= sit_down_frames + min_seg + after:
-                cand.append(SITTING_DOWN)
-            if lie_here and reach and final != "seated" and remaining >= lie_frames + min_seg + after:
-                cand.append(LYING_DOWN)
-            if can_walk and st["prev"] != WALKING and budget > sec(4.0):
-                cand.append(WALKING)
-            a = cand[_weighted(g, [tr.weight(c) for c in cand])] if cand else fillers[0]
-            if a in (SITTING_DOWN, LYING_DOWN):
-                st["pending"] = "sit" if a == SITTING_DOWN else "lie"
-                if place == seat:
-                    continue
-                a = WALKING
-            if a == WALKING:
-                if st["pending"]:
-                    dest = seat
-                else:
-                    others = [i for i in range(n_places) if i != place]
-                    dest = others[int(g.integers(len(others)))]
-                n = walk_frames(place, dest)
-                back = 0
-                if final == "seated" and dest != seat:
-                    back = walk_frames(dest, seat) + sit_down_frames + 3 * min_seg
-                if n + back <= budget or (final != "seated" and n <= remaining):
-                    add(WALKING, clip_for(cat.walk), n, dest)
-                    st["place"] = dest
-                    continue
-                st["pending"] = None                      # no time to get there: stay
-            if final == "seated":
-                looping(fillers, lambda act: standing_clips(act, place), max(budget, 1), t_end, stretch=False)
-            else:
-                looping(fillers, lambda act: standing_clips(act, place), remaining, t_end)
+                self._standing_step(t_end, final)
 
-    if walk_in:
-        add(WALKING, clip_for(cat.walk), min(walk_frames(start_place, 0), max(t_fall, 1)), 0)
-        st["place"] = 0
-    if fall_clip is None:
-        fill(T, "any")
-    else:
-        served = {f.place for f in pieces.values()}
-        free = [i for i in range(n_places) if i not in served]
-        away = not seat_fall and can_walk and bool(free) and bool(pieces)
-        reserve = sec(3.5) if away else 0                 # time to walk away from the furniture first
-        if t_fall - reserve > st["t"]:
-            fill(t_fall - reserve, "seated" if seat_fall else "standing")
-        if away and st["place"] in served:                # fall away from the furniture
-            dest = max(free, key=lambda i: min(_rect_distance(f, places[i]) for f in pieces.values()))
-            n = walk_frames(st["place"], dest)
-            if T - st["t"] - n >= (n_fall + n_gu if get_up else sec(min(tr.fall_s[0], 6.0))):
-                add(WALKING, clip_for(cat.walk), n, dest)
-                st["place"] = dest
-        t_fall = st["t"]
-        n_fall = T - t_fall if not get_up else min(n_fall, T - t_fall)
-        add(FALLING, fall_clip, n_fall, st["place"])
-        st["posture"] = "down"
-        if get_up and st["t"] < T:
-            add(GETTING_UP, gu_clip, min(n_gu, T - st["t"]), st["place"])
-            st["posture"] = "standing"
-            fill(T, "any")
-    used = {s.activity for s in segs}
-    keep = []
-    for kind, f in pieces.items():
-        if kind in SEATS and (used & {SITTING_DOWN, LYING_DOWN} or seat_fall):
-            keep.append(f)
-        elif kind == "table" and use_desk and any(k in SEATS for k in pieces) and \
-                (used & {SITTING_DOWN} or seat_fall):
-            keep.append(f)
-        elif kind == "table" and not use_desk and any(
-                s.place == table_place and kind_of(s.clip) == "table" for s in segs):
-            keep.append(f)
-    keep.sort(key=lambda f: physics.FURNITURE_BODIES.index(f.kind))
-    return Scenario(tuple(segs), fps=fps, seed=seed, places=tuple(places), start_place=start_place, seat=seat,
-                    furniture=tuple(keep))
+    def _seated_step(self, t_end: int, final: str) -> None:
+        """One segment from the seat or the couch: standing up, or one more seated activity."""
+        place, posture, remaining = self.place, self.posture, t_end - self.t
+        cap = remaining - (self.stand_up_frames + self.sec(1.0) if final == "standing" else 0)
+        stand = posture == "lying" or self.left <= 0 or cap < self.min_seg
+        if stand and (final != "any" or remaining >= self.stand_up_frames + self.min_seg):
+            clip = self.clip_for(self.cat.stand_up)
+            self._add(STANDING_UP, clip, min(self.one_shot(clip), remaining), place)
+            self.posture = "standing"
+        elif posture == "lying":                          # stays on the couch to the end
+            self._extend_last(t_end)
+        else:                                             # at the end of the stream one may stay seated
+            self._looping(self.seated_ok, self.seat_clips, remaining if stand else cap, t_end)
+            self.left -= 1
+
+    def _standing_step(self, t_end: int, final: str) -> None:
+        """One segment standing: going to sit or lie down, a walk, or a standing activity."""
+        g, tr, cat, sec, min_seg = self.g, self.tr, self.cat, self.sec, self.min_seg
+        place, seat, remaining = self.place, self.seat, t_end - self.t
+        after = self.stand_up_frames + sec(3.0) if final == "standing" else 0
+        if final == "seated":
+            need = (self.walk_frames(place, seat) if place != seat else 0) + self.sit_down_frames + min_seg
+            if remaining <= need + 2 * min_seg:               # time to go and sit down
+                if place != seat:
+                    self._add(WALKING, self.clip_for(cat.walk), min(self.walk_frames(place, seat), remaining), seat)
+                    self.place = seat
+                    return
+                clip = self.clip_for(cat.sit_down)
+                self._add(SITTING_DOWN, clip, min(self.one_shot(clip), remaining), place)
+                self.posture, self.pending = "seated", None
+                return
+            budget = remaining - need - min_seg
+        else:
+            budget = remaining
+        pending = self.pending
+        if pending and place == seat:
+            self.pending = None
+            if pending == "sit" and remaining >= self.sit_down_frames + min_seg + after:
+                clip = self.clip_for(cat.sit_down)
+                self._add(SITTING_DOWN, clip, self.one_shot(clip), place)
+                self.posture = "seated"
+                self.left = int(g.integers(tr.seated_run[0], tr.seated_run[1] + 1))
+                return
+            if pending == "lie" and remaining >= self.lie_frames + min_seg + after:
+                clip = self.clip_for(cat.lie_down)
+                n = min(self.one_shot(clip) + sec(g.uniform(*tr.segment_s)), remaining - after)
+                if final == "any" and remaining - n < self.stand_up_frames + min_seg:
+                    n = remaining                             # lies on the couch to the end
+                self._add(LYING_DOWN, clip, n, place)
+                self.posture = "lying"
+                return
+        fillers = self.fillers_at(place)
+        cand = [a for a in fillers if a != self.prev]
+        reach = self.prev != STANDING_UP and (place == seat or self.prev != WALKING)
+        if self.seated_ok and reach and tr.weight(SITTING_DOWN) > 0 and \
+                remaining >= self.sit_down_frames + min_seg + after:
+            cand.append(SITTING_DOWN)
+        if self.lie_here and reach and final != "seated" and remaining >= self.lie_frames + min_seg + after:
+            cand.append(LYING_DOWN)
+        if self.can_walk and self.prev != WALKING and budget > sec(4.0):
+            cand.append(WALKING)
+        a = cand[_weighted(g, [tr.weight(c) for c in cand])] if cand else fillers[0]
+        if a in (SITTING_DOWN, LYING_DOWN):
+            self.pending = "sit" if a == SITTING_DOWN else "lie"
+            if place == seat:
+                return
+            a = WALKING
+        if a == WALKING:
+            if self.pending:
+                dest = seat
+            else:
+                others = [i for i in range(self.n_places) if i != place]
+                dest = others[int(g.integers(len(others)))]
+            n = self.walk_frames(place, dest)
+            back = 0
+            if final == "seated" and dest != seat:
+                back = self.walk_frames(dest, seat) + self.sit_down_frames + 3 * min_seg
+            if n + back <= budget or (final != "seated" and n <= remaining):
+                self._add(WALKING, self.clip_for(cat.walk), n, dest)
+                self.place = dest
+                return
+            self.pending = None                      # no time to get there: stay
+        if final == "seated":
+            self._looping(fillers, lambda act: self.standing_clips(act, place), max(budget, 1), t_end, stretch=False)
+        else:
+            self._looping(fillers, lambda act: self.standing_clips(act, place), remaining, t_end)
 
 
 def _weighted(g: np.random.Generator, weights: SequenceABC[float]) -> int:
