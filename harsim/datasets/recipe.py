@@ -69,10 +69,15 @@ two-number list ``[lo, hi]`` with ``lo <= hi``, sampled uniformly per clip;
 
     [views."working on computer"]   # optional, per activity: replaces the ranges above for
     heading_deg = [-78.0, -58.0]     # that activity's clips (heading_deg, distance_m, lateral_m,
-    camera_height_m = [0.8, 1.0]     # camera_height_m, camera_tilt_deg); a fixed Kinect sees
+    camera_height_m = [0.8, 1.0]     # camera_height_m, camera_tilt_deg, mirror_probability); a fixed Kinect sees
                                      # a desk or a counter from its own side. Datasets only
                                      # (a scenario has one camera for the whole stream); the
                                      # robustness viewpoint factor scales the global ranges only
+
+    [posture."drinking water"]       # optional, per activity: constant offsets (degrees) added to
+    r_shoulder_lift = 12.5           # the named hinges of that activity's built-in clips (a posture
+    r_elbow = -8.0                   # change; `harsim sim2real --fit-posture` fits them to recorded
+                                     # people); each in [-90, 90], hinges of models/humanoid.xml
 
     [limits]                         # the size of the whole run, checked before any work
     max_jobs = 100000                # int >= 1, sequences (jobs) in the run
@@ -217,13 +222,15 @@ class View:
     recipe's ``perturb`` / ``camera`` ones for that activity's clips (unset keys keep the
     recipe's). A fixed Kinect sees the kitchen counter, the desk or the whiteboard from its
     own side (the README's sim-to-real ablation measured views on CAD-60 subjects 1-2; the
-    shipped recipes set none)."""
+    shipped recipes set none). ``mirror_probability`` replaces the recipe's for that activity:
+    which hand the people use (`harsim sim2real --fit-posture` sets it to the recorded people's)."""
 
     heading_deg: Range | None = _spec(None, "range", lo=-180.0, hi=180.0)
     distance_m: Range | None = _spec(None, "range", lo=0.0, lo_open=True)
     lateral_m: Range | None = _spec(None, "range")
     camera_height_m: Range | None = _spec(None, "range", lo=0.0, lo_open=True)
     camera_tilt_deg: Range | None = _spec(None, "range", lo=-90.0, hi=90.0)
+    mirror_probability: float | None = _spec(None, "float", lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)
@@ -274,6 +281,8 @@ class Recipe:
     sensor: Sensor = field(default_factory=Sensor)
     # per-activity views: sorted (activity, View) pairs
     views: tuple[tuple[str, View], ...] = ()
+    # per-activity posture offsets: sorted (activity, sorted (hinge, degrees) pairs) pairs
+    posture: tuple[tuple[str, tuple[tuple[str, float], ...]], ...] = ()
     # How big a run may get: checked before any work, not part of the dataset (to_dict, fingerprint).
     limits: Limits = field(default_factory=Limits, compare=False)
     # Where it was read from (for messages and relative paths); not part of the recipe.
@@ -292,6 +301,9 @@ class Recipe:
                 if value:       # an empty table is left out: recipes without views keep their fingerprint
                     out["views"] = {a: {g.name: _plain(getattr(v, g.name)) for g in dataclasses.fields(v)
                                         if getattr(v, g.name) is not None} for a, v in value}
+            elif f.name == "posture":
+                if value:       # left out when empty, as views
+                    out["posture"] = {a: dict(offsets) for a, offsets in value}
             elif dataclasses.is_dataclass(value) and not isinstance(value, Range):
                 out[f.name] = {g.name: _plain(getattr(value, g.name)) for g in dataclasses.fields(value)
                                if not (g.metadata.get("omit_default") and getattr(value, g.name) == g.default)}
@@ -303,9 +315,14 @@ class Recipe:
         """The `View` of ``activity`` (None: the recipe's own perturb / camera ranges)."""
         return next((v for a, v in self.views if a == activity), None)
 
+    def posture_for(self, activity: str) -> dict[str, float]:
+        """``activity``'s posture offsets (hinge name -> degrees; {} when the recipe has none)."""
+        return dict(next((offsets for a, offsets in self.posture if a == activity), ()))
+
     def perturb_for(self, activity: str) -> "Perturb":
-        """``perturb`` with ``activity``'s view ranges (heading, distance, lateral) put in."""
-        return self._viewed(self.perturb, activity, {k: k for k in ("heading_deg", "distance_m", "lateral_m")})
+        """``perturb`` with ``activity``'s view ranges (heading, distance, lateral) and mirror probability put in."""
+        return self._viewed(self.perturb, activity,
+                            {k: k for k in ("heading_deg", "distance_m", "lateral_m", "mirror_probability")})
 
     def camera_for(self, activity: str) -> "Camera":
         """``camera`` with ``activity``'s view ranges (height, tilt) put in."""
@@ -439,6 +456,8 @@ def parse_recipe(data: Mapping[str, Any], source: str = "<recipe>", *,
     for name, f in top.items():
         if name == "views":
             values[name] = _parse_views(ctx, data.get("views", {}))
+        elif name == "posture":
+            values[name] = _parse_posture(ctx, data.get("posture", {}))
         elif name in _SECTIONS:
             section = data.get(name, {})
             if not isinstance(section, Mapping):
@@ -460,9 +479,11 @@ def parse_recipe(data: Mapping[str, Any], source: str = "<recipe>", *,
         raise ctx.error("clips.duration_s", f"clips from {clips.duration_s.lo:g} s at fps "
                                             f"{values.get('fps', 30.0):g} have fewer than 2 frames")
     wanted = set(sources.activities)
-    for activity, _ in values["views"]:
-        if wanted and activity not in wanted:
-            raise ctx.error(f"views.{activity}", f"not one of sources.activities ({', '.join(sources.activities)})")
+    for section in ("views", "posture"):
+        for activity, _ in values[section]:
+            if wanted and activity not in wanted:
+                raise ctx.error(f"{section}.{activity}",
+                                f"not one of sources.activities ({', '.join(sources.activities)})")
     recipe = Recipe(**values, path=source)
     _check_sensor_config(ctx, recipe)
     # the size of the run, as far as it is known without the sources (harsim generate checks it all)
@@ -618,6 +639,39 @@ def _parse_views(ctx: "_Context", data: Any) -> tuple[tuple[str, View], ...]:
                                                  + ", ".join(f.name for f in dataclasses.fields(View)))
         out.append((str(activity), _parse_section(ctx, f"views.{activity}", View, table)))
     return tuple(sorted(out, key=lambda av: av[0]))
+
+
+#: The largest posture offset a recipe may set (degrees).
+MAX_POSTURE_DEG = 90.0
+
+
+def _parse_posture(ctx: "_Context", data: Any) -> tuple[tuple[str, tuple[tuple[str, float], ...]], ...]:
+    """``[posture."<activity>"]`` tables of hinge = degrees -> sorted (activity, sorted pairs) pairs."""
+    if not isinstance(data, Mapping):
+        raise ctx.error("posture", f"expected a table of activities, got {_describe(data)}")
+    if not data:
+        return ()
+    from harsim.motion.clips import hinge_names  # noqa: PLC0415 (heavy: builds the humanoid once; only with [posture])
+
+    hinges = hinge_names()
+    out = []
+    for activity, table in data.items():
+        where = f"posture.{activity}"
+        if not str(activity).strip():
+            raise ctx.error("posture", "an activity name must not be empty")
+        if not isinstance(table, Mapping) or not table:
+            raise ctx.error(where, f"expected a table of hinge = degrees, got {_describe(table)}")
+        pairs = []
+        for hinge, deg in table.items():
+            if hinge not in hinges:
+                raise ctx.error(f"{where}.{hinge}", f"unknown hinge; the humanoid's: {', '.join(hinges)}")
+            if isinstance(deg, bool) or not isinstance(deg, (int, float)) or not math.isfinite(deg) \
+                    or abs(deg) > MAX_POSTURE_DEG:
+                raise ctx.error(f"{where}.{hinge}", f"expected degrees in [-{MAX_POSTURE_DEG:g}, "
+                                                    f"{MAX_POSTURE_DEG:g}], got {_describe(deg)}")
+            pairs.append((str(hinge), float(deg)))
+        out.append((str(activity), tuple(sorted(pairs))))
+    return tuple(sorted(out, key=lambda ap: ap[0]))
 
 
 def _parse_section(ctx: "_Context", name: str, cls: type, data: Mapping[str, Any]) -> Any:

@@ -166,6 +166,9 @@ def _perform(job: ClipJob, recipe: Recipe, g_motion, g_perturb, g_physics):
                      shape=base_shape)
     if (motion.meta.get("physics") or {}).get("mode") == "fall":
         p = p.replace(start_phase=0.0)    # a fall clip starts standing (or seated): its push time must hold
+    posture = recipe.posture_for(job.activity) if job.kind == "builtin" else {}
+    if posture:                           # the recipe's [posture."<activity>"]: a constant change of the clip's pose
+        p = p.replace(posture=posture)
     body = shared_body(perturb.body_shape(p))
     motion = perturb.apply(motion, p, body=body)
 

@@ -178,6 +178,11 @@ def _reference() -> tuple[tuple[str, ...], np.ndarray]:
     return tuple(m.joint(j).name for j in hinges), np.array(m.jnt_range[hinges], dtype=np.float64)
 
 
+def hinge_names() -> tuple[str, ...]:
+    """The humanoid's hinges (models/humanoid.xml, in qpos order): what clips and recipes name."""
+    return _reference()[0]
+
+
 @functools.lru_cache(maxsize=1)
 def _scene_sites() -> dict[str, tuple[np.ndarray, float]]:
     """World position and yaw (radians) of the furniture sites of models/scene.xml."""

@@ -26,7 +26,9 @@ What `apply` does, in order
    segment is lost and none invented; one that cannot be kept is counted in
    ``meta["perturb_stats"]["label_segments_dropped"]``.
 2. Joint space: hinge deviations from the clip's mean pose are scaled by
-   ``amplitude``, smooth style noise is added to the upper-body hinges
+   ``amplitude``, the ``posture`` offsets (degrees per hinge: a constant change
+   of the clip's posture, e.g. fitted to recorded people by `harsim sim2real
+   --fit-posture`) are added, smooth style noise is added to the upper-body hinges
    (`STYLE_JOINTS`: waist, neck, shoulders, elbows; per hinge a constant
    plus 3 sines below 0.8 Hz, sd ``style_noise_deg``, from ``style_seed``;
    the legs get none, see `STYLE_JOINTS`), and the hinges are clipped to
@@ -69,7 +71,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -138,7 +140,8 @@ class Perturbation:
     ``start_phase`` (fraction of the clip); ``distance_m``, ``lateral_m``,
     ``heading_deg`` (placement); ``camera_height_m``, ``camera_tilt_deg``,
     ``camera_shift_m``; ``pushes`` (tuple of `PushSpec`); ``seed`` (the
-    integer every group's stream derives from).
+    integer every group's stream derives from); ``posture`` (hinge name ->
+    offset in degrees, from the recipe's ``[posture."<activity>"]``; not drawn).
     """
 
     height: float
@@ -161,6 +164,7 @@ class Perturbation:
     camera_shift_m: float = 0.0
     pushes: tuple[PushSpec, ...] = ()
     seed: int = 0
+    posture: Mapping[str, float] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         props = dict(self.proportions)
@@ -193,6 +197,11 @@ class Perturbation:
         object.__setattr__(self, "mirror", bool(self.mirror))
         object.__setattr__(self, "style_seed", int(self.style_seed))
         object.__setattr__(self, "seed", int(self.seed))
+        posture = {str(k): float(v) for k, v in dict(self.posture).items()}
+        bad = sorted(k for k, v in posture.items() if not math.isfinite(v))
+        if bad:
+            raise ValueError(f"Perturbation.posture: the offsets of {bad} must be finite degrees")
+        object.__setattr__(self, "posture", dict(sorted(posture.items())))
 
     def __hash__(self) -> int:  # proportions is a dict: hash the canonical JSON
         return hash(json.dumps(self.to_dict(), sort_keys=True))
@@ -230,6 +239,10 @@ class Perturbation:
             v = getattr(self, f.name)
             if f.name == "pushes":
                 v = [p.to_dict() for p in v]
+            elif f.name == "posture":
+                if not v:           # left out when empty: the manifests of recipes without it are unchanged
+                    continue
+                v = dict(v)
             elif f.name == "proportions":
                 v = dict(v)
             elif isinstance(v, tuple):
@@ -575,11 +588,13 @@ def apply(motion: Motion, p: Perturbation, *, body: Body | None = None, loop: bo
     if p.amplitude != 1.0:
         mean = motion.qpos[:, adr].mean(axis=0)
         h = mean + p.amplitude * (h - mean)
+    if p.posture:
+        h = h + posture_offsets(p.posture, b_in.joint_names)
     if p.style_noise_deg > 0:
         mask = np.array([name.startswith(STYLE_JOINTS) for name in b_in.joint_names], dtype=float)
         h = h + _style_noise(p, len(b_in.joint_names), len(q), fps) * mask
     q[:, adr] = np.clip(h, b_in.joint_ranges[:, 0], b_in.joint_ranges[:, 1])
-    edited = p.amplitude != 1.0 or p.style_noise_deg > 0
+    edited = p.amplitude != 1.0 or p.style_noise_deg > 0 or bool(p.posture)
 
     # 3. body and floor
     if edited or shape_out != motion.shape:
@@ -600,6 +615,15 @@ def apply(motion: Motion, p: Perturbation, *, body: Body | None = None, loop: bo
     if p.mirror:
         meta["mirrored"] = not bool(motion.meta.get("mirrored", False))
     return Motion(out.qpos, fps, shape=shape_out, labels=out.labels, activity=motion.activity, meta=meta)
+
+
+def posture_offsets(posture: Mapping[str, float], hinges: Sequence[str]) -> np.ndarray:
+    """(len(hinges),) radians: the ``posture`` offsets (hinge name -> degrees) in ``hinges`` order, 0 elsewhere;
+    a name that is not one of ``hinges`` is a ValueError naming it."""
+    unknown = sorted(set(posture) - set(hinges))
+    if unknown:
+        raise ValueError(f"posture: unknown hinge(s) {unknown}; the humanoid's: {', '.join(hinges)}")
+    return np.array([math.radians(posture.get(name, 0.0)) for name in hinges])
 
 
 def _style_noise(p: Perturbation, n_hinges: int, T: int, fps: float) -> np.ndarray:

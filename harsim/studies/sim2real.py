@@ -58,6 +58,7 @@ import argparse
 import os
 import sys
 import time
+import tomllib
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Sequence as Seq
@@ -68,7 +69,7 @@ from tqdm import tqdm
 from recognizer.cad60 import ACTIVITIES, SHORT_NAMES, read_dataset
 from recognizer.cli import one_line_warnings
 from recognizer.exits import EXIT_OK, bad_input, run_failed
-from recognizer.files import atomic_write_json, check_output, json_safe
+from recognizer.files import atomic_write, atomic_write_json, check_output, json_safe
 from recognizer.forest import SEED_UNKNOWN_THRESHOLD, DEForestClassifier, seed_random_forest, unknown_threshold_for
 from recognizer.outputs import json_ours, marked
 from recognizer.selection import SelectionConfig, feature_names, n_features, sequence_windows
@@ -77,7 +78,8 @@ from recognizer.skeleton import J, Sequence
 from harsim.datasets.dataset import read_dataset as read_synthetic
 from harsim.datasets.generate import GenerateError, RunFailedError, clip_library
 from harsim.paths import cache_dir, data_path
-from harsim.datasets.recipe import Recipe, load_recipe
+from harsim.datasets.recipe import Recipe, load_recipe, parse_recipe
+from harsim.studies.posture_fit import fit_posture, posture_toml
 from harsim.studies.robustness import dataset_for
 
 __all__ = [
@@ -95,6 +97,7 @@ CLASSIFIERS = ("de-forest", "rf")
 DISCRIMINATOR_TREES = 200
 DISCRIMINATOR_FOLDS = 5
 TOP_FEATURES = 10
+FIT_NOTE = "# Posture offsets fitted by harsim sim2real --fit-posture"  # the comment above the fitted tables
 
 
 # --- inputs ---------------------------------------------------------------------------
@@ -679,6 +682,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--discriminator-draws", type=int, default=0, metavar="K",
                     help="with --tune: also the real-vs-synthetic discriminator AUC of data1+data2 against the "
                          "first K draws (about 45 s each on 2 cores; default 0: off)")
+    ap.add_argument("--fit-posture", default=None, metavar="RECIPE_OUT",
+                    help="instead: fit each activity's posture offsets to data1+data2 (harsim.studies.posture_fit; "
+                         "data3-4 are not read) and write the recipe with those [posture] tables to RECIPE_OUT")
     ap.add_argument("--json", required=True, help="write the figures here (JSON)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--force", action="store_true", help="overwrite --json even if harsim sim2real did not write it")
@@ -709,8 +715,12 @@ def _main(argv: list[str] | None = None) -> int:
             raise FileNotFoundError(f"--data {args.data}: no such folder")
         real = read_dataset(args.data)
         split_real(real)  # the subjects are there, before generating anything
+        if args.tune and args.fit_posture:
+            raise ValueError("--tune and --fit-posture are two different runs: give one")
         if args.tune:
             return _tune(args, recipe, real)
+        if args.fit_posture:
+            return _fit_posture(args, recipe, real)
         t0 = time.perf_counter()
         synth, folder = synthetic_sequences(recipe, workers=args.workers, cache=args.cache,
                                             progress=not args.quiet)
@@ -748,6 +758,61 @@ def _tune(args, recipe: Recipe, real: list[Sequence]) -> int:
     print(format_tune(result))
     atomic_write_json(args.json, marked(json_safe(result), WRITTEN_BY))
     print(f"wrote {args.json}")
+    return EXIT_OK
+
+
+def with_posture(recipe_text: str, posture: dict[str, dict[str, float]], note: str,
+                 mirror: dict[str, float] | None = None) -> str:
+    """``recipe_text`` with its ``[posture."..."]`` tables (if any) replaced by ``posture``'s, after a ``note``
+    comment line; ``mirror`` (activity -> probability) adds ``[views."<activity>"] mirror_probability`` tables
+    (replacing those of earlier fits; an activity that has a view of its own is refused: set it there)."""
+    kept, skipping, views = [], False, set()
+    lines = recipe_text.splitlines()
+    for k, line in enumerate(lines):
+        head = line.strip()
+        if head.startswith("["):
+            view = head.startswith('[views."') and head.endswith('"]')
+            fitted = view and k + 1 < len(lines) and lines[k + 1].strip().startswith("mirror_probability") and \
+                (k + 2 >= len(lines) or not lines[k + 2].strip() or lines[k + 2].strip().startswith("["))
+            skipping = head.startswith("[posture.") or head == "[posture]" or fitted
+            if view and not fitted:
+                views.add(head[len('[views."'):-2])
+        if not skipping and not head.startswith(FIT_NOTE):
+            kept.append(line)
+    clash = sorted(set(mirror or {}) & views)
+    if clash:
+        raise ValueError(f"the recipe has [views] of its own for {clash}: set their mirror_probability there")
+    text = "\n".join(kept).rstrip() + "\n"
+    if posture or mirror:
+        text += "\n" + f"# {note}\n" + posture_toml(posture)
+        text += "".join(f'[views."{a}"]\nmirror_probability = {p:.1f}\n\n' for a, p in sorted((mirror or {}).items()))
+    return text
+
+
+def _fit_posture(args, recipe: Recipe, real: list[Sequence]) -> int:
+    if recipe.path is None:
+        raise ValueError("--fit-posture needs a recipe file")
+    out = Path(args.fit_posture)
+    check_output(out, force=args.force, kind="file", what="--fit-posture")
+    train, _ = split_real(real)   # the tuning subjects only
+    t0 = time.perf_counter()
+    b = tqdm(total=len(recipe.sources.activities), desc="posture", unit="activity", leave=False, file=sys.stderr,
+             disable=args.quiet)
+    with b:
+        fit = fit_posture(train, recipe, progress=b.update)
+    note = f"{FIT_NOTE[2:]} to CAD-60 {' + '.join(REAL_TRAIN)} (harsim.studies.posture_fit)"
+    # the recorded people's hand: a clip fitted to their mirror image is performed mirrored
+    mirror = {a: 1.0 if r["target"] == "mirrored" else 0.0 for a, r in fit["activities"].items()}
+    text = with_posture(Path(recipe.path).read_text(encoding="utf-8"), fit["posture"], note, mirror)
+    parse_recipe(tomllib.loads(text), source=str(out), base_dir=Path(recipe.path).resolve().parent)  # it reads back
+    atomic_write(out, text.encode("utf-8"))
+    result = {"recipe": str(args.recipe), "recipe_out": str(out), "subjects": list(REAL_TRAIN),
+              "seconds": time.perf_counter() - t0, "mirror_probability": mirror, **fit}
+    for act, r in fit["activities"].items():
+        print(f"{act:26s} {r['target']:11s} mean joint gap {r['gap_before']:.3f} -> {r['gap_after']:.3f} "
+              f"(height units), largest offset {r['max_offset_deg']:.1f} deg")
+    atomic_write_json(args.json, marked(json_safe(result), WRITTEN_BY))
+    print(f"wrote {out} and {args.json}")
     return EXIT_OK
 
 
