@@ -23,9 +23,16 @@ from recognizer.cad60 import write_dataset
 SIM2REAL = "datasets/sim2real.toml"
 
 
-def _sim2real_data() -> dict:
+def _sim2real_text() -> str:
+    """The packaged sim2real recipe without its fitted [posture] and [views] tables."""
     from harsim.paths import data_path  # noqa: PLC0415 (the packaged recipe)
-    return tomllib.loads(data_path(SIM2REAL).read_text())
+    return with_posture(data_path(SIM2REAL).read_text(), {}, "none")
+
+
+def _sim2real_data() -> dict:
+    data = tomllib.loads(_sim2real_text())
+    assert "posture" not in data and "views" not in data
+    return data
 
 
 def test_recipe_reads_posture_tables_and_keeps_its_fingerprint_without_them():
@@ -147,9 +154,8 @@ def test_cli_fit_posture_writes_a_recipe_that_reads_back(tmp_path, capsys):
     data = tmp_path / "cad60"
     write_dataset(seqs, data)
     src = tmp_path / "r.toml"
-    from harsim.paths import data_path  # noqa: PLC0415
-    src.write_text(re.sub(r"activities = \[.*?\]", 'activities = ["drinking water"]', data_path(SIM2REAL).read_text(),
-                          count=1, flags=re.S))
+    src.write_text(re.sub(r"activities = \[.*?\]", 'activities = ["drinking water"]', _sim2real_text(), count=1,
+                          flags=re.S))
     out, report = tmp_path / "fitted.toml", tmp_path / "fit.json"
     argv = ["--data", str(data), "--recipe", str(src), "--fit-posture", str(out), "--json", str(report), "--quiet"]
     assert main_sim2real(argv) == 0, capsys.readouterr().err

@@ -99,6 +99,8 @@ def test_recipe_with_cad60_is_refused(tmp_path):
         check_recipe(parse_recipe(bad, source="x.toml"))
     for acts, match in (([], r"sources.activities is \[\]"), (["walking"], "not CAD-60 activities")):
         r = json.loads(json.dumps(base))
+        r.pop("posture", None)     # the fitted tables name CAD-60's activities, which this changes
+        r.pop("views", None)
         r["sources"]["activities"] = acts
         with pytest.raises(ValueError, match=match):
             check_recipe(parse_recipe(r, source="x.toml"))
