@@ -50,6 +50,11 @@ on the tuning subjects ``data1`` and ``data2`` only, for ``--draws`` draws of th
 recipe (its seed, seed + 1, ...; one draw moves Approach I's sequence accuracy
 by up to 0.08 on them) and 3 forest seeds each; subjects 3-4 are not read. A
 simulator change is chosen on it, then measured by the protocol above.
+
+``--fit-posture RECIPE_OUT`` fits each activity's posture offsets and hand to
+``data1`` and ``data2`` (`harsim.studies.posture_fit`; subjects 3-4 are not
+read) and writes the recipe with them (`with_posture`); a fitted recipe refits
+to itself.
 """
 
 from __future__ import annotations
@@ -684,7 +689,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "first K draws (about 45 s each on 2 cores; default 0: off)")
     ap.add_argument("--fit-posture", default=None, metavar="RECIPE_OUT",
                     help="instead: fit each activity's posture offsets to data1+data2 (harsim.studies.posture_fit; "
-                         "data3-4 are not read) and write the recipe with those [posture] tables to RECIPE_OUT")
+                         "data3-4 are not read) and write the recipe with those [posture] tables and the "
+                         "people's hand ([views] mirror_probability) to RECIPE_OUT")
     ap.add_argument("--json", required=True, help="write the figures here (JSON)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--force", action="store_true", help="overwrite --json even if harsim sim2real did not write it")
