@@ -648,14 +648,20 @@ def sliding_windows(P: np.ndarray, fps: float, window: int, hop: int, G: np.ndar
     return Windows(X=X, bounds=bounds, key_poses=np.zeros(0, dtype=np.int64), fallback=False)
 
 
+def preprocessed(seq: Sequence, config: SelectionConfig, *, mirror: bool = False) -> np.ndarray:
+    """`preprocess` with the settings of ``config`` (fill, height mode, calibration frames), optionally mirrored:
+    the skeleton every approach's features are computed on."""
+    return preprocess(seq, mirror=mirror, fill=config.fill_untracked, fill_mode=config.fill_mode,
+                      height_mode=config.height_mode, calibration_frames=config.calibration_frames)
+
+
 def sequence_sliding_windows(seq: Sequence, config: SelectionConfig, stream: StreamConfig, *,
                              mirror: bool = False, hop: int | None = None) -> Windows:
     """`preprocess` with ``config`` (optionally mirrored) then `sliding_windows` with
     ``stream.window`` and ``hop`` (default ``stream.hop``)."""
     if config.approach != 2:
         raise ValueError("steady-rate windows use the Approach II features (config.approach must be 2)")
-    P = preprocess(seq, mirror=mirror, fill=config.fill_untracked, fill_mode=config.fill_mode,
-                   height_mode=config.height_mode, calibration_frames=config.calibration_frames)
+    P = preprocessed(seq, config, mirror=mirror)
     G = None
     if stream.global_features:
         conf = seq.confidence
@@ -675,8 +681,7 @@ def sequence_sliding_windows(seq: Sequence, config: SelectionConfig, stream: Str
 def sequence_windows(seq: Sequence, config: SelectionConfig | None = None, *, mirror: bool = False) -> Windows:
     """`preprocess` (optionally mirrored) then the approach of ``config``."""
     config = config or SelectionConfig()
-    P = preprocess(seq, mirror=mirror, fill=config.fill_untracked, fill_mode=config.fill_mode,
-                   height_mode=config.height_mode, calibration_frames=config.calibration_frames)
+    P = preprocessed(seq, config, mirror=mirror)
     if config.approach == 1:
         return approach1(P, seq.fps, config)
     return approach2(P, seq.fps, config)

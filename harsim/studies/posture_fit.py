@@ -34,8 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from recognizer.preprocess import preprocess
-from recognizer.selection import SelectionConfig
+from recognizer.selection import SelectionConfig, preprocessed
 from recognizer.skeleton import Sequence
 
 from harsim.datasets.recipe import Recipe
@@ -57,12 +56,7 @@ def mean_pose(sequences: Seq[Sequence], *, mirror: bool = False,
     config = config or SelectionConfig()
     if not sequences:
         raise ValueError("mean_pose: no sequences")
-    return np.mean([_prep(s, mirror, config).mean(axis=0) for s in sequences], axis=0)
-
-
-def _prep(seq: Sequence, mirror: bool, config: SelectionConfig) -> np.ndarray:
-    return preprocess(seq, mirror=mirror, fill=config.fill_untracked, fill_mode=config.fill_mode,
-                      height_mode=config.height_mode, calibration_frames=config.calibration_frames)
+    return np.mean([preprocessed(s, config, mirror=mirror).mean(axis=0) for s in sequences], axis=0)
 
 
 def _clean_sensor(recipe: Recipe) -> KinectConfig:
@@ -79,25 +73,25 @@ class _ClipPoses:
         shape = BodyShape()
         self.body = body = shared_body(shape)
         self.config = config
-        self.sensor = _clean_sensor(recipe)
+        sensor = _clean_sensor(recipe)
+        self.fps = sensor.fps
         self.runs = []
         for name in names:
             mo = motions.play(name, body, _PLAY_S, np.random.default_rng(_PLAY_SEED), fps=recipe.fps,
                               at_furniture=recipe.clips.furniture)
             p = perturb.Perturbation.neutral(shape)
             mo = perturb.apply(mo, p, body=body, reshape=False)
-            self.runs.append((np.ascontiguousarray(mo.qpos), perturb.camera_pose(p)))
+            self.runs.append((np.ascontiguousarray(mo.qpos), KinectSensor(sensor, perturb.camera_pose(p))))
         self.adr = body.joint_qpos_adr
         self.lo, self.hi = body.joint_ranges[:, 0], body.joint_ranges[:, 1]
 
     def __call__(self, delta: np.ndarray) -> np.ndarray:
         out = []
-        for q0, camera in self.runs:
+        for q0, sensor in self.runs:
             q = q0.copy()
             q[:, self.adr] = np.clip(q[:, self.adr] + delta, self.lo, self.hi)
-            seq = KinectSensor(self.sensor, camera).observe(self.body.joints_batch(q), np.random.default_rng(0),
-                                                            fps=self.sensor.fps)
-            out.append(_prep(seq, False, self.config).mean(axis=0))
+            seq = sensor.observe(self.body.joints_batch(q), np.random.default_rng(0), fps=self.fps)
+            out.append(preprocessed(seq, self.config).mean(axis=0))
         return np.mean(out, axis=0)
 
 
